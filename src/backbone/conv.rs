@@ -1,0 +1,263 @@
+//! Convolution building blocks shared by the backbones: padding rules, conv + batch norm, and a
+//! depthwise-convolution kernel.
+//!
+//! candle's `conv2d` with `groups == channels` runs one tiny convolution per channel, which made
+//! EfficientNet-Lite0 take ~0.9 s per image; [`DepthwiseConv2d`] is a direct kernel instead.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, ModuleT, Result, Shape, Tensor};
+use candle_nn::{BatchNorm, BatchNormConfig, VarBuilder};
+use rayon::prelude::*;
+
+/// How a convolution pads its input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Padding {
+    /// The same number of zeros on every side (PyTorch style).
+    Symmetric(usize),
+    /// TensorFlow "SAME": output = ceil(input / stride), the odd zero goes bottom / right.
+    TfSame,
+}
+
+impl Padding {
+    /// Returns (pad_before, pad_after, output_len) along one spatial axis.
+    pub fn resolve(self, input: usize, kernel: usize, stride: usize) -> (usize, usize, usize) {
+        match self {
+            Padding::Symmetric(p) => (p, p, (input + 2 * p).saturating_sub(kernel) / stride + 1),
+            Padding::TfSame => {
+                let out = input.div_ceil(stride);
+                let total = ((out - 1) * stride + kernel).saturating_sub(input);
+                (total / 2, total - total / 2, out)
+            }
+        }
+    }
+}
+
+/// Depthwise 2-D convolution (one k x k filter per channel, no bias) as a candle custom op.
+///
+/// Inputs: x (N, C, H, W) and weight (C, 1, kh, kw), both f32.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthwiseConv2d {
+    /// Stride, the same along both axes.
+    pub stride: usize,
+    /// Padding rule.
+    pub padding: Padding,
+}
+
+impl CustomOp2 for DepthwiseConv2d {
+    fn name(&self) -> &'static str {
+        "depthwise-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = l1.shape().dims4()?;
+        let (wc, one, kh, kw) = l2.shape().dims4()?;
+        if wc != c || one != 1 {
+            candle_core::bail!(
+                "depthwise-conv2d: weight {:?} does not match {c} input channels",
+                l2.shape()
+            );
+        }
+        let (CpuStorage::F32(x), CpuStorage::F32(k)) = (s1, s2) else {
+            candle_core::bail!("depthwise-conv2d: only f32 is implemented");
+        };
+        let (Some((x0, x1)), Some((k0, k1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("depthwise-conv2d: inputs must be contiguous");
+        };
+        let (x, k) = (&x[x0..x1], &k[k0..k1]);
+        let s = self.stride;
+        let (pt, _, oh) = self.padding.resolve(h, kh, s);
+        let (pl, _, ow) = self.padding.resolve(w, kw, s);
+        // For each kernel column, the output columns whose input column is inside the image:
+        // computing these bounds once removes every bounds test from the inner loop.
+        let col_range: Vec<(usize, usize)> = (0..kw)
+            .map(|kx| {
+                let lo = pl.saturating_sub(kx).div_ceil(s);
+                let hi = ((w + pl).saturating_sub(kx)).div_ceil(s).min(ow);
+                (lo, hi.max(lo))
+            })
+            .collect();
+        let mut out = vec![0f32; n * c * oh * ow];
+        out.par_chunks_mut(oh * ow)
+            .enumerate()
+            .for_each(|(plane, dst)| {
+                let src = &x[plane * h * w..(plane + 1) * h * w];
+                let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
+                for oy in 0..oh {
+                    let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
+                    for ky in 0..kh {
+                        let iy = oy * s + ky;
+                        if iy < pt || iy - pt >= h {
+                            continue;
+                        }
+                        let src_row = &src[(iy - pt) * w..(iy - pt + 1) * w];
+                        for (kx, &(lo, hi)) in col_range.iter().enumerate() {
+                            let wgt = filt[ky * kw + kx];
+                            for (ox, d) in dst_row.iter_mut().enumerate().take(hi).skip(lo) {
+                                *d += wgt * src_row[ox * s + kx - pl];
+                            }
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+}
+
+/// A bias-free convolution followed by batch norm, the unit every backbone here is made of.
+///
+/// Field names follow the checkpoints' (`conv`, `bn`) only through the `VarBuilder` paths given
+/// to [`ConvBn::new`], so one struct serves torchvision and TF-style layouts alike.
+#[derive(Debug, Clone)]
+pub struct ConvBn {
+    weight: Tensor,
+    bn: BatchNorm,
+    stride: usize,
+    padding: Padding,
+    depthwise: bool,
+}
+
+/// Shape of a [`ConvBn`]: channels, kernel, stride, padding and whether it is depthwise.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvSpec {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels (equal to `c_in` when depthwise).
+    pub c_out: usize,
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Padding rule.
+    pub padding: Padding,
+    /// One filter per channel.
+    pub depthwise: bool,
+}
+
+impl ConvSpec {
+    /// A dense convolution.
+    pub fn dense(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: Padding,
+    ) -> Self {
+        Self {
+            c_in,
+            c_out,
+            kernel,
+            stride,
+            padding,
+            depthwise: false,
+        }
+    }
+
+    /// A depthwise convolution over `c` channels.
+    pub fn depthwise(c: usize, kernel: usize, stride: usize, padding: Padding) -> Self {
+        Self {
+            c_in: c,
+            c_out: c,
+            kernel,
+            stride,
+            padding,
+            depthwise: true,
+        }
+    }
+}
+
+impl ConvBn {
+    /// Loads `{conv}.weight` and the batch-norm statistics under `bn`.
+    pub fn new(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
+        let per_group = if spec.depthwise { 1 } else { spec.c_in };
+        let weight = conv.get((spec.c_out, per_group, spec.kernel, spec.kernel), "weight")?;
+        let bn = candle_nn::batch_norm(
+            spec.c_out,
+            BatchNormConfig {
+                eps,
+                ..Default::default()
+            },
+            bn,
+        )?;
+        Ok(Self {
+            weight,
+            bn,
+            stride: spec.stride,
+            padding: spec.padding,
+            depthwise: spec.depthwise,
+        })
+    }
+
+    /// Convolution then inference-mode batch norm.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = if self.depthwise {
+            let op = DepthwiseConv2d {
+                stride: self.stride,
+                padding: self.padding,
+            };
+            x.contiguous()?.apply_op2_no_bwd(&self.weight, &op)?
+        } else {
+            conv2d(x, &self.weight, self.stride, self.padding)?
+        };
+        self.bn.forward_t(&y, false)
+    }
+}
+
+/// Dense convolution with either padding rule (asymmetric TF padding is applied explicitly).
+pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: Padding) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let (_, _, kh, kw) = weight.dims4()?;
+    let (pt, pb, _) = padding.resolve(h, kh, stride);
+    let (pl, pr, _) = padding.resolve(w, kw, stride);
+    if pt == pb && pl == pr && pt == pl {
+        return x.conv2d(weight, pt, stride, 1, 1);
+    }
+    let x = x.pad_with_zeros(2, pt, pb)?.pad_with_zeros(3, pl, pr)?;
+    x.conv2d(weight, 0, stride, 1, 1)
+}
+
+/// ReLU clipped at 6, as MobileNet and EfficientNet-Lite use it.
+pub fn relu6(x: &Tensor) -> Result<Tensor> {
+    x.clamp(0f32, 6f32)
+}
+
+/// Global average pooling of an (N, D, h, w) map into (N, D).
+pub fn global_avg_pool(map: &Tensor) -> Result<Tensor> {
+    map.mean((2, 3))
+}
+
+/// A fully connected classifier head (`weight`, `bias`), present only in some checkpoints.
+pub fn optional_linear(
+    vb: &VarBuilder,
+    d_in: usize,
+    d_out: usize,
+) -> Result<Option<candle_nn::Linear>> {
+    if vb.contains_tensor("weight") {
+        Ok(Some(candle_nn::linear(d_in, d_out, vb.clone())?))
+    } else {
+        Ok(None)
+    }
+}
+
+/// Applies an optional head to pooled features.
+pub fn apply_head(head: Option<&candle_nn::Linear>, pooled: &Tensor) -> Result<Option<Tensor>> {
+    head.map(|h| h.forward(pooled)).transpose()
+}
+
+/// Checks the input is an f32 (N, 3, H, W) batch before a forward pass.
+pub fn check_input(x: &Tensor) -> Result<()> {
+    let (_, c, _, _) = x.dims4()?;
+    if c != 3 || x.dtype() != DType::F32 {
+        candle_core::bail!(
+            "backbone input must be f32 (N, 3, H, W), got {:?} {:?}",
+            x.dtype(),
+            x.shape()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,7 @@
+//! posegnn: camera relocalization with graph neural networks over CNN image features.
+//!
+//! Data flows one way: [`image`] (decode, resize, normalise) -> [`backbone`] (pooled vector and
+//! feature map) -> index / graph -> model -> pose. See ARCHITECTURE.md.
+
+pub mod backbone;
+pub mod image;

@@ -1,0 +1,37 @@
+//! Test support: locating the shared data (7-Scenes frames, weights, golden references) that
+//! is never part of the repository.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// Environment variable naming the shared folder; `../shared` from the crate root by default.
+pub const SHARED_DIR_ENV: &str = "POSEGNN_SHARED_DIR";
+
+/// The shared folder.
+pub fn dir() -> PathBuf {
+    std::env::var_os(SHARED_DIR_ENV)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"))
+}
+
+/// A file under the shared folder, or `None` if it is absent.
+///
+/// Under CI (`CI=true`) a missing shared file is a failure, so this panics there instead of
+/// letting a test skip silently; elsewhere the caller skips and says why.
+pub fn file(relative: &str) -> Option<PathBuf> {
+    let path = dir().join(relative);
+    if path.exists() {
+        return Some(path);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
+        panic!(
+            "CI=true but the shared file {} is missing (set {SHARED_DIR_ENV})",
+            path.display()
+        );
+    }
+    eprintln!(
+        "SKIPPED: shared file {} not found (set {SHARED_DIR_ENV} to the shared folder)",
+        path.display()
+    );
+    None
+}
