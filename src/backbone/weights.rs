@@ -339,7 +339,10 @@ pub fn convert_legacy_pth(
         let offset = info.layout.start_offset() / elem;
         let gathered = gather_strided(data, elem, offset, &dims, info.layout.stride())
             .ok_or_else(|| bad(format!("{} reaches outside its storage", info.name)))?;
-        let t = Tensor::from_raw_buffer(&gathered, info.dtype, &dims, &Device::Cpu)?;
+        // Scalars (batch norm's `num_batches_tracked`) become shape [1], as in the reference
+        // conversion in ../shared and in tools that predate 0-d safetensors support.
+        let stored_dims = if dims.is_empty() { vec![1] } else { dims };
+        let t = Tensor::from_raw_buffer(&gathered, info.dtype, &stored_dims, &Device::Cpu)?;
         tensors.insert(info.name, t);
     }
     Ok(tensors)

@@ -23,7 +23,7 @@ pub fn file(relative: &str) -> Option<PathBuf> {
     if path.exists() {
         return Some(path);
     }
-    if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
+    if in_ci() {
         panic!(
             "CI=true but the shared file {} is missing (set {SHARED_DIR_ENV})",
             path.display()
@@ -34,4 +34,9 @@ pub fn file(relative: &str) -> Option<PathBuf> {
         path.display()
     );
     None
+}
+
+/// True under CI (`CI=true`), where nothing may be skipped.
+pub fn in_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
 }
