@@ -261,3 +261,80 @@ pub fn check_input(x: &Tensor) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// candle's own grouped convolution, with the padding applied explicitly.
+    fn stock_depthwise(x: &Tensor, k: &Tensor, stride: usize, padding: Padding) -> Tensor {
+        let (_, c, h, w) = x.dims4().unwrap();
+        let (_, _, kh, kw) = k.dims4().unwrap();
+        let (pt, pb, _) = padding.resolve(h, kh, stride);
+        let (pl, pr, _) = padding.resolve(w, kw, stride);
+        let x = x
+            .pad_with_zeros(2, pt, pb)
+            .unwrap()
+            .pad_with_zeros(3, pl, pr)
+            .unwrap();
+        x.conv2d(k, 0, stride, 1, c).unwrap()
+    }
+
+    #[test]
+    fn depthwise_kernel_matches_candle_grouped_conv() {
+        let dev = Device::Cpu;
+        for (n, c, h, w) in [(2, 8, 17, 12), (1, 3, 7, 7), (3, 5, 224 / 16, 224 / 16)] {
+            for kernel in [3, 5] {
+                for stride in [1, 2] {
+                    for padding in [
+                        Padding::TfSame,
+                        Padding::Symmetric(kernel / 2),
+                        Padding::Symmetric(0),
+                    ] {
+                        let x = Tensor::randn(0f32, 1., (n, c, h, w), &dev).unwrap();
+                        let k = Tensor::randn(0f32, 1., (c, 1, kernel, kernel), &dev).unwrap();
+                        let op = DepthwiseConv2d { stride, padding };
+                        let ours = x.apply_op2_no_bwd(&k, &op).unwrap();
+                        let reference = stock_depthwise(&x, &k, stride, padding);
+                        assert_eq!(
+                            ours.dims(),
+                            reference.dims(),
+                            "{padding:?} k{kernel} s{stride}"
+                        );
+                        let err = (&ours - &reference).unwrap().abs().unwrap();
+                        let err = err.max_all().unwrap().to_scalar::<f32>().unwrap();
+                        assert!(err < 1e-4, "{padding:?} k{kernel} s{stride}: {err}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tf_same_padding_puts_the_odd_zero_last() {
+        assert_eq!(Padding::TfSame.resolve(224, 3, 2), (0, 1, 112));
+        assert_eq!(Padding::TfSame.resolve(112, 3, 1), (1, 1, 112));
+        assert_eq!(Padding::TfSame.resolve(28, 5, 2), (1, 2, 14));
+        assert_eq!(Padding::Symmetric(1).resolve(56, 3, 2), (1, 1, 28));
+    }
+
+    #[test]
+    fn depthwise_refuses_mismatched_or_non_f32_inputs() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((1, 4, 8, 8), DType::F32, &dev).unwrap();
+        let op = DepthwiseConv2d {
+            stride: 1,
+            padding: Padding::TfSame,
+        };
+        let wrong_channels = Tensor::zeros((3, 1, 3, 3), DType::F32, &dev).unwrap();
+        assert!(x.apply_op2_no_bwd(&wrong_channels, &op).is_err());
+        let f64_kernel = Tensor::zeros((4, 1, 3, 3), DType::F64, &dev).unwrap();
+        assert!(
+            x.to_dtype(DType::F64)
+                .unwrap()
+                .apply_op2_no_bwd(&f64_kernel, &op)
+                .is_err()
+        );
+    }
+}
