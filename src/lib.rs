@@ -3,5 +3,7 @@
 //! Data flows one way: [`image`] (decode, resize, normalise) -> [`backbone`] (pooled vector and
 //! feature map) -> index / graph -> model -> pose. See ARCHITECTURE.md.
 
+#![warn(missing_docs)]
+
 pub mod backbone;
 pub mod image;

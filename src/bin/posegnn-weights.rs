@@ -16,9 +16,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Download (and convert) a backbone's ImageNet weights into the weights directory.
+    /// Download (and convert) a backbone's ImageNet weights into the weights directory, then
+    /// load them and run one forward pass to prove they work.
     Fetch {
         /// resnet50, efficientnet-lite0 or mobilenetv2 (or `all`).
+        #[arg(default_value = "efficientnet-lite0")]
         backbone: String,
         /// Weights directory.
         #[arg(long, env = weights::WEIGHTS_DIR_ENV, default_value = "models/weights")]
@@ -68,7 +70,7 @@ fn main() -> Result<()> {
             };
             for kind in kinds {
                 let path = weights::fetch(kind, &dir, &opts)?;
-                println!("{kind}: {}", path.display());
+                check(kind, &path)?;
             }
         }
         Cmd::Convert {
@@ -86,24 +88,29 @@ fn main() -> Result<()> {
             weights::save_safetensors(&tensors, &output)?;
             println!("wrote {} tensors to {}", tensors.len(), output.display());
         }
-        Cmd::Check { backbone, path } => {
-            let kind: BackboneKind = backbone.parse()?;
-            let net = backbone::load(kind, &path)?;
-            let pre = net.preprocess();
-            let x = candle_core::Tensor::zeros(
-                (1, 3, pre.height as usize, pre.width as usize),
-                candle_core::DType::F32,
-                &candle_core::Device::Cpu,
-            )?;
-            let f = net.forward(&x)?;
-            println!(
-                "{kind}: loaded {}, pooled {:?}, map {:?}, sha256 {}",
-                path.display(),
-                f.pooled.dims(),
-                f.map.dims(),
-                weights::sha256_file(&path)?
-            );
-        }
+        Cmd::Check { backbone, path } => check(backbone.parse()?, &path)?,
     }
+    Ok(())
+}
+
+/// Loads the weights into their backbone and runs one forward pass on a blank image.
+fn check(kind: BackboneKind, path: &std::path::Path) -> Result<()> {
+    let net = backbone::load(kind, path)?;
+    let pre = net.preprocess();
+    let x = candle_core::Tensor::zeros(
+        (1, 3, pre.height as usize, pre.width as usize),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )?;
+    let start = std::time::Instant::now();
+    let f = net.forward(&x)?;
+    println!(
+        "{kind}: {} works: pooled {:?}, feature map {:?}, forward {:.0} ms, sha256 {}",
+        path.display(),
+        f.pooled.dims(),
+        f.map.dims(),
+        start.elapsed().as_secs_f64() * 1e3,
+        weights::sha256_file(path)?
+    );
     Ok(())
 }

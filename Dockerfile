@@ -1,0 +1,28 @@
+# Multi-stage build of the posegnn binaries. The runtime image gets the server as its
+# entrypoint once it exists (issue 7); today it ships the weights tool.
+FROM rust:1-bookworm AS build
+WORKDIR /src
+# Dependencies first, against a dummy crate, so code edits do not rebuild them.
+COPY Cargo.toml Cargo.lock ./
+RUN mkdir -p src/bin benches examples \
+    && echo 'fn main() {}' > src/bin/posegnn-weights.rs \
+    && echo 'fn main() {}' > benches/backbone.rs \
+    && echo '' > src/lib.rs \
+    && cargo build --release --bin posegnn-weights \
+    && rm -rf src benches examples
+COPY src src
+COPY benches benches
+COPY examples examples
+RUN touch src/lib.rs && cargo build --release --bin posegnn-weights
+
+FROM debian:bookworm-slim
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends ca-certificates python3-pip \
+    && rm -rf /var/lib/apt/lists/* \
+    && useradd --system --create-home --uid 10001 posegnn \
+    && mkdir -p /weights /models && chown posegnn /weights /models
+COPY --from=build /src/target/release/posegnn-weights /usr/local/bin/posegnn-weights
+USER posegnn
+ENV POSEGNN_WEIGHTS_DIR=/weights
+ENTRYPOINT ["posegnn-weights"]
+CMD ["fetch", "efficientnet-lite0"]
