@@ -225,3 +225,37 @@ fn raw_rgb8_is_checked_against_its_dimensions() {
         Err(ImageError::TooLarge { .. })
     ));
 }
+
+/// The golden inputs are 7-Scenes redkitchen frames 0, 200, 399 and 620 decoded and resized by
+/// PIL (bilinear, antialiased) and normalised; ours must produce the same tensors. Measured: fed
+/// PIL's decoded pixels our resize is within 1 level (rounding); from the JPEG the two decoders
+/// (zune-jpeg here, libjpeg-turbo in PIL) add up to one more, so 2 levels at most, 0.25 on average.
+#[test]
+fn preprocessing_reproduces_the_golden_inputs() {
+    let Some(golden) = common::file("golden/efficientnet_lite0_reference.safetensors") else {
+        return;
+    };
+    let reference = candle_core::safetensors::load(golden, &candle_core::Device::Cpu).unwrap();
+    // Stored NHWC under an NCHW shape (see tests/backbone_golden.rs).
+    let expected = reference["input"]
+        .reshape((4, 224, 224, 3))
+        .and_then(|t| t.permute((0, 3, 1, 2)))
+        .unwrap();
+    let mut frames = Vec::new();
+    for n in [0, 200, 399, 620] {
+        let rel = format!("data/7scenes/redkitchen/seq-01/frame-{n:06}.color.jpg");
+        let Some(path) = common::file(&rel) else {
+            return;
+        };
+        frames.push(pre::decode(&std::fs::read(path).unwrap(), DecodeLimits::default()).unwrap());
+    }
+    let p = BackboneKind::EfficientNetLite0.preprocess();
+    let ours = p.batch(&frames).unwrap();
+    // One 8-bit level is 1 / (255 * std) in normalised units: 1/128 for this backbone.
+    let levels = ((&ours - &expected).unwrap().abs().unwrap() * 128.0).unwrap();
+    let max = levels.max_all().unwrap().to_scalar::<f32>().unwrap();
+    let mean = levels.mean_all().unwrap().to_scalar::<f32>().unwrap();
+    println!("golden input: max {max:.3} levels, mean {mean:.4} levels");
+    assert!(max <= 2.0 + 1e-3, "max difference {max} levels");
+    assert!(mean < 0.3, "mean difference {mean} levels");
+}

@@ -191,6 +191,7 @@ pub fn var_builder(path: &Path) -> Result<VarBuilder<'static>, BackboneError> {
 
 /// Loads the named backbone from a safetensors file (any float dtype; run in f32 on the CPU).
 pub fn load(kind: BackboneKind, path: &Path) -> Result<Box<dyn Backbone>, BackboneError> {
+    tracing::debug!(%kind, path = %path.display(), "loading backbone");
     let vb = var_builder(path)?;
     let weights_err = |source| BackboneError::Weights {
         path: path.display().to_string(),
