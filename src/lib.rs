@@ -6,4 +6,6 @@
 #![warn(missing_docs)]
 
 pub mod backbone;
+pub mod dataset;
 pub mod image;
+pub mod pose;
