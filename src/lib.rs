@@ -7,5 +7,11 @@
 
 pub mod backbone;
 pub mod dataset;
+pub mod eval;
+pub mod graph;
 pub mod image;
+pub mod index;
+pub mod map;
+pub mod model;
 pub mod pose;
+pub mod train;

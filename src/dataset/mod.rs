@@ -2,6 +2,7 @@
 //! into training and test sets.
 
 pub mod cambridge;
+pub mod features;
 pub mod seven_scenes;
 
 use std::path::{Path, PathBuf};
@@ -94,4 +95,20 @@ pub(crate) fn parse_floats(path: &Path, line: usize, text: &str) -> Result<Vec<f
                 })
         })
         .collect()
+}
+
+/// Reads a scene in either layout: Cambridge Landmarks when `dataset_train.txt` is present,
+/// 7-Scenes otherwise (explicit split files apply to 7-Scenes only).
+pub fn load(dir: &Path, split: &seven_scenes::SplitFiles) -> Result<Split, DatasetError> {
+    if !dir.is_dir() {
+        return Err(DatasetError::Missing {
+            path: dir.to_path_buf(),
+            what: "no such dataset directory".into(),
+        });
+    }
+    if dir.join("dataset_train.txt").is_file() && split.train.is_none() && split.test.is_none() {
+        cambridge::load(dir)
+    } else {
+        seven_scenes::load(dir, split)
+    }
 }

@@ -1,0 +1,144 @@
+//! `posegnn-train`: from a folder of posed images to a trained map.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use posegnn::backbone::{BackboneKind, weights};
+use posegnn::dataset::features::FeatureCache;
+use posegnn::dataset::seven_scenes::SplitFiles;
+use posegnn::model::{HIDDEN, LayerKind};
+use posegnn::train::{MapOptions, TrainConfig, build_map};
+
+/// Train a node-pose map on a 7-Scenes or Cambridge Landmarks scene.
+#[derive(Parser)]
+#[command(version)]
+struct Args {
+    /// Scene directory (7-Scenes layout, or Cambridge with dataset_train.txt).
+    #[arg(long, env = "POSEGNN_DATASET")]
+    dataset: PathBuf,
+    /// Training split: one frame stem per line (overrides TrainSplit.txt).
+    #[arg(long)]
+    split_train: Option<PathBuf>,
+    /// Test split: one frame stem per line (overrides TestSplit.txt).
+    #[arg(long)]
+    split_test: Option<PathBuf>,
+    /// Backbone: efficientnet-lite0, mobilenetv2 or resnet50.
+    #[arg(long, default_value = "efficientnet-lite0", env = "POSEGNN_BACKBONE")]
+    backbone: String,
+    /// Backbone weights (default: <weights dir>/<backbone>.safetensors).
+    #[arg(long, env = "POSEGNN_WEIGHTS")]
+    weights: Option<PathBuf>,
+    /// Output map directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Neighbours per node.
+    #[arg(long, default_value_t = 20)]
+    k: usize,
+    /// Weight of the orientation loss (10 indoors, 200 outdoors).
+    #[arg(long, default_value_t = 10.0)]
+    alpha: f64,
+    /// Graph layer kind: wl or gcn.
+    #[arg(long, default_value = "wl")]
+    gnn: String,
+    /// Neighbour pooling of WL layers: mean or sum (the paper's).
+    #[arg(long, default_value = "mean")]
+    aggregation: String,
+    /// Full-graph epochs.
+    #[arg(long, default_value_t = 1500)]
+    epochs: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Decoupled weight decay.
+    #[arg(long, default_value_t = 0.0)]
+    weight_decay: f64,
+    /// Dropout after each graph layer.
+    #[arg(long, default_value_t = 0.0)]
+    dropout: f32,
+    /// Leave the node's own sequence within +-T frames out of its training neighbours.
+    #[arg(long, default_value_t = 0)]
+    exclude_adjacent: usize,
+    /// Hold out this fraction of the training frames (the last ones) and report on them.
+    #[arg(long, default_value_t = 0.0)]
+    validation_fraction: f64,
+    /// Random seed (initialisation, dropout).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frames per backbone batch.
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+    /// Feature cache directory.
+    #[arg(long, env = "POSEGNN_CACHE_DIR")]
+    cache_dir: Option<PathBuf>,
+    /// Do not cache features.
+    #[arg(long)]
+    no_cache: bool,
+    /// Hide progress bars.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let a = Args::parse();
+    let backbone: BackboneKind = a.backbone.parse()?;
+    let kind: LayerKind = a.gnn.parse().map_err(anyhow::Error::msg)?;
+    let weights = a
+        .weights
+        .unwrap_or_else(|| weights::default_dir().join(weights::file_name(backbone)));
+    let opts = MapOptions {
+        dataset: a.dataset,
+        split: SplitFiles {
+            train: a.split_train,
+            test: a.split_test,
+        },
+        backbone,
+        weights,
+        k: a.k,
+        exclude_adjacent: a.exclude_adjacent,
+        train: TrainConfig {
+            kind,
+            aggregation: a.aggregation.parse().map_err(anyhow::Error::msg)?,
+            hidden: HIDDEN.to_vec(),
+            alpha: a.alpha,
+            epochs: a.epochs,
+            lr: a.lr,
+            weight_decay: a.weight_decay,
+            dropout: a.dropout,
+            seed: a.seed,
+        },
+        validation_fraction: a.validation_fraction,
+        cache_dir: (!a.no_cache).then(|| a.cache_dir.unwrap_or_else(FeatureCache::default_dir)),
+        batch_size: a.batch_size,
+        progress: !a.quiet,
+    };
+    let built = build_map(&opts)?;
+    built
+        .map
+        .save(&a.out)
+        .with_context(|| format!("saving the map to {}", a.out.display()))?;
+    let t = &built.map.manifest.training;
+    println!(
+        "map: {} ({} training images, {} K={}, {:.1} s, final loss {:.4}, mlp baseline loss {:.4})",
+        a.out.display(),
+        t.n_images,
+        kind,
+        opts.k,
+        t.seconds,
+        t.final_loss,
+        t.mlp_final_loss
+    );
+    if let Some(report) = &built.validation {
+        println!("validation ({} images):", report.model.n);
+        print!("{}", posegnn::eval::table(report, kind.name()));
+        println!("{}", serde_json::to_string(report)?);
+    }
+    Ok(())
+}

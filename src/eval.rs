@@ -1,0 +1,404 @@
+//! Pose-error metrics, the evaluation report with its baselines, and the report plot.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::pose::Pose;
+
+/// Error statistics of predicted poses against ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// Number of poses.
+    pub n: usize,
+    /// Median camera-centre error, metres.
+    pub median_translation_m: f64,
+    /// Median rotation error, degrees.
+    pub median_rotation_deg: f64,
+    /// Mean camera-centre error, metres.
+    pub mean_translation_m: f64,
+    /// Mean rotation error, degrees.
+    pub mean_rotation_deg: f64,
+    /// Fraction within 5 cm and 5 degrees.
+    pub within_5cm_5deg: f64,
+    /// Fraction within 10 cm and 10 degrees.
+    pub within_10cm_10deg: f64,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// Per-pose (translation m, rotation deg) errors.
+pub fn errors(predicted: &[Pose], truth: &[Pose]) -> Vec<(f64, f64)> {
+    predicted
+        .iter()
+        .zip(truth)
+        .map(|(p, t)| (p.translation_error(t), p.rotation_error_deg(t)))
+        .collect()
+}
+
+impl Metrics {
+    /// Statistics of `predicted` against `truth` (same order, same length).
+    pub fn new(predicted: &[Pose], truth: &[Pose]) -> Self {
+        let e = errors(predicted, truth);
+        let n = e.len();
+        let mut t: Vec<f64> = e.iter().map(|x| x.0).collect();
+        let mut r: Vec<f64> = e.iter().map(|x| x.1).collect();
+        let within = |m: f64, d: f64| {
+            e.iter().filter(|x| x.0 <= m && x.1 <= d).count() as f64 / n.max(1) as f64
+        };
+        Self {
+            n,
+            mean_translation_m: t.iter().sum::<f64>() / n.max(1) as f64,
+            mean_rotation_deg: r.iter().sum::<f64>() / n.max(1) as f64,
+            median_translation_m: median(&mut t),
+            median_rotation_deg: median(&mut r),
+            within_5cm_5deg: within(0.05, 5.0),
+            within_10cm_10deg: within(0.10, 10.0),
+        }
+    }
+}
+
+/// The baselines reported next to the model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Baselines {
+    /// The pose of the closest training image (retrieval).
+    pub nearest_neighbor: Metrics,
+    /// The same heads on the query's own features, no graph (PoseNet-style).
+    pub mlp: Metrics,
+}
+
+/// What `posegnn-eval --json` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// The model's metrics.
+    #[serde(flatten)]
+    pub model: Metrics,
+    /// Both baselines, from the same run.
+    pub baselines: Baselines,
+}
+
+/// A fixed-width table of the report for the terminal.
+pub fn table(report: &Report, model_name: &str) -> String {
+    let mut s = format!(
+        "{:<18} {:>8} {:>10} {:>8} {:>10} {:>9} {:>11}\n",
+        "method", "median m", "median deg", "mean m", "mean deg", "5cm/5deg", "10cm/10deg"
+    );
+    for (name, m) in [
+        (model_name, &report.model),
+        ("nearest neighbour", &report.baselines.nearest_neighbor),
+        ("mlp (no graph)", &report.baselines.mlp),
+    ] {
+        s += &format!(
+            "{:<18} {:>8.3} {:>10.2} {:>8.3} {:>10.2} {:>8.1}% {:>10.1}%\n",
+            name,
+            m.median_translation_m,
+            m.median_rotation_deg,
+            m.mean_translation_m,
+            m.mean_rotation_deg,
+            100.0 * m.within_5cm_5deg,
+            100.0 * m.within_10cm_10deg
+        );
+    }
+    s
+}
+
+/// Why the plot could not be drawn.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot draw {path}: {message}")]
+pub struct PlotError {
+    /// The PNG being written.
+    pub path: String,
+    /// The drawing backend's message.
+    pub message: String,
+}
+
+/// Fonts tried for plot labels; `POSEGNN_FONT` names another TTF file. Without any, the plot
+/// is drawn without text.
+const FONT_CANDIDATES: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/Library/Fonts/Arial.ttf",
+];
+
+fn register_font() -> bool {
+    use std::sync::OnceLock;
+    static FONT: OnceLock<bool> = OnceLock::new();
+    *FONT.get_or_init(|| {
+        let env = std::env::var("POSEGNN_FONT").ok();
+        let candidates = env.iter().map(String::as_str).chain(FONT_CANDIDATES);
+        for path in candidates {
+            if let Ok(bytes) = std::fs::read(path) {
+                // The font must outlive every plot: leaking one file's bytes once is the price.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font(
+                    "sans-serif",
+                    plotters::style::FontStyle::Normal,
+                    bytes,
+                )
+                .is_ok()
+                {
+                    return true;
+                }
+            }
+        }
+        tracing::warn!("no TTF font found (set POSEGNN_FONT): the plot has no labels");
+        false
+    })
+}
+
+/// Draws the report PNG: top view (x, z: 7-Scenes' y axis is vertical) of the ground-truth and predicted test trajectories,
+/// and the cumulative translation-error curves of the model and both baselines.
+pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Result<(), PlotError> {
+    use plotters::prelude::*;
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    };
+    let text = register_font();
+    let root = BitMapBackend::new(path, (1400, 640)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (left, right) = root.split_horizontally(700);
+    let colors = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+    ];
+
+    // Top view: equal scale on both axes so the trajectory is not distorted.
+    let all = truth
+        .iter()
+        .chain(predicted.iter().flat_map(|(_, p)| p.iter()));
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for p in all {
+        x0 = x0.min(p.position[0]);
+        x1 = x1.max(p.position[0]);
+        y0 = y0.min(p.position[2]);
+        y1 = y1.max(p.position[2]);
+    }
+    let span = (x1 - x0).max(y1 - y0).max(0.1) * 0.55;
+    let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
+    let mut builder = ChartBuilder::on(&left);
+    builder.margin(20);
+    if text {
+        builder
+            .caption(
+                "test trajectory, top view (x, z in metres)",
+                ("sans-serif", 22),
+            )
+            .x_label_area_size(35)
+            .y_label_area_size(50);
+    }
+    let mut chart = builder
+        .build_cartesian_2d(cx - span..cx + span, cy - span..cy + span)
+        .map_err(|e| err(&e))?;
+    let mut mesh = chart.configure_mesh();
+    if !text {
+        mesh.disable_x_axis().disable_y_axis();
+    }
+    mesh.draw().map_err(|e| err(&e))?;
+    let line = |poses: &[Pose]| {
+        poses
+            .iter()
+            .map(|p| (p.position[0], p.position[2]))
+            .collect::<Vec<_>>()
+    };
+    let series = chart
+        .draw_series(LineSeries::new(line(truth), BLACK.stroke_width(2)))
+        .map_err(|e| err(&e))?;
+    if text {
+        series
+            .label("ground truth")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+    }
+    for (i, (name, poses)) in predicted.iter().enumerate() {
+        let c = colors[i % colors.len()];
+        let s = chart
+            .draw_series(
+                poses
+                    .iter()
+                    .map(|p| Circle::new((p.position[0], p.position[2]), 2, c.filled())),
+            )
+            .map_err(|e| err(&e))?;
+        if text {
+            s.label(*name)
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+
+    // Cumulative distribution of translation error.
+    let curves: Vec<(&str, Vec<f64>)> = predicted
+        .iter()
+        .map(|(name, p)| {
+            let mut e: Vec<f64> = errors(p, truth).into_iter().map(|x| x.0).collect();
+            e.sort_by(f64::total_cmp);
+            (*name, e)
+        })
+        .collect();
+    let max_err = curves
+        .iter()
+        .filter_map(|(_, e)| e.get(e.len() * 95 / 100).copied())
+        .fold(0.1, f64::max);
+    let mut builder = ChartBuilder::on(&right);
+    builder.margin(20);
+    if text {
+        builder
+            .caption("cumulative translation error", ("sans-serif", 22))
+            .x_label_area_size(35)
+            .y_label_area_size(50);
+    }
+    let mut chart = builder
+        .build_cartesian_2d(0.0..max_err, 0.0..1.0)
+        .map_err(|e| err(&e))?;
+    let mut mesh = chart.configure_mesh();
+    if text {
+        mesh.x_desc("error (m)").y_desc("fraction of test images");
+    } else {
+        mesh.disable_x_axis().disable_y_axis();
+    }
+    mesh.draw().map_err(|e| err(&e))?;
+    for (i, (name, e)) in curves.iter().enumerate() {
+        let c = colors[i % colors.len()];
+        let n = e.len().max(1) as f64;
+        let pts: Vec<(f64, f64)> = e
+            .iter()
+            .enumerate()
+            .map(|(j, &v)| (v, (j + 1) as f64 / n))
+            .collect();
+        let s = chart
+            .draw_series(LineSeries::new(pts, c.stroke_width(2)))
+            .map_err(|e| err(&e))?;
+        if text {
+            s.label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// Predictions of the model and both baselines for a set of query features.
+pub struct Evaluation {
+    /// Metrics of all three.
+    pub report: Report,
+    /// The GNN's poses.
+    pub model: Vec<Pose>,
+    /// The nearest-neighbour baseline's poses.
+    pub nearest_neighbor: Vec<Pose>,
+    /// The MLP baseline's poses.
+    pub mlp: Vec<Pose>,
+}
+
+/// Localizes every query (features row-major) with the map's GNN and both baselines.
+pub fn evaluate(
+    map: &crate::map::Map,
+    features: &[f32],
+    truth: &[Pose],
+) -> Result<Evaluation, crate::map::MapError> {
+    let dim = map.index().dim();
+    let model: Vec<Pose> = map
+        .localize(features, None)?
+        .into_iter()
+        .map(|l| l.pose)
+        .collect();
+    let nearest_neighbor = features
+        .chunks_exact(dim)
+        .map(|q| map.nearest_neighbor(q).map(|l| l.pose))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mlp = map.mlp(features)?;
+    let report = Report {
+        model: Metrics::new(&model, truth),
+        baselines: Baselines {
+            nearest_neighbor: Metrics::new(&nearest_neighbor, truth),
+            mlp: Metrics::new(&mlp, truth),
+        },
+    };
+    Ok(Evaluation {
+        report,
+        model,
+        nearest_neighbor,
+        mlp,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_on_hand_computed_errors() {
+        let id = [1.0, 0.0, 0.0, 0.0];
+        let truth: Vec<Pose> = (0..4).map(|_| Pose::new([0.0; 3], id).unwrap()).collect();
+        let (s, c) = (3f64.to_radians().sin(), 3f64.to_radians().cos());
+        let predicted = vec![
+            Pose::new([0.03, 0.0, 0.0], [c, s, 0.0, 0.0]).unwrap(), // 3 cm, 6 deg
+            Pose::new([0.0, 0.04, 0.0], id).unwrap(),               // 4 cm, 0 deg
+            Pose::new([0.0, 0.0, 0.2], id).unwrap(),                // 20 cm
+            Pose::new([1.0, 0.0, 0.0], id).unwrap(),                // 1 m
+        ];
+        let m = Metrics::new(&predicted, &truth);
+        assert_eq!(m.n, 4);
+        assert!((m.median_translation_m - 0.12).abs() < 1e-12);
+        assert!((m.mean_translation_m - 1.27 / 4.0).abs() < 1e-12);
+        assert!((m.median_rotation_deg - 0.0).abs() < 1e-6);
+        assert!((m.mean_rotation_deg - 1.5).abs() < 1e-6);
+        assert_eq!(m.within_5cm_5deg, 0.25);
+        assert_eq!(m.within_10cm_10deg, 0.5);
+    }
+
+    #[test]
+    fn report_json_has_the_documented_fields() {
+        let m = Metrics::new(&[], &[]);
+        let r = Report {
+            model: m,
+            baselines: Baselines {
+                nearest_neighbor: m,
+                mlp: m,
+            },
+        };
+        let v: serde_json::Value = serde_json::to_value(r).unwrap();
+        for key in [
+            "n",
+            "median_translation_m",
+            "median_rotation_deg",
+            "mean_translation_m",
+            "mean_rotation_deg",
+            "within_5cm_5deg",
+            "within_10cm_10deg",
+        ] {
+            assert!(v.get(key).is_some(), "{key}");
+            assert!(
+                v["baselines"]["nearest_neighbor"].get(key).is_some(),
+                "{key}"
+            );
+            assert!(v["baselines"]["mlp"].get(key).is_some(), "{key}");
+        }
+    }
+}

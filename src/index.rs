@@ -1,0 +1,221 @@
+//! Nearest-neighbour search over feature vectors by L2 distance.
+//!
+//! Exact search: for the few thousand images of a scene it is one pass over a contiguous matrix
+//! per query, and it is the reference an approximate index is measured against.
+
+use rayon::prelude::*;
+
+/// Why an index could not be built or queried.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IndexError {
+    /// The data length is not a multiple of the dimension, or the dimension is zero.
+    #[error("{len} values do not form rows of dimension {dim}")]
+    BadShape {
+        /// Number of values.
+        len: usize,
+        /// Row dimension.
+        dim: usize,
+    },
+    /// A query has the wrong dimension.
+    #[error("query of dimension {got}, index of dimension {expected}")]
+    QueryDim {
+        /// The index's dimension.
+        expected: usize,
+        /// The query's.
+        got: usize,
+    },
+    /// Fewer candidates than neighbours asked for.
+    #[error("asked for {k} neighbours but only {available} candidates remain")]
+    TooFewCandidates {
+        /// Neighbours asked for.
+        k: usize,
+        /// Candidates left after exclusions.
+        available: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("feature vector has a non-finite value")]
+    NotFinite,
+}
+
+/// One search result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Neighbor {
+    /// Row of the indexed vector.
+    pub index: usize,
+    /// L2 distance to the query.
+    pub distance: f32,
+}
+
+/// Exact L2 index over row-major vectors.
+#[derive(Debug, Clone)]
+pub struct ExactIndex {
+    data: Vec<f32>,
+    dim: usize,
+}
+
+impl ExactIndex {
+    /// Indexes `data`, rows of `dim` values.
+    pub fn new(data: Vec<f32>, dim: usize) -> Result<Self, IndexError> {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
+            return Err(IndexError::BadShape {
+                len: data.len(),
+                dim,
+            });
+        }
+        if data.iter().any(|v| !v.is_finite()) {
+            return Err(IndexError::NotFinite);
+        }
+        Ok(Self { data, dim })
+    }
+
+    /// Number of indexed vectors.
+    pub fn len(&self) -> usize {
+        self.data.len() / self.dim
+    }
+
+    /// True when nothing is indexed.
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// Vector dimension.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Row `i`.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// All rows, row-major.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// The `k` nearest rows to `query`, closest first, skipping rows for which `exclude` holds.
+    /// Ties are broken by row index, so results are deterministic.
+    pub fn search(
+        &self,
+        query: &[f32],
+        k: usize,
+        exclude: impl Fn(usize) -> bool,
+    ) -> Result<Vec<Neighbor>, IndexError> {
+        if query.len() != self.dim {
+            return Err(IndexError::QueryDim {
+                expected: self.dim,
+                got: query.len(),
+            });
+        }
+        if query.iter().any(|v| !v.is_finite()) {
+            return Err(IndexError::NotFinite);
+        }
+        let mut candidates: Vec<(f32, usize)> = (0..self.len())
+            .filter(|&i| !exclude(i))
+            .map(|i| (squared_l2(query, self.row(i)), i))
+            .collect();
+        if candidates.len() < k {
+            return Err(IndexError::TooFewCandidates {
+                k,
+                available: candidates.len(),
+            });
+        }
+        let order = |a: &(f32, usize), b: &(f32, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        if k < candidates.len() && k > 0 {
+            candidates.select_nth_unstable_by(k - 1, order);
+        }
+        candidates.truncate(k);
+        candidates.sort_unstable_by(order);
+        Ok(candidates
+            .into_iter()
+            .map(|(d, index)| Neighbor {
+                index,
+                distance: d.sqrt(),
+            })
+            .collect())
+    }
+
+    /// For every indexed row, its `k` nearest other rows (never itself), skipping pairs for
+    /// which `exclude(i, j)` holds; rows are searched in parallel.
+    pub fn self_knn(
+        &self,
+        k: usize,
+        exclude: impl Fn(usize, usize) -> bool + Sync,
+    ) -> Result<Vec<Vec<Neighbor>>, IndexError> {
+        (0..self.len())
+            .into_par_iter()
+            .map(|i| self.search(self.row(i), k, |j| j == i || exclude(i, j)))
+            .collect()
+    }
+}
+
+/// Squared L2 distance; eight independent accumulators let the compiler vectorise the loop.
+fn squared_l2(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            let d = x[i] - y[i];
+            acc[i] += d * d;
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_first_self_excluded_ties_by_index() {
+        // Points on a line at 0, 1, 2, 3, 10 (dimension 2, second coordinate zero).
+        let data: Vec<f32> = [0.0, 1.0, 2.0, 3.0, 10.0]
+            .iter()
+            .flat_map(|&x| [x, 0.0])
+            .collect();
+        let idx = ExactIndex::new(data, 2).unwrap();
+        let r = idx.search(&[1.4, 0.0], 3, |_| false).unwrap();
+        assert_eq!(r.iter().map(|n| n.index).collect::<Vec<_>>(), [1, 2, 0]);
+        assert!((r[0].distance - 0.4).abs() < 1e-6);
+        // Query at 2: rows 1 and 3 tie at distance 1; the lower index comes first.
+        let all = idx.self_knn(2, |_, _| false).unwrap();
+        assert_eq!(all[2].iter().map(|n| n.index).collect::<Vec<_>>(), [1, 3]);
+        assert!(
+            all.iter()
+                .enumerate()
+                .all(|(i, nb)| nb.iter().all(|n| n.index != i))
+        );
+        // Excluding neighbours within one row of each other.
+        let far = idx.self_knn(1, |i, j| i.abs_diff(j) <= 1).unwrap();
+        assert_eq!(far[0][0].index, 2);
+        assert_eq!(
+            idx.self_knn(5, |_, _| false).unwrap_err(),
+            IndexError::TooFewCandidates { k: 5, available: 4 }
+        );
+    }
+
+    #[test]
+    fn shapes_and_values_are_checked() {
+        assert!(ExactIndex::new(vec![1.0; 5], 2).is_err());
+        assert!(ExactIndex::new(vec![f32::NAN; 2], 2).is_err());
+        let idx = ExactIndex::new(vec![0.0; 4], 2).unwrap();
+        assert!(matches!(
+            idx.search(&[0.0; 3], 1, |_| false),
+            Err(IndexError::QueryDim { .. })
+        ));
+    }
+
+    #[test]
+    fn distance_matches_the_definition_on_long_vectors() {
+        let a: Vec<f32> = (0..1283).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..1283).map(|i| (i as f32 * 0.11).cos()).collect();
+        let naive: f32 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
+        assert!((squared_l2(&a, &b) - naive).abs() / naive < 1e-5);
+    }
+}

@@ -1,0 +1,596 @@
+//! The map artifact: a trained model and the training set it queries, in one directory
+//! (`manifest.json` + `map.safetensors`), and `localize`, the one code path from a query's
+//! features to its pose, shared by evaluation and serving.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::backbone::BackboneKind;
+use crate::graph::Neighborhoods;
+use crate::image::Preprocess;
+use crate::index::{ExactIndex, IndexError, Neighbor};
+use crate::model::layers::Adjacency;
+use crate::model::{LayerKind, NodePose, NodePoseConfig};
+use crate::pose::{Pose, PoseError};
+use crate::train::{TrainConfig, Trained};
+
+/// Version of the on-disk layout; a map of another version is refused.
+pub const FORMAT_VERSION: u32 = 1;
+/// Manifest file name inside a map directory.
+pub const MANIFEST_FILE: &str = "manifest.json";
+/// Tensor file name inside a map directory.
+pub const TENSORS_FILE: &str = "map.safetensors";
+
+/// Why a map could not be saved, loaded or queried.
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The manifest is not valid JSON of the expected shape.
+    #[error("{path}: bad manifest: {source}")]
+    Manifest {
+        /// The manifest.
+        path: PathBuf,
+        /// Why.
+        source: serde_json::Error,
+    },
+    /// The map was written in another format version.
+    #[error("{path}: map format version {found}, this build reads version {expected}")]
+    Version {
+        /// The manifest.
+        path: PathBuf,
+        /// Version in the file.
+        found: u32,
+        /// Version this build reads.
+        expected: u32,
+    },
+    /// The backbone weights given differ from those the map was trained with.
+    #[error(
+        "{path}: the map was built with {backbone} weights {map}, but the weights given hash to {given}"
+    )]
+    WeightsMismatch {
+        /// The manifest.
+        path: PathBuf,
+        /// The backbone.
+        backbone: BackboneKind,
+        /// Hash recorded in the map.
+        map: String,
+        /// Hash of the weights given.
+        given: String,
+    },
+    /// The tensors are missing, malformed or inconsistent with the manifest.
+    #[error("{path}: {source}")]
+    Tensors {
+        /// The tensor file.
+        path: PathBuf,
+        /// Why.
+        source: candle_core::Error,
+    },
+    /// A query's K is out of range.
+    #[error("k must be between 1 and {max}, got {k}")]
+    BadK {
+        /// Requested.
+        k: usize,
+        /// Largest allowed (the number of training images).
+        max: usize,
+    },
+    /// Searching the training features failed (a query of the wrong dimension, for instance).
+    #[error(transparent)]
+    Index(#[from] IndexError),
+    /// The model produced no valid pose.
+    #[error("the model produced an invalid pose: {0}")]
+    Pose(#[from] PoseError),
+    /// The model failed.
+    #[error("model error: {0}")]
+    Model(#[from] candle_core::Error),
+}
+
+/// Facts about the training data and the run, kept for reports and the server's confidence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    /// The dataset directory as given.
+    pub dataset: String,
+    /// Training images.
+    pub n_images: usize,
+    /// Smallest training position, per axis.
+    pub position_min: [f64; 3],
+    /// Largest training position, per axis.
+    pub position_max: [f64; 3],
+    /// Training time of the GNN, seconds.
+    pub seconds: f64,
+    /// Final training loss of the GNN.
+    pub final_loss: f32,
+    /// Final training loss of the MLP baseline.
+    pub mlp_final_loss: f32,
+    /// Median distance from a training image to its nearest other training image in feature
+    /// space: the scale a query's nearest-neighbour distance is judged against.
+    pub median_nn_feature_distance: f32,
+}
+
+/// The map's `manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// [`FORMAT_VERSION`] at writing.
+    pub format_version: u32,
+    /// posegnn version that wrote it.
+    pub library_version: String,
+    /// Model family (`node-pose`).
+    pub model: String,
+    /// Backbone the features come from.
+    pub backbone: BackboneKind,
+    /// SHA-256 of the backbone weights file.
+    pub weights_sha256: String,
+    /// Image preprocessing (fixed by the backbone; recorded so serving can check it).
+    pub preprocess: Preprocess,
+    /// Neighbours per node.
+    pub k: usize,
+    /// Temporal exclusion used for training neighbourhoods (+-frames; 0 = none).
+    pub exclude_adjacent: usize,
+    /// Backbone feature dimension.
+    pub input_dim: usize,
+    /// Training hyper-parameters (layer kind and sizes included).
+    pub train: TrainConfig,
+    /// Training data and run summary.
+    pub training: TrainingSummary,
+}
+
+/// One localized query.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Localization {
+    /// The predicted camera-to-world pose.
+    pub pose: Pose,
+    /// The query's neighbours among the training images, nearest first.
+    pub neighbors: Vec<Neighbor>,
+}
+
+/// A loaded (or freshly trained) map.
+pub struct Map {
+    /// The manifest.
+    pub manifest: Manifest,
+    model: NodePose,
+    mlp: NodePose,
+    model_tensors: HashMap<String, Tensor>,
+    mlp_tensors: HashMap<String, Tensor>,
+    index: ExactIndex,
+    poses: Vec<Pose>,
+    frame_ids: Vec<String>,
+    neighbors: Vec<u32>,
+    cache: Vec<Tensor>,
+}
+
+fn varmap_tensors(varmap: &VarMap) -> candle_core::Result<HashMap<String, Tensor>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("poisoned varmap".into()))?;
+    Ok(data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect())
+}
+
+fn model_from(
+    tensors: &HashMap<String, Tensor>,
+    config: NodePoseConfig,
+) -> candle_core::Result<NodePose> {
+    NodePose::new(
+        config,
+        VarBuilder::from_tensors(tensors.clone(), DType::F32, &Device::Cpu),
+    )
+}
+
+impl Map {
+    /// Assembles a map from trained models and the training data; computes the cached
+    /// training-node messages.
+    pub fn new(
+        manifest: Manifest,
+        gnn: &Trained,
+        mlp: &Trained,
+        features: Vec<f32>,
+        poses: Vec<Pose>,
+        frame_ids: Vec<String>,
+        graph: &Neighborhoods,
+    ) -> Result<Self, MapError> {
+        let model_tensors = varmap_tensors(&gnn.varmap)?;
+        let mlp_tensors = varmap_tensors(&mlp.varmap)?;
+        Self::assemble(
+            manifest,
+            model_tensors,
+            mlp_tensors,
+            features,
+            poses,
+            frame_ids,
+            graph.indices.clone(),
+            None,
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        manifest: Manifest,
+        model_tensors: HashMap<String, Tensor>,
+        mlp_tensors: HashMap<String, Tensor>,
+        features: Vec<f32>,
+        poses: Vec<Pose>,
+        frame_ids: Vec<String>,
+        neighbors: Vec<u32>,
+        cache: Option<Vec<Tensor>>,
+    ) -> Result<Self, MapError> {
+        let config = |kind| NodePoseConfig {
+            kind,
+            aggregation: manifest.train.aggregation,
+            input_dim: manifest.input_dim,
+            hidden: manifest.train.hidden.clone(),
+        };
+        let model = model_from(&model_tensors, config(manifest.train.kind))?;
+        let mlp = model_from(&mlp_tensors, config(LayerKind::Mlp))?;
+        let index = ExactIndex::new(features, manifest.input_dim)?;
+        let n = index.len();
+        if poses.len() != n || frame_ids.len() != n || neighbors.len() != n * manifest.k {
+            return Err(MapError::Model(candle_core::Error::Msg(format!(
+                "{n} training features but {} poses, {} frame ids, {} neighbour entries",
+                poses.len(),
+                frame_ids.len(),
+                neighbors.len()
+            ))));
+        }
+        let cache = match cache {
+            Some(c) => c,
+            None => {
+                let x = Tensor::from_slice(index.data(), (n, manifest.input_dim), &Device::Cpu)?;
+                let adjacency = crate::train::training_adjacency(&neighbors, manifest.k, n)?;
+                model.training_messages(&x, &adjacency)?
+            }
+        };
+        Ok(Self {
+            manifest,
+            model,
+            mlp,
+            model_tensors,
+            mlp_tensors,
+            index,
+            poses,
+            frame_ids,
+            neighbors,
+            cache,
+        })
+    }
+
+    /// Number of training images.
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    /// True for a map without training images (never produced by training).
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    /// Training poses, in training order.
+    pub fn poses(&self) -> &[Pose] {
+        &self.poses
+    }
+
+    /// Training frame ids, in training order.
+    pub fn frame_ids(&self) -> &[String] {
+        &self.frame_ids
+    }
+
+    /// The training features.
+    pub fn index(&self) -> &ExactIndex {
+        &self.index
+    }
+
+    /// Writes the map into `dir` atomically: a sibling temporary directory, then a rename.
+    pub fn save(&self, dir: &Path) -> Result<(), MapError> {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| MapError::Io { path, source }
+        };
+        let parent = dir
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).map_err(io(parent))?;
+        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("map");
+        let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+
+        let mut tensors: HashMap<String, Tensor> = HashMap::new();
+        for (k, v) in &self.model_tensors {
+            tensors.insert(format!("model.{k}"), v.clone());
+        }
+        for (k, v) in &self.mlp_tensors {
+            tensors.insert(format!("baseline_mlp.{k}"), v.clone());
+        }
+        let n = self.len();
+        let dev = Device::Cpu;
+        tensors.insert(
+            "train.features".into(),
+            Tensor::from_slice(self.index.data(), (n, self.index.dim()), &dev)?,
+        );
+        let poses: Vec<f64> = self
+            .poses
+            .iter()
+            .flat_map(|p| p.position.into_iter().chain(p.rotation))
+            .collect();
+        tensors.insert("train.poses".into(), Tensor::from_vec(poses, (n, 7), &dev)?);
+        tensors.insert(
+            "train.neighbors".into(),
+            Tensor::from_slice(&self.neighbors, self.neighbors.len(), &dev)?,
+        );
+        let ids = self.frame_ids.join("\n").into_bytes();
+        let ids_len = ids.len();
+        tensors.insert(
+            "train.frame_ids".into(),
+            Tensor::from_vec(ids, ids_len, &dev)?,
+        );
+        for (l, c) in self.cache.iter().enumerate() {
+            tensors.insert(format!("cache.layer{l}"), c.clone());
+        }
+        let tensor_path = tmp.join(TENSORS_FILE);
+        candle_core::safetensors::save(&tensors, &tensor_path).map_err(|source| {
+            MapError::Tensors {
+                path: tensor_path.clone(),
+                source,
+            }
+        })?;
+        let manifest_path = tmp.join(MANIFEST_FILE);
+        let json =
+            serde_json::to_string_pretty(&self.manifest).map_err(|source| MapError::Manifest {
+                path: manifest_path.clone(),
+                source,
+            })?;
+        std::fs::write(&manifest_path, json).map_err(io(&manifest_path))?;
+
+        if dir.exists() {
+            let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+            std::fs::rename(dir, &old).map_err(io(dir))?;
+            std::fs::rename(&tmp, dir).map_err(io(dir))?;
+            let _ = std::fs::remove_dir_all(&old);
+        } else {
+            std::fs::rename(&tmp, dir).map_err(io(dir))?;
+        }
+        Ok(())
+    }
+
+    /// Reads a map's manifest alone.
+    pub fn read_manifest(dir: &Path) -> Result<Manifest, MapError> {
+        let path = dir.join(MANIFEST_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|source| MapError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        // The version is checked before the rest, so a newer layout gets the right message.
+        #[derive(Deserialize)]
+        struct Version {
+            format_version: u32,
+        }
+        let version: Version =
+            serde_json::from_str(&text).map_err(|source| MapError::Manifest {
+                path: path.clone(),
+                source,
+            })?;
+        if version.format_version != FORMAT_VERSION {
+            return Err(MapError::Version {
+                path,
+                found: version.format_version,
+                expected: FORMAT_VERSION,
+            });
+        }
+        serde_json::from_str(&text).map_err(|source| MapError::Manifest { path, source })
+    }
+
+    /// Loads a map; with `weights_sha256`, refuses a map built with other backbone weights.
+    pub fn load(dir: &Path, weights_sha256: Option<&str>) -> Result<Self, MapError> {
+        let manifest = Self::read_manifest(dir)?;
+        if let Some(given) = weights_sha256
+            && given != manifest.weights_sha256
+        {
+            return Err(MapError::WeightsMismatch {
+                path: dir.join(MANIFEST_FILE),
+                backbone: manifest.backbone,
+                map: manifest.weights_sha256.clone(),
+                given: given.to_string(),
+            });
+        }
+        let path = dir.join(TENSORS_FILE);
+        let bad = |source| MapError::Tensors {
+            path: path.clone(),
+            source,
+        };
+        let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).map_err(bad)?;
+        let mut take = |name: &str| {
+            tensors
+                .remove(name)
+                .ok_or_else(|| bad(candle_core::Error::Msg(format!("missing tensor {name}"))))
+        };
+        let features = take("train.features")?
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(bad)?;
+        let raw_poses = take("train.poses")?.to_vec2::<f64>().map_err(bad)?;
+        let neighbors = take("train.neighbors")?.to_vec1::<u32>().map_err(bad)?;
+        let ids = take("train.frame_ids")?.to_vec1::<u8>().map_err(bad)?;
+        let n_layers = manifest.train.hidden.len();
+        let cache = (0..n_layers)
+            .map(|l| take(&format!("cache.layer{l}")))
+            .collect::<Result<Vec<_>, _>>()?;
+        let frame_ids: Vec<String> = String::from_utf8_lossy(&ids)
+            .split('\n')
+            .map(str::to_string)
+            .collect();
+        let poses = raw_poses
+            .iter()
+            .map(|r| match r[..] {
+                [x, y, z, w, i, j, k] => Pose::new([x, y, z], [w, i, j, k]).map_err(MapError::from),
+                _ => Err(bad(candle_core::Error::Msg(
+                    "train.poses rows must have 7 values".into(),
+                ))),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let strip = |prefix: &str, tensors: &HashMap<String, Tensor>| -> HashMap<String, Tensor> {
+            tensors
+                .iter()
+                .filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone())))
+                .collect()
+        };
+        let model_tensors = strip("model.", &tensors);
+        let mlp_tensors = strip("baseline_mlp.", &tensors);
+        Self::assemble(
+            manifest,
+            model_tensors,
+            mlp_tensors,
+            features,
+            poses,
+            frame_ids,
+            neighbors,
+            Some(cache),
+        )
+        .map_err(|e| match e {
+            MapError::Model(source) => bad(source),
+            other => other,
+        })
+    }
+
+    fn resolve_k(&self, k: Option<usize>) -> Result<usize, MapError> {
+        let k = k.unwrap_or(self.manifest.k);
+        if k == 0 || k > self.len() {
+            return Err(MapError::BadK { k, max: self.len() });
+        }
+        Ok(k)
+    }
+
+    fn poses_from(&self, pred: crate::model::PosePrediction) -> Result<Vec<Pose>, MapError> {
+        let p = pred.position.to_vec2::<f32>()?;
+        let q = pred.orientation.to_vec2::<f32>()?;
+        p.iter()
+            .zip(&q)
+            .map(|(p, q)| {
+                Pose::new(
+                    [p[0] as f64, p[1] as f64, p[2] as f64],
+                    [q[0] as f64, q[1] as f64, q[2] as f64, q[3] as f64],
+                )
+                .map_err(MapError::from)
+            })
+            .collect()
+    }
+
+    /// Localizes B queries (features row-major, B x D) with the map's GNN: each query joins the
+    /// graph through its `k` (default: the map's K) nearest training images.
+    pub fn localize(
+        &self,
+        features: &[f32],
+        k: Option<usize>,
+    ) -> Result<Vec<Localization>, MapError> {
+        let k = self.resolve_k(k)?;
+        let dim = self.index.dim();
+        if dim == 0 || !features.len().is_multiple_of(dim) {
+            return Err(IndexError::QueryDim {
+                expected: dim,
+                got: features.len() % dim.max(1),
+            }
+            .into());
+        }
+        let b = features.len() / dim;
+        if b == 0 {
+            return Ok(Vec::new());
+        }
+        let neighbors = features
+            .chunks_exact(dim)
+            .map(|q| self.index.search(q, k, |_| false))
+            .collect::<Result<Vec<_>, _>>()?;
+        let flat: Vec<u32> = neighbors
+            .iter()
+            .flat_map(|r| r.iter().map(|n| n.index as u32))
+            .collect();
+        let dev = Device::Cpu;
+        let queries = Tensor::from_slice(features, (b, dim), &dev)?;
+        let nb = Adjacency::Lists {
+            indices: Tensor::from_slice(&flat, flat.len(), &dev)?,
+            k,
+        };
+        let pred = self
+            .model
+            .forward_query(&queries, &nb, &self.cache, self.manifest.k)?;
+        Ok(self
+            .poses_from(pred)?
+            .into_iter()
+            .zip(neighbors)
+            .map(|(pose, neighbors)| Localization { pose, neighbors })
+            .collect())
+    }
+
+    /// The retrieval baseline: the pose of the nearest training image.
+    pub fn nearest_neighbor(&self, feature: &[f32]) -> Result<Localization, MapError> {
+        let neighbors = self.index.search(feature, 1, |_| false)?;
+        Ok(Localization {
+            pose: self.poses[neighbors[0].index],
+            neighbors,
+        })
+    }
+
+    /// The graph-free baseline trained beside the GNN (same widths, heads and budget).
+    pub fn mlp(&self, features: &[f32]) -> Result<Vec<Pose>, MapError> {
+        let dim = self.index.dim();
+        let b = features.len() / dim.max(1);
+        let x = Tensor::from_slice(features, (b, dim), &Device::Cpu)?;
+        let none = Adjacency::Lists {
+            indices: Tensor::zeros(0, DType::U32, &Device::Cpu)?,
+            k: 0,
+        };
+        let pred = self
+            .mlp
+            .forward_query(&x, &none, &self.cache_for_mlp()?, self.manifest.k)?;
+        self.poses_from(pred)
+    }
+
+    fn cache_for_mlp(&self) -> Result<Vec<Tensor>, MapError> {
+        let empty = Tensor::zeros((0, 0), DType::F32, &Device::Cpu)?;
+        Ok(vec![empty; self.manifest.train.hidden.len()])
+    }
+
+    /// Runs the whole test graph explicitly — training nodes plus the queries, each query
+    /// linked to its K nearest training images — and returns the queries' poses. Slow; it
+    /// exists to prove [`Map::localize`]'s cached path computes the same thing.
+    pub fn localize_explicit(&self, features: &[f32]) -> Result<Vec<Pose>, MapError> {
+        let dim = self.index.dim();
+        let k = self.manifest.k;
+        let n = self.len();
+        let b = features.len() / dim;
+        let mut all = self.index.data().to_vec();
+        all.extend_from_slice(features);
+        let mut nb = self.neighbors.clone();
+        for q in features.chunks_exact(dim) {
+            nb.extend(
+                self.index
+                    .search(q, k, |_| false)?
+                    .iter()
+                    .map(|n| n.index as u32),
+            );
+        }
+        let dev = Device::Cpu;
+        let x = Tensor::from_slice(&all, (n + b, dim), &dev)?;
+        let nb = Adjacency::Lists {
+            indices: Tensor::from_slice(&nb, nb.len(), &dev)?,
+            k,
+        };
+        let pred = self.model.forward_graph(&x, &nb, None)?;
+        let pred = crate::model::PosePrediction {
+            position: pred.position.narrow(0, n, b)?,
+            orientation: pred.orientation.narrow(0, n, b)?,
+        };
+        self.poses_from(pred)
+    }
+}

@@ -1,0 +1,345 @@
+//! Training a pose model on the full training graph: Adam(W), the paper's loss, a progress bar.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::backbone::BackboneKind;
+use crate::backbone::weights::sha256_file;
+use crate::dataset::features::{FeatureCache, extract};
+use crate::dataset::seven_scenes::SplitFiles;
+use crate::eval::Report;
+use crate::graph::{Exclusion, training_graph};
+use crate::index::ExactIndex;
+use crate::map::{Manifest, Map, TrainingSummary};
+use crate::model::layers::Adjacency;
+use crate::model::{
+    Aggregation, Dropout, LayerKind, NodePose, NodePoseConfig, pose_loss, seed_parameters,
+};
+use crate::pose::Pose;
+
+/// Training hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Layer kind.
+    pub kind: LayerKind,
+    /// Neighbour pooling of WL layers.
+    pub aggregation: Aggregation,
+    /// Hidden sizes.
+    pub hidden: Vec<usize>,
+    /// Weight of the quaternion term of the loss (10 indoors, 200 outdoors in the paper).
+    pub alpha: f64,
+    /// Full-graph epochs (one optimiser step each).
+    pub epochs: usize,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Decoupled weight decay (AdamW); 0 is plain Adam.
+    pub weight_decay: f64,
+    /// Dropout probability after each graph layer.
+    pub dropout: f32,
+    /// Seed of parameter initialisation and dropout.
+    pub seed: u64,
+}
+
+/// The training graph in tensors.
+#[derive(Debug, Clone)]
+pub struct TrainGraph {
+    /// Node features, (N, D) f32.
+    pub features: Tensor,
+    /// Who each node hears from.
+    pub adjacency: Adjacency,
+    /// Target positions (N, 3).
+    pub positions: Tensor,
+    /// Target unit quaternions (N, 4).
+    pub orientations: Tensor,
+}
+
+impl TrainGraph {
+    /// Packs features (N x D row-major), neighbourhoods and poses into tensors.
+    pub fn new(
+        features: &[f32],
+        dim: usize,
+        neighbors: &[u32],
+        k: usize,
+        poses: &[Pose],
+    ) -> candle_core::Result<Self> {
+        let n = poses.len();
+        let dev = Device::Cpu;
+        let positions: Vec<f32> = poses
+            .iter()
+            .flat_map(|p| p.position.map(|v| v as f32))
+            .collect();
+        let orientations: Vec<f32> = poses
+            .iter()
+            .flat_map(|p| p.rotation.map(|v| v as f32))
+            .collect();
+        Ok(Self {
+            features: Tensor::from_slice(features, (n, dim), &dev)?,
+            adjacency: training_adjacency(neighbors, k, n)?,
+            positions: Tensor::from_vec(positions, (n, 3), &dev)?,
+            orientations: Tensor::from_vec(orientations, (n, 4), &dev)?,
+        })
+    }
+}
+
+/// The adjacency used for training: dense up to 8192 nodes (a 256 MiB matrix), lists beyond.
+pub fn training_adjacency(neighbors: &[u32], k: usize, n: usize) -> candle_core::Result<Adjacency> {
+    if n <= 8192 {
+        Adjacency::dense(neighbors, k, n)
+    } else {
+        Ok(Adjacency::Lists {
+            indices: Tensor::from_slice(neighbors, neighbors.len(), &Device::Cpu)?,
+            k,
+        })
+    }
+}
+
+/// A trained model with its parameters.
+pub struct Trained {
+    /// The parameters (names as in the checkpoint).
+    pub varmap: VarMap,
+    /// The model.
+    pub model: NodePose,
+    /// Loss of the last epoch.
+    pub final_loss: f32,
+    /// Loss after every epoch.
+    pub losses: Vec<f32>,
+    /// Wall-clock training time.
+    pub seconds: f64,
+}
+
+/// Trains a node-pose model (or, with `LayerKind::Mlp`, the graph-free baseline) on the graph.
+pub fn train(
+    config: &TrainConfig,
+    graph: &TrainGraph,
+    label: Option<&str>,
+) -> candle_core::Result<Trained> {
+    let start = Instant::now();
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let model_config = NodePoseConfig {
+        kind: config.kind,
+        aggregation: config.aggregation,
+        input_dim: graph.features.dim(1)?,
+        hidden: config.hidden.clone(),
+    };
+    let model = NodePose::new(model_config, vb)?;
+    seed_parameters(&varmap, config.seed)?;
+    let mut opt = AdamW::new(
+        varmap.all_vars(),
+        ParamsAdamW {
+            lr: config.lr,
+            weight_decay: config.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let mut dropout = Dropout::new(config.dropout, config.seed.wrapping_add(1));
+    let bar = match label {
+        Some(l) => {
+            let bar = ProgressBar::new(config.epochs as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{prefix} [{bar:30}] epoch {pos}/{len} {msg} eta {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+            );
+            bar.set_prefix(l.to_string());
+            bar
+        }
+        None => ProgressBar::hidden(),
+    };
+    let mut losses = Vec::with_capacity(config.epochs);
+    for _ in 0..config.epochs {
+        let pred = model.forward_graph(&graph.features, &graph.adjacency, Some(&mut dropout))?;
+        let loss = pose_loss(&pred, &graph.positions, &graph.orientations, config.alpha)?;
+        opt.backward_step(&loss)?;
+        let value = loss.to_scalar::<f32>()?;
+        if !value.is_finite() {
+            candle_core::bail!("training diverged (loss {value}); lower the learning rate");
+        }
+        losses.push(value);
+        bar.set_message(format!("loss {value:.4}"));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(Trained {
+        varmap,
+        model,
+        final_loss: losses.last().copied().unwrap_or(f32::NAN),
+        losses,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Everything `posegnn-train` needs to build a map.
+#[derive(Debug, Clone)]
+pub struct MapOptions {
+    /// The dataset directory.
+    pub dataset: PathBuf,
+    /// Explicit split files.
+    pub split: SplitFiles,
+    /// Backbone.
+    pub backbone: BackboneKind,
+    /// Backbone weights file.
+    pub weights: PathBuf,
+    /// Neighbours per node.
+    pub k: usize,
+    /// Temporal exclusion for training neighbourhoods (+-frames).
+    pub exclude_adjacent: usize,
+    /// Model and optimiser settings.
+    pub train: TrainConfig,
+    /// Fraction of the training frames (the last ones, in order) held out as validation.
+    pub validation_fraction: f64,
+    /// Feature cache directory (`None`: no cache).
+    pub cache_dir: Option<PathBuf>,
+    /// Frames per backbone batch.
+    pub batch_size: usize,
+    /// Show progress bars.
+    pub progress: bool,
+}
+
+/// Why a map could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    /// Reading the dataset failed.
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    /// Loading the backbone failed.
+    #[error(transparent)]
+    Backbone(#[from] crate::backbone::BackboneError),
+    /// Hashing the weights failed.
+    #[error(transparent)]
+    Weights(#[from] crate::backbone::weights::WeightsError),
+    /// Extracting features failed.
+    #[error(transparent)]
+    Features(#[from] Box<crate::dataset::features::FeatureError>),
+    /// The graph could not be built (K too large for the data, for instance).
+    #[error("building the training graph: {0}")]
+    Graph(#[from] crate::index::IndexError),
+    /// Training failed.
+    #[error("training: {0}")]
+    Train(#[from] candle_core::Error),
+    /// Assembling the map failed.
+    #[error(transparent)]
+    Map(#[from] crate::map::MapError),
+    /// The options are inconsistent.
+    #[error("{0}")]
+    Options(String),
+}
+
+/// A built map, with its validation metrics when part of the training split was held out.
+pub struct Built {
+    /// The map (not yet saved).
+    pub map: Map,
+    /// GNN metrics on the validation frames.
+    pub validation: Option<Report>,
+}
+
+/// Reads the dataset, extracts (or loads cached) features, builds the training graph, trains the
+/// GNN and the MLP baseline with the same budget, and assembles the map.
+pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
+    let split = crate::dataset::load(&opts.dataset, &opts.split)?;
+    let mut train_frames = split.train;
+    if !(0.0..1.0).contains(&opts.validation_fraction) {
+        return Err(BuildError::Options(
+            "the validation fraction must be in [0, 1)".into(),
+        ));
+    }
+    let n_val = (train_frames.len() as f64 * opts.validation_fraction).round() as usize;
+    let val_frames = train_frames.split_off(train_frames.len() - n_val);
+    if train_frames.len() <= opts.k {
+        return Err(BuildError::Options(format!(
+            "K = {} needs more than {} training images",
+            opts.k,
+            train_frames.len()
+        )));
+    }
+    let weights_sha256 = sha256_file(&opts.weights)?;
+    let backbone = crate::backbone::load(opts.backbone, &opts.weights)?;
+    let cache = opts
+        .cache_dir
+        .as_ref()
+        .map(|dir| FeatureCache::new(dir, &opts.dataset, opts.backbone.name(), &weights_sha256));
+    let mut all_frames = train_frames.clone();
+    all_frames.extend(val_frames.iter().cloned());
+    let all = extract(
+        backbone.as_ref(),
+        &all_frames,
+        cache.as_ref(),
+        opts.batch_size,
+        opts.progress,
+    )
+    .map_err(Box::new)?;
+    let dim = backbone.feature_dim();
+    let (train_features, val_features) = all.split_at(train_frames.len() * dim);
+
+    let index = ExactIndex::new(train_features.to_vec(), dim)?;
+    let exclusion = Exclusion {
+        adjacent: opts.exclude_adjacent,
+    };
+    let graph = training_graph(&index, &train_frames, opts.k, exclusion)?;
+    let nn1 = index.self_knn(1, |_, _| false)?;
+    let mut nn_dist: Vec<f32> = nn1.iter().map(|r| r[0].distance).collect();
+    nn_dist.sort_by(f32::total_cmp);
+    let poses: Vec<Pose> = train_frames.iter().map(|f| f.pose).collect();
+    let tg = TrainGraph::new(train_features, dim, &graph.indices, opts.k, &poses)?;
+    let label = |s: &str| opts.progress.then(|| s.to_string());
+    let gnn = train(
+        &opts.train,
+        &tg,
+        label(&format!("training {}", opts.train.kind)).as_deref(),
+    )?;
+    let mlp_config = TrainConfig {
+        kind: LayerKind::Mlp,
+        ..opts.train.clone()
+    };
+    let mlp = train(&mlp_config, &tg, label("training mlp baseline").as_deref())?;
+
+    let axis = |f: fn(f64, f64) -> f64, init: f64| -> [f64; 3] {
+        std::array::from_fn(|a| poses.iter().map(|p| p.position[a]).fold(init, f))
+    };
+    let manifest = Manifest {
+        format_version: crate::map::FORMAT_VERSION,
+        library_version: env!("CARGO_PKG_VERSION").to_string(),
+        model: "node-pose".into(),
+        backbone: opts.backbone,
+        weights_sha256,
+        preprocess: backbone.preprocess(),
+        k: opts.k,
+        exclude_adjacent: opts.exclude_adjacent,
+        input_dim: dim,
+        train: opts.train.clone(),
+        training: TrainingSummary {
+            dataset: opts.dataset.display().to_string(),
+            n_images: train_frames.len(),
+            position_min: axis(f64::min, f64::INFINITY),
+            position_max: axis(f64::max, f64::NEG_INFINITY),
+            seconds: gnn.seconds,
+            final_loss: gnn.final_loss,
+            mlp_final_loss: mlp.final_loss,
+            median_nn_feature_distance: nn_dist[nn_dist.len() / 2],
+        },
+    };
+    let ids = train_frames.iter().map(|f| f.id.clone()).collect();
+    let map = Map::new(
+        manifest,
+        &gnn,
+        &mlp,
+        train_features.to_vec(),
+        poses,
+        ids,
+        &graph,
+    )?;
+    let validation = if val_frames.is_empty() {
+        None
+    } else {
+        let truth: Vec<Pose> = val_frames.iter().map(|f| f.pose).collect();
+        Some(crate::eval::evaluate(&map, val_features, &truth)?.report)
+    };
+    Ok(Built { map, validation })
+}

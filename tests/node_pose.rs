@@ -1,0 +1,303 @@
+//! The node-pose model and the map: the cached query path against the explicit test graph,
+//! save / load, reproducibility, and an end-to-end train + eval through the binaries.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use posegnn::backbone::BackboneKind;
+use posegnn::graph::{Exclusion, training_graph};
+use posegnn::index::ExactIndex;
+use posegnn::map::{FORMAT_VERSION, Manifest, Map, MapError, TrainingSummary};
+use posegnn::model::{Aggregation, HIDDEN, LayerKind};
+use posegnn::pose::Pose;
+use posegnn::train::{TrainConfig, TrainGraph, train};
+use rand::{Rng, SeedableRng, rngs::StdRng};
+
+const DIM: usize = 24;
+const K: usize = 5;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A synthetic scene: camera positions along a curve, features a smooth function of the pose
+/// plus noise, so neighbours in feature space are neighbours in space.
+fn synthetic(n: usize, seed: u64) -> (Vec<f32>, Vec<Pose>, Vec<posegnn::dataset::Frame>) {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut features = Vec::with_capacity(n * DIM);
+    let mut poses = Vec::with_capacity(n);
+    let mut frames = Vec::with_capacity(n);
+    for i in 0..n {
+        let t = i as f64 / n as f64 * 6.0;
+        let pose = Pose::new([t.cos(), 0.3 * t, t.sin()], [1.0, 0.1 * t, 0.2, -0.1 * t]).unwrap();
+        for d in 0..DIM {
+            let v = (t * (d as f64 + 1.0) * 0.3).sin() + rng.random_range(-0.05..0.05);
+            features.push(v as f32);
+        }
+        frames.push(posegnn::dataset::Frame {
+            id: format!("seq-01/frame-{i:06}"),
+            image: PathBuf::new(),
+            pose,
+            sequence: "seq-01".into(),
+            index: i,
+        });
+        poses.push(pose);
+    }
+    (features, poses, frames)
+}
+
+fn config(kind: LayerKind, epochs: usize) -> TrainConfig {
+    TrainConfig {
+        kind,
+        aggregation: Aggregation::Mean,
+        hidden: HIDDEN.to_vec(),
+        alpha: 10.0,
+        epochs,
+        lr: 1e-3,
+        weight_decay: 1e-4,
+        dropout: 0.1,
+        seed: 3,
+    }
+}
+
+fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
+    let (features, poses, frames) = synthetic(60, 1);
+    let index = ExactIndex::new(features.clone(), DIM).unwrap();
+    let graph = training_graph(&index, &frames, K, Exclusion { adjacent: 2 }).unwrap();
+    let tg = TrainGraph::new(&features, DIM, &graph.indices, K, &poses).unwrap();
+    let gnn = train(&config(kind, 40), &tg, None).unwrap();
+    let mlp = train(&config(LayerKind::Mlp, 40), &tg, None).unwrap();
+    let manifest = Manifest {
+        format_version: FORMAT_VERSION,
+        library_version: "test".into(),
+        model: "node-pose".into(),
+        backbone: BackboneKind::EfficientNetLite0,
+        weights_sha256: "ab".repeat(32),
+        preprocess: BackboneKind::EfficientNetLite0.preprocess(),
+        k: K,
+        exclude_adjacent: 2,
+        input_dim: DIM,
+        train: config(kind, 40),
+        training: TrainingSummary {
+            dataset: "synthetic".into(),
+            n_images: 60,
+            position_min: [-1.0; 3],
+            position_max: [1.0; 3],
+            seconds: gnn.seconds,
+            final_loss: gnn.final_loss,
+            mlp_final_loss: mlp.final_loss,
+            median_nn_feature_distance: 0.1,
+        },
+    };
+    let ids = frames.iter().map(|f| f.id.clone()).collect();
+    let map = Map::new(manifest, &gnn, &mlp, features, poses, ids, &graph).unwrap();
+    let (queries, _, _) = synthetic(13, 99);
+    (map, queries)
+}
+
+fn assert_same_poses(a: &[Pose], b: &[Pose], tol: f64) {
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        for (u, v) in x.position.iter().zip(&y.position) {
+            assert!((u - v).abs() <= tol, "{x:?} vs {y:?}");
+        }
+        for (u, v) in x.rotation.iter().zip(&y.rotation) {
+            assert!((u - v).abs() <= tol, "{x:?} vs {y:?}");
+        }
+    }
+}
+
+#[test]
+fn cached_query_path_equals_the_explicit_test_graph() {
+    for kind in [LayerKind::Wl, LayerKind::Gcn] {
+        let (map, queries) = synthetic_map(kind);
+        let fast: Vec<Pose> = map
+            .localize(&queries, None)
+            .unwrap()
+            .into_iter()
+            .map(|l| l.pose)
+            .collect();
+        let explicit = map.localize_explicit(&queries).unwrap();
+        assert_same_poses(&fast, &explicit, 1e-5);
+        // One query at a time gives the same answer as a batch: queries never see each other.
+        let dim = map.index().dim();
+        let single = map.localize(&queries[..dim], None).unwrap();
+        assert_same_poses(&[single[0].pose], &fast[..1], 1e-6);
+        println!("{kind}: {} queries agree", fast.len());
+    }
+}
+
+#[test]
+fn neighbours_are_sorted_and_k_is_checked() {
+    let (map, queries) = synthetic_map(LayerKind::Wl);
+    let loc = &map.localize(&queries[..DIM], Some(7)).unwrap()[0];
+    assert_eq!(loc.neighbors.len(), 7);
+    assert!(
+        loc.neighbors
+            .windows(2)
+            .all(|w| w[0].distance <= w[1].distance)
+    );
+    assert!(matches!(
+        map.localize(&queries[..DIM], Some(0)),
+        Err(MapError::BadK { .. })
+    ));
+    assert!(matches!(
+        map.localize(&queries[..DIM], Some(61)),
+        Err(MapError::BadK { .. })
+    ));
+    assert!(map.localize(&queries[..DIM - 1], None).is_err());
+}
+
+#[test]
+fn map_round_trips_through_disk_and_refuses_mismatches() {
+    let (map, queries) = synthetic_map(LayerKind::Wl);
+    let dir = scratch("map-round-trip").join("map");
+    map.save(&dir).unwrap();
+    // Saving again over an existing map replaces it.
+    map.save(&dir).unwrap();
+    let loaded = Map::load(&dir, Some(&"ab".repeat(32))).unwrap();
+    assert_eq!(loaded.manifest, map.manifest);
+    assert_eq!(loaded.frame_ids(), map.frame_ids());
+    let a: Vec<Pose> = map
+        .localize(&queries, None)
+        .unwrap()
+        .into_iter()
+        .map(|l| l.pose)
+        .collect();
+    let b: Vec<Pose> = loaded
+        .localize(&queries, None)
+        .unwrap()
+        .into_iter()
+        .map(|l| l.pose)
+        .collect();
+    assert_same_poses(&a, &b, 0.0);
+    assert_same_poses(
+        &map.mlp(&queries).unwrap(),
+        &loaded.mlp(&queries).unwrap(),
+        0.0,
+    );
+
+    let err = Map::load(&dir, Some("0123")).err().unwrap();
+    assert!(matches!(err, MapError::WeightsMismatch { .. }), "{err}");
+    let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    std::fs::write(
+        dir.join("manifest.json"),
+        manifest.replace("\"format_version\": 1", "\"format_version\": 99"),
+    )
+    .unwrap();
+    let err = Map::load(&dir, None).err().unwrap();
+    assert!(matches!(err, MapError::Version { found: 99, .. }), "{err}");
+    assert!(err.to_string().contains("manifest.json"), "{err}");
+}
+
+#[test]
+fn training_is_reproducible_for_a_seed() {
+    let (features, poses, frames) = synthetic(40, 5);
+    let index = ExactIndex::new(features.clone(), DIM).unwrap();
+    let graph = training_graph(&index, &frames, K, Exclusion::default()).unwrap();
+    let tg = TrainGraph::new(&features, DIM, &graph.indices, K, &poses).unwrap();
+    let a = train(&config(LayerKind::Wl, 30), &tg, None).unwrap();
+    let b = train(&config(LayerKind::Wl, 30), &tg, None).unwrap();
+    assert_eq!(a.losses, b.losses);
+    assert!(
+        a.losses.last().unwrap() < a.losses.first().unwrap(),
+        "{:?}",
+        a.losses
+    );
+}
+
+#[test]
+fn train_and_eval_binaries_on_the_fixture() {
+    let (Some(dataset), Some(weights)) = (
+        common::file("data/fixtures/redkitchen-40"),
+        common::file("weights/efficientnet_lite0.safetensors"),
+    ) else {
+        return;
+    };
+    let dir = scratch("e2e-fixture");
+    let map = dir.join("map");
+    let run = |bin: &str, args: &[&str]| {
+        let out = Command::new(bin)
+            .args(args)
+            .env("POSEGNN_CACHE_DIR", dir.join("cache"))
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(out.status.success(), "{bin} failed:\n{text}");
+        text
+    };
+    let d = dataset.to_str().unwrap();
+    let w = weights.to_str().unwrap();
+    let m = map.to_str().unwrap();
+    let train_bin = env!("CARGO_BIN_EXE_posegnn-train");
+    let out = run(
+        train_bin,
+        &[
+            "--dataset",
+            d,
+            "--weights",
+            w,
+            "--out",
+            m,
+            "--k",
+            "5",
+            "--epochs",
+            "150",
+            "--quiet",
+        ],
+    );
+    println!("{out}");
+    let json = dir.join("report.json");
+    let plot = dir.join("report.png");
+    let args = [
+        "--map",
+        m,
+        "--dataset",
+        d,
+        "--weights",
+        w,
+        "--json",
+        json.to_str().unwrap(),
+        "--plot",
+        plot.to_str().unwrap(),
+        "--quiet",
+    ];
+    let out = run(env!("CARGO_BIN_EXE_posegnn-eval"), &args);
+    println!("{out}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["n"], 10);
+    for block in [
+        &report,
+        &report["baselines"]["nearest_neighbor"],
+        &report["baselines"]["mlp"],
+    ] {
+        for key in [
+            "median_translation_m",
+            "median_rotation_deg",
+            "mean_translation_m",
+            "mean_rotation_deg",
+        ] {
+            let v = block[key].as_f64().unwrap();
+            assert!(v.is_finite() && v >= 0.0, "{key} = {v}");
+        }
+    }
+    assert!(
+        std::fs::metadata(&plot).unwrap().len() > 10_000,
+        "the plot is empty"
+    );
+    let sha = posegnn::backbone::weights::sha256_file(&weights).unwrap();
+    let loaded = Map::load(&map, Some(&sha)).unwrap();
+    assert_eq!(loaded.len(), 30);
+    // The second run finds every feature in the cache.
+    assert!(std::fs::read_dir(dir.join("cache")).unwrap().count() == 1);
+}
