@@ -1,5 +1,5 @@
 # Multi-stage build of the posegnn binaries. The runtime image gets the server as its
-# entrypoint once it exists (issue 7); today it ships the weights tool.
+# entrypoint once it exists (issue 7); today it ships the weights, train and eval tools.
 FROM rust:1-bookworm AS build
 WORKDIR /src
 # Dependencies first, against a dummy crate, so code edits do not rebuild them.
@@ -8,12 +8,12 @@ RUN mkdir -p src/bin benches examples \
     && echo 'fn main() {}' > src/bin/posegnn-weights.rs \
     && echo 'fn main() {}' > benches/backbone.rs \
     && echo '' > src/lib.rs \
-    && cargo build --release --bin posegnn-weights \
+    && cargo build --release --bins \
     && rm -rf src benches examples
 COPY src src
 COPY benches benches
 COPY examples examples
-RUN touch src/lib.rs && cargo build --release --bin posegnn-weights
+RUN touch src/lib.rs && cargo build --release --bins
 
 FROM debian:bookworm-slim
 RUN apt-get update \
@@ -21,7 +21,8 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --create-home --uid 10001 posegnn \
     && mkdir -p /weights /models && chown posegnn /weights /models
-COPY --from=build /src/target/release/posegnn-weights /usr/local/bin/posegnn-weights
+COPY --from=build /src/target/release/posegnn-weights /src/target/release/posegnn-train \
+    /src/target/release/posegnn-eval /usr/local/bin/
 USER posegnn
 ENV POSEGNN_WEIGHTS_DIR=/weights
 ENTRYPOINT ["posegnn-weights"]

@@ -166,6 +166,7 @@ pub struct Map {
     frame_ids: Vec<String>,
     neighbors: Vec<u32>,
     cache: Vec<Tensor>,
+    standardize: Option<crate::model::Standardize>,
 }
 
 fn varmap_tensors(varmap: &VarMap) -> candle_core::Result<HashMap<String, Tensor>> {
@@ -244,10 +245,18 @@ impl Map {
                 neighbors.len()
             ))));
         }
+        let standardize = manifest
+            .train
+            .standardize
+            .then(|| crate::model::Standardize::fit(index.data(), manifest.input_dim));
         let cache = match cache {
             Some(c) => c,
             None => {
-                let x = Tensor::from_slice(index.data(), (n, manifest.input_dim), &Device::Cpu)?;
+                let input = match &standardize {
+                    Some(s) => s.apply(index.data()),
+                    None => index.data().to_vec(),
+                };
+                let x = Tensor::from_slice(&input, (n, manifest.input_dim), &Device::Cpu)?;
                 let adjacency = crate::train::training_adjacency(&neighbors, manifest.k, n)?;
                 model.training_messages(&x, &adjacency)?
             }
@@ -263,7 +272,16 @@ impl Map {
             frame_ids,
             neighbors,
             cache,
+            standardize,
         })
+    }
+
+    /// The model's input for raw backbone features (standardised when the map says so).
+    fn model_input(&self, features: &[f32]) -> Vec<f32> {
+        match &self.standardize {
+            Some(s) => s.apply(features),
+            None => features.to_vec(),
+        }
     }
 
     /// Number of training images.
@@ -516,7 +534,7 @@ impl Map {
             .flat_map(|r| r.iter().map(|n| n.index as u32))
             .collect();
         let dev = Device::Cpu;
-        let queries = Tensor::from_slice(features, (b, dim), &dev)?;
+        let queries = Tensor::from_vec(self.model_input(features), (b, dim), &dev)?;
         let nb = Adjacency::Lists {
             indices: Tensor::from_slice(&flat, flat.len(), &dev)?,
             k,
@@ -545,7 +563,7 @@ impl Map {
     pub fn mlp(&self, features: &[f32]) -> Result<Vec<Pose>, MapError> {
         let dim = self.index.dim();
         let b = features.len() / dim.max(1);
-        let x = Tensor::from_slice(features, (b, dim), &Device::Cpu)?;
+        let x = Tensor::from_vec(self.model_input(features), (b, dim), &Device::Cpu)?;
         let none = Adjacency::Lists {
             indices: Tensor::zeros(0, DType::U32, &Device::Cpu)?,
             k: 0,
@@ -569,8 +587,8 @@ impl Map {
         let k = self.manifest.k;
         let n = self.len();
         let b = features.len() / dim;
-        let mut all = self.index.data().to_vec();
-        all.extend_from_slice(features);
+        let mut all = self.model_input(self.index.data());
+        all.extend(self.model_input(features));
         let mut nb = self.neighbors.clone();
         for q in features.chunks_exact(dim) {
             nb.extend(

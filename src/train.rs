@@ -43,6 +43,19 @@ pub struct TrainConfig {
     pub dropout: f32,
     /// Seed of parameter initialisation and dropout.
     pub seed: u64,
+    /// Standardise each feature dimension (training mean and deviation) before the model.
+    pub standardize: bool,
+}
+
+impl TrainConfig {
+    /// The model's view of raw backbone features: standardised when configured.
+    pub fn model_input(&self, training_features: &[f32], features: &[f32], dim: usize) -> Vec<f32> {
+        if self.standardize {
+            crate::model::Standardize::fit(training_features, dim).apply(features)
+        } else {
+            features.to_vec()
+        }
+    }
 }
 
 /// The training graph in tensors.
@@ -287,7 +300,8 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
     let mut nn_dist: Vec<f32> = nn1.iter().map(|r| r[0].distance).collect();
     nn_dist.sort_by(f32::total_cmp);
     let poses: Vec<Pose> = train_frames.iter().map(|f| f.pose).collect();
-    let tg = TrainGraph::new(train_features, dim, &graph.indices, opts.k, &poses)?;
+    let model_features = opts.train.model_input(train_features, train_features, dim);
+    let tg = TrainGraph::new(&model_features, dim, &graph.indices, opts.k, &poses)?;
     let label = |s: &str| opts.progress.then(|| s.to_string());
     let gnn = train(
         &opts.train,

@@ -62,6 +62,7 @@ fn config(kind: LayerKind, epochs: usize) -> TrainConfig {
         weight_decay: 1e-4,
         dropout: 0.1,
         seed: 3,
+        standardize: true,
     }
 }
 

@@ -45,7 +45,7 @@ struct Args {
     #[arg(long, default_value = "mean")]
     aggregation: String,
     /// Full-graph epochs.
-    #[arg(long, default_value_t = 1500)]
+    #[arg(long, default_value_t = 500)]
     epochs: usize,
     /// Adam learning rate.
     #[arg(long, default_value_t = 1e-3)]
@@ -57,11 +57,14 @@ struct Args {
     #[arg(long, default_value_t = 0.0)]
     dropout: f32,
     /// Leave the node's own sequence within +-T frames out of its training neighbours.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 10)]
     exclude_adjacent: usize,
     /// Hold out this fraction of the training frames (the last ones) and report on them.
     #[arg(long, default_value_t = 0.0)]
     validation_fraction: f64,
+    /// Feed raw features to the model instead of standardised ones.
+    #[arg(long)]
+    no_standardize: bool,
     /// Random seed (initialisation, dropout).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -113,6 +116,7 @@ fn main() -> Result<()> {
             weight_decay: a.weight_decay,
             dropout: a.dropout,
             seed: a.seed,
+            standardize: !a.no_standardize,
         },
         validation_fraction: a.validation_fraction,
         cache_dir: (!a.no_cache).then(|| a.cache_dir.unwrap_or_else(FeatureCache::default_dir)),

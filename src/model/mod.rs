@@ -90,6 +90,57 @@ pub fn seed_parameters(varmap: &VarMap, seed: u64) -> Result<()> {
     Ok(())
 }
 
+/// Per-dimension standardisation of input features, fitted on the training features.
+///
+/// It is derived from the training features alone, so a map stores nothing extra for it:
+/// training and every query standardise with the same statistics by construction.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Standardize {
+    mean: Vec<f32>,
+    inv_std: Vec<f32>,
+}
+
+impl Standardize {
+    /// Fits mean and standard deviation per dimension (rows of `dim` values).
+    pub fn fit(features: &[f32], dim: usize) -> Self {
+        let n = (features.len() / dim.max(1)).max(1) as f64;
+        let mut mean = vec![0f64; dim];
+        let mut sq = vec![0f64; dim];
+        for row in features.chunks_exact(dim) {
+            for (d, &v) in row.iter().enumerate() {
+                mean[d] += v as f64;
+                sq[d] += (v as f64) * (v as f64);
+            }
+        }
+        let inv_std = (0..dim)
+            .map(|d| {
+                let m = mean[d] / n;
+                let var = (sq[d] / n - m * m).max(0.0);
+                // Constant dimensions (ReLU units that never fire) stay at zero.
+                if var > 1e-12 {
+                    (1.0 / var.sqrt()) as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Self {
+            mean: mean.iter().map(|m| (m / n) as f32).collect(),
+            inv_std,
+        }
+    }
+
+    /// Standardised copy of `features` (rows of the fitted dimension).
+    pub fn apply(&self, features: &[f32]) -> Vec<f32> {
+        let dim = self.mean.len();
+        features
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (v - self.mean[i % dim]) * self.inv_std[i % dim])
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,5 +182,14 @@ mod tests {
         let mean = a.iter().sum::<f32>() / a.len() as f32;
         assert!((mean - 1.0).abs() < 0.05, "{mean}");
         assert!(a.iter().filter(|&&v| v == 0.0).count() > 2500);
+    }
+
+    #[test]
+    fn standardize_centres_and_scales_and_keeps_constant_dims_at_zero() {
+        // Two dimensions: values 1, 3 (mean 2, std 1) and a constant 5.
+        let f = [1.0f32, 5.0, 3.0, 5.0];
+        let s = Standardize::fit(&f, 2);
+        assert_eq!(s.apply(&f), vec![-1.0, 0.0, 1.0, 0.0]);
+        assert_eq!(s.apply(&[2.0, 7.0]), vec![0.0, 0.0]);
     }
 }
