@@ -6,6 +6,7 @@
 #![warn(missing_docs)]
 
 pub mod backbone;
+pub mod cli;
 pub mod dataset;
 pub mod eval;
 pub mod graph;

@@ -33,25 +33,15 @@ struct Args {
     /// Draw trajectories and error curves into this PNG.
     #[arg(long)]
     plot: Option<PathBuf>,
-    /// Feature cache directory.
-    #[arg(long, env = "POSEGNN_CACHE_DIR")]
-    cache_dir: Option<PathBuf>,
-    /// Do not cache features.
-    #[arg(long)]
-    no_cache: bool,
+    #[command(flatten)]
+    cache: posegnn::cli::CacheArgs,
     /// Hide progress bars.
     #[arg(long)]
     quiet: bool,
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    posegnn::cli::init_logging();
     let a = Args::parse();
     let manifest = Map::read_manifest(&a.map)?;
     let weights_path = a
@@ -72,10 +62,10 @@ fn main() -> Result<()> {
         Ok(s) => s.test,
         Err(e) => return Err(e).context("reading the test split"),
     };
-    let cache = (!a.no_cache).then(|| {
-        let dir = a.cache_dir.unwrap_or_else(FeatureCache::default_dir);
-        FeatureCache::new(&dir, &a.dataset, manifest.backbone.name(), &sha)
-    });
+    let cache = a
+        .cache
+        .dir()
+        .map(|dir| FeatureCache::new(&dir, &a.dataset, manifest.backbone.name(), &sha));
     let features = extract(net.as_ref(), &test, cache.as_ref(), 8, !a.quiet)?;
     let truth: Vec<Pose> = test.iter().map(|f| f.pose).collect();
     let ev = evaluate(&map, &features, &truth)?;

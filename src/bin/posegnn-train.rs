@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Parser;
 use posegnn::backbone::{BackboneKind, weights};
-use posegnn::dataset::features::FeatureCache;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::model::{HIDDEN, LayerKind};
 use posegnn::train::{MapOptions, TrainConfig, build_map};
@@ -71,25 +70,15 @@ struct Args {
     /// Frames per backbone batch.
     #[arg(long, default_value_t = 8)]
     batch_size: usize,
-    /// Feature cache directory.
-    #[arg(long, env = "POSEGNN_CACHE_DIR")]
-    cache_dir: Option<PathBuf>,
-    /// Do not cache features.
-    #[arg(long)]
-    no_cache: bool,
+    #[command(flatten)]
+    cache: posegnn::cli::CacheArgs,
     /// Hide progress bars.
     #[arg(long)]
     quiet: bool,
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    posegnn::cli::init_logging();
     let a = Args::parse();
     let backbone: BackboneKind = a.backbone.parse()?;
     let kind: LayerKind = a.gnn.parse().map_err(anyhow::Error::msg)?;
@@ -119,7 +108,7 @@ fn main() -> Result<()> {
             standardize: !a.no_standardize,
         },
         validation_fraction: a.validation_fraction,
-        cache_dir: (!a.no_cache).then(|| a.cache_dir.unwrap_or_else(FeatureCache::default_dir)),
+        cache_dir: a.cache.dir(),
         batch_size: a.batch_size,
         progress: !a.quiet,
     };
