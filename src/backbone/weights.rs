@@ -83,6 +83,11 @@ pub fn file_name(kind: BackboneKind) -> String {
     format!("{}.safetensors", kind.name())
 }
 
+/// Where `fetch` puts a backbone's weights in the default directory.
+pub fn default_path(kind: BackboneKind) -> PathBuf {
+    default_dir().join(file_name(kind))
+}
+
 /// Where the downloads come from, overridable so tests can point at an unreachable host.
 #[derive(Debug, Clone)]
 pub struct FetchOptions {

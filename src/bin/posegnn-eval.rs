@@ -46,7 +46,7 @@ fn main() -> Result<()> {
     let manifest = Map::read_manifest(&a.map)?;
     let weights_path = a
         .weights
-        .unwrap_or_else(|| weights::default_dir().join(weights::file_name(manifest.backbone)));
+        .unwrap_or_else(|| weights::default_path(manifest.backbone));
     let sha = weights::sha256_file(&weights_path)?;
     let map = Map::load(&a.map, Some(&sha))?;
     let net = backbone::load(manifest.backbone, &weights_path)?;

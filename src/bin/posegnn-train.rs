@@ -82,9 +82,7 @@ fn main() -> Result<()> {
     let a = Args::parse();
     let backbone: BackboneKind = a.backbone.parse()?;
     let kind: LayerKind = a.gnn.parse().map_err(anyhow::Error::msg)?;
-    let weights = a
-        .weights
-        .unwrap_or_else(|| weights::default_dir().join(weights::file_name(backbone)));
+    let weights = a.weights.unwrap_or_else(|| weights::default_path(backbone));
     let opts = MapOptions {
         dataset: a.dataset,
         split: SplitFiles {
