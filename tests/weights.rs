@@ -49,7 +49,7 @@ fn fetch_or_skip(kind: BackboneKind, dir: &Path) -> Option<PathBuf> {
     match weights::fetch(kind, dir, &quiet()) {
         Ok(path) => Some(path),
         Err(e @ WeightsError::Download { .. }) if !common::in_ci() => {
-            eprintln!("SKIPPED: {kind} weights could not be downloaded here: {e}");
+            common::skipped(&format!("{kind} weights could not be downloaded here: {e}"));
             None
         }
         Err(e) => panic!("fetching {kind}: {e}"),

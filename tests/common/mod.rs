@@ -29,14 +29,21 @@ pub fn file(relative: &str) -> Option<PathBuf> {
             path.display()
         );
     }
-    eprintln!(
-        "SKIPPED: shared file {} not found (set {SHARED_DIR_ENV} to the shared folder)",
+    skipped(&format!(
+        "shared file {} not found (set {SHARED_DIR_ENV} to the shared folder)",
         path.display()
-    );
+    ));
     None
 }
 
 /// True under CI (`CI=true`), where nothing may be skipped.
 pub fn in_ci() -> bool {
     std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
+}
+
+/// Says a test is skipped, past libtest's output capture (which only intercepts the print
+/// macros), so the reason shows in a plain `cargo test` run.
+pub fn skipped(reason: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIPPED: {reason}");
 }
