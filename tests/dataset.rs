@@ -3,17 +3,8 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-
 use posegnn::dataset::{DatasetError, cambridge, seven_scenes};
 use posegnn::pose::Pose;
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 #[test]
 fn official_layout_with_tabs_and_crlf() {
@@ -60,7 +51,7 @@ fn explicit_split_overrides_the_official_one() {
     let Some(dir) = common::file("data/fixtures/stairs-official-layout") else {
         return;
     };
-    let tmp = scratch("explicit-split");
+    let tmp = common::scratch("explicit-split");
     let train = tmp.join("train.txt");
     std::fs::write(&train, "seq-02/frame-000001\r\nseq-05/frame-000000\n").unwrap();
     let files = seven_scenes::SplitFiles {
@@ -79,7 +70,7 @@ fn explicit_split_overrides_the_official_one() {
 
 #[test]
 fn errors_name_the_file_and_line() {
-    let tmp = scratch("seven-scenes-errors");
+    let tmp = common::scratch("seven-scenes-errors");
     std::fs::create_dir_all(tmp.join("seq-01")).unwrap();
     std::fs::write(tmp.join("seq-01/frame-000000.color.png"), b"").unwrap();
     std::fs::write(
@@ -124,7 +115,7 @@ fn errors_name_the_file_and_line() {
 
 #[test]
 fn cambridge_lists_convert_to_camera_to_world() {
-    let tmp = scratch("cambridge");
+    let tmp = common::scratch("cambridge");
     std::fs::create_dir_all(tmp.join("seq1")).unwrap();
     std::fs::write(tmp.join("seq1/frame00001.png"), b"").unwrap();
     std::fs::write(tmp.join("seq1/frame00002.png"), b"").unwrap();

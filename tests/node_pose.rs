@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 use posegnn::backbone::BackboneKind;
@@ -17,13 +17,6 @@ use rand::{Rng, SeedableRng, rngs::StdRng};
 
 const DIM: usize = 24;
 const K: usize = 5;
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// A synthetic scene: camera positions along a curve, features a smooth function of the pose
 /// plus noise, so neighbours in feature space are neighbours in space.
@@ -66,11 +59,31 @@ fn config(kind: LayerKind, epochs: usize) -> TrainConfig {
     }
 }
 
+/// The training graph of a synthetic scene, in tensors.
+fn train_graph(
+    features: &[f32],
+    poses: &[Pose],
+    frames: &[posegnn::dataset::Frame],
+    exclusion: Exclusion,
+) -> (posegnn::graph::Neighborhoods, TrainGraph) {
+    let index = ExactIndex::new(features.to_vec(), DIM).unwrap();
+    let graph = training_graph(&index, frames, K, exclusion).unwrap();
+    let tg = TrainGraph::new(features, DIM, &graph.indices, K, poses).unwrap();
+    (graph, tg)
+}
+
+/// The GNN's poses for row-major query features.
+fn poses_of(map: &Map, queries: &[f32]) -> Vec<Pose> {
+    map.localize(queries, None)
+        .unwrap()
+        .into_iter()
+        .map(|l| l.pose)
+        .collect()
+}
+
 fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
     let (features, poses, frames) = synthetic(60, 1);
-    let index = ExactIndex::new(features.clone(), DIM).unwrap();
-    let graph = training_graph(&index, &frames, K, Exclusion { adjacent: 2 }).unwrap();
-    let tg = TrainGraph::new(&features, DIM, &graph.indices, K, &poses).unwrap();
+    let (graph, tg) = train_graph(&features, &poses, &frames, Exclusion { adjacent: 2 });
     let gnn = train(&config(kind, 40), &tg, None).unwrap();
     let mlp = train(&config(LayerKind::Mlp, 40), &tg, None).unwrap();
     let manifest = Manifest {
@@ -117,12 +130,7 @@ fn assert_same_poses(a: &[Pose], b: &[Pose], tol: f64) {
 fn cached_query_path_equals_the_explicit_test_graph() {
     for kind in [LayerKind::Wl, LayerKind::Gcn] {
         let (map, queries) = synthetic_map(kind);
-        let fast: Vec<Pose> = map
-            .localize(&queries, None)
-            .unwrap()
-            .into_iter()
-            .map(|l| l.pose)
-            .collect();
+        let fast: Vec<Pose> = poses_of(&map, &queries);
         let explicit = map.localize_explicit(&queries).unwrap();
         assert_same_poses(&fast, &explicit, 1e-5);
         // One query at a time gives the same answer as a batch: queries never see each other.
@@ -157,25 +165,15 @@ fn neighbours_are_sorted_and_k_is_checked() {
 #[test]
 fn map_round_trips_through_disk_and_refuses_mismatches() {
     let (map, queries) = synthetic_map(LayerKind::Wl);
-    let dir = scratch("map-round-trip").join("map");
+    let dir = common::scratch("map-round-trip").join("map");
     map.save(&dir).unwrap();
     // Saving again over an existing map replaces it.
     map.save(&dir).unwrap();
     let loaded = Map::load(&dir, Some(&"ab".repeat(32))).unwrap();
     assert_eq!(loaded.manifest, map.manifest);
     assert_eq!(loaded.frame_ids(), map.frame_ids());
-    let a: Vec<Pose> = map
-        .localize(&queries, None)
-        .unwrap()
-        .into_iter()
-        .map(|l| l.pose)
-        .collect();
-    let b: Vec<Pose> = loaded
-        .localize(&queries, None)
-        .unwrap()
-        .into_iter()
-        .map(|l| l.pose)
-        .collect();
+    let a: Vec<Pose> = poses_of(&map, &queries);
+    let b: Vec<Pose> = poses_of(&loaded, &queries);
     assert_same_poses(&a, &b, 0.0);
     assert_same_poses(
         &map.mlp(&queries).unwrap(),
@@ -199,9 +197,7 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
 #[test]
 fn training_is_reproducible_for_a_seed() {
     let (features, poses, frames) = synthetic(40, 5);
-    let index = ExactIndex::new(features.clone(), DIM).unwrap();
-    let graph = training_graph(&index, &frames, K, Exclusion::default()).unwrap();
-    let tg = TrainGraph::new(&features, DIM, &graph.indices, K, &poses).unwrap();
+    let (_, tg) = train_graph(&features, &poses, &frames, Exclusion::default());
     let a = train(&config(LayerKind::Wl, 30), &tg, None).unwrap();
     let b = train(&config(LayerKind::Wl, 30), &tg, None).unwrap();
     assert_eq!(a.losses, b.losses);
@@ -220,7 +216,7 @@ fn train_and_eval_binaries_on_the_fixture() {
     ) else {
         return;
     };
-    let dir = scratch("e2e-fixture");
+    let dir = common::scratch("e2e-fixture");
     let map = dir.join("map");
     let run = |bin: &str, args: &[&str]| {
         let out = Command::new(bin)

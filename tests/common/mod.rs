@@ -2,7 +2,7 @@
 //! is never part of the repository.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Environment variable naming the shared folder; `../shared` from the crate root by default.
 pub const SHARED_DIR_ENV: &str = "POSEGNN_SHARED_DIR";
@@ -46,4 +46,12 @@ pub fn in_ci() -> bool {
 pub fn skipped(reason: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "SKIPPED: {reason}");
+}
+
+/// An empty directory under cargo's per-target temporary folder, named for the test.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
 }
