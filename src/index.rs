@@ -1,7 +1,8 @@
 //! Nearest-neighbour search over feature vectors by L2 distance.
 //!
 //! Exact search: for the few thousand images of a scene it is one pass over a contiguous matrix
-//! per query, and it is the reference an approximate index is measured against.
+//! per query, and it is the reference an approximate index is measured against. Above a size
+//! threshold the server switches to an HNSW graph ([`HnswIndex`], the `instant-distance` crate).
 
 use rayon::prelude::*;
 
@@ -88,6 +89,11 @@ impl ExactIndex {
         &self.data[i * self.dim..(i + 1) * self.dim]
     }
 
+    /// L2 distance from `query` to row `i`.
+    pub fn distance(&self, query: &[f32], i: usize) -> f32 {
+        squared_l2(query, self.row(i)).sqrt()
+    }
+
     /// All rows, row-major.
     pub fn data(&self) -> &[f32] {
         &self.data
@@ -146,6 +152,112 @@ impl ExactIndex {
             .into_par_iter()
             .map(|i| self.search(self.row(i), k, |j| j == i || exclude(i, j)))
             .collect()
+    }
+}
+
+/// HNSW build and search parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HnswParams {
+    /// Candidate list size while building (quality of the graph).
+    pub ef_construction: usize,
+    /// Candidate list size while searching; raised to K when K is larger.
+    pub ef_search: usize,
+    /// Seed of the level assignment, so a rebuilt index is the same index.
+    pub seed: u64,
+}
+
+impl Default for HnswParams {
+    fn default() -> Self {
+        Self {
+            ef_construction: 100,
+            ef_search: 100,
+            seed: 0,
+        }
+    }
+}
+
+/// One feature vector as an `instant-distance` point (L2 distance).
+#[derive(Clone)]
+struct Feature(Vec<f32>);
+
+impl instant_distance::Point for Feature {
+    fn distance(&self, other: &Self) -> f32 {
+        squared_l2(&self.0, &other.0).sqrt()
+    }
+}
+
+/// Approximate L2 index: a hierarchical navigable small-world graph over the rows.
+pub struct HnswIndex {
+    map: instant_distance::HnswMap<Feature, usize>,
+    dim: usize,
+    len: usize,
+    ef_search: usize,
+}
+
+impl HnswIndex {
+    /// Builds the graph over the rows of `exact` (parallel over the cores).
+    pub fn build(exact: &ExactIndex, params: HnswParams) -> Self {
+        let points: Vec<Feature> = (0..exact.len())
+            .map(|i| Feature(exact.row(i).to_vec()))
+            .collect();
+        let values: Vec<usize> = (0..exact.len()).collect();
+        let map = instant_distance::Builder::default()
+            .ef_construction(params.ef_construction)
+            .ef_search(params.ef_search)
+            .seed(params.seed)
+            .build(points, values);
+        Self {
+            map,
+            dim: exact.dim(),
+            len: exact.len(),
+            ef_search: params.ef_search,
+        }
+    }
+
+    /// Number of indexed rows.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True when nothing is indexed.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Up to the `k` nearest rows found, closest first.
+    pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Neighbor>, IndexError> {
+        if query.len() != self.dim {
+            return Err(IndexError::QueryDim {
+                expected: self.dim,
+                got: query.len(),
+            });
+        }
+        if query.iter().any(|v| !v.is_finite()) {
+            return Err(IndexError::NotFinite);
+        }
+        if k > self.len.min(self.ef_search) {
+            return Err(IndexError::TooFewCandidates {
+                k,
+                available: self.len.min(self.ef_search),
+            });
+        }
+        let mut search = instant_distance::Search::default();
+        let found: Vec<Neighbor> = self
+            .map
+            .search(&Feature(query.to_vec()), &mut search)
+            .take(k)
+            .map(|item| Neighbor {
+                index: *item.value,
+                distance: item.distance,
+            })
+            .collect();
+        if found.len() < k {
+            return Err(IndexError::TooFewCandidates {
+                k,
+                available: found.len(),
+            });
+        }
+        Ok(found)
     }
 }
 
@@ -209,6 +321,36 @@ mod tests {
             idx.search(&[0.0; 3], 1, |_| false),
             Err(IndexError::QueryDim { .. })
         ));
+    }
+
+    #[test]
+    fn hnsw_finds_the_exact_neighbours_on_clustered_data() {
+        let mut data = Vec::new();
+        for i in 0..2000 {
+            let c = (i % 20) as f32;
+            for d in 0..16 {
+                data.push(c + ((i * 31 + d * 7) % 97) as f32 / 970.0);
+            }
+        }
+        let exact = ExactIndex::new(data, 16).unwrap();
+        let hnsw = HnswIndex::build(&exact, HnswParams::default());
+        let (mut hit, mut total) = (0, 0);
+        for q in (0..2000).step_by(37) {
+            let truth: Vec<usize> = exact
+                .search(exact.row(q), 10, |_| false)
+                .unwrap()
+                .iter()
+                .map(|n| n.index)
+                .collect();
+            let found = hnsw.search(exact.row(q), 10).unwrap();
+            assert!(found.windows(2).all(|w| w[0].distance <= w[1].distance));
+            hit += found.iter().filter(|n| truth.contains(&n.index)).count();
+            total += 10;
+        }
+        let recall = hit as f64 / total as f64;
+        assert!(recall > 0.9, "recall@10 {recall}");
+        assert!(hnsw.search(&[0.0; 3], 1).is_err());
+        assert!(hnsw.search(exact.row(0), 101).is_err());
     }
 
     #[test]

@@ -19,7 +19,7 @@ use crate::pose::{Pose, PoseError};
 use crate::train::{TrainConfig, Trained};
 
 /// Version of the on-disk layout; a map of another version is refused.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 /// Manifest file name inside a map directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// Tensor file name inside a map directory.
@@ -106,15 +106,19 @@ pub struct TrainingSummary {
     pub position_min: [f64; 3],
     /// Largest training position, per axis.
     pub position_max: [f64; 3],
-    /// Training time of the GNN, seconds.
+    /// Training time of the GNN ensemble (all members), seconds.
     pub seconds: f64,
-    /// Final training loss of the GNN.
+    /// Final training loss of the GNN, mean over the ensemble's members.
     pub final_loss: f32,
-    /// Final training loss of the MLP baseline.
+    /// Final training loss of the MLP baseline, mean over its members.
     pub mlp_final_loss: f32,
     /// Median distance from a training image to its nearest other training image in feature
     /// space: the scale a query's nearest-neighbour distance is judged against.
     pub median_nn_feature_distance: f32,
+    /// 95th percentile of the training images' distances to their nearest training neighbour
+    /// outside their own +-T frames: a query further than this from every training image is
+    /// answered with LOW_CONFIDENCE.
+    pub low_confidence_distance: f32,
 }
 
 /// The map's `manifest.json`.
@@ -142,6 +146,8 @@ pub struct Manifest {
     pub train: TrainConfig,
     /// Training data and run summary.
     pub training: TrainingSummary,
+    /// The GNN and both baselines on the frames held out of training, if any were.
+    pub validation: Option<crate::eval::Report>,
 }
 
 /// One localized query.
@@ -151,21 +157,29 @@ pub struct Localization {
     pub pose: Pose,
     /// The query's neighbours among the training images, nearest first.
     pub neighbors: Vec<Neighbor>,
+    /// How much the ensemble's members disagree: RMS distance of their positions from the
+    /// answer, metres (0 for a single model).
+    pub spread_m: f64,
+}
+
+/// One network of the map's ensemble, with its cached training-node messages.
+struct Member {
+    model: NodePose,
+    tensors: HashMap<String, Tensor>,
+    /// Per layer, the training nodes' messages (empty for the graph-free baseline).
+    cache: Vec<Tensor>,
 }
 
 /// A loaded (or freshly trained) map.
 pub struct Map {
     /// The manifest.
     pub manifest: Manifest,
-    model: NodePose,
-    mlp: NodePose,
-    model_tensors: HashMap<String, Tensor>,
-    mlp_tensors: HashMap<String, Tensor>,
+    members: Vec<Member>,
+    mlp: Vec<Member>,
     index: ExactIndex,
     poses: Vec<Pose>,
     frame_ids: Vec<String>,
     neighbors: Vec<u32>,
-    cache: Vec<Tensor>,
     standardize: Option<crate::model::Standardize>,
 }
 
@@ -191,23 +205,26 @@ fn model_from(
 }
 
 impl Map {
-    /// Assembles a map from trained models and the training data; computes the cached
+    /// Assembles a map from the trained ensembles and the training data; computes the cached
     /// training-node messages.
     pub fn new(
         manifest: Manifest,
-        gnn: &Trained,
-        mlp: &Trained,
+        gnn: &[Trained],
+        mlp: &[Trained],
         features: Vec<f32>,
         poses: Vec<Pose>,
         frame_ids: Vec<String>,
         graph: &Neighborhoods,
     ) -> Result<Self, MapError> {
-        let model_tensors = varmap_tensors(&gnn.varmap)?;
-        let mlp_tensors = varmap_tensors(&mlp.varmap)?;
+        let tensors = |t: &[Trained]| {
+            t.iter()
+                .map(|m| varmap_tensors(&m.varmap))
+                .collect::<candle_core::Result<Vec<_>>>()
+        };
         Self::assemble(
             manifest,
-            model_tensors,
-            mlp_tensors,
+            tensors(gnn)?,
+            tensors(mlp)?,
             features,
             poses,
             frame_ids,
@@ -219,22 +236,27 @@ impl Map {
     #[allow(clippy::too_many_arguments)]
     fn assemble(
         manifest: Manifest,
-        model_tensors: HashMap<String, Tensor>,
-        mlp_tensors: HashMap<String, Tensor>,
+        model_tensors: Vec<HashMap<String, Tensor>>,
+        mlp_tensors: Vec<HashMap<String, Tensor>>,
         features: Vec<f32>,
         poses: Vec<Pose>,
         frame_ids: Vec<String>,
         neighbors: Vec<u32>,
-        cache: Option<Vec<Tensor>>,
+        caches: Option<Vec<Vec<Tensor>>>,
     ) -> Result<Self, MapError> {
+        if model_tensors.is_empty() || model_tensors.len() != mlp_tensors.len() {
+            return Err(MapError::Model(candle_core::Error::Msg(format!(
+                "{} GNN and {} baseline networks; both need the same, non-zero count",
+                model_tensors.len(),
+                mlp_tensors.len()
+            ))));
+        }
         let config = |kind| NodePoseConfig {
             kind,
             aggregation: manifest.train.aggregation,
             input_dim: manifest.input_dim,
             hidden: manifest.train.hidden.clone(),
         };
-        let model = model_from(&model_tensors, config(manifest.train.kind))?;
-        let mlp = model_from(&mlp_tensors, config(LayerKind::Mlp))?;
         let index = ExactIndex::new(features, manifest.input_dim)?;
         let n = index.len();
         if poses.len() != n || frame_ids.len() != n || neighbors.len() != n * manifest.k {
@@ -249,29 +271,47 @@ impl Map {
             .train
             .standardize
             .then(|| crate::model::Standardize::fit(index.data(), manifest.input_dim));
-        let cache = match cache {
-            Some(c) => c,
-            None => {
-                let input = match &standardize {
-                    Some(s) => s.apply(index.data()),
-                    None => index.data().to_vec(),
-                };
-                let x = Tensor::from_slice(&input, (n, manifest.input_dim), &Device::Cpu)?;
-                let adjacency = crate::train::training_adjacency(&neighbors, manifest.k, n)?;
-                model.training_messages(&x, &adjacency)?
-            }
-        };
+        let mut caches = caches.map(Vec::into_iter);
+        let mut members = Vec::with_capacity(model_tensors.len());
+        for tensors in model_tensors {
+            let model = model_from(&tensors, config(manifest.train.kind))?;
+            let cache = match caches.as_mut().and_then(Iterator::next) {
+                Some(c) => c,
+                None => {
+                    let input = match &standardize {
+                        Some(s) => s.apply(index.data()),
+                        None => index.data().to_vec(),
+                    };
+                    let x = Tensor::from_slice(&input, (n, manifest.input_dim), &Device::Cpu)?;
+                    let adjacency = crate::train::training_adjacency(&neighbors, manifest.k, n)?;
+                    model.training_messages(&x, &adjacency)?
+                }
+            };
+            members.push(Member {
+                model,
+                tensors,
+                cache,
+            });
+        }
+        let empty = Tensor::zeros((0, 0), DType::F32, &Device::Cpu)?;
+        let mlp = mlp_tensors
+            .into_iter()
+            .map(|tensors| {
+                Ok(Member {
+                    model: model_from(&tensors, config(LayerKind::Mlp))?,
+                    tensors,
+                    cache: vec![empty.clone(); manifest.train.hidden.len()],
+                })
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             manifest,
-            model,
+            members,
             mlp,
-            model_tensors,
-            mlp_tensors,
             index,
             poses,
             frame_ids,
             neighbors,
-            cache,
             standardize,
         })
     }
@@ -326,11 +366,18 @@ impl Map {
         std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
 
         let mut tensors: HashMap<String, Tensor> = HashMap::new();
-        for (k, v) in &self.model_tensors {
-            tensors.insert(format!("model.{k}"), v.clone());
+        for (i, m) in self.members.iter().enumerate() {
+            for (k, v) in &m.tensors {
+                tensors.insert(format!("model.{i}.{k}"), v.clone());
+            }
+            for (l, c) in m.cache.iter().enumerate() {
+                tensors.insert(format!("cache.{i}.layer{l}"), c.clone());
+            }
         }
-        for (k, v) in &self.mlp_tensors {
-            tensors.insert(format!("baseline_mlp.{k}"), v.clone());
+        for (i, m) in self.mlp.iter().enumerate() {
+            for (k, v) in &m.tensors {
+                tensors.insert(format!("baseline_mlp.{i}.{k}"), v.clone());
+            }
         }
         let n = self.len();
         let dev = Device::Cpu;
@@ -354,9 +401,6 @@ impl Map {
             "train.frame_ids".into(),
             Tensor::from_vec(ids, ids_len, &dev)?,
         );
-        for (l, c) in self.cache.iter().enumerate() {
-            tensors.insert(format!("cache.layer{l}"), c.clone());
-        }
         let tensor_path = tmp.join(TENSORS_FILE);
         candle_core::safetensors::save(&tensors, &tensor_path).map_err(|source| {
             MapError::Tensors {
@@ -442,8 +486,12 @@ impl Map {
         let neighbors = take("train.neighbors")?.to_vec1::<u32>().map_err(bad)?;
         let ids = take("train.frame_ids")?.to_vec1::<u8>().map_err(bad)?;
         let n_layers = manifest.train.hidden.len();
-        let cache = (0..n_layers)
-            .map(|l| take(&format!("cache.layer{l}")))
+        let caches = (0..manifest.train.ensemble)
+            .map(|i| {
+                (0..n_layers)
+                    .map(|l| take(&format!("cache.{i}.layer{l}")))
+                    .collect::<Result<Vec<_>, _>>()
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let frame_ids: Vec<String> = String::from_utf8_lossy(&ids)
             .split('\n')
@@ -464,8 +512,13 @@ impl Map {
                 .filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone())))
                 .collect()
         };
-        let model_tensors = strip("model.", &tensors);
-        let mlp_tensors = strip("baseline_mlp.", &tensors);
+        let members = |prefix: &str| {
+            (0..manifest.train.ensemble)
+                .map(|i| strip(&format!("{prefix}.{i}."), &tensors))
+                .collect::<Vec<_>>()
+        };
+        let model_tensors = members("model");
+        let mlp_tensors = members("baseline_mlp");
         Self::assemble(
             manifest,
             model_tensors,
@@ -474,7 +527,7 @@ impl Map {
             poses,
             frame_ids,
             neighbors,
-            Some(cache),
+            Some(caches),
         )
         .map_err(|e| match e {
             MapError::Model(source) => bad(source),
@@ -490,17 +543,48 @@ impl Map {
         Ok(k)
     }
 
-    fn poses_from(&self, pred: crate::model::PosePrediction) -> Result<Vec<Pose>, MapError> {
-        let p = pred.position.to_vec2::<f32>()?;
-        let q = pred.orientation.to_vec2::<f32>()?;
-        p.iter()
-            .zip(&q)
-            .map(|(p, q)| {
-                Pose::new(
-                    [p[0] as f64, p[1] as f64, p[2] as f64],
-                    [q[0] as f64, q[1] as f64, q[2] as f64, q[3] as f64],
-                )
-                .map_err(MapError::from)
+    /// The ensemble's answer per query: the mean position, the mean of the sign-aligned
+    /// quaternions (normalised), and the members' spread.
+    fn combine(preds: &[crate::model::PosePrediction]) -> Result<Vec<(Pose, f64)>, MapError> {
+        let members = preds
+            .iter()
+            .map(|p| {
+                Ok((
+                    p.position.to_vec2::<f32>()?,
+                    p.orientation.to_vec2::<f32>()?,
+                ))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let Some((first_p, first_q)) = members.first() else {
+            return Ok(Vec::new());
+        };
+        let m = members.len() as f64;
+        (0..first_p.len())
+            .map(|b| {
+                let mut position = [0f64; 3];
+                let mut rotation = [0f64; 4];
+                for (p, q) in &members {
+                    // q and -q are one rotation: align each member with the first before summing.
+                    let dot: f32 = q[b].iter().zip(&first_q[b]).map(|(u, v)| u * v).sum();
+                    let sign = if dot < 0.0 { -1.0 } else { 1.0 };
+                    for a in 0..3 {
+                        position[a] += p[b][a] as f64 / m;
+                    }
+                    for a in 0..4 {
+                        rotation[a] += sign * q[b][a] as f64;
+                    }
+                }
+                let spread = (members
+                    .iter()
+                    .map(|(p, _)| {
+                        (0..3)
+                            .map(|a| (p[b][a] as f64 - position[a]).powi(2))
+                            .sum::<f64>()
+                    })
+                    .sum::<f64>()
+                    / m)
+                    .sqrt();
+                Ok((Pose::new(position, rotation)?, spread))
             })
             .collect()
     }
@@ -539,14 +623,22 @@ impl Map {
             indices: Tensor::from_slice(&flat, flat.len(), &dev)?,
             k,
         };
-        let pred = self
-            .model
-            .forward_query(&queries, &nb, &self.cache, self.manifest.k)?;
-        Ok(self
-            .poses_from(pred)?
+        let preds = self
+            .members
+            .iter()
+            .map(|m| {
+                m.model
+                    .forward_query(&queries, &nb, &m.cache, self.manifest.k)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self::combine(&preds)?
             .into_iter()
             .zip(neighbors)
-            .map(|(pose, neighbors)| Localization { pose, neighbors })
+            .map(|((pose, spread_m), neighbors)| Localization {
+                pose,
+                neighbors,
+                spread_m,
+            })
             .collect())
     }
 
@@ -556,6 +648,7 @@ impl Map {
         Ok(Localization {
             pose: self.poses[neighbors[0].index],
             neighbors,
+            spread_m: 0.0,
         })
     }
 
@@ -568,15 +661,12 @@ impl Map {
             indices: Tensor::zeros(0, DType::U32, &Device::Cpu)?,
             k: 0,
         };
-        let pred = self
+        let preds = self
             .mlp
-            .forward_query(&x, &none, &self.cache_for_mlp()?, self.manifest.k)?;
-        self.poses_from(pred)
-    }
-
-    fn cache_for_mlp(&self) -> Result<Vec<Tensor>, MapError> {
-        let empty = Tensor::zeros((0, 0), DType::F32, &Device::Cpu)?;
-        Ok(vec![empty; self.manifest.train.hidden.len()])
+            .iter()
+            .map(|m| m.model.forward_query(&x, &none, &m.cache, self.manifest.k))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self::combine(&preds)?.into_iter().map(|(p, _)| p).collect())
     }
 
     /// Runs the whole test graph explicitly — training nodes plus the queries, each query
@@ -604,11 +694,17 @@ impl Map {
             indices: Tensor::from_slice(&nb, nb.len(), &dev)?,
             k,
         };
-        let pred = self.model.forward_graph(&x, &nb, None)?;
-        let pred = crate::model::PosePrediction {
-            position: pred.position.narrow(0, n, b)?,
-            orientation: pred.orientation.narrow(0, n, b)?,
-        };
-        self.poses_from(pred)
+        let preds = self
+            .members
+            .iter()
+            .map(|m| {
+                let pred = m.model.forward_graph(&x, &nb, None)?;
+                Ok(crate::model::PosePrediction {
+                    position: pred.position.narrow(0, n, b)?,
+                    orientation: pred.orientation.narrow(0, n, b)?,
+                })
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self::combine(&preds)?.into_iter().map(|(p, _)| p).collect())
     }
 }

@@ -45,6 +45,8 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Standardise each feature dimension (training mean and deviation) before the model.
     pub standardize: bool,
+    /// Networks trained with seeds `seed`, `seed + 1`, ...; the map averages their poses.
+    pub ensemble: usize,
 }
 
 impl TrainConfig {
@@ -189,6 +191,31 @@ pub fn train(
     })
 }
 
+/// Trains `config.ensemble` models, member i with seed `config.seed + i`, one after another
+/// (each already uses every core).
+pub fn train_ensemble(
+    config: &TrainConfig,
+    graph: &TrainGraph,
+    label: Option<&str>,
+) -> candle_core::Result<Vec<Trained>> {
+    if config.ensemble == 0 {
+        candle_core::bail!("an ensemble needs at least one model");
+    }
+    (0..config.ensemble)
+        .map(|i| {
+            let member = TrainConfig {
+                seed: config.seed.wrapping_add(i as u64),
+                ..config.clone()
+            };
+            let label = label.map(|l| match config.ensemble {
+                1 => l.to_string(),
+                n => format!("{l} {}/{n}", i + 1),
+            });
+            train(&member, graph, label.as_deref())
+        })
+        .collect()
+}
+
 /// Everything `posegnn-train` needs to build a map.
 #[derive(Debug, Clone)]
 pub struct MapOptions {
@@ -299,11 +326,18 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
     let nn1 = index.self_knn(1, |_, _| false)?;
     let mut nn_dist: Vec<f32> = nn1.iter().map(|r| r[0].distance).collect();
     nn_dist.sort_by(f32::total_cmp);
+    // Each node's first graph neighbour already skips its own +-T frames: the distance a query
+    // from another moment has to the map, which is what the confidence threshold judges.
+    let mut far_dist: Vec<f32> = (0..index.len())
+        .map(|i| index.distance(index.row(i), graph.row(i)[0] as usize))
+        .collect();
+    far_dist.sort_by(f32::total_cmp);
+    let p95 = far_dist[(far_dist.len() * 95 / 100).min(far_dist.len() - 1)];
     let poses: Vec<Pose> = train_frames.iter().map(|f| f.pose).collect();
     let model_features = opts.train.model_input(train_features, train_features, dim);
     let tg = TrainGraph::new(&model_features, dim, &graph.indices, opts.k, &poses)?;
     let label = |s: &str| opts.progress.then(|| s.to_string());
-    let gnn = train(
+    let gnn = train_ensemble(
         &opts.train,
         &tg,
         label(&format!("training {}", opts.train.kind)).as_deref(),
@@ -312,7 +346,9 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
         kind: LayerKind::Mlp,
         ..opts.train.clone()
     };
-    let mlp = train(&mlp_config, &tg, label("training mlp baseline").as_deref())?;
+    let mlp = train_ensemble(&mlp_config, &tg, label("training mlp baseline").as_deref())?;
+    let total = |t: &[Trained]| t.iter().map(|m| m.seconds).sum::<f64>();
+    let mean_loss = |t: &[Trained]| t.iter().map(|m| m.final_loss).sum::<f32>() / t.len() as f32;
 
     let axis = |f: fn(f64, f64) -> f64, init: f64| -> [f64; 3] {
         std::array::from_fn(|a| poses.iter().map(|p| p.position[a]).fold(init, f))
@@ -333,14 +369,16 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
             n_images: train_frames.len(),
             position_min: axis(f64::min, f64::INFINITY),
             position_max: axis(f64::max, f64::NEG_INFINITY),
-            seconds: gnn.seconds,
-            final_loss: gnn.final_loss,
-            mlp_final_loss: mlp.final_loss,
+            seconds: total(&gnn),
+            final_loss: mean_loss(&gnn),
+            mlp_final_loss: mean_loss(&mlp),
             median_nn_feature_distance: nn_dist[nn_dist.len() / 2],
+            low_confidence_distance: p95,
         },
+        validation: None,
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();
-    let map = Map::new(
+    let mut map = Map::new(
         manifest,
         &gnn,
         &mlp,
@@ -355,5 +393,9 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
         let truth: Vec<Pose> = val_frames.iter().map(|f| f.pose).collect();
         Some(crate::eval::evaluate(&map, val_features, &truth)?.report)
     };
-    Ok(Built { map, validation })
+    map.manifest.validation = validation;
+    Ok(Built {
+        validation: map.manifest.validation,
+        map,
+    })
 }

@@ -12,7 +12,7 @@ use posegnn::index::ExactIndex;
 use posegnn::map::{FORMAT_VERSION, Manifest, Map, MapError, TrainingSummary};
 use posegnn::model::{Aggregation, HIDDEN, LayerKind};
 use posegnn::pose::Pose;
-use posegnn::train::{TrainConfig, TrainGraph, train};
+use posegnn::train::{TrainConfig, TrainGraph, train, train_ensemble};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
 const DIM: usize = 24;
@@ -56,6 +56,7 @@ fn config(kind: LayerKind, epochs: usize) -> TrainConfig {
         dropout: 0.1,
         seed: 3,
         standardize: true,
+        ensemble: 1,
     }
 }
 
@@ -81,11 +82,16 @@ fn poses_of(map: &Map, queries: &[f32]) -> Vec<Pose> {
         .collect()
 }
 
+/// A map of a 3-network ensemble, so every path below also covers the averaging.
 fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
     let (features, poses, frames) = synthetic(60, 1);
     let (graph, tg) = train_graph(&features, &poses, &frames, Exclusion { adjacent: 2 });
-    let gnn = train(&config(kind, 40), &tg, None).unwrap();
-    let mlp = train(&config(LayerKind::Mlp, 40), &tg, None).unwrap();
+    let cfg = |kind| TrainConfig {
+        ensemble: 3,
+        ..config(kind, 40)
+    };
+    let gnn = train_ensemble(&cfg(kind), &tg, None).unwrap();
+    let mlp = train_ensemble(&cfg(LayerKind::Mlp), &tg, None).unwrap();
     let manifest = Manifest {
         format_version: FORMAT_VERSION,
         library_version: "test".into(),
@@ -96,17 +102,19 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
         k: K,
         exclude_adjacent: 2,
         input_dim: DIM,
-        train: config(kind, 40),
+        train: cfg(kind),
         training: TrainingSummary {
             dataset: "synthetic".into(),
             n_images: 60,
             position_min: [-1.0; 3],
             position_max: [1.0; 3],
-            seconds: gnn.seconds,
-            final_loss: gnn.final_loss,
-            mlp_final_loss: mlp.final_loss,
+            seconds: gnn[0].seconds,
+            final_loss: gnn[0].final_loss,
+            mlp_final_loss: mlp[0].final_loss,
             median_nn_feature_distance: 0.1,
+            low_confidence_distance: 0.3,
         },
+        validation: None,
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
     let map = Map::new(manifest, &gnn, &mlp, features, poses, ids, &graph).unwrap();
@@ -138,6 +146,80 @@ fn cached_query_path_equals_the_explicit_test_graph() {
         let single = map.localize(&queries[..dim], None).unwrap();
         assert_same_poses(&[single[0].pose], &fast[..1], 1e-6);
         println!("{kind}: {} queries agree", fast.len());
+    }
+}
+
+#[test]
+fn the_ensemble_answer_is_the_members_mean_and_spread() {
+    let (map, queries) = synthetic_map(LayerKind::Wl);
+    let ensemble = map.localize(&queries, None).unwrap();
+    // The same three networks, each alone in a map of its own.
+    let (features, poses, frames) = synthetic(60, 1);
+    let (graph, tg) = train_graph(&features, &poses, &frames, Exclusion { adjacent: 2 });
+    let mut single = map.manifest.clone();
+    single.train.ensemble = 1;
+    let mlp = train(&config(LayerKind::Mlp, 1), &tg, None).unwrap();
+    let alone: Vec<Vec<Pose>> = (0..3)
+        .map(|i| {
+            let cfg = TrainConfig {
+                seed: 3 + i,
+                ..config(LayerKind::Wl, 40)
+            };
+            let gnn = train(&cfg, &tg, None).unwrap();
+            let one = Map::new(
+                single.clone(),
+                std::slice::from_ref(&gnn),
+                std::slice::from_ref(&mlp),
+                features.clone(),
+                poses.clone(),
+                frames.iter().map(|f| f.id.clone()).collect(),
+                &graph,
+            )
+            .unwrap();
+            let locs = one.localize(&queries, None).unwrap();
+            assert!(locs.iter().all(|l| l.spread_m == 0.0));
+            locs.into_iter().map(|l| l.pose).collect()
+        })
+        .collect();
+    for (b, e) in ensemble.iter().enumerate() {
+        let mean: [f64; 3] =
+            std::array::from_fn(|a| alone.iter().map(|m| m[b].position[a]).sum::<f64>() / 3.0);
+        let spread = (alone
+            .iter()
+            .map(|m| {
+                (0..3)
+                    .map(|a| (m[b].position[a] - mean[a]).powi(2))
+                    .sum::<f64>()
+            })
+            .sum::<f64>()
+            / 3.0)
+            .sqrt();
+        for a in 0..3 {
+            assert!(
+                (e.pose.position[a] - mean[a]).abs() < 1e-5,
+                "{e:?} vs {mean:?}"
+            );
+        }
+        assert!(
+            (e.spread_m - spread).abs() < 1e-5,
+            "{} vs {spread}",
+            e.spread_m
+        );
+        assert!(
+            spread > 0.0,
+            "differently seeded members should disagree a little"
+        );
+        // The mean rotation lies between the members': no further from each than they are
+        // from one another.
+        let worst = alone
+            .iter()
+            .map(|m| e.pose.rotation_error_deg(&m[b]))
+            .fold(0.0, f64::max);
+        let widest = alone
+            .iter()
+            .flat_map(|x| alone.iter().map(|y| x[b].rotation_error_deg(&y[b])))
+            .fold(0.0, f64::max);
+        assert!(worst <= widest + 1e-6, "{worst} > {widest}");
     }
 }
 
@@ -186,7 +268,10 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
     let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
     std::fs::write(
         dir.join("manifest.json"),
-        manifest.replace("\"format_version\": 1", "\"format_version\": 99"),
+        manifest.replace(
+            &format!("\"format_version\": {FORMAT_VERSION}"),
+            "\"format_version\": 99",
+        ),
     )
     .unwrap();
     let err = Map::load(&dir, None).err().unwrap();
@@ -249,6 +334,8 @@ fn train_and_eval_binaries_on_the_fixture() {
             "5",
             "--epochs",
             "150",
+            "--ensemble",
+            "2",
             "--quiet",
         ],
     );

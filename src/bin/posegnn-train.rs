@@ -64,9 +64,13 @@ struct Args {
     /// Feed raw features to the model instead of standardised ones.
     #[arg(long)]
     no_standardize: bool,
-    /// Random seed (initialisation, dropout).
+    /// Random seed (initialisation, dropout); ensemble member i uses seed + i.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Networks to train and average (for the GNN and the mlp baseline alike); their spread is
+    /// reported with every answer.
+    #[arg(long, default_value_t = 1)]
+    ensemble: usize,
     /// Frames per backbone batch.
     #[arg(long, default_value_t = 8)]
     batch_size: usize,
@@ -104,6 +108,7 @@ fn main() -> Result<()> {
             dropout: a.dropout,
             seed: a.seed,
             standardize: !a.no_standardize,
+            ensemble: a.ensemble,
         },
         validation_fraction: a.validation_fraction,
         cache_dir: a.cache.dir(),
