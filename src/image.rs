@@ -123,6 +123,18 @@ pub fn decode(bytes: &[u8], limits: DecodeLimits) -> Result<RgbImage, ImageError
         format: format_name,
         reason: e.to_string(),
     };
+    // The JPEG decoder fills a truncated scan with grey and reports success; a half-sent frame
+    // must be an error, not a guess. The end-of-image marker must follow the last scan (inside
+    // entropy-coded data 0xFF is always stuffed, so neither marker can appear by accident).
+    if format == ImageFormat::Jpeg {
+        let last = |marker: u8| bytes.windows(2).rposition(|w| w == [0xFF, marker]);
+        if last(0xD9) < last(0xDA) || last(0xD9).is_none() {
+            return Err(ImageError::Decode {
+                format: format_name,
+                reason: "truncated: no end-of-image marker after the last scan".into(),
+            });
+        }
+    }
     // The header alone gives the dimensions: refuse a bomb before its buffer exists.
     let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
         .into_dimensions()

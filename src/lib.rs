@@ -15,4 +15,5 @@ pub mod index;
 pub mod map;
 pub mod model;
 pub mod pose;
+pub mod service;
 pub mod train;

@@ -181,6 +181,8 @@ pub struct Map {
     frame_ids: Vec<String>,
     neighbors: Vec<u32>,
     standardize: Option<crate::model::Standardize>,
+    hnsw: Option<crate::index::HnswIndex>,
+    version: String,
 }
 
 fn varmap_tensors(varmap: &VarMap) -> candle_core::Result<HashMap<String, Tensor>> {
@@ -313,6 +315,8 @@ impl Map {
             frame_ids,
             neighbors,
             standardize,
+            hnsw: None,
+            version: "unsaved".into(),
         })
     }
 
@@ -347,6 +351,22 @@ impl Map {
     /// The training features.
     pub fn index(&self) -> &ExactIndex {
         &self.index
+    }
+
+    /// Switches this map's search to an HNSW graph built over its training features.
+    pub fn use_hnsw(&mut self, params: crate::index::HnswParams) {
+        self.hnsw = Some(crate::index::HnswIndex::build(&self.index, params));
+    }
+
+    /// The search in use: `exact` or `hnsw`.
+    pub fn search_kind(&self) -> &'static str {
+        if self.hnsw.is_some() { "hnsw" } else { "exact" }
+    }
+
+    /// The first 16 hex digits of the SHA-256 of the map's tensor file (`unsaved` for a map
+    /// that was never loaded from disk).
+    pub fn version(&self) -> &str {
+        &self.version
     }
 
     /// Writes the map into `dir` atomically: a sibling temporary directory, then a rename.
@@ -519,7 +539,7 @@ impl Map {
         };
         let model_tensors = members("model");
         let mlp_tensors = members("baseline_mlp");
-        Self::assemble(
+        let mut map = Self::assemble(
             manifest,
             model_tensors,
             mlp_tensors,
@@ -532,7 +552,12 @@ impl Map {
         .map_err(|e| match e {
             MapError::Model(source) => bad(source),
             other => other,
-        })
+        })?;
+        let sha = crate::backbone::weights::sha256_file(&path).map_err(|e| {
+            bad(candle_core::Error::Msg(format!("hashing the tensors: {e}")))
+        })?;
+        map.version = sha.chars().take(16).collect();
+        Ok(map)
     }
 
     fn resolve_k(&self, k: Option<usize>) -> Result<usize, MapError> {
@@ -596,6 +621,17 @@ impl Map {
         features: &[f32],
         k: Option<usize>,
     ) -> Result<Vec<Localization>, MapError> {
+        let neighbors = self.search(features, k)?;
+        self.localize_with(features, neighbors)
+    }
+
+    /// The `k` (default: the map's K) nearest training images of each query, nearest first, by
+    /// the map's search (exact, or HNSW once [`Map::use_hnsw`] was called).
+    pub fn search(
+        &self,
+        features: &[f32],
+        k: Option<usize>,
+    ) -> Result<Vec<Vec<Neighbor>>, MapError> {
         let k = self.resolve_k(k)?;
         let dim = self.index.dim();
         if dim == 0 || !features.len().is_multiple_of(dim) {
@@ -605,14 +641,33 @@ impl Map {
             }
             .into());
         }
-        let b = features.len() / dim;
+        Ok(features
+            .chunks_exact(dim)
+            .map(|q| match &self.hnsw {
+                Some(h) => h.search(q, k),
+                None => self.index.search(q, k, |_| false),
+            })
+            .collect::<Result<Vec<_>, _>>()?)
+    }
+
+    /// Localizes queries whose neighbours [`Map::search`] found (every query with the same K).
+    pub fn localize_with(
+        &self,
+        features: &[f32],
+        neighbors: Vec<Vec<Neighbor>>,
+    ) -> Result<Vec<Localization>, MapError> {
+        let dim = self.index.dim();
+        let b = neighbors.len();
         if b == 0 {
             return Ok(Vec::new());
         }
-        let neighbors = features
-            .chunks_exact(dim)
-            .map(|q| self.index.search(q, k, |_| false))
-            .collect::<Result<Vec<_>, _>>()?;
+        let k = neighbors[0].len();
+        if features.len() != b * dim || neighbors.iter().any(|n| n.len() != k) || k == 0 {
+            return Err(MapError::Model(candle_core::Error::Msg(format!(
+                "{} feature values for {b} queries of dimension {dim}, or uneven neighbour lists",
+                features.len()
+            ))));
+        }
         let flat: Vec<u32> = neighbors
             .iter()
             .flat_map(|r| r.iter().map(|n| n.index as u32))

@@ -141,6 +141,17 @@ fn corrupt_and_truncated_images_give_decode_errors() {
             );
         }
     }
+    // A camera-sized JPEG cut late: the decoder alone would fill the rest with grey.
+    let big = encode(DynamicImage::ImageRgb8(gradient(640, 480)), ImageFormat::Jpeg);
+    for cut in [big.len() / 4, big.len() * 3 / 4, big.len() - 2] {
+        let r = pre::decode(&big[..cut], limits);
+        assert!(
+            matches!(r, Err(ImageError::Decode { .. })),
+            "640x480 jpeg cut at {cut} of {}: {r:?}",
+            big.len()
+        );
+    }
+    assert!(pre::decode(&big, limits).is_ok());
     // Corrupt: PNG chunks carry CRCs; flipping a byte inside the image data breaks one.
     let mut bad = png.clone();
     let n = bad.len();

@@ -1,0 +1,85 @@
+#!/usr/bin/env python3
+"""Localize one image with a running posegnn-server, from Python.
+
+The stubs are generated from ../../proto at start-up with grpcio-tools, so the client always
+matches the proto it ships with:
+
+    pip install -r examples/python/requirements.txt
+    python3 examples/python/localize.py --addr 127.0.0.1:50051 --image frame.color.png
+
+Prints the answer as one JSON object.
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+import tempfile
+import time
+
+import grpc
+from grpc_tools import protoc
+
+PROTO_ROOT = pathlib.Path(__file__).resolve().parents[2] / "proto"
+
+
+def load_stubs():
+    """Generates posegnn/v1 stubs into a temporary directory and imports them."""
+    out = tempfile.mkdtemp(prefix="posegnn-stubs-")
+    proto = PROTO_ROOT / "posegnn" / "v1" / "relocalizer.proto"
+    include = pathlib.Path(protoc.__file__).parent / "_proto"
+    rc = protoc.main([
+        "grpc_tools.protoc",
+        f"-I{PROTO_ROOT}",
+        f"-I{include}",
+        f"--python_out={out}",
+        f"--grpc_python_out={out}",
+        str(proto),
+    ])
+    if rc != 0:
+        sys.exit(f"protoc failed on {proto}")
+    sys.path.insert(0, out)
+    from posegnn.v1 import relocalizer_pb2, relocalizer_pb2_grpc  # noqa: E402
+
+    return relocalizer_pb2, relocalizer_pb2_grpc
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--addr", default="127.0.0.1:50051")
+    parser.add_argument("--image", required=True, type=pathlib.Path)
+    parser.add_argument("--map-id", default="")
+    parser.add_argument("--request-id", default="python-client")
+    parser.add_argument("--timeout", type=float, default=30.0, help="seconds")
+    args = parser.parse_args()
+
+    pb, pb_grpc = load_stubs()
+    with grpc.insecure_channel(args.addr) as channel:
+        grpc.channel_ready_future(channel).result(timeout=args.timeout)
+        stub = pb_grpc.RelocalizerStub(channel)
+        request = pb.LocalizeRequest(
+            map_id=args.map_id,
+            encoded=args.image.read_bytes(),
+            request_id=args.request_id,
+            capture_timestamp_ns=time.time_ns(),
+        )
+        try:
+            r = stub.Localize(request, timeout=args.timeout)
+        except grpc.RpcError as e:
+            sys.exit(f"Localize failed: {e.code().name}: {e.details()}")
+    p, q = r.pose.position, r.pose.orientation
+    print(json.dumps({
+        "request_id": r.request_id,
+        "map_id": r.map_id,
+        "map_version": r.map_version,
+        "position": [p.x, p.y, p.z],
+        "orientation": [q.w, q.x, q.y, q.z],
+        "status": pb.Confidence.Status.Name(r.confidence.status),
+        "nearest_distance": r.confidence.nearest_distance,
+        "neighbor_spread_m": r.confidence.neighbor_spread_m,
+        "total_us": r.timing.total_us,
+    }))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+//! `posegnn-server`: the relocalization gRPC service over a directory of trained maps.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use posegnn::backbone::weights;
+use posegnn::cli::LogFormat;
+use posegnn::index::HnswParams;
+use posegnn::service::{BatchConfig, Limits, LoadOptions, ServerConfig, serve};
+use tokio::net::TcpListener;
+
+/// Serve camera relocalization over gRPC (posegnn.v1.Relocalizer, health, reflection).
+#[derive(Parser)]
+#[command(version)]
+struct Args {
+    /// A map directory, or a directory of map directories (each id = its directory name).
+    #[arg(long, env = "POSEGNN_MAPS", default_value = "models/maps")]
+    maps: PathBuf,
+    /// gRPC address.
+    #[arg(long, env = "POSEGNN_LISTEN", default_value = "0.0.0.0:50051")]
+    listen: SocketAddr,
+    /// Prometheus `/metrics` address.
+    #[arg(long, env = "POSEGNN_METRICS_LISTEN", default_value = "0.0.0.0:9090")]
+    metrics_listen: SocketAddr,
+    /// Backbone weight files (matched to each map by SHA-256); comma-separated in the variable.
+    #[arg(long, env = "POSEGNN_SERVER_WEIGHTS", value_delimiter = ',')]
+    weights: Vec<PathBuf>,
+    /// Directory searched for weight files (default: models/weights).
+    #[arg(long, env = weights::WEIGHTS_DIR_ENV)]
+    weights_dir: Option<PathBuf>,
+    /// Most images per backbone pass.
+    #[arg(long, env = "POSEGNN_MAX_BATCH", default_value_t = 8)]
+    max_batch: usize,
+    /// Longest a request waits for others to share its batch, microseconds.
+    #[arg(long, env = "POSEGNN_MAX_WAIT_US", default_value_t = 1000)]
+    max_wait_us: u64,
+    /// Requests admitted at once (decoding, queued or computing); beyond it RESOURCE_EXHAUSTED.
+    #[arg(long, env = "POSEGNN_QUEUE_CAPACITY", default_value_t = 64)]
+    queue_capacity: usize,
+    /// Largest request message, bytes.
+    #[arg(long, env = "POSEGNN_MAX_MESSAGE_BYTES", default_value_t = 16 << 20)]
+    max_message_bytes: usize,
+    /// Largest image, width * height (decompression bombs are refused from the header).
+    #[arg(long, env = "POSEGNN_MAX_PIXELS", default_value_t = 40_000_000)]
+    max_pixels: u64,
+    /// Largest k a request may ask for.
+    #[arg(long, env = "POSEGNN_MAX_K", default_value_t = 256)]
+    max_k: usize,
+    /// Maps with more training images than this search with HNSW instead of exactly.
+    #[arg(long, env = "POSEGNN_HNSW_THRESHOLD", default_value_t = 20_000)]
+    hnsw_threshold: usize,
+    /// HNSW candidate list while building.
+    #[arg(long, env = "POSEGNN_HNSW_EF_CONSTRUCTION", default_value_t = 100)]
+    hnsw_ef_construction: usize,
+    /// HNSW candidate list while searching (at least the largest k used).
+    #[arg(long, env = "POSEGNN_HNSW_EF_SEARCH", default_value_t = 100)]
+    hnsw_ef_search: usize,
+    /// After SIGINT/SIGTERM, how long in-flight requests may take to finish, milliseconds.
+    #[arg(long, env = "POSEGNN_SHUTDOWN_GRACE_MS", default_value_t = 10_000)]
+    shutdown_grace_ms: u64,
+    /// Log format.
+    #[arg(long, env = "POSEGNN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Plain)]
+    log_format: LogFormat,
+}
+
+/// Resolves on SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT"),
+        () = term => tracing::info!("SIGTERM"),
+    }
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    let a = Args::parse();
+    posegnn::cli::init_logging_as(a.log_format);
+    let config = ServerConfig {
+        maps: a.maps,
+        load: LoadOptions {
+            weights: a.weights,
+            weights_dir: a.weights_dir.unwrap_or_else(weights::default_dir),
+            hnsw_threshold: a.hnsw_threshold,
+            hnsw: HnswParams {
+                ef_construction: a.hnsw_ef_construction,
+                ef_search: a.hnsw_ef_search.max(a.max_k),
+                seed: 0,
+            },
+        },
+        batch: BatchConfig {
+            max_batch: a.max_batch,
+            max_wait: Duration::from_micros(a.max_wait_us),
+            capacity: a.queue_capacity,
+        },
+        limits: Limits {
+            max_pixels: a.max_pixels,
+            max_k: a.max_k,
+            max_message_bytes: a.max_message_bytes,
+            max_in_flight: a.queue_capacity,
+        },
+        shutdown_grace: Duration::from_millis(a.shutdown_grace_ms),
+    };
+    let listener = TcpListener::bind(a.listen)
+        .await
+        .with_context(|| format!("binding {}", a.listen))?;
+    let metrics = TcpListener::bind(a.metrics_listen)
+        .await
+        .with_context(|| format!("binding {}", a.metrics_listen))?;
+    // Printed on stdout so scripts and tests that ask for port 0 learn the real ports.
+    println!("listening on {}", listener.local_addr()?);
+    println!("metrics on http://{}/metrics", metrics.local_addr()?);
+    serve(config, listener, Some(metrics), shutdown_signal()).await?;
+    tracing::info!("stopped");
+    Ok(())
+}

@@ -1,0 +1,250 @@
+//! The model side of the service: one thread per backbone, fed by a bounded queue that forms
+//! batches (as in text-embeddings-inference). The async gRPC layer only ever enqueues a job and
+//! awaits its answer; every forward pass, search and graph product happens here.
+
+use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use tokio::sync::oneshot;
+
+use super::error::ServeError;
+use super::maps::LoadedMap;
+use super::metrics::Metrics;
+use crate::backbone::Backbone;
+use crate::map::Localization;
+
+/// How batches form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchConfig {
+    /// Most images per backbone pass.
+    pub max_batch: usize,
+    /// Longest a first request waits for company before its batch starts.
+    pub max_wait: Duration,
+    /// Jobs the queue holds.
+    pub capacity: usize,
+}
+
+impl Default for BatchConfig {
+    fn default() -> Self {
+        Self {
+            max_batch: 8,
+            max_wait: Duration::from_micros(1000),
+            capacity: 64,
+        }
+    }
+}
+
+/// One preprocessed image waiting for its pose.
+pub struct Job {
+    /// The backbone input, planar CHW f32.
+    pub input: Vec<f32>,
+    /// The map to localize in (its backbone is this queue's).
+    pub map: Arc<LoadedMap>,
+    /// Neighbour count override.
+    pub k: Option<usize>,
+    /// Past this instant the job is answered DEADLINE_EXCEEDED instead of computed.
+    pub deadline: Option<Instant>,
+    /// When the job entered the queue.
+    pub enqueued: Instant,
+    /// Where the answer goes; a dropped receiver means the client went away.
+    pub reply: oneshot::Sender<Result<Answer, ServeError>>,
+}
+
+/// A computed pose with the time each stage took.
+#[derive(Debug, Clone)]
+pub struct Answer {
+    /// The pose, its neighbours and the ensemble spread.
+    pub localization: Localization,
+    /// Waiting in the queue.
+    pub queue: Duration,
+    /// The backbone pass of the whole batch.
+    pub extract: Duration,
+    /// Nearest-neighbour search.
+    pub search: Duration,
+    /// The graph model.
+    pub graph: Duration,
+    /// Images in the backbone pass.
+    pub batch_size: usize,
+}
+
+/// The sending side of one backbone's queue.
+pub struct Batcher {
+    tx: SyncSender<Job>,
+    metrics: Arc<Metrics>,
+    capacity: usize,
+}
+
+impl Batcher {
+    /// Starts the backbone's thread. It ends when the last `Batcher` handle is dropped and the
+    /// queue has drained.
+    pub fn spawn(
+        name: &str,
+        backbone: Box<dyn Backbone>,
+        config: BatchConfig,
+        metrics: Arc<Metrics>,
+    ) -> std::io::Result<Self> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(config.capacity.max(1));
+        let worker_metrics = metrics.clone();
+        std::thread::Builder::new()
+            .name(format!("model-{name}"))
+            .spawn(move || run(rx, backbone.as_ref(), config, &worker_metrics))?;
+        Ok(Self {
+            tx,
+            metrics,
+            capacity: config.capacity,
+        })
+    }
+
+    /// Enqueues a job, or refuses it at once when the queue is full.
+    pub fn submit(&self, job: Job) -> Result<(), ServeError> {
+        self.metrics.queue_depth().inc();
+        match self.tx.try_send(job) {
+            Ok(()) => Ok(()),
+            Err(e) => {
+                self.metrics.queue_depth().dec();
+                Err(match e {
+                    TrySendError::Full(_) => ServeError::Overloaded(self.capacity),
+                    TrySendError::Disconnected(_) => {
+                        ServeError::Unavailable("the model thread has stopped".into())
+                    }
+                })
+            }
+        }
+    }
+}
+
+fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics: &Metrics) {
+    while let Ok(first) = rx.recv() {
+        let mut jobs = vec![first];
+        let until = Instant::now() + config.max_wait;
+        while jobs.len() < config.max_batch.max(1) {
+            // What is already queued joins without waiting; then wait out max_wait.
+            match rx.try_recv() {
+                Ok(j) => {
+                    jobs.push(j);
+                    continue;
+                }
+                Err(_) => {
+                    let now = Instant::now();
+                    if now >= until {
+                        break;
+                    }
+                    match rx.recv_timeout(until - now) {
+                        Ok(j) => jobs.push(j),
+                        Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
+                    }
+                }
+            }
+        }
+        metrics.queue_depth().dec_by(jobs.len() as i64);
+        let now = Instant::now();
+        let live: Vec<Job> = jobs
+            .into_iter()
+            .filter_map(|j| {
+                if j.reply.is_closed() {
+                    return None; // the client went away: not worth a forward pass
+                }
+                if j.deadline.is_some_and(|d| d <= now) {
+                    let _ = j.reply.send(Err(ServeError::DeadlineExceeded));
+                    return None;
+                }
+                Some(j)
+            })
+            .collect();
+        if live.is_empty() {
+            continue;
+        }
+        // A panic in one batch must not take the thread (and every later request) with it.
+        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            forward(backbone, &live, metrics)
+        }));
+        match outcome {
+            Ok(Ok(answers)) => {
+                for (job, answer) in live.into_iter().zip(answers) {
+                    let _ = job.reply.send(answer);
+                }
+            }
+            Ok(Err(e)) => {
+                tracing::error!("backbone pass failed: {e}");
+                for job in live {
+                    let _ = job.reply.send(Err(e.clone()));
+                }
+            }
+            Err(panic) => {
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                tracing::error!("model thread caught a panic: {what}");
+                for job in live {
+                    let _ = job
+                        .reply
+                        .send(Err(ServeError::Internal(format!("model panic: {what}"))));
+                }
+            }
+        }
+    }
+}
+
+/// One backbone pass over the batch, then each job's search and graph step.
+fn forward(
+    backbone: &dyn Backbone,
+    jobs: &[Job],
+    metrics: &Metrics,
+) -> Result<Vec<Result<Answer, ServeError>>, ServeError> {
+    let start = Instant::now();
+    let pre = backbone.preprocess();
+    let (h, w) = (pre.height as usize, pre.width as usize);
+    let mut data = Vec::with_capacity(jobs.len() * 3 * h * w);
+    for j in jobs {
+        if j.input.len() != 3 * h * w {
+            return Err(ServeError::Internal(format!(
+                "input of {} values for a {h}x{w} backbone",
+                j.input.len()
+            )));
+        }
+        data.extend_from_slice(&j.input);
+    }
+    let internal = |e: &dyn std::fmt::Display| ServeError::Internal(e.to_string());
+    let batch =
+        Tensor::from_vec(data, (jobs.len(), 3, h, w), &Device::Cpu).map_err(|e| internal(&e))?;
+    let pooled = backbone
+        .forward(&batch)
+        .map_err(|e| internal(&e))?
+        .pooled
+        .to_vec2::<f32>()
+        .map_err(|e| internal(&e))?;
+    let extract = start.elapsed();
+    metrics.batch(jobs.len());
+    metrics.stage("extract", extract);
+    Ok(jobs
+        .iter()
+        .zip(pooled)
+        .map(|(job, feature)| {
+            let queue = start.saturating_duration_since(job.enqueued);
+            let t = Instant::now();
+            let neighbors = job.map.map.search(&feature, job.k)?;
+            let search = t.elapsed();
+            let t = Instant::now();
+            let mut found = job.map.map.localize_with(&feature, neighbors)?;
+            let graph = t.elapsed();
+            metrics.stage("search", search);
+            metrics.stage("graph", graph);
+            let localization = found
+                .pop()
+                .ok_or_else(|| ServeError::Internal("no pose for the query".into()))?;
+            Ok(Answer {
+                localization,
+                queue,
+                extract,
+                search,
+                graph,
+                batch_size: jobs.len(),
+            })
+        })
+        .collect())
+}

@@ -1,0 +1,105 @@
+//! Every way a request can fail, and the one table that maps each to a gRPC status code.
+
+use tonic::{Code, Status};
+
+use crate::image::ImageError;
+use crate::index::IndexError;
+use crate::map::MapError;
+
+/// Why a request was not answered with a pose.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ServeError {
+    /// The request itself is wrong: empty, undecodable or oversized image, bad raw dimensions,
+    /// bad k.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// No such map.
+    #[error("{0}")]
+    NotFound(String),
+    /// Every slot of the request queue is taken.
+    #[error("the request queue is full ({0} requests in flight); retry with backoff")]
+    Overloaded(usize),
+    /// The server is loading its maps or shutting down.
+    #[error("{0}")]
+    Unavailable(String),
+    /// The client's deadline passed before the pose was computed.
+    #[error("the deadline passed before the pose was computed")]
+    DeadlineExceeded,
+    /// A bug; the server keeps serving.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServeError {
+    /// The status code of each error kind: the one place this mapping is written.
+    pub fn code(&self) -> Code {
+        match self {
+            Self::InvalidArgument(_) => Code::InvalidArgument,
+            Self::NotFound(_) => Code::NotFound,
+            Self::Overloaded(_) => Code::ResourceExhausted,
+            Self::Unavailable(_) => Code::Unavailable,
+            Self::DeadlineExceeded => Code::DeadlineExceeded,
+            Self::Internal(_) => Code::Internal,
+        }
+    }
+}
+
+impl From<ServeError> for Status {
+    fn from(e: ServeError) -> Self {
+        Status::new(e.code(), e.to_string())
+    }
+}
+
+impl From<ImageError> for ServeError {
+    fn from(e: ImageError) -> Self {
+        match e {
+            // Building the input tensor of a valid image cannot fail but for a bug.
+            ImageError::Tensor(_) | ImageError::Resize(_) => Self::Internal(e.to_string()),
+            _ => Self::InvalidArgument(format!("image: {e}")),
+        }
+    }
+}
+
+impl From<MapError> for ServeError {
+    fn from(e: MapError) -> Self {
+        match e {
+            MapError::BadK { .. } => Self::InvalidArgument(e.to_string()),
+            // The backbone produced a non-finite feature: the image is the likelier cause
+            // than the map, and the client can do something about it.
+            MapError::Index(IndexError::NotFinite) => Self::InvalidArgument(format!(
+                "the image gives a non-finite feature vector: {e}"
+            )),
+            _ => Self::Internal(e.to_string()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_kind_has_its_code() {
+        let cases = [
+            (ServeError::InvalidArgument("x".into()), Code::InvalidArgument),
+            (ServeError::NotFound("x".into()), Code::NotFound),
+            (ServeError::Overloaded(3), Code::ResourceExhausted),
+            (ServeError::Unavailable("x".into()), Code::Unavailable),
+            (ServeError::DeadlineExceeded, Code::DeadlineExceeded),
+            (ServeError::Internal("x".into()), Code::Internal),
+        ];
+        for (e, code) in cases {
+            let status = Status::from(e.clone());
+            assert_eq!(status.code(), code, "{e}");
+            assert_eq!(status.message(), e.to_string());
+        }
+        assert_eq!(
+            ServeError::from(ImageError::Empty).code(),
+            Code::InvalidArgument
+        );
+        assert_eq!(
+            ServeError::from(MapError::BadK { k: 0, max: 3 }).code(),
+            Code::InvalidArgument
+        );
+    }
+}

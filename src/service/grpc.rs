@@ -1,0 +1,485 @@
+//! The `posegnn.v1.Relocalizer` service: request validation, decoding, the hand-off to the
+//! model threads, and the answer with its confidence and timings. Nothing here blocks the async
+//! runtime: decoding runs on the blocking pool, the model on its own threads.
+
+use std::collections::BTreeMap;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use tokio::sync::{Semaphore, mpsc, oneshot};
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use super::batcher::{Answer, Batcher, Job};
+use super::error::ServeError;
+use super::maps::LoadedMap;
+use super::metrics::Metrics;
+use super::proto;
+use crate::image::DecodeLimits;
+use crate::pose::Pose;
+
+/// Per-request limits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Largest accepted image, width * height.
+    pub max_pixels: u64,
+    /// Largest accepted `k`.
+    pub max_k: usize,
+    /// Largest accepted request message, bytes.
+    pub max_message_bytes: usize,
+    /// Requests admitted at once (decoding, queued or on the model); beyond it
+    /// RESOURCE_EXHAUSTED.
+    pub max_in_flight: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_pixels: DecodeLimits::default().max_pixels,
+            max_k: 256,
+            max_message_bytes: 16 << 20,
+            max_in_flight: 64,
+        }
+    }
+}
+
+/// What exists once the maps are loaded.
+pub struct Ready {
+    /// Maps by id.
+    pub maps: BTreeMap<String, Arc<LoadedMap>>,
+    /// One queue per backbone instance.
+    pub batchers: Vec<Batcher>,
+}
+
+struct Inner {
+    ready: OnceLock<Ready>,
+    shutting_down: AtomicBool,
+    admission: Arc<Semaphore>,
+    metrics: Arc<Metrics>,
+    limits: Limits,
+}
+
+/// The gRPC service; cheap to clone.
+#[derive(Clone)]
+pub struct Relocalizer {
+    inner: Arc<Inner>,
+}
+
+impl Relocalizer {
+    /// A service that answers UNAVAILABLE until [`Relocalizer::set_ready`].
+    pub fn new(limits: Limits, metrics: Arc<Metrics>) -> Self {
+        Self {
+            inner: Arc::new(Inner {
+                ready: OnceLock::new(),
+                shutting_down: AtomicBool::new(false),
+                admission: Arc::new(Semaphore::new(limits.max_in_flight.max(1))),
+                metrics,
+                limits,
+            }),
+        }
+    }
+
+    /// Starts serving the loaded maps.
+    pub fn set_ready(&self, ready: Ready) {
+        let _ = self.inner.ready.set(ready);
+    }
+
+    /// New requests are refused with UNAVAILABLE from now on; admitted ones finish.
+    pub fn begin_shutdown(&self) {
+        self.inner.shutting_down.store(true, Ordering::SeqCst);
+    }
+
+    fn ready(&self) -> Result<&Ready, ServeError> {
+        if self.inner.shutting_down.load(Ordering::SeqCst) {
+            return Err(ServeError::Unavailable("the server is shutting down".into()));
+        }
+        self.inner
+            .ready
+            .get()
+            .ok_or_else(|| ServeError::Unavailable("the server is still loading its maps".into()))
+    }
+
+    fn find_map(&self, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
+        let ready = self.ready()?;
+        if id.is_empty() {
+            if ready.maps.len() == 1
+                && let Some(m) = ready.maps.values().next()
+            {
+                return Ok(m.clone());
+            }
+            let ids: Vec<&str> = ready.maps.keys().map(String::as_str).collect();
+            return Err(ServeError::NotFound(format!(
+                "map_id is empty but {} maps are loaded ({}); name one",
+                ids.len(),
+                ids.join(", ")
+            )));
+        }
+        ready
+            .maps
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ServeError::NotFound(format!("no map {id:?} is loaded")))
+    }
+
+    /// Localizes one request; `deadline` comes from the call's grpc-timeout.
+    async fn localize(
+        &self,
+        req: proto::LocalizeRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::LocalizeResponse, ServeError> {
+        let received = Instant::now();
+        let map = self.find_map(&req.map_id)?;
+        let k = match req.k as usize {
+            0 => None,
+            k if k > self.inner.limits.max_k => {
+                return Err(ServeError::InvalidArgument(format!(
+                    "k = {k} exceeds the server's limit of {}",
+                    self.inner.limits.max_k
+                )));
+            }
+            k if k > map.map.len() => {
+                return Err(ServeError::InvalidArgument(format!(
+                    "k = {k} exceeds the map's {} training images",
+                    map.map.len()
+                )));
+            }
+            k => Some(k),
+        };
+        let Some(image) = req.image else {
+            return Err(ServeError::InvalidArgument(
+                "the request carries no image (set encoded or raw)".into(),
+            ));
+        };
+        let _permit = self
+            .inner
+            .admission
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ServeError::Overloaded(self.inner.limits.max_in_flight))?;
+
+        let limits = DecodeLimits {
+            max_pixels: self.inner.limits.max_pixels,
+        };
+        let ready = self.ready()?;
+        let batcher = ready
+            .batchers
+            .get(map.backbone)
+            .ok_or_else(|| ServeError::Internal("map without a backbone queue".into()))?;
+        let pre = map.map.manifest.preprocess;
+        let input = tokio::task::spawn_blocking(move || -> Result<Vec<f32>, ServeError> {
+            let rgb = match image {
+                proto::localize_request::Image::Encoded(bytes) => {
+                    crate::image::decode(&bytes, limits)?
+                }
+                proto::localize_request::Image::Raw(raw) => {
+                    crate::image::from_raw_rgb8(raw.rgb8, raw.width, raw.height, limits)?
+                }
+            };
+            let mut input = Vec::new();
+            pre.to_chw(&rgb, &mut input)?;
+            Ok(input)
+        })
+        .await
+        .map_err(|e| ServeError::Internal(format!("decode task: {e}")))??;
+        let decode = received.elapsed();
+        self.inner.metrics.stage("decode", decode);
+
+        let (tx, rx) = oneshot::channel();
+        batcher.submit(Job {
+            input,
+            map: map.clone(),
+            k,
+            deadline,
+            enqueued: Instant::now(),
+            reply: tx,
+        })?;
+        let answer = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), rx)
+                .await
+                .map_err(|_| ServeError::DeadlineExceeded)?,
+            None => rx.await,
+        }
+        .map_err(|_| ServeError::Internal("the model thread dropped the request".into()))??;
+        let total = received.elapsed();
+        self.inner.metrics.stage("queue", answer.queue);
+        self.inner.metrics.stage("total", total);
+        Ok(response(
+            &map,
+            answer,
+            decode,
+            total,
+            req.return_neighbors,
+            req.request_id,
+            req.capture_timestamp_ns,
+        ))
+    }
+
+    /// Runs [`Relocalizer::localize`] in a span and counts the outcome.
+    async fn localize_counted(
+        &self,
+        req: proto::LocalizeRequest,
+        deadline: Option<Instant>,
+    ) -> Result<proto::LocalizeResponse, Status> {
+        let map_label = if req.map_id.is_empty() {
+            self.find_map("")
+                .map(|m| m.id.clone())
+                .unwrap_or_default()
+        } else {
+            req.map_id.clone()
+        };
+        let span = tracing::info_span!("localize", request_id = %req.request_id, map = %map_label);
+        let result = self.localize(req, deadline).instrument(span.clone()).await;
+        let code = match &result {
+            Ok(_) => tonic::Code::Ok,
+            Err(e) => e.code(),
+        };
+        span.in_scope(|| match &result {
+            Ok(r) => tracing::debug!(
+                total_us = r.timing.as_ref().map(|t| t.total_us),
+                "localized"
+            ),
+            Err(e) if e.code() == tonic::Code::Internal => tracing::error!("{e}"),
+            Err(e) => tracing::info!(code = ?e.code(), "{e}"),
+        });
+        self.inner.metrics.request(&map_label, code);
+        result.map_err(Status::from)
+    }
+}
+
+fn vector(v: [f64; 3]) -> proto::Vector3 {
+    proto::Vector3 {
+        x: v[0],
+        y: v[1],
+        z: v[2],
+    }
+}
+
+fn pose(p: &Pose) -> proto::Pose {
+    let [w, x, y, z] = p.rotation;
+    proto::Pose {
+        position: Some(vector(p.position)),
+        orientation: Some(proto::Quaternion { w, x, y, z }),
+    }
+}
+
+fn micros(d: Duration) -> u64 {
+    d.as_micros().min(u128::from(u64::MAX)) as u64
+}
+
+fn response(
+    map: &LoadedMap,
+    answer: Answer,
+    decode: Duration,
+    total: Duration,
+    return_neighbors: bool,
+    request_id: String,
+    capture_timestamp_ns: i64,
+) -> proto::LocalizeResponse {
+    let loc = &answer.localization;
+    let training = map.map.poses();
+    let positions: Vec<[f64; 3]> = loc
+        .neighbors
+        .iter()
+        .map(|n| training[n.index].position)
+        .collect();
+    let k = positions.len().max(1) as f64;
+    let centroid: [f64; 3] =
+        std::array::from_fn(|a| positions.iter().map(|p| p[a]).sum::<f64>() / k);
+    let neighbor_spread_m = (positions
+        .iter()
+        .map(|p| (0..3).map(|a| (p[a] - centroid[a]).powi(2)).sum::<f64>())
+        .sum::<f64>()
+        / k)
+        .sqrt();
+    let nearest = loc.neighbors.first().map_or(f32::INFINITY, |n| n.distance);
+    let threshold = map.map.manifest.training.low_confidence_distance;
+    let status = if nearest <= threshold {
+        proto::confidence::Status::Ok
+    } else {
+        proto::confidence::Status::LowConfidence
+    };
+    let ids = map.map.frame_ids();
+    proto::LocalizeResponse {
+        pose: Some(pose(&loc.pose)),
+        confidence: Some(proto::Confidence {
+            status: status as i32,
+            nearest_distance: nearest,
+            low_confidence_distance: threshold,
+            neighbor_spread_m,
+            ensemble_spread_m: loc.spread_m,
+        }),
+        neighbors: if return_neighbors {
+            loc.neighbors
+                .iter()
+                .map(|n| proto::Neighbor {
+                    frame_id: ids.get(n.index).cloned().unwrap_or_default(),
+                    distance: n.distance,
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
+        timing: Some(proto::Timing {
+            decode_us: micros(decode),
+            queue_us: micros(answer.queue),
+            extract_us: micros(answer.extract),
+            search_us: micros(answer.search),
+            graph_us: micros(answer.graph),
+            total_us: micros(total),
+        }),
+        map_id: map.id.clone(),
+        map_version: map.map.version().to_string(),
+        request_id,
+        capture_timestamp_ns,
+        batch_size: answer.batch_size as u32,
+    }
+}
+
+fn metrics_of(m: &crate::eval::Metrics) -> proto::Metrics {
+    proto::Metrics {
+        n: m.n as u32,
+        median_translation_m: m.median_translation_m,
+        median_rotation_deg: m.median_rotation_deg,
+        mean_translation_m: m.mean_translation_m,
+        mean_rotation_deg: m.mean_rotation_deg,
+    }
+}
+
+/// The description ListMaps and GetMap return.
+pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
+    let man = &m.map.manifest;
+    let t = &man.training;
+    proto::MapInfo {
+        map_id: m.id.clone(),
+        map_version: m.map.version().to_string(),
+        backbone: man.backbone.name().to_string(),
+        weights_sha256: man.weights_sha256.clone(),
+        k: man.k as u32,
+        model_kind: man.train.kind.name().to_string(),
+        ensemble: man.train.ensemble as u32,
+        n_training_images: m.map.len() as u32,
+        training_bounds: Some(proto::BoundingBox {
+            min: Some(vector(t.position_min)),
+            max: Some(vector(t.position_max)),
+        }),
+        final_loss: t.final_loss,
+        training_seconds: t.seconds,
+        validation: man.validation.as_ref().map(|v| metrics_of(&v.model)),
+        validation_nearest_neighbor: man
+            .validation
+            .as_ref()
+            .map(|v| metrics_of(&v.baselines.nearest_neighbor)),
+        search: m.map.search_kind().to_string(),
+        library_version: man.library_version.clone(),
+    }
+}
+
+/// The call's deadline from its `grpc-timeout` header (`<digits><H|M|S|m|u|n>`).
+pub fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
+    let value = req.metadata().get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    let d = match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    Instant::now().checked_add(d)
+}
+
+/// Frames a stream may have in the pipeline before the reader waits for answers.
+const STREAM_PIPELINE: usize = 8;
+
+type ResponseStream =
+    Pin<Box<dyn Stream<Item = Result<proto::LocalizeResponse, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl proto::relocalizer_server::Relocalizer for Relocalizer {
+    async fn localize(
+        &self,
+        request: Request<proto::LocalizeRequest>,
+    ) -> Result<Response<proto::LocalizeResponse>, Status> {
+        let deadline = deadline_of(&request);
+        self.localize_counted(request.into_inner(), deadline)
+            .await
+            .map(Response::new)
+    }
+
+    type LocalizeStreamStream = ResponseStream;
+
+    async fn localize_stream(
+        &self,
+        request: Request<Streaming<proto::LocalizeRequest>>,
+    ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
+        let deadline = deadline_of(&request);
+        let mut incoming = request.into_inner();
+        // Frames are localized concurrently (so they can share batches) but answered in order:
+        // the reader queues each frame's task, the writer awaits them first to last.
+        let (task_tx, mut task_rx) = mpsc::channel(STREAM_PIPELINE);
+        let (out_tx, out_rx) = mpsc::channel(STREAM_PIPELINE);
+        let service = self.clone();
+        tokio::spawn(async move {
+            loop {
+                let next = match incoming.message().await {
+                    Ok(Some(req)) => {
+                        let s = service.clone();
+                        Ok(tokio::spawn(
+                            async move { s.localize_counted(req, deadline).await },
+                        ))
+                    }
+                    Ok(None) => break,
+                    Err(status) => Err(status),
+                };
+                let failed = next.is_err();
+                if task_tx.send(next).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        tokio::spawn(async move {
+            while let Some(next) = task_rx.recv().await {
+                let answer = match next {
+                    Ok(task) => task
+                        .await
+                        .unwrap_or_else(|e| Err(Status::internal(format!("stream task: {e}")))),
+                    Err(status) => Err(status),
+                };
+                let failed = answer.is_err();
+                if out_tx.send(answer).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out_rx))))
+    }
+
+    async fn list_maps(
+        &self,
+        _request: Request<proto::ListMapsRequest>,
+    ) -> Result<Response<proto::ListMapsResponse>, Status> {
+        let ready = self.ready()?;
+        Ok(Response::new(proto::ListMapsResponse {
+            maps: ready.maps.values().map(|m| map_info(m)).collect(),
+        }))
+    }
+
+    async fn get_map(
+        &self,
+        request: Request<proto::GetMapRequest>,
+    ) -> Result<Response<proto::MapInfo>, Status> {
+        let id = request.into_inner().map_id;
+        if id.is_empty() {
+            return Err(ServeError::InvalidArgument("map_id is empty".into()).into());
+        }
+        let map = self.find_map(&id)?;
+        Ok(Response::new(map_info(&map)))
+    }
+}

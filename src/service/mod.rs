@@ -1,0 +1,166 @@
+//! The relocalization gRPC service (`posegnn-server`): maps loaded in the background behind a
+//! health check, a batching queue per backbone on model threads, the `Relocalizer` RPCs, health,
+//! reflection, Prometheus metrics and a graceful, bounded shutdown.
+
+pub mod batcher;
+pub mod error;
+pub mod grpc;
+pub mod maps;
+pub mod metrics;
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic_health::ServingStatus;
+
+pub use batcher::BatchConfig;
+pub use error::ServeError;
+pub use grpc::{Limits, Relocalizer};
+pub use maps::LoadOptions;
+pub use metrics::Metrics;
+
+/// Generated protocol types, client and server.
+#[allow(missing_docs, clippy::all, clippy::pedantic)]
+pub mod proto {
+    tonic::include_proto!("posegnn.v1");
+
+    /// The encoded descriptor set of `posegnn.v1`, served by reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/posegnn_descriptor.bin"));
+}
+
+/// The service name health reports under, besides the server-wide "".
+pub const SERVICE_NAME: &str = "posegnn.v1.Relocalizer";
+
+/// Everything the server is configured with.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// A map directory, or a directory of them.
+    pub maps: PathBuf,
+    /// Weights and index options.
+    pub load: LoadOptions,
+    /// Batching.
+    pub batch: BatchConfig,
+    /// Request limits.
+    pub limits: Limits,
+    /// After the shutdown signal, how long in-flight requests may take to finish.
+    pub shutdown_grace: Duration,
+}
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The maps could not be loaded.
+    #[error("loading maps: {0}")]
+    Load(#[from] maps::LoadError),
+    /// The gRPC transport failed.
+    #[error("gRPC transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Building the reflection service failed.
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// Starting a model thread failed.
+    #[error("starting a model thread: {0}")]
+    Thread(#[from] std::io::Error),
+}
+
+/// Serves on `listener` (and `/metrics` on `metrics_listener`) until `shutdown` resolves, then
+/// refuses new requests, lets admitted ones finish within the grace period, and returns.
+///
+/// The maps load in the background; until they are loaded and warmed up, health says
+/// NOT_SERVING and Localize answers UNAVAILABLE. A map that fails to load stops the server.
+pub async fn serve(
+    config: ServerConfig,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
+    let metrics = Arc::new(Metrics::new());
+    let service = Relocalizer::new(config.limits, metrics.clone());
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
+        .await;
+    reporter.set_service_status("", ServingStatus::NotServing).await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let metrics_task = metrics_listener.map(|l| tokio::spawn(metrics::serve(l, metrics.clone())));
+
+    let load = {
+        let config = config.clone();
+        let metrics = metrics.clone();
+        tokio::task::spawn_blocking(move || -> Result<grpc::Ready, ServerError> {
+            let loaded = maps::load(&config.maps, &config.load)?;
+            let batchers = loaded
+                .backbones
+                .into_iter()
+                .map(|b| batcher::Batcher::spawn(&b.name, b.network, config.batch, metrics.clone()))
+                .collect::<Result<Vec<_>, _>>()?;
+            let maps = loaded
+                .maps
+                .into_iter()
+                .map(|(id, m)| (id, Arc::new(m)))
+                .collect();
+            Ok(grpc::Ready { maps, batchers })
+        })
+    };
+
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(
+            proto::relocalizer_server::RelocalizerServer::new(service.clone())
+                .max_decoding_message_size(config.limits.max_message_bytes),
+        )
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+            let _ = stop_rx.await;
+        });
+    tokio::pin!(server);
+    tokio::pin!(shutdown);
+    let mut load = Some(load);
+    loop {
+        tokio::select! {
+            result = &mut server => return result.map_err(ServerError::from),
+            () = &mut shutdown => break,
+            joined = async {
+                match load.as_mut() {
+                    Some(task) => task.await,
+                    None => std::future::pending().await,
+                }
+            }, if load.is_some() => {
+                load = None;
+                let ready = joined
+                    .map_err(|e| ServerError::Thread(std::io::Error::other(e.to_string())))??;
+                tracing::info!(maps = ready.maps.len(), "maps loaded and warmed up; serving");
+                service.set_ready(ready);
+                reporter.set_service_status(SERVICE_NAME, ServingStatus::Serving).await;
+                reporter.set_service_status("", ServingStatus::Serving).await;
+            }
+        }
+    }
+    tracing::info!(grace = ?config.shutdown_grace, "shutting down: refusing new requests");
+    service.begin_shutdown();
+    reporter
+        .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
+        .await;
+    reporter.set_service_status("", ServingStatus::NotServing).await;
+    let _ = stop_tx.send(());
+    let result = match tokio::time::timeout(config.shutdown_grace, &mut server).await {
+        Ok(r) => r.map_err(ServerError::from),
+        Err(_) => {
+            tracing::warn!("grace period over; dropping the requests still in flight");
+            Ok(())
+        }
+    };
+    if let Some(t) = metrics_task {
+        t.abort();
+    }
+    result
+}

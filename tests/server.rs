@@ -1,0 +1,554 @@
+//! The gRPC service end to end: `posegnn-server` started on ephemeral ports over a map trained
+//! on the 40-frame fixture, driven by a tonic client (and by a Python grpcio client).
+
+mod common;
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use posegnn::backbone;
+use posegnn::dataset::features::extract;
+use posegnn::dataset::seven_scenes::SplitFiles;
+use posegnn::map::Map;
+use posegnn::pose::Pose;
+use posegnn::service::proto;
+use posegnn::service::proto::relocalizer_client::RelocalizerClient;
+use tonic::Code;
+use tonic::transport::Channel;
+
+/// The trained fixture map, built once per test binary.
+struct Fixture {
+    dataset: PathBuf,
+    weights: PathBuf,
+    maps: PathBuf,
+}
+
+fn fixture() -> Option<&'static Fixture> {
+    static FIXTURE: OnceLock<Option<Fixture>> = OnceLock::new();
+    FIXTURE
+        .get_or_init(|| {
+            let dataset = common::file("data/fixtures/redkitchen-40")?;
+            let weights = common::file("weights/efficientnet_lite0.safetensors")?;
+            let dir = common::scratch("server-fixture");
+            let maps = dir.join("maps");
+            let out = Command::new(env!("CARGO_BIN_EXE_posegnn-train"))
+                .args(["--dataset", dataset.to_str()?, "--weights", weights.to_str()?])
+                .args(["--out", maps.join("kitchen").to_str()?])
+                .args(["--k", "5", "--epochs", "150", "--ensemble", "2", "--quiet"])
+                .env("POSEGNN_CACHE_DIR", dir.join("cache"))
+                .output()
+                .ok()?;
+            assert!(
+                out.status.success(),
+                "training the fixture map failed:\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            Some(Fixture {
+                dataset,
+                weights,
+                maps,
+            })
+        })
+        .as_ref()
+}
+
+/// A running server process, killed when dropped.
+struct Server {
+    child: Child,
+    addr: String,
+    metrics: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Server {
+    fn start(f: &Fixture, extra: &[&str]) -> Server {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_posegnn-server"))
+            .arg("--maps")
+            .arg(&f.maps)
+            .arg("--weights")
+            .arg(&f.weights)
+            .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
+            .args(extra)
+            .env("POSEGNN_WEIGHTS_DIR", f.maps.join("no-weights-here"))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let mut lines = BufReader::new(stdout).lines();
+        let mut next = |prefix: &str| {
+            let line = lines.next().unwrap().unwrap();
+            line.strip_prefix(prefix)
+                .unwrap_or_else(|| panic!("unexpected server output {line:?}"))
+                .to_string()
+        };
+        let addr = next("listening on ");
+        let metrics = next("metrics on http://")
+            .trim_end_matches("/metrics")
+            .to_string();
+        // Keep draining stdout so a late line never meets a closed pipe.
+        std::thread::spawn(move || lines.for_each(drop));
+        Server {
+            child,
+            addr,
+            metrics,
+        }
+    }
+
+    async fn client(&self) -> RelocalizerClient<Channel> {
+        let channel = Channel::from_shared(format!("http://{}", self.addr))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        wait_serving(channel.clone()).await;
+        RelocalizerClient::new(channel)
+    }
+}
+
+/// Polls the standard health service until the relocalizer says SERVING.
+async fn wait_serving(channel: Channel) {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let mut health = HealthClient::new(channel);
+    let start = Instant::now();
+    loop {
+        let status = health
+            .check(HealthCheckRequest {
+                service: posegnn::service::SERVICE_NAME.into(),
+            })
+            .await
+            .map(|r| r.into_inner().status);
+        if status.as_ref().ok() == Some(&(ServingStatus::Serving as i32)) {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "never SERVING: {status:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn test_frames(f: &Fixture) -> Vec<posegnn::dataset::Frame> {
+    posegnn::dataset::load(
+        &f.dataset,
+        &SplitFiles {
+            train: None,
+            test: None,
+        },
+    )
+    .unwrap()
+    .test
+}
+
+fn encoded(path: &Path, id: &str) -> proto::LocalizeRequest {
+    proto::LocalizeRequest {
+        image: Some(proto::localize_request::Image::Encoded(
+            std::fs::read(path).unwrap(),
+        )),
+        request_id: id.into(),
+        ..Default::default()
+    }
+}
+
+fn pose_of(r: &proto::LocalizeResponse) -> ([f64; 3], [f64; 4]) {
+    let p = r.pose.as_ref().unwrap();
+    let (t, q) = (
+        p.position.as_ref().unwrap(),
+        p.orientation.as_ref().unwrap(),
+    );
+    ([t.x, t.y, t.z], [q.w, q.x, q.y, q.z])
+}
+
+fn assert_close(got: ([f64; 3], [f64; 4]), want: &Pose, tol: f64, what: &str) {
+    for (a, b) in got.0.iter().zip(&want.position) {
+        assert!((a - b).abs() <= tol, "{what}: position {got:?} vs {want:?}");
+    }
+    for (a, b) in got.1.iter().zip(&want.rotation) {
+        assert!((a - b).abs() <= tol, "{what}: rotation {got:?} vs {want:?}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serving_and_offline_evaluation_agree_on_every_test_image() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &[]);
+    let mut client = server.client().await;
+
+    // The offline path: posegnn-eval's feature extraction and Map::localize.
+    let frames = test_frames(f);
+    let map = Map::load(&f.maps.join("kitchen"), None).unwrap();
+    let net = backbone::load(map.manifest.backbone, &f.weights).unwrap();
+    let features = extract(net.as_ref(), &frames, None, 8, false).unwrap();
+    let offline = map.localize(&features, None).unwrap();
+
+    for (i, (frame, want)) in frames.iter().zip(&offline).enumerate() {
+        let mut req = encoded(&frame.image, &format!("frame-{i}"));
+        req.capture_timestamp_ns = 1_000_000 + i as i64;
+        req.return_neighbors = true;
+        let r = client.localize(req).await.unwrap().into_inner();
+        assert_close(pose_of(&r), &want.pose, 1e-5, &frame.id);
+        assert_eq!(r.request_id, format!("frame-{i}"));
+        assert_eq!(r.capture_timestamp_ns, 1_000_000 + i as i64);
+        assert_eq!(r.map_id, "kitchen");
+        assert_eq!(r.map_version.len(), 16);
+        let c = r.confidence.unwrap();
+        assert!(c.nearest_distance > 0.0 && c.low_confidence_distance > 0.0);
+        assert!((c.nearest_distance - want.neighbors[0].distance).abs() < 1e-3);
+        assert!(c.neighbor_spread_m > 0.0 && c.ensemble_spread_m > 0.0);
+        assert_ne!(c.status, proto::confidence::Status::Unspecified as i32);
+        assert_eq!(r.neighbors.len(), 5);
+        assert_eq!(
+            r.neighbors[0].frame_id,
+            map.frame_ids()[want.neighbors[0].index]
+        );
+        let t = r.timing.unwrap();
+        assert!(t.total_us >= t.extract_us && t.extract_us > 0, "{t:?}");
+    }
+
+    // Raw RGB8 pixels of a frame give the same pose as its JPEG.
+    let img = posegnn::image::decode(
+        &std::fs::read(&frames[0].image).unwrap(),
+        Default::default(),
+    )
+    .unwrap();
+    let req = proto::LocalizeRequest {
+        image: Some(proto::localize_request::Image::Raw(proto::RawImage {
+            width: img.width(),
+            height: img.height(),
+            rgb8: img.into_raw(),
+        })),
+        k: 3,
+        ..Default::default()
+    };
+    let r = client.localize(req).await.unwrap().into_inner();
+    let want = map.localize(&features[..map.index().dim()], Some(3)).unwrap();
+    assert_close(pose_of(&r), &want[0].pose, 1e-5, "raw");
+    assert!(r.neighbors.is_empty(), "neighbours only when asked for");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_stream_answers_in_request_order() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &[]);
+    let mut client = server.client().await;
+    let frames = test_frames(f);
+    let requests: Vec<_> = (0..12)
+        .map(|i| encoded(&frames[i % frames.len()].image, &i.to_string()))
+        .collect();
+    let mut answers = client
+        .localize_stream(tokio_stream::iter(requests))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut ids = Vec::new();
+    while let Some(r) = answers.message().await.unwrap() {
+        ids.push(r.request_id);
+    }
+    let want: Vec<String> = (0..12).map(|i| i.to_string()).collect();
+    assert_eq!(ids, want);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn maps_are_listed_and_reflection_and_metrics_work() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &[]);
+    let mut client = server.client().await;
+    let maps = client
+        .list_maps(proto::ListMapsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .maps;
+    assert_eq!(maps.len(), 1);
+    let m = &maps[0];
+    assert_eq!(
+        (m.map_id.as_str(), m.backbone.as_str(), m.k, m.ensemble),
+        ("kitchen", "efficientnet-lite0", 5, 2)
+    );
+    assert_eq!(m.model_kind, "wl");
+    assert_eq!(m.search, "exact");
+    assert!(m.n_training_images > 0);
+    let b = m.training_bounds.as_ref().unwrap();
+    assert!(b.min.as_ref().unwrap().x <= b.max.as_ref().unwrap().x);
+    let one = client
+        .get_map(proto::GetMapRequest {
+            map_id: "kitchen".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(&one, m);
+    let err = client
+        .get_map(proto::GetMapRequest {
+            map_id: "attic".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+
+    // Reflection lists the relocalizer and health services.
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let channel = Channel::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut reflection = ServerReflectionClient::new(channel);
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut replies = reflection
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else {
+        panic!("unexpected reflection reply {reply:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"posegnn.v1.Relocalizer".to_string()), "{names:?}");
+    assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+
+    // One request, then its stages and count show on /metrics.
+    let frames = test_frames(f);
+    client.localize(encoded(&frames[0].image, "m")).await.unwrap();
+    let _ = client.localize(proto::LocalizeRequest::default()).await;
+    let text = http_get(&server.metrics, "/metrics");
+    for needle in [
+        "posegnn_stage_seconds_count{stage=\"extract\"}",
+        "posegnn_stage_seconds_count{stage=\"decode\"}",
+        "posegnn_stage_seconds_count{stage=\"total\"}",
+        "posegnn_batch_size_bucket",
+        "posegnn_queue_depth",
+        "posegnn_requests_total{map=\"kitchen\",code=\"Ok\"} 1",
+        "posegnn_requests_total{map=\"kitchen\",code=\"InvalidArgument\"} 1",
+    ] {
+        assert!(text.contains(needle), "{needle} missing from:\n{text}");
+    }
+}
+
+/// A plain HTTP/1.1 GET, body returned.
+fn http_get(addr: &str, path: &str) -> String {
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+    out
+}
+
+/// A PNG whose header claims `w` x `h` pixels and whose data is a stub: a decompression bomb
+/// as far as the header goes.
+fn png_header_only(w: u32, h: u32) -> Vec<u8> {
+    let mut ihdr = b"IHDR".to_vec();
+    ihdr.extend(w.to_be_bytes());
+    ihdr.extend(h.to_be_bytes());
+    ihdr.extend([8, 2, 0, 0, 0]);
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(13u32.to_be_bytes());
+    png.extend(&ihdr);
+    png.extend(crc32fast::hash(&ihdr).to_be_bytes());
+    png
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_get_the_documented_codes() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &["--max-k", "8"]);
+    let mut client = server.client().await;
+    let frames = test_frames(f);
+    let good = encoded(&frames[0].image, "ok");
+    let with_image = |image| proto::LocalizeRequest {
+        image: Some(image),
+        ..Default::default()
+    };
+    use proto::localize_request::Image;
+    let raw = |w, h, n| {
+        Image::Raw(proto::RawImage {
+            width: w,
+            height: h,
+            rgb8: vec![7; n],
+        })
+    };
+    let cases: Vec<(&str, proto::LocalizeRequest, Code)> = vec![
+        ("no image", proto::LocalizeRequest::default(), Code::InvalidArgument),
+        ("empty bytes", with_image(Image::Encoded(Vec::new())), Code::InvalidArgument),
+        (
+            "not an image",
+            with_image(Image::Encoded(b"GIF89a is not supported at all".to_vec())),
+            Code::InvalidArgument,
+        ),
+        (
+            "truncated jpeg",
+            with_image(Image::Encoded(std::fs::read(&frames[0].image).unwrap()[..2000].to_vec())),
+            Code::InvalidArgument,
+        ),
+        (
+            "decompression bomb",
+            with_image(Image::Encoded(png_header_only(100_000, 100_000))),
+            Code::InvalidArgument,
+        ),
+        ("raw length mismatch", with_image(raw(4, 4, 47)), Code::InvalidArgument),
+        ("raw zero size", with_image(raw(0, 4, 0)), Code::InvalidArgument),
+        ("raw too large", with_image(raw(10_000, 10_000, 3)), Code::InvalidArgument),
+        ("k over the server limit", proto::LocalizeRequest { k: 9, ..good.clone() }, Code::InvalidArgument),
+        (
+            "unknown map",
+            proto::LocalizeRequest {
+                map_id: "attic".into(),
+                ..good.clone()
+            },
+            Code::NotFound,
+        ),
+    ];
+    for (what, req, code) in cases {
+        let err = client.localize(req).await.expect_err(what);
+        assert_eq!(err.code(), code, "{what}: {err}");
+        assert!(!err.message().is_empty(), "{what}");
+    }
+    // After all of that the server still answers.
+    client.localize(good).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sixty_four_concurrent_requests_are_all_answered() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &["--queue-capacity", "64"]);
+    let client = server.client().await;
+    let frames = test_frames(f);
+    let tasks: Vec<_> = (0..64)
+        .map(|i| {
+            let mut c = client.clone();
+            let req = encoded(&frames[i % frames.len()].image, &i.to_string());
+            tokio::spawn(async move { c.localize(req).await.map(|r| r.into_inner()) })
+        })
+        .collect();
+    let mut batched = 0;
+    for (i, t) in tasks.into_iter().enumerate() {
+        let r = t.await.unwrap().unwrap();
+        assert_eq!(r.request_id, i.to_string());
+        batched = batched.max(r.batch_size);
+    }
+    assert!(batched > 1, "concurrent requests should share backbone passes");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_answers_resource_exhausted_and_the_server_recovers() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &["--queue-capacity", "2", "--max-batch", "1"]);
+    let client = server.client().await;
+    let frames = test_frames(f);
+    let tasks: Vec<_> = (0..16)
+        .map(|i| {
+            let mut c = client.clone();
+            let req = encoded(&frames[i % frames.len()].image, &i.to_string());
+            tokio::spawn(async move { c.localize(req).await.map(|_| ()) })
+        })
+        .collect();
+    let (mut ok, mut exhausted) = (0, 0);
+    for t in tasks {
+        match t.await.unwrap() {
+            Ok(()) => ok += 1,
+            Err(s) if s.code() == Code::ResourceExhausted => exhausted += 1,
+            Err(s) => panic!("unexpected {s}"),
+        }
+    }
+    assert!(ok >= 1 && exhausted >= 1, "{ok} ok, {exhausted} refused");
+    let mut c = client.clone();
+    c.localize(encoded(&frames[0].image, "after")).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_under_load_answers_every_accepted_request() {
+    let Some(f) = fixture() else { return };
+    let mut server = Server::start(f, &["--max-batch", "4"]);
+    let client = server.client().await;
+    let frames = test_frames(f);
+    let tasks: Vec<_> = (0..24)
+        .map(|i| {
+            let mut c = client.clone();
+            let req = encoded(&frames[i % frames.len()].image, &i.to_string());
+            tokio::spawn(async move { c.localize(req).await.map(|r| r.into_inner()) })
+        })
+        .collect();
+    // Let the requests be admitted, then signal while the model is still working through them.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let pid = server.child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let mut answered = 0;
+    for t in tasks {
+        let r = t.await.unwrap().unwrap();
+        assert!(r.pose.is_some());
+        answered += 1;
+    }
+    assert_eq!(answered, 24);
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "server did not exit");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "exit status {status}");
+}
+
+#[test]
+fn a_python_grpcio_client_localizes_an_image() {
+    let Some(f) = fixture() else { return };
+    let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    let has_grpc = Command::new(&python)
+        .args(["-c", "import grpc, grpc_tools"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has_grpc {
+        assert!(
+            !common::in_ci(),
+            "CI=true but {python} lacks grpcio / grpcio-tools (pip install -r examples/python/requirements.txt)"
+        );
+        common::skipped("python grpcio / grpcio-tools not installed");
+        return;
+    }
+    let server = Server::start(f, &[]);
+    let frames = test_frames(f);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/python/localize.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .args(["--addr", &server.addr, "--image"])
+        .arg(&frames[0].image)
+        .args(["--request-id", "py-1"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python client failed:\n{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["request_id"], "py-1");
+    assert_eq!(v["map_id"], "kitchen");
+    assert!(v["position"][0].as_f64().unwrap().is_finite());
+    let q: Vec<f64> = (0..4)
+        .map(|i| v["orientation"][i].as_f64().unwrap())
+        .collect();
+    let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-6, "{q:?}");
+}
