@@ -553,9 +553,8 @@ impl Map {
             MapError::Model(source) => bad(source),
             other => other,
         })?;
-        let sha = crate::backbone::weights::sha256_file(&path).map_err(|e| {
-            bad(candle_core::Error::Msg(format!("hashing the tensors: {e}")))
-        })?;
+        let sha = crate::backbone::weights::sha256_file(&path)
+            .map_err(|e| bad(candle_core::Error::Msg(format!("hashing the tensors: {e}"))))?;
         map.version = sha.chars().take(16).collect();
         Ok(map)
     }

@@ -142,7 +142,10 @@ fn corrupt_and_truncated_images_give_decode_errors() {
         }
     }
     // A camera-sized JPEG cut late: the decoder alone would fill the rest with grey.
-    let big = encode(DynamicImage::ImageRgb8(gradient(640, 480)), ImageFormat::Jpeg);
+    let big = encode(
+        DynamicImage::ImageRgb8(gradient(640, 480)),
+        ImageFormat::Jpeg,
+    );
     for cut in [big.len() / 4, big.len() * 3 / 4, big.len() - 2] {
         let r = pre::decode(&big[..cut], limits);
         assert!(

@@ -35,7 +35,12 @@ fn fixture() -> Option<&'static Fixture> {
             let dir = common::scratch("server-fixture");
             let maps = dir.join("maps");
             let out = Command::new(env!("CARGO_BIN_EXE_posegnn-train"))
-                .args(["--dataset", dataset.to_str()?, "--weights", weights.to_str()?])
+                .args([
+                    "--dataset",
+                    dataset.to_str()?,
+                    "--weights",
+                    weights.to_str()?,
+                ])
                 .args(["--out", maps.join("kitchen").to_str()?])
                 .args(["--k", "5", "--epochs", "150", "--ensemble", "2", "--quiet"])
                 .env("POSEGNN_CACHE_DIR", dir.join("cache"))
@@ -233,7 +238,9 @@ async fn serving_and_offline_evaluation_agree_on_every_test_image() {
         ..Default::default()
     };
     let r = client.localize(req).await.unwrap().into_inner();
-    let want = map.localize(&features[..map.index().dim()], Some(3)).unwrap();
+    let want = map
+        .localize(&features[..map.index().dim()], Some(3))
+        .unwrap();
     assert_close(pose_of(&r), &want[0].pose, 1e-5, "raw");
     assert!(r.neighbors.is_empty(), "neighbours only when asked for");
 }
@@ -299,10 +306,10 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
     assert_eq!(err.code(), Code::NotFound);
 
     // Reflection lists the relocalizer and health services.
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
     let channel = Channel::from_shared(format!("http://{}", server.addr))
         .unwrap()
         .connect()
@@ -323,12 +330,21 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
         panic!("unexpected reflection reply {reply:?}");
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-    assert!(names.contains(&"posegnn.v1.Relocalizer".to_string()), "{names:?}");
-    assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+    assert!(
+        names.contains(&"posegnn.v1.Relocalizer".to_string()),
+        "{names:?}"
+    );
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
 
     // One request, then its stages and count show on /metrics.
     let frames = test_frames(f);
-    client.localize(encoded(&frames[0].image, "m")).await.unwrap();
+    client
+        .localize(encoded(&frames[0].image, "m"))
+        .await
+        .unwrap();
     let _ = client.localize(proto::LocalizeRequest::default()).await;
     let text = http_get(&server.metrics, "/metrics");
     for needle in [
@@ -347,7 +363,11 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
 /// A plain HTTP/1.1 GET, body returned.
 fn http_get(addr: &str, path: &str) -> String {
     let mut s = std::net::TcpStream::connect(addr).unwrap();
-    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
     let mut out = String::new();
     s.read_to_string(&mut out).unwrap();
     assert!(out.starts_with("HTTP/1.1 200"), "{out}");
@@ -388,8 +408,16 @@ async fn bad_requests_get_the_documented_codes() {
         })
     };
     let cases: Vec<(&str, proto::LocalizeRequest, Code)> = vec![
-        ("no image", proto::LocalizeRequest::default(), Code::InvalidArgument),
-        ("empty bytes", with_image(Image::Encoded(Vec::new())), Code::InvalidArgument),
+        (
+            "no image",
+            proto::LocalizeRequest::default(),
+            Code::InvalidArgument,
+        ),
+        (
+            "empty bytes",
+            with_image(Image::Encoded(Vec::new())),
+            Code::InvalidArgument,
+        ),
         (
             "not an image",
             with_image(Image::Encoded(b"GIF89a is not supported at all".to_vec())),
@@ -397,7 +425,9 @@ async fn bad_requests_get_the_documented_codes() {
         ),
         (
             "truncated jpeg",
-            with_image(Image::Encoded(std::fs::read(&frames[0].image).unwrap()[..2000].to_vec())),
+            with_image(Image::Encoded(
+                std::fs::read(&frames[0].image).unwrap()[..2000].to_vec(),
+            )),
             Code::InvalidArgument,
         ),
         (
@@ -405,10 +435,29 @@ async fn bad_requests_get_the_documented_codes() {
             with_image(Image::Encoded(png_header_only(100_000, 100_000))),
             Code::InvalidArgument,
         ),
-        ("raw length mismatch", with_image(raw(4, 4, 47)), Code::InvalidArgument),
-        ("raw zero size", with_image(raw(0, 4, 0)), Code::InvalidArgument),
-        ("raw too large", with_image(raw(10_000, 10_000, 3)), Code::InvalidArgument),
-        ("k over the server limit", proto::LocalizeRequest { k: 9, ..good.clone() }, Code::InvalidArgument),
+        (
+            "raw length mismatch",
+            with_image(raw(4, 4, 47)),
+            Code::InvalidArgument,
+        ),
+        (
+            "raw zero size",
+            with_image(raw(0, 4, 0)),
+            Code::InvalidArgument,
+        ),
+        (
+            "raw too large",
+            with_image(raw(10_000, 10_000, 3)),
+            Code::InvalidArgument,
+        ),
+        (
+            "k over the server limit",
+            proto::LocalizeRequest {
+                k: 9,
+                ..good.clone()
+            },
+            Code::InvalidArgument,
+        ),
         (
             "unknown map",
             proto::LocalizeRequest {
@@ -446,7 +495,10 @@ async fn sixty_four_concurrent_requests_are_all_answered() {
         assert_eq!(r.request_id, i.to_string());
         batched = batched.max(r.batch_size);
     }
-    assert!(batched > 1, "concurrent requests should share backbone passes");
+    assert!(
+        batched > 1,
+        "concurrent requests should share backbone passes"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -472,7 +524,9 @@ async fn a_full_queue_answers_resource_exhausted_and_the_server_recovers() {
     }
     assert!(ok >= 1 && exhausted >= 1, "{ok} ok, {exhausted} refused");
     let mut c = client.clone();
-    c.localize(encoded(&frames[0].image, "after")).await.unwrap();
+    c.localize(encoded(&frames[0].image, "after"))
+        .await
+        .unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -491,7 +545,13 @@ async fn sigterm_under_load_answers_every_accepted_request() {
     // Let the requests be admitted, then signal while the model is still working through them.
     tokio::time::sleep(Duration::from_millis(300)).await;
     let pid = server.child.id().to_string();
-    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
     let mut answered = 0;
     for t in tasks {
         let r = t.await.unwrap().unwrap();
@@ -504,14 +564,17 @@ async fn sigterm_under_load_answers_every_accepted_request() {
         if let Some(s) = server.child.try_wait().unwrap() {
             break s;
         }
-        assert!(start.elapsed() < Duration::from_secs(30), "server did not exit");
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "server did not exit"
+        );
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "exit status {status}");
 }
 
-#[test]
-fn a_python_grpcio_client_localizes_an_image() {
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_python_grpcio_client_localizes_an_image() {
     let Some(f) = fixture() else { return };
     let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
     let has_grpc = Command::new(&python)
@@ -527,6 +590,7 @@ fn a_python_grpcio_client_localizes_an_image() {
         return;
     }
     let server = Server::start(f, &[]);
+    server.client().await;
     let frames = test_frames(f);
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/python/localize.py");
     let out = Command::new(&python)

@@ -158,9 +158,8 @@ fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics:
             continue;
         }
         // A panic in one batch must not take the thread (and every later request) with it.
-        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            forward(backbone, &live, metrics)
-        }));
+        let outcome =
+            std::panic::catch_unwind(AssertUnwindSafe(|| forward(backbone, &live, metrics)));
         match outcome {
             Ok(Ok(answers)) => {
                 for (job, answer) in live.into_iter().zip(answers) {

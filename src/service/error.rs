@@ -66,9 +66,9 @@ impl From<MapError> for ServeError {
             MapError::BadK { .. } => Self::InvalidArgument(e.to_string()),
             // The backbone produced a non-finite feature: the image is the likelier cause
             // than the map, and the client can do something about it.
-            MapError::Index(IndexError::NotFinite) => Self::InvalidArgument(format!(
-                "the image gives a non-finite feature vector: {e}"
-            )),
+            MapError::Index(IndexError::NotFinite) => {
+                Self::InvalidArgument(format!("the image gives a non-finite feature vector: {e}"))
+            }
             _ => Self::Internal(e.to_string()),
         }
     }
@@ -81,7 +81,10 @@ mod tests {
     #[test]
     fn every_kind_has_its_code() {
         let cases = [
-            (ServeError::InvalidArgument("x".into()), Code::InvalidArgument),
+            (
+                ServeError::InvalidArgument("x".into()),
+                Code::InvalidArgument,
+            ),
             (ServeError::NotFound("x".into()), Code::NotFound),
             (ServeError::Overloaded(3), Code::ResourceExhausted),
             (ServeError::Unavailable("x".into()), Code::Unavailable),

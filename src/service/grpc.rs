@@ -95,7 +95,9 @@ impl Relocalizer {
 
     fn ready(&self) -> Result<&Ready, ServeError> {
         if self.inner.shutting_down.load(Ordering::SeqCst) {
-            return Err(ServeError::Unavailable("the server is shutting down".into()));
+            return Err(ServeError::Unavailable(
+                "the server is shutting down".into(),
+            ));
         }
         self.inner
             .ready
@@ -225,9 +227,7 @@ impl Relocalizer {
         deadline: Option<Instant>,
     ) -> Result<proto::LocalizeResponse, Status> {
         let map_label = if req.map_id.is_empty() {
-            self.find_map("")
-                .map(|m| m.id.clone())
-                .unwrap_or_default()
+            self.find_map("").map(|m| m.id.clone()).unwrap_or_default()
         } else {
             req.map_id.clone()
         };
@@ -431,9 +431,9 @@ impl proto::relocalizer_server::Relocalizer for Relocalizer {
                 let next = match incoming.message().await {
                     Ok(Some(req)) => {
                         let s = service.clone();
-                        Ok(tokio::spawn(
-                            async move { s.localize_counted(req, deadline).await },
-                        ))
+                        Ok(tokio::spawn(async move {
+                            s.localize_counted(req, deadline).await
+                        }))
                     }
                     Ok(None) => break,
                     Err(status) => Err(status),

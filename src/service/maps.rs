@@ -67,7 +67,7 @@ pub enum LoadError {
         /// The map id.
         id: String,
         /// Why.
-        source: MapError,
+        source: Box<MapError>,
     },
     /// No weights file matches a map's recorded hash.
     #[error(
@@ -140,7 +140,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
     for (id, path) in map_dirs(dir)? {
         let wrap = |source| LoadError::Map {
             id: id.clone(),
-            source,
+            source: Box::new(source),
         };
         let manifest = Map::read_manifest(&path).map_err(wrap)?;
         let key = (manifest.backbone, manifest.weights_sha256.clone());
@@ -213,14 +213,17 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
 }
 
 /// One forward pass per backbone and one query per map, on a grey image.
-fn warm_up(maps: &BTreeMap<String, LoadedMap>, backbones: &[BackboneInstance]) -> Result<(), LoadError> {
+fn warm_up(
+    maps: &BTreeMap<String, LoadedMap>,
+    backbones: &[BackboneInstance],
+) -> Result<(), LoadError> {
     for m in maps.values() {
         let net = &backbones[m.backbone].network;
         let pre = net.preprocess();
         let grey = image::RgbImage::from_pixel(pre.width, pre.height, image::Rgb([128, 128, 128]));
         let wrap = |source| LoadError::Map {
             id: m.id.clone(),
-            source,
+            source: Box::new(source),
         };
         let batch = pre
             .batch(std::slice::from_ref(&grey))

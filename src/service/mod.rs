@@ -14,6 +14,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
+use tokio_stream::StreamExt;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
@@ -85,7 +86,9 @@ pub async fn serve(
     reporter
         .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
         .await;
-    reporter.set_service_status("", ServingStatus::NotServing).await;
+    reporter
+        .set_service_status("", ServingStatus::NotServing)
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -111,6 +114,15 @@ pub async fn serve(
         })
     };
 
+    // Our own listener bypasses tonic's socket set-up: without TCP_NODELAY, Nagle's algorithm
+    // and the client's delayed ACK added ~40 ms to every answer (measured: 104 ms at the client
+    // for 62 ms in the server; with it the two differ by 1-2 ms).
+    let incoming = TcpListenerStream::new(listener).map(|conn| {
+        conn.and_then(|s| {
+            s.set_nodelay(true)?;
+            Ok(s)
+        })
+    });
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tonic::transport::Server::builder()
         .add_service(health)
@@ -119,7 +131,7 @@ pub async fn serve(
             proto::relocalizer_server::RelocalizerServer::new(service.clone())
                 .max_decoding_message_size(config.limits.max_message_bytes),
         )
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+        .serve_with_incoming_shutdown(incoming, async {
             let _ = stop_rx.await;
         });
     tokio::pin!(server);
@@ -150,7 +162,9 @@ pub async fn serve(
     reporter
         .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
         .await;
-    reporter.set_service_status("", ServingStatus::NotServing).await;
+    reporter
+        .set_service_status("", ServingStatus::NotServing)
+        .await;
     let _ = stop_tx.send(());
     let result = match tokio::time::timeout(config.shutdown_grace, &mut server).await {
         Ok(r) => r.map_err(ServerError::from),
