@@ -1,9 +1,10 @@
-# Multi-stage build of the posegnn binaries. The runtime image gets the server as its
-# entrypoint once it exists (issue 7); today it ships the weights, train and eval tools.
+# Multi-stage build of the posegnn binaries: the server and the weights, train and eval tools.
+# The runtime image's entrypoint and a demo scene come with issue 7.
 FROM rust:1-bookworm AS build
 WORKDIR /src
 # Dependencies first, against a dummy crate, so code edits do not rebuild them.
-COPY Cargo.toml Cargo.lock ./
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY proto proto
 RUN mkdir -p src/bin benches examples \
     && echo 'fn main() {}' > src/bin/posegnn-weights.rs \
     && echo 'fn main() {}' > benches/backbone.rs \
@@ -22,7 +23,8 @@ RUN apt-get update \
     && useradd --system --create-home --uid 10001 posegnn \
     && mkdir -p /weights /models && chown posegnn /weights /models
 COPY --from=build /src/target/release/posegnn-weights /src/target/release/posegnn-train \
-    /src/target/release/posegnn-eval /usr/local/bin/
+    /src/target/release/posegnn-eval /src/target/release/posegnn-server /usr/local/bin/
+EXPOSE 50051 9090
 USER posegnn
 ENV POSEGNN_WEIGHTS_DIR=/weights
 ENTRYPOINT ["posegnn-weights"]
