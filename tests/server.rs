@@ -616,3 +616,34 @@ async fn a_python_grpcio_client_localizes_an_image() {
     let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
     assert!((norm - 1.0).abs() < 1e-6, "{q:?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &["--max-batch", "1"]);
+    let client = server.client().await;
+    let frames = test_frames(f);
+    // Keep the model thread busy for ~0.6 s, then ask for an answer within 200 ms. (The server
+    // answers 10 ms before the deadline; a much shorter timeout lets the client's own timer win,
+    // and tonic's client reports that as CANCELLED.)
+    let busy: Vec<_> = (0..10)
+        .map(|i| {
+            let mut c = client.clone();
+            let req = encoded(&frames[i % frames.len()].image, &i.to_string());
+            tokio::spawn(async move { c.localize(req).await.map(|_| ()) })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    let mut req = tonic::Request::new(encoded(&frames[0].image, "late"));
+    req.set_timeout(Duration::from_millis(200));
+    let mut c = client.clone();
+    let err = c.localize(req).await.unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded, "{err}");
+    for t in busy {
+        t.await.unwrap().unwrap();
+    }
+    // The server is unharmed.
+    c.localize(encoded(&frames[0].image, "after"))
+        .await
+        .unwrap();
+}

@@ -378,7 +378,9 @@ pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
     }
 }
 
-/// The call's deadline from its `grpc-timeout` header (`<digits><H|M|S|m|u|n>`).
+/// The call's deadline from its `grpc-timeout` header (`<digits><H|M|S|m|u|n>`), moved a tenth
+/// of the timeout (at most 10 ms) earlier: tonic's own timeout layer answers CANCELLED at the
+/// exact deadline, and the client should get DEADLINE_EXCEEDED from us first.
 pub fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
     let value = req.metadata().get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
@@ -392,7 +394,8 @@ pub fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    Instant::now().checked_add(d)
+    let margin = (d / 10).min(Duration::from_millis(10));
+    Instant::now().checked_add(d - margin)
 }
 
 /// Frames a stream may have in the pipeline before the reader waits for answers.
@@ -400,6 +403,34 @@ const STREAM_PIPELINE: usize = 8;
 
 type ResponseStream =
     Pin<Box<dyn Stream<Item = Result<proto::LocalizeResponse, Status>> + Send + 'static>>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_headers_parse() {
+        let with = |v: &str| {
+            let mut r = Request::new(());
+            r.metadata_mut().insert("grpc-timeout", v.parse().unwrap());
+            deadline_of(&r).map(|d| d.saturating_duration_since(Instant::now()))
+        };
+        let near = |d: Option<Duration>, want: Duration| {
+            d.is_some_and(|d| {
+                d <= want
+                    && want - d
+                        <= (want / 10).min(Duration::from_millis(10)) + Duration::from_millis(50)
+            })
+        };
+        assert!(near(with("250m"), Duration::from_millis(250)));
+        assert!(near(with("2S"), Duration::from_secs(2)));
+        assert!(near(with("1M"), Duration::from_secs(60)));
+        assert!(near(with("1500u"), Duration::from_micros(1500)));
+        assert!(with("10x").is_none());
+        assert!(with("m").is_none());
+        assert!(deadline_of(&Request::new(())).is_none());
+    }
+}
 
 #[tonic::async_trait]
 impl proto::relocalizer_server::Relocalizer for Relocalizer {
