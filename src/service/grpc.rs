@@ -404,34 +404,6 @@ const STREAM_PIPELINE: usize = 8;
 type ResponseStream =
     Pin<Box<dyn Stream<Item = Result<proto::LocalizeResponse, Status>> + Send + 'static>>;
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn grpc_timeout_headers_parse() {
-        let with = |v: &str| {
-            let mut r = Request::new(());
-            r.metadata_mut().insert("grpc-timeout", v.parse().unwrap());
-            deadline_of(&r).map(|d| d.saturating_duration_since(Instant::now()))
-        };
-        let near = |d: Option<Duration>, want: Duration| {
-            d.is_some_and(|d| {
-                d <= want
-                    && want - d
-                        <= (want / 10).min(Duration::from_millis(10)) + Duration::from_millis(50)
-            })
-        };
-        assert!(near(with("250m"), Duration::from_millis(250)));
-        assert!(near(with("2S"), Duration::from_secs(2)));
-        assert!(near(with("1M"), Duration::from_secs(60)));
-        assert!(near(with("1500u"), Duration::from_micros(1500)));
-        assert!(with("10x").is_none());
-        assert!(with("m").is_none());
-        assert!(deadline_of(&Request::new(())).is_none());
-    }
-}
-
 #[tonic::async_trait]
 impl proto::relocalizer_server::Relocalizer for Relocalizer {
     async fn localize(
@@ -512,5 +484,33 @@ impl proto::relocalizer_server::Relocalizer for Relocalizer {
         }
         let map = self.find_map(&id)?;
         Ok(Response::new(map_info(&map)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_headers_parse() {
+        let with = |v: &str| {
+            let mut r = Request::new(());
+            r.metadata_mut().insert("grpc-timeout", v.parse().unwrap());
+            deadline_of(&r).map(|d| d.saturating_duration_since(Instant::now()))
+        };
+        let near = |d: Option<Duration>, want: Duration| {
+            d.is_some_and(|d| {
+                d <= want
+                    && want - d
+                        <= (want / 10).min(Duration::from_millis(10)) + Duration::from_millis(50)
+            })
+        };
+        assert!(near(with("250m"), Duration::from_millis(250)));
+        assert!(near(with("2S"), Duration::from_secs(2)));
+        assert!(near(with("1M"), Duration::from_secs(60)));
+        assert!(near(with("1500u"), Duration::from_micros(1500)));
+        assert!(with("10x").is_none());
+        assert!(with("m").is_none());
+        assert!(deadline_of(&Request::new(())).is_none());
     }
 }
