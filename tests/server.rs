@@ -647,3 +647,32 @@ async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
         .await
         .unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hnsw_search_serves_the_same_poses_on_a_small_map() {
+    let Some(f) = fixture() else { return };
+    // Threshold 0: every map searches with HNSW. On 30 training images its candidate list covers
+    // the whole map, so the neighbours, and hence the poses, must be the exact search's.
+    let server = Server::start(f, &["--hnsw-threshold", "0"]);
+    let mut client = server.client().await;
+    let info = client
+        .list_maps(proto::ListMapsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .maps;
+    assert_eq!(info[0].search, "hnsw");
+    let frames = test_frames(f);
+    let map = Map::load(&f.maps.join("kitchen"), None).unwrap();
+    let net = backbone::load(map.manifest.backbone, &f.weights).unwrap();
+    let features = extract(net.as_ref(), &frames, None, 8, false).unwrap();
+    let exact = map.localize(&features, None).unwrap();
+    for (frame, want) in frames.iter().zip(&exact) {
+        let r = client
+            .localize(encoded(&frame.image, &frame.id))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_close(pose_of(&r), &want.pose, 1e-5, &frame.id);
+    }
+}

@@ -4,8 +4,8 @@
 //! candle's `conv2d` with `groups == channels` runs one tiny convolution per channel, which made
 //! EfficientNet-Lite0 take ~0.9 s per image; [`DepthwiseConv2d`] is a direct kernel instead.
 
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, ModuleT, Result, Shape, Tensor};
-use candle_nn::{BatchNorm, BatchNormConfig, VarBuilder};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
 /// How a convolution pads its input.
@@ -111,12 +111,16 @@ impl CustomOp2 for DepthwiseConv2d {
 
 /// A bias-free convolution followed by batch norm, the unit every backbone here is made of.
 ///
-/// Field names follow the checkpoints' (`conv`, `bn`) only through the `VarBuilder` paths given
-/// to [`ConvBn::new`], so one struct serves torchvision and TF-style layouts alike.
+/// The batch norm is folded into the convolution when the weights are loaded (inference only):
+/// w' = w * gamma / sqrt(var + eps), b' = beta - mean * gamma / sqrt(var + eps), so a forward
+/// pass is one convolution and one bias add instead of a convolution and four elementwise passes.
+/// Names follow the checkpoints' (`conv`, `bn`) only through the `VarBuilder` paths given to
+/// [`ConvBn::new`], so one struct serves torchvision and TF-style layouts alike.
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     weight: Tensor,
-    bn: BatchNorm,
+    /// (1, C_out, 1, 1).
+    bias: Tensor,
     stride: usize,
     padding: Padding,
     depthwise: bool,
@@ -172,40 +176,55 @@ impl ConvSpec {
 }
 
 impl ConvBn {
-    /// Loads `{conv}.weight` and the batch-norm statistics under `bn`.
+    /// Loads `{conv}.weight` and the batch-norm parameters and statistics under `bn`, and folds
+    /// them together.
     pub fn new(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
         let per_group = if spec.depthwise { 1 } else { spec.c_in };
         let weight = conv.get((spec.c_out, per_group, spec.kernel, spec.kernel), "weight")?;
-        let bn = candle_nn::batch_norm(
-            spec.c_out,
-            BatchNormConfig {
-                eps,
-                ..Default::default()
-            },
-            bn,
-        )?;
+        let c = spec.c_out;
+        let gamma = bn.get(c, "weight")?;
+        let beta = bn.get(c, "bias")?;
+        let mean = bn.get(c, "running_mean")?;
+        let var = bn.get(c, "running_var")?;
+        let scale = gamma.div(&(var + eps)?.sqrt()?)?;
+        let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
+        let bias = (beta - mean.mul(&scale)?)?.reshape((1, c, 1, 1))?;
         Ok(Self {
             weight,
-            bn,
+            bias,
             stride: spec.stride,
             padding: spec.padding,
             depthwise: spec.depthwise,
         })
     }
 
-    /// Convolution then inference-mode batch norm.
+    /// Convolution with the folded batch norm.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (_, _, kh, kw) = self.weight.dims4()?;
         let y = if self.depthwise {
             let op = DepthwiseConv2d {
                 stride: self.stride,
                 padding: self.padding,
             };
             x.contiguous()?.apply_op2_no_bwd(&self.weight, &op)?
+        } else if kh == 1 && kw == 1 && self.stride == 1 {
+            pointwise(x, &self.weight)?
         } else {
             conv2d(x, &self.weight, self.stride, self.padding)?
         };
-        self.bn.forward_t(&y, false)
+        y.broadcast_add(&self.bias)
     }
+}
+
+/// A 1x1, stride-1 convolution as the matrix product it is: (C_out, C_in) x (C_in, H*W) per
+/// image, already in NCHW order. candle's `conv2d` would copy the input into columns first and
+/// transpose the product back, two full passes over the activations.
+fn pointwise(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    let (n, c_in, h, w) = x.dims4()?;
+    let c_out = weight.dim(0)?;
+    let k = weight.reshape((c_out, c_in))?;
+    let x = x.contiguous()?.reshape((n, c_in, h * w))?;
+    k.broadcast_left(n)?.matmul(&x)?.reshape((n, c_out, h, w))
 }
 
 /// Dense convolution with either padding rule (asymmetric TF padding is applied explicitly).
@@ -308,6 +327,67 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The folded unit against candle's stock convolution + `BatchNorm` on random weights.
+    #[test]
+    fn folded_conv_bn_matches_stock_conv_then_batch_norm() {
+        use candle_nn::{BatchNormConfig, ModuleT, VarMap};
+        let dev = Device::Cpu;
+        let cases = [
+            ConvSpec::dense(6, 10, 1, 1, Padding::Symmetric(0)),
+            ConvSpec::dense(6, 10, 1, 2, Padding::Symmetric(0)),
+            ConvSpec::dense(6, 10, 3, 1, Padding::Symmetric(1)),
+            ConvSpec::dense(3, 8, 7, 2, Padding::Symmetric(3)),
+            ConvSpec::dense(6, 10, 3, 2, Padding::TfSame),
+            ConvSpec::depthwise(6, 5, 2, Padding::TfSame),
+        ];
+        for (i, spec) in cases.into_iter().enumerate() {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let per_group = if spec.depthwise { 1 } else { spec.c_in };
+            let c = spec.c_out;
+            let shape = (c, per_group, spec.kernel, spec.kernel);
+            let w = Tensor::randn(0f32, 0.3, shape, &dev).unwrap();
+            let gamma = Tensor::rand(0.5f32, 1.5, c, &dev).unwrap();
+            let beta = Tensor::randn(0f32, 0.5, c, &dev).unwrap();
+            let mean = Tensor::randn(0f32, 0.5, c, &dev).unwrap();
+            let var = Tensor::rand(0.2f32, 2.0, c, &dev).unwrap();
+            {
+                let mut data = varmap.data().lock().unwrap();
+                for (name, t) in [
+                    ("conv.weight", &w),
+                    ("bn.weight", &gamma),
+                    ("bn.bias", &beta),
+                    ("bn.running_mean", &mean),
+                    ("bn.running_var", &var),
+                ] {
+                    data.insert(name.into(), candle_core::Var::from_tensor(t).unwrap());
+                }
+            }
+            let ours = ConvBn::new(spec, 1e-3, vb.pp("conv"), vb.pp("bn")).unwrap();
+            let bn = candle_nn::batch_norm(
+                c,
+                BatchNormConfig {
+                    eps: 1e-3,
+                    ..Default::default()
+                },
+                vb.pp("bn"),
+            )
+            .unwrap();
+            let x = Tensor::randn(0f32, 1., (2, spec.c_in, 13, 11), &dev).unwrap();
+            let conv = if spec.depthwise {
+                stock_depthwise(&x, &w, spec.stride, spec.padding)
+            } else {
+                conv2d(&x, &w, spec.stride, spec.padding).unwrap()
+            };
+            let reference = bn.forward_t(&conv, false).unwrap();
+            let got = ours.forward(&x).unwrap();
+            assert_eq!(got.dims(), reference.dims(), "case {i}");
+            let err = (&got - &reference).unwrap().abs().unwrap();
+            let err = err.max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-4, "case {i} {spec:?}: {err}");
         }
     }
 
