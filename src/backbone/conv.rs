@@ -85,7 +85,7 @@ impl CustomOp2 for DepthwiseConv2d {
         let mut out = vec![0f32; n * c * oh * ow];
         out.par_chunks_mut(oh * ow)
             .enumerate()
-            .for_each(|(plane, dst)| {
+            .for_each_init(Vec::new, |phases, (plane, dst)| {
                 let src = &x[plane * h * w..(plane + 1) * h * w];
                 let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
                 for oy in 0..oh {
@@ -96,10 +96,36 @@ impl CustomOp2 for DepthwiseConv2d {
                             continue;
                         }
                         let src_row = &src[(iy - pt) * w..(iy - pt + 1) * w];
+                        // With stride s, kernel column kx reads input columns ox*s + kx - pl:
+                        // one residue class mod s. Splitting the row into its s phases once
+                        // makes every (kx, row) product a contiguous multiply-add the
+                        // compiler vectorises.
+                        let row_phases: &[f32] = if s == 1 {
+                            src_row
+                        } else {
+                            phases.clear();
+                            for r in 0..s {
+                                phases.extend(src_row.iter().skip(r).step_by(s));
+                            }
+                            phases
+                        };
+                        let phase_start = |r: usize| {
+                            (0..r)
+                                .map(|q| w.saturating_sub(q).div_ceil(s))
+                                .sum::<usize>()
+                        };
                         for (kx, &(lo, hi)) in col_range.iter().enumerate() {
+                            if lo >= hi {
+                                continue;
+                            }
                             let wgt = filt[ky * kw + kx];
-                            for (ox, d) in dst_row.iter_mut().enumerate().take(hi).skip(lo) {
-                                *d += wgt * src_row[ox * s + kx - pl];
+                            // Input column of output lo, and its place inside its phase.
+                            let first = lo * s + kx - pl;
+                            let (r, q) = (first % s, first / s);
+                            let base = phase_start(r) + q;
+                            let src = &row_phases[base..base + (hi - lo)];
+                            for (d, v) in dst_row[lo..hi].iter_mut().zip(src) {
+                                *d += wgt * v;
                             }
                         }
                     }
