@@ -135,6 +135,58 @@ impl CustomOp2 for DepthwiseConv2d {
     }
 }
 
+/// The activation fused into a [`ConvBn`]'s bias add.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    /// None (a projection).
+    Identity,
+    /// max(x, 0).
+    Relu,
+    /// min(max(x, 0), 6).
+    Relu6,
+}
+
+/// y = act(y + bias[channel]) in place on a fresh contiguous (N, C, H, W) convolution output:
+/// one pass where a broadcast add and a clamp would take three.
+struct BiasAct(Act);
+
+impl candle_core::InplaceOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let (_, c, h, w) = l1.shape().dims4()?;
+        let (CpuStorage::F32(y), CpuStorage::F32(b)) = (s1, s2) else {
+            candle_core::bail!("bias-act: only f32 is implemented");
+        };
+        let (Some((y0, y1)), Some((b0, b1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("bias-act: inputs must be contiguous");
+        };
+        let (y, b) = (&mut y[y0..y1], &b[b0..b1]);
+        if b.len() != c {
+            candle_core::bail!("bias-act: {} biases for {c} channels", b.len());
+        }
+        let act = self.0;
+        y.par_chunks_mut(h * w).enumerate().for_each(|(plane, ys)| {
+            let bias = b[plane % c];
+            match act {
+                Act::Identity => ys.iter_mut().for_each(|v| *v += bias),
+                Act::Relu => ys.iter_mut().for_each(|v| *v = (*v + bias).max(0.0)),
+                Act::Relu6 => ys.iter_mut().for_each(|v| *v = (*v + bias).clamp(0.0, 6.0)),
+            }
+        });
+        Ok(())
+    }
+}
+
 /// A bias-free convolution followed by batch norm, the unit every backbone here is made of.
 ///
 /// The batch norm is folded into the convolution when the weights are loaded (inference only):
@@ -226,6 +278,11 @@ impl ConvBn {
 
     /// Convolution with the folded batch norm.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_act(x, Act::Identity)
+    }
+
+    /// Convolution with the folded batch norm, then `act`, the bias and activation in one pass.
+    pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
         let (_, _, kh, kw) = self.weight.dims4()?;
         let y = if self.depthwise {
             let op = DepthwiseConv2d {
@@ -238,7 +295,10 @@ impl ConvBn {
         } else {
             conv2d(x, &self.weight, self.stride, self.padding)?
         };
-        y.broadcast_add(&self.bias)
+        // The product is a fresh tensor nobody else holds, so it may be modified in place.
+        let y = y.contiguous()?;
+        y.inplace_op2(&self.bias, &BiasAct(act))?;
+        Ok(y)
     }
 }
 
@@ -409,11 +469,17 @@ mod tests {
                 conv2d(&x, &w, spec.stride, spec.padding).unwrap()
             };
             let reference = bn.forward_t(&conv, false).unwrap();
-            let got = ours.forward(&x).unwrap();
-            assert_eq!(got.dims(), reference.dims(), "case {i}");
-            let err = (&got - &reference).unwrap().abs().unwrap();
-            let err = err.max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(err < 1e-4, "case {i} {spec:?}: {err}");
+            for (act, reference) in [
+                (Act::Identity, reference.clone()),
+                (Act::Relu, reference.relu().unwrap()),
+                (Act::Relu6, relu6(&reference).unwrap()),
+            ] {
+                let got = ours.forward_act(&x, act).unwrap();
+                assert_eq!(got.dims(), reference.dims(), "case {i}");
+                let err = (&got - &reference).unwrap().abs().unwrap();
+                let err = err.max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(err < 1e-4, "case {i} {spec:?} {act:?}: {err}");
+            }
         }
     }
 

@@ -9,7 +9,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::Features;
-use super::conv::{self, ConvBn, ConvSpec, Padding};
+use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
 
 const BN_EPS: f64 = 1e-3;
 
@@ -74,10 +74,10 @@ impl MbConv {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = match &self.expand_conv {
-            Some(e) => conv::relu6(&e.forward(x)?)?,
+            Some(e) => e.forward_act(x, Act::Relu6)?,
             None => x.clone(),
         };
-        let y = conv::relu6(&self.depthwise_conv.forward(&y)?)?;
+        let y = self.depthwise_conv.forward_act(&y, Act::Relu6)?;
         let y = self.project_conv.forward(&y)?;
         if self.residual { y + x } else { Ok(y) }
     }
@@ -128,11 +128,11 @@ impl EfficientNetLite0 {
     /// Runs the trunk on a normalised (N, 3, H, W) batch.
     pub fn forward(&self, x: &Tensor) -> Result<Features> {
         conv::check_input(x)?;
-        let mut x = conv::relu6(&self.conv_stem.forward(x)?)?;
+        let mut x = self.conv_stem.forward_act(x, Act::Relu6)?;
         for block in &self.blocks {
             x = block.forward(&x)?;
         }
-        let map = conv::relu6(&self.conv_head.forward(&x)?)?;
+        let map = self.conv_head.forward_act(&x, Act::Relu6)?;
         let pooled = conv::global_avg_pool(&map)?;
         Ok(Features { pooled, map })
     }

@@ -5,7 +5,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::Features;
-use super::conv::{self, ConvBn, ConvSpec, Padding};
+use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
 
 const BN_EPS: f64 = 1e-5;
 const EXPANSION: usize = 4;
@@ -59,8 +59,8 @@ impl Bottleneck {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward(x)?.relu()?;
-        let y = self.conv2.forward(&y)?.relu()?;
+        let y = self.conv1.forward_act(x, Act::Relu)?;
+        let y = self.conv2.forward_act(&y, Act::Relu)?;
         let y = self.conv3.forward(&y)?;
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x)?,
@@ -112,7 +112,7 @@ impl ResNet50 {
     /// Runs the trunk on a normalised (N, 3, H, W) batch.
     pub fn forward(&self, x: &Tensor) -> Result<Features> {
         conv::check_input(x)?;
-        let x = self.conv1.forward(x)?.relu()?;
+        let x = self.conv1.forward_act(x, Act::Relu)?;
         // Max pooling with padding 1: after the ReLU every value is >= 0, so zero padding
         // selects exactly what PyTorch's implicit -inf padding would.
         let mut x = x
