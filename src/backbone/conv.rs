@@ -293,7 +293,7 @@ impl ConvBn {
         } else if kh == 1 && kw == 1 && self.stride == 1 {
             pointwise(x, &self.weight)?
         } else {
-            conv2d(x, &self.weight, self.stride, self.padding)?
+            im2col_conv(x, &self.weight, self.stride, self.padding)?
         };
         // The product is a fresh tensor nobody else holds, so it may be modified in place.
         let y = y.contiguous()?;
@@ -311,6 +311,90 @@ fn pointwise(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
     let k = weight.reshape((c_out, c_in))?;
     let x = x.contiguous()?.reshape((n, c_in, h * w))?;
     k.broadcast_left(n)?.matmul(&x)?.reshape((n, c_out, h, w))
+}
+
+/// Unfolds (N, C, H, W) into the (N, C*kh*kw, OH*OW) matrix whose product with the weight
+/// (C_out, C*kh*kw) is the convolution, already in NCHW order. candle's own im2col writes the
+/// transposed layout (one pixel's taps contiguous), which costs a scattered write per tap and a
+/// transposed copy of the product afterwards; here each tap row is a run of contiguous copies.
+#[derive(Debug, Clone, Copy)]
+struct Im2Col {
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    padding: Padding,
+}
+
+impl candle_core::CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "im2col-nchw"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        let CpuStorage::F32(x) = storage else {
+            candle_core::bail!("im2col: only f32 is implemented");
+        };
+        let Some((x0, x1)) = layout.contiguous_offsets() else {
+            candle_core::bail!("im2col: the input must be contiguous");
+        };
+        let x = &x[x0..x1];
+        let (kh, kw, s) = (self.kh, self.kw, self.stride);
+        let (pt, _, oh) = self.padding.resolve(h, kh, s);
+        let (pl, _, ow) = self.padding.resolve(w, kw, s);
+        let taps = kh * kw;
+        let mut out = vec![0f32; n * c * taps * oh * ow];
+        out.par_chunks_mut(taps * oh * ow)
+            .enumerate()
+            .for_each(|(plane, dst)| {
+                let src = &x[plane * h * w..(plane + 1) * h * w];
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let lo = pl.saturating_sub(kx).div_ceil(s);
+                        let hi = ((w + pl).saturating_sub(kx)).div_ceil(s).min(ow);
+                        if lo >= hi {
+                            continue;
+                        }
+                        let row = &mut dst[(ky * kw + kx) * oh * ow..(ky * kw + kx + 1) * oh * ow];
+                        for oy in 0..oh {
+                            let iy = oy * s + ky;
+                            if iy < pt || iy - pt >= h {
+                                continue;
+                            }
+                            let src_row = &src[(iy - pt) * w..(iy - pt + 1) * w];
+                            let d = &mut row[oy * ow + lo..oy * ow + hi];
+                            let first = lo * s + kx - pl;
+                            if s == 1 {
+                                d.copy_from_slice(&src_row[first..first + (hi - lo)]);
+                            } else {
+                                for (v, x) in d.iter_mut().zip(src_row[first..].iter().step_by(s)) {
+                                    *v = *x;
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, c * taps, oh * ow))))
+    }
+}
+
+/// A dense k x k convolution as im2col ([`Im2Col`]) and one matrix product per batch.
+fn im2col_conv(x: &Tensor, weight: &Tensor, stride: usize, padding: Padding) -> Result<Tensor> {
+    let (n, _, h, w) = x.dims4()?;
+    let (c_out, c_in, kh, kw) = weight.dims4()?;
+    let (_, _, oh) = padding.resolve(h, kh, stride);
+    let (_, _, ow) = padding.resolve(w, kw, stride);
+    let cols = x.contiguous()?.apply_op1_no_bwd(&Im2Col {
+        kh,
+        kw,
+        stride,
+        padding,
+    })?;
+    let k = weight.reshape((c_out, c_in * kh * kw))?;
+    k.broadcast_left(n)?
+        .matmul(&cols)?
+        .reshape((n, c_out, oh, ow))
 }
 
 /// Dense convolution with either padding rule (asymmetric TF padding is applied explicitly).
