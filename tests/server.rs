@@ -676,3 +676,63 @@ async fn hnsw_search_serves_the_same_poses_on_a_small_map() {
         assert_close(pose_of(&r), &want.pose, 1e-5, &frame.id);
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_load_generator_runs_a_bounded_test_without_errors() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &[]);
+    server.client().await;
+    let dir = common::scratch("load-generator");
+    let run = |args: &[&str], json: &Path| {
+        let out = Command::new(env!("CARGO_BIN_EXE_posegnn-load"))
+            .args(["--target", &format!("http://{}", server.addr), "--images"])
+            .arg(&f.dataset)
+            .args(args)
+            .arg("--json")
+            .arg(json)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "posegnn-load failed:\n{text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        println!("{text}");
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        v
+    };
+    // Ten seconds, closed loop, four clients: bounded in time, stops by itself, zero errors.
+    let start = Instant::now();
+    let v = run(
+        &["--concurrency", "4", "--duration", "10"],
+        &dir.join("closed.json"),
+    );
+    assert!(start.elapsed() < Duration::from_secs(40));
+    assert_eq!(v["errors"], serde_json::json!({}), "{v}");
+    assert!(v["ok"].as_u64().unwrap() > 10, "{v}");
+    assert_eq!(v["ok"], v["requests"]);
+    assert!(v["latency_ms"]["p99"].as_f64().unwrap() >= v["latency_ms"]["p50"].as_f64().unwrap());
+    assert!(
+        v["median_translation_m"].as_f64().unwrap().is_finite(),
+        "{v}"
+    );
+    // Bounded by count, through the stream, and open loop at a fixed rate.
+    let v = run(
+        &["--stream", "--concurrency", "2", "--requests", "12"],
+        &dir.join("stream.json"),
+    );
+    assert_eq!(
+        (v["ok"].as_u64(), v["requests"].as_u64()),
+        (Some(12), Some(12)),
+        "{v}"
+    );
+    let v = run(
+        &["--rate", "10", "--concurrency", "8", "--requests", "10"],
+        &dir.join("open.json"),
+    );
+    assert_eq!(v["mode"], "open-loop");
+    assert_eq!(v["ok"].as_u64(), Some(10), "{v}");
+}
