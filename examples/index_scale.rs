@@ -37,7 +37,9 @@ struct Args {
 /// Clustered data like a scene's features: places (clusters) with views spread around them.
 fn clustered(n: usize, dim: usize, rng: &mut StdRng) -> Vec<f32> {
     let clusters = (n / 50).max(1);
-    let centres: Vec<f32> = (0..clusters * dim).map(|_| rng.random_range(0.0..4.0)).collect();
+    let centres: Vec<f32> = (0..clusters * dim)
+        .map(|_| rng.random_range(0.0..4.0))
+        .collect();
     let mut out = Vec::with_capacity(n * dim);
     for _ in 0..n {
         let c = rng.random_range(0..clusters);
@@ -50,7 +52,10 @@ fn clustered(n: usize, dim: usize, rng: &mut StdRng) -> Vec<f32> {
 
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    println!("| N | vectors MiB | exact query ms | HNSW build s | HNSW query ms | recall@{} |", a.k);
+    println!(
+        "| N | vectors MiB | exact query ms | HNSW build s | HNSW query ms | recall@{} |",
+        a.k
+    );
     println!("| --- | --- | --- | --- | --- | --- |");
     for &n in &a.n {
         let mut rng = StdRng::seed_from_u64(n as u64);
@@ -89,7 +94,10 @@ fn main() -> anyhow::Result<()> {
         let t = Instant::now();
         let found: Vec<Vec<usize>> = queries
             .iter()
-            .map(|q| hnsw.search(q, a.k).map(|r| r.iter().map(|n| n.index).collect()))
+            .map(|q| {
+                hnsw.search(q, a.k)
+                    .map(|r| r.iter().map(|n| n.index).collect())
+            })
             .collect::<Result<_, _>>()?;
         let hnsw_ms = t.elapsed().as_secs_f64() * 1e3 / a.queries as f64;
         let hits: usize = truth
