@@ -187,6 +187,50 @@ impl candle_core::InplaceOp2 for BiasAct {
     }
 }
 
+/// y = max(y + x, 0) in place: a residual connection and its ReLU in one pass.
+struct AddRelu;
+
+impl candle_core::InplaceOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let (CpuStorage::F32(y), CpuStorage::F32(x)) = (s1, s2) else {
+            candle_core::bail!("add-relu: only f32 is implemented");
+        };
+        let (Some((y0, y1)), Some((x0, x1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("add-relu: inputs must be contiguous");
+        };
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("add-relu: shapes {:?} and {:?}", l1.shape(), l2.shape());
+        }
+        let (y, x) = (&mut y[y0..y1], &x[x0..x1]);
+        y.par_chunks_mut(1 << 14)
+            .zip(x.par_chunks(1 << 14))
+            .for_each(|(ys, xs)| {
+                for (v, s) in ys.iter_mut().zip(xs) {
+                    *v = (*v + s).max(0.0);
+                }
+            });
+        Ok(())
+    }
+}
+
+/// relu(y + x) for a fresh `y` (modified in place and returned) and a same-shaped `x`.
+pub fn add_relu(y: Tensor, x: &Tensor) -> Result<Tensor> {
+    let y = y.contiguous()?;
+    y.inplace_op2(&x.contiguous()?, &AddRelu)?;
+    Ok(y)
+}
+
 /// A bias-free convolution followed by batch norm, the unit every backbone here is made of.
 ///
 /// The batch norm is folded into the convolution when the weights are loaded (inference only):
@@ -565,6 +609,19 @@ mod tests {
                 assert!(err < 1e-4, "case {i} {spec:?} {act:?}: {err}");
             }
         }
+    }
+
+    #[test]
+    fn add_relu_matches_add_then_relu() {
+        let dev = Device::Cpu;
+        let y = Tensor::randn(0f32, 1., (2, 3, 70, 90), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1., (2, 3, 70, 90), &dev).unwrap();
+        let want = (&y + &x).unwrap().relu().unwrap();
+        let got = add_relu(y.copy().unwrap(), &x).unwrap();
+        let err = (&got - &want).unwrap().abs().unwrap();
+        assert_eq!(err.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        let other = Tensor::zeros((2, 3, 70, 91), DType::F32, &dev).unwrap();
+        assert!(add_relu(y, &other).is_err());
     }
 
     #[test]

@@ -66,7 +66,7 @@ impl Bottleneck {
             Some(d) => d.forward(x)?,
             None => x.clone(),
         };
-        (y + shortcut)?.relu()
+        conv::add_relu(y, &shortcut)
     }
 }
 
