@@ -107,15 +107,7 @@ impl ExactIndex {
         k: usize,
         exclude: impl Fn(usize) -> bool,
     ) -> Result<Vec<Neighbor>, IndexError> {
-        if query.len() != self.dim {
-            return Err(IndexError::QueryDim {
-                expected: self.dim,
-                got: query.len(),
-            });
-        }
-        if query.iter().any(|v| !v.is_finite()) {
-            return Err(IndexError::NotFinite);
-        }
+        check_query(query, self.dim)?;
         let mut candidates: Vec<(f32, usize)> = (0..self.len())
             .filter(|&i| !exclude(i))
             .map(|i| (squared_l2(query, self.row(i)), i))
@@ -226,15 +218,7 @@ impl HnswIndex {
 
     /// Up to the `k` nearest rows found, closest first.
     pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Neighbor>, IndexError> {
-        if query.len() != self.dim {
-            return Err(IndexError::QueryDim {
-                expected: self.dim,
-                got: query.len(),
-            });
-        }
-        if query.iter().any(|v| !v.is_finite()) {
-            return Err(IndexError::NotFinite);
-        }
+        check_query(query, self.dim)?;
         if k > self.len.min(self.ef_search) {
             return Err(IndexError::TooFewCandidates {
                 k,
@@ -259,6 +243,20 @@ impl HnswIndex {
         }
         Ok(found)
     }
+}
+
+/// A query must have the index's dimension and finite values.
+fn check_query(query: &[f32], dim: usize) -> Result<(), IndexError> {
+    if query.len() != dim {
+        return Err(IndexError::QueryDim {
+            expected: dim,
+            got: query.len(),
+        });
+    }
+    if query.iter().any(|v| !v.is_finite()) {
+        return Err(IndexError::NotFinite);
+    }
+    Ok(())
 }
 
 /// Squared L2 distance; eight independent accumulators let the compiler vectorise the loop.

@@ -492,7 +492,21 @@ impl Map {
             path: path.clone(),
             source,
         };
-        let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).map_err(bad)?;
+        // Read once: the same bytes give the tensors and the map's content version.
+        let bytes = std::fs::read(&path).map_err(|source| MapError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let version: String = {
+            use sha2::Digest;
+            format!("{:x}", sha2::Sha256::digest(&bytes))
+                .chars()
+                .take(16)
+                .collect()
+        };
+        let mut tensors =
+            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(bad)?;
+        drop(bytes);
         let mut take = |name: &str| {
             tensors
                 .remove(name)
@@ -553,9 +567,7 @@ impl Map {
             MapError::Model(source) => bad(source),
             other => other,
         })?;
-        let sha = crate::backbone::weights::sha256_file(&path)
-            .map_err(|e| bad(candle_core::Error::Msg(format!("hashing the tensors: {e}"))))?;
-        map.version = sha.chars().take(16).collect();
+        map.version = version;
         Ok(map)
     }
 

@@ -500,6 +500,12 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// Largest absolute elementwise difference.
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap();
+        d.max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
     /// candle's own grouped convolution, with the padding applied explicitly.
     fn stock_depthwise(x: &Tensor, k: &Tensor, stride: usize, padding: Padding) -> Tensor {
         let (_, c, h, w) = x.dims4().unwrap();
@@ -535,8 +541,7 @@ mod tests {
                             reference.dims(),
                             "{padding:?} k{kernel} s{stride}"
                         );
-                        let err = (&ours - &reference).unwrap().abs().unwrap();
-                        let err = err.max_all().unwrap().to_scalar::<f32>().unwrap();
+                        let err = max_abs_diff(&ours, &reference);
                         assert!(err < 1e-4, "{padding:?} k{kernel} s{stride}: {err}");
                     }
                 }
@@ -604,8 +609,7 @@ mod tests {
             ] {
                 let got = ours.forward_act(&x, act).unwrap();
                 assert_eq!(got.dims(), reference.dims(), "case {i}");
-                let err = (&got - &reference).unwrap().abs().unwrap();
-                let err = err.max_all().unwrap().to_scalar::<f32>().unwrap();
+                let err = max_abs_diff(&got, &reference);
                 assert!(err < 1e-4, "case {i} {spec:?} {act:?}: {err}");
             }
         }
@@ -618,8 +622,7 @@ mod tests {
         let x = Tensor::randn(0f32, 1., (2, 3, 70, 90), &dev).unwrap();
         let want = (&y + &x).unwrap().relu().unwrap();
         let got = add_relu(y.copy().unwrap(), &x).unwrap();
-        let err = (&got - &want).unwrap().abs().unwrap();
-        assert_eq!(err.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(max_abs_diff(&got, &want), 0.0);
         let other = Tensor::zeros((2, 3, 70, 91), DType::F32, &dev).unwrap();
         assert!(add_relu(y, &other).is_err());
     }

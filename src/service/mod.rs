@@ -69,6 +69,12 @@ pub enum ServerError {
     Thread(#[from] std::io::Error),
 }
 
+/// Reports `status` for the relocalizer and for the server as a whole ("").
+async fn set_health(reporter: &tonic_health::server::HealthReporter, status: ServingStatus) {
+    reporter.set_service_status(SERVICE_NAME, status).await;
+    reporter.set_service_status("", status).await;
+}
+
 /// Serves on `listener` (and `/metrics` on `metrics_listener`) until `shutdown` resolves, then
 /// refuses new requests, lets admitted ones finish within the grace period, and returns.
 ///
@@ -83,12 +89,7 @@ pub async fn serve(
     let metrics = Arc::new(Metrics::new());
     let service = Relocalizer::new(config.limits, metrics.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
-        .await;
-    reporter
-        .set_service_status("", ServingStatus::NotServing)
-        .await;
+    set_health(&reporter, ServingStatus::NotServing).await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -152,19 +153,13 @@ pub async fn serve(
                     .map_err(|e| ServerError::Thread(std::io::Error::other(e.to_string())))??;
                 tracing::info!(maps = ready.maps.len(), "maps loaded and warmed up; serving");
                 service.set_ready(ready);
-                reporter.set_service_status(SERVICE_NAME, ServingStatus::Serving).await;
-                reporter.set_service_status("", ServingStatus::Serving).await;
+                set_health(&reporter, ServingStatus::Serving).await;
             }
         }
     }
     tracing::info!(grace = ?config.shutdown_grace, "shutting down: refusing new requests");
     service.begin_shutdown();
-    reporter
-        .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
-        .await;
-    reporter
-        .set_service_status("", ServingStatus::NotServing)
-        .await;
+    set_health(&reporter, ServingStatus::NotServing).await;
     let _ = stop_tx.send(());
     let result = match tokio::time::timeout(config.shutdown_grace, &mut server).await {
         Ok(r) => r.map_err(ServerError::from),
