@@ -2,8 +2,15 @@
 //!
 //! Exact search: for the few thousand images of a scene it is one pass over a contiguous matrix
 //! per query, and it is the reference an approximate index is measured against. Above a size
-//! threshold the server switches to an HNSW graph ([`HnswIndex`], the `instant-distance` crate).
+//! threshold the server switches to an HNSW graph ([`HnswIndex`], the `instant-distance` crate),
+//! which searches the same stored rows rather than a copy of them. Rows can be stored as f16
+//! ([`Precision::F16`]) to halve a large map's memory; distances are still computed in f32.
 
+use std::borrow::Cow;
+use std::sync::Arc;
+
+use half::f16;
+use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
 /// Why an index could not be built or queried.
@@ -47,10 +54,38 @@ pub struct Neighbor {
     pub distance: f32,
 }
 
+/// How an index stores its rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// 4 bytes per value, exactly what the backbone produced.
+    #[default]
+    F32,
+    /// 2 bytes per value (IEEE half, round to nearest); the query stays f32.
+    F16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "f16" => Ok(Self::F16),
+            _ => Err(format!("unknown precision {s:?} (f32 or f16)")),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Rows {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
 /// Exact L2 index over row-major vectors.
 #[derive(Debug, Clone)]
 pub struct ExactIndex {
-    data: Vec<f32>,
+    rows: Rows,
+    len: usize,
     dim: usize,
 }
 
@@ -66,17 +101,58 @@ impl ExactIndex {
         if data.iter().any(|v| !v.is_finite()) {
             return Err(IndexError::NotFinite);
         }
-        Ok(Self { data, dim })
+        Ok(Self {
+            len: data.len() / dim,
+            rows: Rows::F32(data),
+            dim,
+        })
+    }
+
+    /// The same rows stored at `precision` (values beyond f16's range saturate to +-65504,
+    /// so every row stays finite).
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.set_precision(precision);
+        self
+    }
+
+    /// Converts the stored rows to `precision` in place.
+    pub fn set_precision(&mut self, precision: Precision) {
+        let rows = std::mem::replace(&mut self.rows, Rows::F32(Vec::new()));
+        self.rows = match (rows, precision) {
+            (Rows::F32(v), Precision::F16) => Rows::F16(
+                v.iter()
+                    .map(|&x| f16::from_f32(x.clamp(-f16::MAX.to_f32(), f16::MAX.to_f32())))
+                    .collect(),
+            ),
+            (Rows::F16(v), Precision::F32) => Rows::F32(v.iter().map(|x| x.to_f32()).collect()),
+            (rows, _) => rows,
+        };
+    }
+
+    /// How the rows are stored.
+    pub fn precision(&self) -> Precision {
+        match self.rows {
+            Rows::F32(_) => Precision::F32,
+            Rows::F16(_) => Precision::F16,
+        }
+    }
+
+    /// Bytes the rows occupy.
+    pub fn bytes(&self) -> usize {
+        match &self.rows {
+            Rows::F32(v) => v.len() * 4,
+            Rows::F16(v) => v.len() * 2,
+        }
     }
 
     /// Number of indexed vectors.
     pub fn len(&self) -> usize {
-        self.data.len() / self.dim
+        self.len
     }
 
     /// True when nothing is indexed.
     pub fn is_empty(&self) -> bool {
-        self.data.is_empty()
+        self.len == 0
     }
 
     /// Vector dimension.
@@ -84,19 +160,59 @@ impl ExactIndex {
         self.dim
     }
 
-    /// Row `i`.
-    pub fn row(&self, i: usize) -> &[f32] {
-        &self.data[i * self.dim..(i + 1) * self.dim]
+    /// Row `i` as f32 (borrowed when stored as f32).
+    pub fn row(&self, i: usize) -> Cow<'_, [f32]> {
+        let span = i * self.dim..(i + 1) * self.dim;
+        match &self.rows {
+            Rows::F32(v) => Cow::Borrowed(&v[span]),
+            Rows::F16(v) => Cow::Owned(v[span].iter().map(|x| x.to_f32()).collect()),
+        }
     }
 
     /// L2 distance from `query` to row `i`.
     pub fn distance(&self, query: &[f32], i: usize) -> f32 {
-        squared_l2(query, self.row(i)).sqrt()
+        self.squared_distance(query, i).sqrt()
     }
 
-    /// All rows, row-major.
-    pub fn data(&self) -> &[f32] {
-        &self.data
+    fn squared_distance(&self, query: &[f32], i: usize) -> f32 {
+        let span = i * self.dim..(i + 1) * self.dim;
+        match &self.rows {
+            Rows::F32(v) => squared_l2(query, &v[span]),
+            Rows::F16(v) => squared_l2_f16(query, &v[span]),
+        }
+    }
+
+    /// L2 distance between rows `i` and `j`, without allocating.
+    fn row_distance(&self, i: usize, j: usize) -> f32 {
+        let span = |r: usize| r * self.dim..(r + 1) * self.dim;
+        match &self.rows {
+            Rows::F32(v) => squared_l2(&v[span(i)], &v[span(j)]).sqrt(),
+            Rows::F16(v) => {
+                let mut buf = [0f32; 256];
+                v[span(i)]
+                    .chunks(256)
+                    .zip(v[span(j)].chunks(256))
+                    .map(|(x, y)| {
+                        let x32 = &mut buf[..x.len()];
+                        x.convert_to_f32_slice(x32);
+                        squared_l2_f16(x32, y)
+                    })
+                    .sum::<f32>()
+                    .sqrt()
+            }
+        }
+    }
+
+    /// All rows, row-major, as f32 (borrowed when stored as f32).
+    pub fn data(&self) -> Cow<'_, [f32]> {
+        match &self.rows {
+            Rows::F32(v) => Cow::Borrowed(v),
+            Rows::F16(v) => {
+                let mut out = vec![0f32; v.len()];
+                v.convert_to_f32_slice(&mut out);
+                Cow::Owned(out)
+            }
+        }
     }
 
     /// The `k` nearest rows to `query`, closest first, skipping rows for which `exclude` holds.
@@ -108,10 +224,18 @@ impl ExactIndex {
         exclude: impl Fn(usize) -> bool,
     ) -> Result<Vec<Neighbor>, IndexError> {
         check_query(query, self.dim)?;
-        let mut candidates: Vec<(f32, usize)> = (0..self.len())
-            .filter(|&i| !exclude(i))
-            .map(|i| (squared_l2(query, self.row(i)), i))
-            .collect();
+        // One storage match per search, not per row, so each arm's loop is a plain kernel.
+        let d = self.dim;
+        let scan = |dist: &dyn Fn(usize) -> f32| -> Vec<(f32, usize)> {
+            (0..self.len)
+                .filter(|&i| !exclude(i))
+                .map(|i| (dist(i), i))
+                .collect()
+        };
+        let mut candidates = match &self.rows {
+            Rows::F32(v) => scan(&|i| squared_l2(query, &v[i * d..(i + 1) * d])),
+            Rows::F16(v) => scan(&|i| squared_l2_f16(query, &v[i * d..(i + 1) * d])),
+        };
         if candidates.len() < k {
             return Err(IndexError::TooFewCandidates {
                 k,
@@ -142,7 +266,7 @@ impl ExactIndex {
     ) -> Result<Vec<Vec<Neighbor>>, IndexError> {
         (0..self.len())
             .into_par_iter()
-            .map(|i| self.search(self.row(i), k, |j| j == i || exclude(i, j)))
+            .map(|i| self.search(&self.row(i), k, |j| j == i || exclude(i, j)))
             .collect()
     }
 }
@@ -168,13 +292,22 @@ impl Default for HnswParams {
     }
 }
 
-/// One feature vector as an `instant-distance` point (L2 distance).
+/// An `instant-distance` point: a stored row (by reference, so the graph holds no second copy
+/// of the vectors) or a query.
 #[derive(Clone)]
-struct Feature(Vec<f32>);
+enum Feature {
+    Row(Arc<ExactIndex>, usize),
+    Query(Vec<f32>),
+}
 
 impl instant_distance::Point for Feature {
     fn distance(&self, other: &Self) -> f32 {
-        squared_l2(&self.0, &other.0).sqrt()
+        match (self, other) {
+            (Feature::Row(rows, i), Feature::Row(_, j)) => rows.row_distance(*i, *j),
+            (Feature::Row(rows, i), Feature::Query(q))
+            | (Feature::Query(q), Feature::Row(rows, i)) => rows.distance(q, *i),
+            (Feature::Query(a), Feature::Query(b)) => squared_l2(a, b).sqrt(),
+        }
     }
 }
 
@@ -188,9 +321,9 @@ pub struct HnswIndex {
 
 impl HnswIndex {
     /// Builds the graph over the rows of `exact` (parallel over the cores).
-    pub fn build(exact: &ExactIndex, params: HnswParams) -> Self {
+    pub fn build(exact: &Arc<ExactIndex>, params: HnswParams) -> Self {
         let points: Vec<Feature> = (0..exact.len())
-            .map(|i| Feature(exact.row(i).to_vec()))
+            .map(|i| Feature::Row(Arc::clone(exact), i))
             .collect();
         let values: Vec<usize> = (0..exact.len()).collect();
         let map = instant_distance::Builder::default()
@@ -228,7 +361,7 @@ impl HnswIndex {
         let mut search = instant_distance::Search::default();
         let found: Vec<Neighbor> = self
             .map
-            .search(&Feature(query.to_vec()), &mut search)
+            .search(&Feature::Query(query.to_vec()), &mut search)
             .take(k)
             .map(|item| Neighbor {
                 index: *item.value,
@@ -257,6 +390,20 @@ fn check_query(query: &[f32], dim: usize) -> Result<(), IndexError> {
         return Err(IndexError::NotFinite);
     }
     Ok(())
+}
+
+/// Squared L2 distance to an f16 row, converted a block at a time on the stack (F16C when the CPU
+/// has it) so the f32 kernel below does the arithmetic.
+fn squared_l2_f16(a: &[f32], b: &[f16]) -> f32 {
+    let mut buf = [0f32; 256];
+    a.chunks(256)
+        .zip(b.chunks(256))
+        .map(|(x, y)| {
+            let y32 = &mut buf[..y.len()];
+            y.convert_to_f32_slice(y32);
+            squared_l2(x, y32)
+        })
+        .sum()
 }
 
 /// Squared L2 distance; eight independent accumulators let the compiler vectorise the loop.
@@ -330,17 +477,17 @@ mod tests {
                 data.push(c + ((i * 31 + d * 7) % 97) as f32 / 970.0);
             }
         }
-        let exact = ExactIndex::new(data, 16).unwrap();
+        let exact = Arc::new(ExactIndex::new(data, 16).unwrap());
         let hnsw = HnswIndex::build(&exact, HnswParams::default());
         let (mut hit, mut total) = (0, 0);
         for q in (0..2000).step_by(37) {
             let truth: Vec<usize> = exact
-                .search(exact.row(q), 10, |_| false)
+                .search(&exact.row(q), 10, |_| false)
                 .unwrap()
                 .iter()
                 .map(|n| n.index)
                 .collect();
-            let found = hnsw.search(exact.row(q), 10).unwrap();
+            let found = hnsw.search(&exact.row(q), 10).unwrap();
             assert!(found.windows(2).all(|w| w[0].distance <= w[1].distance));
             hit += found.iter().filter(|n| truth.contains(&n.index)).count();
             total += 10;
@@ -348,7 +495,42 @@ mod tests {
         let recall = hit as f64 / total as f64;
         assert!(recall > 0.9, "recall@10 {recall}");
         assert!(hnsw.search(&[0.0; 3], 1).is_err());
-        assert!(hnsw.search(exact.row(0), 101).is_err());
+        assert!(hnsw.search(&exact.row(0), 101).is_err());
+    }
+
+    #[test]
+    fn f16_rows_give_f32_distances_to_half_precision() {
+        let data: Vec<f32> = (0..64 * 300)
+            .map(|i| ((i * 7919) % 1000) as f32 / 37.0)
+            .collect();
+        let full = ExactIndex::new(data.clone(), 300).unwrap();
+        let half = full.clone().with_precision(Precision::F16);
+        assert_eq!(half.precision(), Precision::F16);
+        assert_eq!(half.bytes() * 2, full.bytes());
+        let q = &data[5 * 300..6 * 300];
+        for i in 0..64 {
+            let (a, b) = (full.distance(q, i), half.distance(q, i));
+            // Each stored value moves by at most 2^-11 of itself (11 significant bits), so the
+            // distance moves by at most the norm of that rounding: sqrt(dim) * max|v| * 2^-11.
+            let bound = (300f32).sqrt() * (999.0 / 37.0) * 2f32.powi(-11);
+            assert!((a - b).abs() <= bound, "row {i}: {a} vs {b}");
+            assert!((half.row_distance(5, i) - half.distance(&half.row(5), i)).abs() < 1e-3);
+        }
+        assert_eq!(half.search(q, 1, |_| false).unwrap()[0].index, 5);
+        // Out-of-range values saturate instead of becoming infinite.
+        let big = ExactIndex::new(vec![1e6, -1e6], 2)
+            .unwrap()
+            .with_precision(Precision::F16);
+        assert!(big.row(0).iter().all(|v| v.is_finite()));
+        let back = half.with_precision(Precision::F32);
+        assert!(
+            back.data()
+                .iter()
+                .zip(&data)
+                .all(|(a, b)| (a - b).abs() <= 1e-3 * b.abs().max(1.0))
+        );
+        assert_eq!("f16".parse::<Precision>(), Ok(Precision::F16));
+        assert!("f8".parse::<Precision>().is_err());
     }
 
     #[test]

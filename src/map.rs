@@ -4,6 +4,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -12,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::backbone::BackboneKind;
 use crate::graph::Neighborhoods;
 use crate::image::Preprocess;
-use crate::index::{ExactIndex, IndexError, Neighbor};
+use crate::index::{ExactIndex, IndexError, Neighbor, Precision};
 use crate::model::layers::Adjacency;
 use crate::model::{LayerKind, NodePose, NodePoseConfig};
 use crate::pose::{Pose, PoseError};
@@ -176,7 +177,7 @@ pub struct Map {
     pub manifest: Manifest,
     members: Vec<Member>,
     mlp: Vec<Member>,
-    index: ExactIndex,
+    index: Arc<ExactIndex>,
     poses: Vec<Pose>,
     frame_ids: Vec<String>,
     neighbors: Vec<u32>,
@@ -272,7 +273,7 @@ impl Map {
         let standardize = manifest
             .train
             .standardize
-            .then(|| crate::model::Standardize::fit(index.data(), manifest.input_dim));
+            .then(|| crate::model::Standardize::fit(&index.data(), manifest.input_dim));
         let mut caches = caches.map(Vec::into_iter);
         let mut members = Vec::with_capacity(model_tensors.len());
         for tensors in model_tensors {
@@ -281,7 +282,7 @@ impl Map {
                 Some(c) => c,
                 None => {
                     let input = match &standardize {
-                        Some(s) => s.apply(index.data()),
+                        Some(s) => s.apply(&index.data()),
                         None => index.data().to_vec(),
                     };
                     let x = Tensor::from_slice(&input, (n, manifest.input_dim), &Device::Cpu)?;
@@ -310,7 +311,7 @@ impl Map {
             manifest,
             members,
             mlp,
-            index,
+            index: Arc::new(index),
             poses,
             frame_ids,
             neighbors,
@@ -351,6 +352,14 @@ impl Map {
     /// The training features.
     pub fn index(&self) -> &ExactIndex {
         &self.index
+    }
+
+    /// Stores the training features at `precision` (f16 halves them); drops an HNSW graph,
+    /// which the next [`Map::use_hnsw`] rebuilds over the converted rows.
+    pub fn store_features(&mut self, precision: Precision) {
+        // Without the graph's references the rows are ours alone: converted in place, no copy.
+        self.hnsw = None;
+        Arc::make_mut(&mut self.index).set_precision(precision);
     }
 
     /// Switches this map's search to an HNSW graph built over its training features.
@@ -403,7 +412,7 @@ impl Map {
         let dev = Device::Cpu;
         tensors.insert(
             "train.features".into(),
-            Tensor::from_slice(self.index.data(), (n, self.index.dim()), &dev)?,
+            Tensor::from_slice(&self.index.data(), (n, self.index.dim()), &dev)?,
         );
         let poses: Vec<f64> = self
             .poses
@@ -743,7 +752,7 @@ impl Map {
         let k = self.manifest.k;
         let n = self.len();
         let b = features.len() / dim;
-        let mut all = self.model_input(self.index.data());
+        let mut all = self.model_input(&self.index.data());
         all.extend(self.model_input(features));
         let mut nb = self.neighbors.clone();
         for q in features.chunks_exact(dim) {

@@ -329,7 +329,7 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
     // Each node's first graph neighbour already skips its own +-T frames: the distance a query
     // from another moment has to the map, which is what the confidence threshold judges.
     let mut far_dist: Vec<f32> = (0..index.len())
-        .map(|i| index.distance(index.row(i), graph.row(i)[0] as usize))
+        .map(|i| index.distance(&index.row(i), graph.row(i)[0] as usize))
         .collect();
     far_dist.sort_by(f32::total_cmp);
     let p95 = far_dist[(far_dist.len() * 95 / 100).min(far_dist.len() - 1)];

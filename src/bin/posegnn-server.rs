@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use posegnn::backbone::weights;
 use posegnn::cli::LogFormat;
-use posegnn::index::HnswParams;
+use posegnn::index::{HnswParams, Precision};
 use posegnn::service::{BatchConfig, Limits, LoadOptions, ServerConfig, serve};
 use tokio::net::TcpListener;
 
@@ -58,6 +58,9 @@ struct Args {
     /// HNSW candidate list while searching (at least the largest k used).
     #[arg(long, env = "POSEGNN_HNSW_EF_SEARCH", default_value_t = 100)]
     hnsw_ef_search: usize,
+    /// How training features are kept in memory: f32, or f16 (half the memory, see BENCHMARKS.md).
+    #[arg(long, env = "POSEGNN_INDEX_PRECISION", default_value = "f32")]
+    index_precision: Precision,
     /// After SIGINT/SIGTERM, how long in-flight requests may take to finish, milliseconds.
     #[arg(long, env = "POSEGNN_SHUTDOWN_GRACE_MS", default_value_t = 10_000)]
     shutdown_grace_ms: u64,
@@ -100,6 +103,7 @@ async fn main() -> Result<()> {
                 ef_search: a.hnsw_ef_search.max(a.max_k),
                 seed: 0,
             },
+            precision: a.index_precision,
         },
         batch: BatchConfig {
             max_batch: a.max_batch,

@@ -5,7 +5,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use crate::backbone::{self, Backbone, BackboneKind, weights};
-use crate::index::HnswParams;
+use crate::index::{HnswParams, Precision};
 use crate::map::{MANIFEST_FILE, Map, MapError};
 
 /// A map ready to serve.
@@ -29,6 +29,8 @@ pub struct LoadOptions {
     pub hnsw_threshold: usize,
     /// HNSW parameters.
     pub hnsw: HnswParams,
+    /// How training features are kept in memory (f16 halves them, see BENCHMARKS.md).
+    pub precision: Precision,
 }
 
 /// One distinct backbone and the weights it was loaded from.
@@ -189,6 +191,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
             }
         };
         let mut map = Map::load(&path, Some(&manifest.weights_sha256)).map_err(wrap)?;
+        map.store_features(opts.precision);
         if map.len() > opts.hnsw_threshold {
             map.use_hnsw(opts.hnsw);
         }
@@ -196,6 +199,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
             map = %id,
             images = map.len(),
             search = map.search_kind(),
+            feature_mib = map.index().bytes() as f64 / (1 << 20) as f64,
             version = map.version(),
             "loaded map"
         );
