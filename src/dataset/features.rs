@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use sha2::{Digest, Sha256};
 
 use super::Frame;
@@ -140,18 +140,13 @@ pub fn extract(
         .collect();
     if !missing.is_empty() {
         let bar = if progress {
-            ProgressBar::new(missing.len() as u64)
+            crate::cli::progress_bar(
+                missing.len() as u64,
+                format!("extracting {} features", backbone.kind()),
+            )
         } else {
             ProgressBar::hidden()
         };
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{msg} [{bar:30}] {pos}/{len} frames, {per_sec}, eta {eta}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-        );
-        bar.set_message(format!("extracting {} features", backbone.kind()));
         let pre = backbone.preprocess();
         for chunk in missing.chunks(batch_size.max(1)) {
             let images = chunk

@@ -4,6 +4,7 @@
 pub mod cambridge;
 pub mod features;
 pub mod seven_scenes;
+pub mod synthetic;
 
 use std::path::{Path, PathBuf};
 
