@@ -157,8 +157,11 @@ fn register_font() -> bool {
     })
 }
 
-/// Draws the report PNG: top view (x, z: 7-Scenes' y axis is vertical) of the ground-truth and predicted test trajectories,
-/// and the cumulative translation-error curves of the model and both baselines.
+/// Draws the report PNG: top view of the ground-truth and predicted test trajectories, and the
+/// cumulative translation-error curves of the model and both baselines.
+///
+/// The top view drops the axis along which the ground truth varies least: a hand-held camera
+/// keeps its height, and datasets disagree on which axis is vertical (7-Scenes: y; a z-up map: z).
 pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Result<(), PlotError> {
     use plotters::prelude::*;
     let err = |e: &dyn std::fmt::Display| PlotError {
@@ -175,16 +178,29 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
         RGBColor(44, 160, 44),
     ];
 
+    let extent = |axis: usize| {
+        let v = truth.iter().map(|p| p.position[axis]);
+        v.clone().fold(f64::MIN, f64::max) - v.fold(f64::MAX, f64::min)
+    };
+    let vertical = (0..3)
+        .min_by(|&a, &b| extent(a).total_cmp(&extent(b)))
+        .unwrap_or(1);
+    let (ax, ay) = match vertical {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    };
+    let names = ["x", "y", "z"];
     // Top view: equal scale on both axes so the trajectory is not distorted.
     let all = truth
         .iter()
         .chain(predicted.iter().flat_map(|(_, p)| p.iter()));
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for p in all {
-        x0 = x0.min(p.position[0]);
-        x1 = x1.max(p.position[0]);
-        y0 = y0.min(p.position[2]);
-        y1 = y1.max(p.position[2]);
+        x0 = x0.min(p.position[ax]);
+        x1 = x1.max(p.position[ax]);
+        y0 = y0.min(p.position[ay]);
+        y1 = y1.max(p.position[ay]);
     }
     let span = (x1 - x0).max(y1 - y0).max(0.1) * 0.55;
     let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
@@ -193,7 +209,10 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
     if text {
         builder
             .caption(
-                "test trajectory, top view (x, z in metres)",
+                format!(
+                    "test trajectory, top view ({}, {} in metres)",
+                    names[ax], names[ay]
+                ),
                 ("sans-serif", 22),
             )
             .x_label_area_size(35)
@@ -210,7 +229,7 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
     let line = |poses: &[Pose]| {
         poses
             .iter()
-            .map(|p| (p.position[0], p.position[2]))
+            .map(|p| (p.position[ax], p.position[ay]))
             .collect::<Vec<_>>()
     };
     let series = chart
@@ -227,7 +246,7 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
             .draw_series(
                 poses
                     .iter()
-                    .map(|p| Circle::new((p.position[0], p.position[2]), 2, c.filled())),
+                    .map(|p| Circle::new((p.position[ax], p.position[ay]), 2, c.filled())),
             )
             .map_err(|e| err(&e))?;
         if text {

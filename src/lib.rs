@@ -8,6 +8,7 @@
 pub mod backbone;
 pub mod cli;
 pub mod dataset;
+pub mod demo;
 pub mod eval;
 pub mod graph;
 pub mod image;

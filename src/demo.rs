@@ -1,0 +1,378 @@
+//! The main job on the built-in default: fetch the backbone weights, generate the synthetic demo
+//! scene, train a map on it, serve it with `posegnn-server`'s code on a local port, localize the
+//! scene's test sequence through gRPC like any client would, report the errors, and stop.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use crate::backbone::BackboneKind;
+use crate::backbone::weights::{self, FetchOptions};
+use crate::dataset::seven_scenes::SplitFiles;
+use crate::dataset::synthetic::{self, SceneConfig};
+use crate::eval::Metrics;
+use crate::index::{HnswParams, Precision};
+use crate::model::{Aggregation, HIDDEN, LayerKind};
+use crate::pose::Pose;
+use crate::service::proto::relocalizer_client::RelocalizerClient;
+use crate::service::proto::{self, localize_request::Image};
+use crate::service::{BatchConfig, Limits, LoadOptions, ServerConfig};
+use crate::train::{MapOptions, TrainConfig};
+
+/// What the demo does, and where.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// Everything is written under here: `scene/`, `maps/demo/`, `plot.png`, `report.json`.
+    pub dir: PathBuf,
+    /// Where the backbone weights are looked for, and fetched to when missing.
+    pub weights_dir: PathBuf,
+    /// An EfficientNet-Lite0 weights file to use instead of looking in `weights_dir`.
+    pub weights: Option<PathBuf>,
+    /// The synthetic scene.
+    pub scene: SceneConfig,
+    /// Neighbours per node.
+    pub k: usize,
+    /// Training epochs.
+    pub epochs: usize,
+    /// Show progress bars.
+    pub progress: bool,
+    /// How missing weights are downloaded.
+    pub fetch: FetchOptions,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        Self {
+            dir: PathBuf::from("models/demo"),
+            weights_dir: weights::default_dir(),
+            weights: None,
+            scene: SceneConfig::default(),
+            k: 10,
+            epochs: 400,
+            progress: true,
+            fetch: FetchOptions::default(),
+        }
+    }
+}
+
+/// Why the demo stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    /// The weights could not be had.
+    #[error("backbone weights: {0}")]
+    Weights(#[from] weights::WeightsError),
+    /// The scene could not be written.
+    #[error("demo scene: {0}")]
+    Scene(#[from] synthetic::SceneError),
+    /// Training failed.
+    #[error("training: {0}")]
+    Build(#[from] Box<crate::train::BuildError>),
+    /// The map could not be saved.
+    #[error("saving the map: {0}")]
+    Map(#[from] crate::map::MapError),
+    /// Reading the scene back failed.
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    /// The server failed or did not come up.
+    #[error("server: {0}")]
+    Server(String),
+    /// A Localize call failed.
+    #[error("Localize {frame}: {status}")]
+    Localize {
+        /// The test frame.
+        frame: String,
+        /// The gRPC status.
+        status: Box<tonic::Status>,
+    },
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The plot could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] crate::eval::PlotError),
+}
+
+/// What the demo measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoReport {
+    /// The scene written.
+    pub scene_dir: PathBuf,
+    /// The map trained.
+    pub map_dir: PathBuf,
+    /// Ground truth against the answers, top view.
+    pub plot: PathBuf,
+    /// This report as JSON.
+    pub report_json: PathBuf,
+    /// Training images.
+    pub train_images: usize,
+    /// Test images localized.
+    pub test_images: usize,
+    /// The service's answers (the GNN) against ground truth.
+    pub served: Metrics,
+    /// The nearest training image's pose (from the neighbours the service returned).
+    pub nearest_neighbor: Metrics,
+    /// Median Localize round trip at the client, milliseconds.
+    pub median_rpc_ms: f64,
+    /// Seconds spent per step: weights, scene, train, serve (start-up), localize.
+    pub seconds: HashMap<&'static str, f64>,
+}
+
+/// Runs the demo end to end.
+pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
+    let mut seconds = HashMap::new();
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| DemoError::Io { path, source }
+    };
+    std::fs::create_dir_all(&opts.dir).map_err(io(&opts.dir))?;
+
+    let t = Instant::now();
+    let backbone = BackboneKind::EfficientNetLite0;
+    let weights_file = match &opts.weights {
+        Some(file) => file.clone(),
+        None => weights::fetch(backbone, &opts.weights_dir, &opts.fetch)?,
+    };
+    seconds.insert("weights", t.elapsed().as_secs_f64());
+
+    let t = Instant::now();
+    let scene_dir = opts.dir.join("scene");
+    ensure_scene(&scene_dir, &opts.scene, opts.progress)?;
+    seconds.insert("scene", t.elapsed().as_secs_f64());
+
+    let t = Instant::now();
+    let maps_dir = opts.dir.join("maps");
+    let map_dir = maps_dir.join("demo");
+    let built = crate::train::build_map(&MapOptions {
+        dataset: scene_dir.clone(),
+        split: SplitFiles::default(),
+        backbone,
+        weights: weights_file.clone(),
+        k: opts.k,
+        exclude_adjacent: 5,
+        train: TrainConfig {
+            kind: LayerKind::Wl,
+            aggregation: Aggregation::Mean,
+            hidden: HIDDEN.to_vec(),
+            alpha: 10.0,
+            epochs: opts.epochs,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            dropout: 0.0,
+            seed: 0,
+            standardize: true,
+            ensemble: 1,
+        },
+        validation_fraction: 0.0,
+        cache_dir: Some(opts.dir.join("cache")),
+        batch_size: 8,
+        progress: opts.progress,
+    })
+    .map_err(Box::new)?;
+    built.map.save(&map_dir)?;
+    let train_images = built.map.len();
+    seconds.insert("train", t.elapsed().as_secs_f64());
+
+    let split = crate::dataset::load(&scene_dir, &SplitFiles::default())?;
+    let train_poses: HashMap<String, Pose> =
+        split.train.iter().map(|f| (f.id.clone(), f.pose)).collect();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(io(&opts.dir))?;
+    let config = ServerConfig {
+        maps: maps_dir,
+        load: LoadOptions {
+            weights: vec![weights_file],
+            weights_dir: opts.weights_dir.clone(),
+            hnsw_threshold: 20_000,
+            hnsw: HnswParams::default(),
+            precision: Precision::F32,
+        },
+        batch: BatchConfig {
+            max_batch: 8,
+            max_wait: Duration::from_micros(1000),
+            capacity: 64,
+        },
+        limits: Limits::default(),
+        shutdown_grace: Duration::from_secs(5),
+    };
+    let (served, nearest, rpc_ms, startup_s, localize_s) =
+        runtime.block_on(serve_and_localize(config, &split.test, &train_poses))?;
+    seconds.insert("serve", startup_s);
+    seconds.insert("localize", localize_s);
+
+    let truth: Vec<Pose> = split.test.iter().map(|f| f.pose).collect();
+    let plot = opts.dir.join("plot.png");
+    crate::eval::plot(
+        &plot,
+        &truth,
+        &[("posegnn (gRPC)", &served), ("nearest neighbour", &nearest)],
+    )?;
+    let report_json = opts.dir.join("report.json");
+    let report = DemoReport {
+        scene_dir,
+        map_dir,
+        plot,
+        report_json: report_json.clone(),
+        train_images,
+        test_images: truth.len(),
+        served: Metrics::new(&served, &truth),
+        nearest_neighbor: Metrics::new(&nearest, &truth),
+        median_rpc_ms: median(rpc_ms),
+        seconds,
+    };
+    let json = serde_json::to_string_pretty(&report).unwrap_or_default();
+    std::fs::write(&report_json, json).map_err(io(&report_json))?;
+    Ok(report)
+}
+
+/// Writes the scene unless the same one (same README line, so same config) is already there.
+fn ensure_scene(dir: &Path, config: &SceneConfig, progress: bool) -> Result<(), DemoError> {
+    let stamp = dir.join("config.json");
+    let wanted = format!("{config:?}");
+    if std::fs::read_to_string(&stamp).is_ok_and(|s| s == wanted) {
+        tracing::info!(dir = %dir.display(), "demo scene already generated");
+        return Ok(());
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|source| DemoError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    }
+    let total = (config.train_sequences + config.test_sequences) * config.frames;
+    let bar = if progress {
+        crate::cli::progress_bar(total as u64, "rendering the demo scene")
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    synthetic::write(dir, config, || bar.inc(1))?;
+    bar.finish_and_clear();
+    std::fs::write(&stamp, wanted).map_err(|source| DemoError::Io {
+        path: stamp.clone(),
+        source,
+    })?;
+    Ok(())
+}
+
+type Served = (Vec<Pose>, Vec<Pose>, Vec<f64>, f64, f64);
+
+/// Starts the server on a free local port, waits for SERVING, sends every test frame as an
+/// encoded PNG, and stops the server gracefully.
+async fn serve_and_localize(
+    config: ServerConfig,
+    test: &[crate::dataset::Frame],
+    train_poses: &HashMap<String, Pose>,
+) -> Result<Served, DemoError> {
+    let server_err = |e: &dyn std::fmt::Display| DemoError::Server(e.to_string());
+    let t = Instant::now();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .map_err(|e| server_err(&e))?;
+    let addr = listener.local_addr().map_err(|e| server_err(&e))?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(crate::service::serve(config, listener, None, async {
+        let _ = stopped.await;
+    }));
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .map_err(|e| server_err(&e))?
+        .connect()
+        .await
+        .map_err(|e| server_err(&e))?;
+    wait_serving(channel.clone(), &server).await?;
+    let startup_s = t.elapsed().as_secs_f64();
+    tracing::info!(%addr, "demo server serving");
+
+    let t = Instant::now();
+    let mut client = RelocalizerClient::new(channel);
+    let (mut served, mut nearest, mut rpc_ms) = (Vec::new(), Vec::new(), Vec::new());
+    for frame in test {
+        let bytes = std::fs::read(&frame.image).map_err(|source| DemoError::Io {
+            path: frame.image.clone(),
+            source,
+        })?;
+        let sent = Instant::now();
+        let answer = client
+            .localize(proto::LocalizeRequest {
+                image: Some(Image::Encoded(bytes)),
+                request_id: frame.id.clone(),
+                return_neighbors: true,
+                ..Default::default()
+            })
+            .await
+            .map_err(|status| DemoError::Localize {
+                frame: frame.id.clone(),
+                status: Box::new(status),
+            })?
+            .into_inner();
+        rpc_ms.push(sent.elapsed().as_secs_f64() * 1e3);
+        let bad = |what: &str| DemoError::Server(format!("{}: {what}", frame.id));
+        let pose = answer.pose.ok_or_else(|| bad("answer without a pose"))?;
+        let (p, q) = (
+            pose.position.ok_or_else(|| bad("no position"))?,
+            pose.orientation.ok_or_else(|| bad("no orientation"))?,
+        );
+        served.push(
+            Pose::new([p.x, p.y, p.z], [q.w, q.x, q.y, q.z])
+                .map_err(|e| bad(&format!("invalid pose: {e}")))?,
+        );
+        let first = answer
+            .neighbors
+            .first()
+            .and_then(|n| train_poses.get(&n.frame_id))
+            .ok_or_else(|| bad("no known nearest neighbour"))?;
+        nearest.push(*first);
+    }
+    let localize_s = t.elapsed().as_secs_f64();
+    let _ = stop.send(());
+    server
+        .await
+        .map_err(|e| server_err(&e))?
+        .map_err(|e| server_err(&e))?;
+    Ok((served, nearest, rpc_ms, startup_s, localize_s))
+}
+
+/// Polls grpc.health.v1 until the relocalizer is SERVING (the maps load and warm up first).
+async fn wait_serving(
+    channel: tonic::transport::Channel,
+    server: &tokio::task::JoinHandle<Result<(), crate::service::ServerError>>,
+) -> Result<(), DemoError> {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let mut health = HealthClient::new(channel);
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while Instant::now() < deadline {
+        if server.is_finished() {
+            return Err(DemoError::Server(
+                "the server stopped while loading the map (see the log above)".into(),
+            ));
+        }
+        let status = health
+            .check(HealthCheckRequest {
+                service: crate::service::SERVICE_NAME.into(),
+            })
+            .await
+            .map(|r| r.into_inner().status);
+        if status.is_ok_and(|s| s == ServingStatus::Serving as i32) {
+            return Ok(());
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    Err(DemoError::Server("not SERVING after 300 s".into()))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
