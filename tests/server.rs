@@ -339,6 +339,22 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
         "{names:?}"
     );
 
+    // The container health probe built from the project agrees.
+    let probe = |addr: &str, service: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_posegnn-health"))
+            .args(["--addr", addr, "--service", service, "--timeout-ms", "2000"])
+            .output()
+            .unwrap()
+    };
+    let ok = probe(&server.addr.to_string(), "");
+    assert!(ok.status.success(), "{ok:?}");
+    assert_eq!(String::from_utf8_lossy(&ok.stdout).trim(), "SERVING");
+    let unknown = probe(&server.addr.to_string(), "no.such.Service");
+    assert!(!unknown.status.success(), "{unknown:?}");
+    let closed = probe("127.0.0.1:1", "");
+    assert!(!closed.status.success());
+    assert!(String::from_utf8_lossy(&closed.stderr).contains("cannot connect"));
+
     // One request, then its stages and count show on /metrics.
     let frames = test_frames(f);
     client
