@@ -317,12 +317,61 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
     .map_err(Box::new)?;
     let dim = backbone.feature_dim();
     let (train_features, val_features) = all.split_at(train_frames.len() * dim);
+    let from = Extracted {
+        train_frames: &train_frames,
+        train_features,
+        val_frames: &val_frames,
+        val_features,
+        dim,
+        weights_sha256,
+        preprocess: backbone.preprocess(),
+    };
+    build_map_from_features(opts, from)
+}
 
+/// Features already extracted for a map: the training frames' (and validation frames') rows.
+pub struct Extracted<'a> {
+    /// The frames the map is built from.
+    pub train_frames: &'a [crate::dataset::Frame],
+    /// Their features, row-major.
+    pub train_features: &'a [f32],
+    /// Held-out frames to report on (may be empty).
+    pub val_frames: &'a [crate::dataset::Frame],
+    /// Their features.
+    pub val_features: &'a [f32],
+    /// Feature dimension.
+    pub dim: usize,
+    /// SHA-256 of the backbone weights the features came from.
+    pub weights_sha256: String,
+    /// The backbone's preprocessing, recorded in the manifest.
+    pub preprocess: crate::image::Preprocess,
+}
+
+/// The part of [`build_map`] after feature extraction: training graph, both ensembles, manifest
+/// and map. Separate so maps of any size can be built from given features (memory benchmarks).
+pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Built, BuildError> {
+    let Extracted {
+        train_frames,
+        train_features,
+        val_frames,
+        val_features,
+        dim,
+        weights_sha256,
+        preprocess,
+    } = x;
+    if train_frames.len() <= opts.k || train_features.len() != train_frames.len() * dim {
+        return Err(BuildError::Options(format!(
+            "K = {} needs more than {} training images, with {} features each",
+            opts.k,
+            train_frames.len(),
+            dim
+        )));
+    }
     let index = ExactIndex::new(train_features.to_vec(), dim)?;
     let exclusion = Exclusion {
         adjacent: opts.exclude_adjacent,
     };
-    let graph = training_graph(&index, &train_frames, opts.k, exclusion)?;
+    let graph = training_graph(&index, train_frames, opts.k, exclusion)?;
     let nn1 = index.self_knn(1, |_, _| false)?;
     let mut nn_dist: Vec<f32> = nn1.iter().map(|r| r[0].distance).collect();
     nn_dist.sort_by(f32::total_cmp);
@@ -359,7 +408,7 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
         model: "node-pose".into(),
         backbone: opts.backbone,
         weights_sha256,
-        preprocess: backbone.preprocess(),
+        preprocess,
         k: opts.k,
         exclude_adjacent: opts.exclude_adjacent,
         input_dim: dim,
