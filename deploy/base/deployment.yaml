@@ -63,7 +63,7 @@ spec:
               protocol: TCP
           # BENCHMARKS.md: EfficientNet-Lite0 with a 30-image map peaks at 247 MB RSS with
           # batching (136 MB without), and the backbone keeps 2 cores busy. Each training image
-          # adds ~5 KiB of features (1280 floats), twice that above the HNSW threshold.
+          # adds ~6.7 KiB (a 2x10^4-image map: 175 MiB serving, 303 MiB peak under load).
           # No CPU limit: throttling would add latency; RAYON_NUM_THREADS bounds the backbone.
           resources:
             requests:
