@@ -423,6 +423,65 @@ impl candle_core::CustomOp1 for Im2Col {
     }
 }
 
+/// Max pooling over k x k windows with implicit -inf padding (PyTorch's `MaxPool2d(k, s, p)`),
+/// one pass over each plane. candle has no padded max pool: padding first copies the whole
+/// activation twice (`pad_with_zeros` on each axis) before the pool reads it again.
+#[derive(Debug, Clone, Copy)]
+struct MaxPool {
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl candle_core::CustomOp1 for MaxPool {
+    fn name(&self) -> &'static str {
+        "max-pool-padded"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        let CpuStorage::F32(x) = storage else {
+            candle_core::bail!("max pool: only f32 is implemented");
+        };
+        let Some((x0, x1)) = layout.contiguous_offsets() else {
+            candle_core::bail!("max pool: the input must be contiguous");
+        };
+        let (k, s, p) = (self.k, self.stride, self.pad);
+        if h + 2 * p < k || w + 2 * p < k || s == 0 || p >= k {
+            candle_core::bail!("max pool: window {k}, stride {s}, padding {p} on {h}x{w}");
+        }
+        let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+        let x = &x[x0..x1];
+        let mut out = vec![0f32; n * c * oh * ow];
+        out.par_chunks_mut(oh * ow)
+            .enumerate()
+            .for_each(|(plane, dst)| {
+                let src = &x[plane * h * w..(plane + 1) * h * w];
+                for oy in 0..oh {
+                    // The window's rows and columns clipped to the image: padding never wins.
+                    let (y0, y1) = ((oy * s).saturating_sub(p), (oy * s + k - p).min(h));
+                    for ox in 0..ow {
+                        let (xa, xb) = ((ox * s).saturating_sub(p), (ox * s + k - p).min(w));
+                        let mut m = f32::NEG_INFINITY;
+                        for row in src[y0 * w..y1 * w].chunks_exact(w) {
+                            for &v in &row[xa..xb] {
+                                m = m.max(v);
+                            }
+                        }
+                        dst[oy * ow + ox] = m;
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+}
+
+/// `MaxPool2d(k, stride, pad)` on an (N, C, H, W) f32 tensor, padding as -inf.
+pub fn max_pool2d(x: &Tensor, k: usize, stride: usize, pad: usize) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op1_no_bwd(&MaxPool { k, stride, pad })
+}
+
 /// A dense k x k convolution as im2col ([`Im2Col`]) and one matrix product per batch.
 fn im2col_conv(x: &Tensor, weight: &Tensor, stride: usize, padding: Padding) -> Result<Tensor> {
     let (n, _, h, w) = x.dims4()?;
@@ -497,6 +556,32 @@ pub fn check_input(x: &Tensor) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn padded_max_pool_matches_explicit_minus_infinity_padding() {
+        let x = Tensor::randn(0f32, 1., (2, 3, 11, 10), &Device::Cpu).unwrap();
+        let ours = max_pool2d(&x, 3, 2, 1).unwrap();
+        // Reference: pad with a value below every input, then candle's unpadded pool.
+        let low = (x.min_all().unwrap().to_scalar::<f32>().unwrap() - 1.0) as f64;
+        let padded = x
+            .pad_with_zeros(2, 1, 1)
+            .unwrap()
+            .pad_with_zeros(3, 1, 1)
+            .unwrap();
+        let mask = Tensor::ones((2, 3, 11, 10), candle_core::DType::F32, &Device::Cpu)
+            .unwrap()
+            .pad_with_zeros(2, 1, 1)
+            .unwrap()
+            .pad_with_zeros(3, 1, 1)
+            .unwrap();
+        // Where the mask is 0 (padding) put `low`, elsewhere the input.
+        let filled =
+            ((&padded * &mask).unwrap() + ((1.0 - &mask).unwrap() * low).unwrap()).unwrap();
+        let want = filled.max_pool2d_with_stride(3, 2).unwrap();
+        assert_eq!(ours.dims(), want.dims());
+        assert_eq!(max_abs_diff(&ours, &want), 0.0);
+        assert!(max_pool2d(&x, 3, 2, 3).is_err());
+    }
     use super::*;
     use candle_core::Device;
 

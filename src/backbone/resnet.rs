@@ -113,12 +113,7 @@ impl ResNet50 {
     pub fn forward(&self, x: &Tensor) -> Result<Features> {
         conv::check_input(x)?;
         let x = self.conv1.forward_act(x, Act::Relu)?;
-        // Max pooling with padding 1: after the ReLU every value is >= 0, so zero padding
-        // selects exactly what PyTorch's implicit -inf padding would.
-        let mut x = x
-            .pad_with_zeros(2, 1, 1)?
-            .pad_with_zeros(3, 1, 1)?
-            .max_pool2d_with_stride(3, 2)?;
+        let mut x = conv::max_pool2d(&x, 3, 2, 1)?;
         for layer in &self.layers {
             for block in layer {
                 x = block.forward(&x)?;
