@@ -77,6 +77,19 @@ pub enum MapError {
         /// Why.
         source: candle_core::Error,
     },
+    /// The tensor file is not the one the manifest was written with (truncated, bit-flipped,
+    /// or replaced).
+    #[error(
+        "{path}: corrupt map: its SHA-256 is {found}, the manifest recorded {expected} (truncated, damaged or replaced file)"
+    )]
+    Corrupt {
+        /// The tensor file.
+        path: PathBuf,
+        /// Checksum recorded in the manifest.
+        expected: String,
+        /// Checksum of the file as read.
+        found: String,
+    },
     /// A query's K is out of range.
     #[error("k must be between 1 and {max}, got {k}")]
     BadK {
@@ -149,6 +162,10 @@ pub struct Manifest {
     pub training: TrainingSummary,
     /// The GNN and both baselines on the frames held out of training, if any were.
     pub validation: Option<crate::eval::Report>,
+    /// SHA-256 of `map.safetensors`, written by [`Map::save`] and checked by [`Map::load`]
+    /// (absent in maps written before it existed, which load unchecked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tensors_sha256: Option<String>,
 }
 
 /// One localized query.
@@ -184,6 +201,11 @@ pub struct Map {
     standardize: Option<crate::model::Standardize>,
     hnsw: Option<crate::index::HnswIndex>,
     version: String,
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    format!("{:x}", sha2::Sha256::digest(bytes))
 }
 
 fn varmap_tensors(varmap: &VarMap) -> candle_core::Result<HashMap<String, Tensor>> {
@@ -437,9 +459,16 @@ impl Map {
                 source,
             }
         })?;
+        // The checksum of the bytes as written, so `load` can tell a damaged file from this one.
+        let written = std::fs::read(&tensor_path).map_err(io(&tensor_path))?;
+        let manifest = Manifest {
+            tensors_sha256: Some(sha256_hex(&written)),
+            ..self.manifest.clone()
+        };
+        drop(written);
         let manifest_path = tmp.join(MANIFEST_FILE);
         let json =
-            serde_json::to_string_pretty(&self.manifest).map_err(|source| MapError::Manifest {
+            serde_json::to_string_pretty(&manifest).map_err(|source| MapError::Manifest {
                 path: manifest_path.clone(),
                 source,
             })?;
@@ -506,13 +535,17 @@ impl Map {
             path: path.clone(),
             source,
         })?;
-        let version: String = {
-            use sha2::Digest;
-            format!("{:x}", sha2::Sha256::digest(&bytes))
-                .chars()
-                .take(16)
-                .collect()
-        };
+        let digest = sha256_hex(&bytes);
+        if let Some(expected) = &manifest.tensors_sha256
+            && *expected != digest
+        {
+            return Err(MapError::Corrupt {
+                path,
+                expected: expected.clone(),
+                found: digest,
+            });
+        }
+        let version: String = digest.chars().take(16).collect();
         let mut tensors =
             candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(bad)?;
         drop(bytes);

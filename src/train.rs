@@ -425,6 +425,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
             low_confidence_distance: p95,
         },
         validation: None,
+        tensors_sha256: None,
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();
     let mut map = Map::new(

@@ -115,6 +115,7 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
             low_confidence_distance: 0.3,
         },
         validation: None,
+        tensors_sha256: None,
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
     let map = Map::new(manifest, &gnn, &mlp, features, poses, ids, &graph).unwrap();
@@ -252,7 +253,12 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
     // Saving again over an existing map replaces it.
     map.save(&dir).unwrap();
     let loaded = Map::load(&dir, Some(&"ab".repeat(32))).unwrap();
-    assert_eq!(loaded.manifest, map.manifest);
+    // The saved manifest carries the tensor file's checksum; otherwise it is the same.
+    let checksum = loaded.manifest.tensors_sha256.clone().unwrap();
+    assert!(checksum.starts_with(loaded.version()) && checksum.len() == 64);
+    let mut without = loaded.manifest.clone();
+    without.tensors_sha256 = None;
+    assert_eq!(without, map.manifest);
     assert_eq!(loaded.frame_ids(), map.frame_ids());
     let a: Vec<Pose> = poses_of(&map, &queries);
     let b: Vec<Pose> = poses_of(&loaded, &queries);
@@ -265,6 +271,36 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
 
     let err = Map::load(&dir, Some("0123")).err().unwrap();
     assert!(matches!(err, MapError::WeightsMismatch { .. }), "{err}");
+
+    // A damaged tensor file is refused with the file named: one flipped bit, or cut short.
+    let tensors = dir.join("map.safetensors");
+    let good = std::fs::read(&tensors).unwrap();
+    let mut flipped = good.clone();
+    flipped[good.len() / 2] ^= 0x10;
+    for damaged in [flipped, good[..good.len() - 100].to_vec()] {
+        std::fs::write(&tensors, &damaged).unwrap();
+        let err = Map::load(&dir, None).err().unwrap();
+        assert!(matches!(err, MapError::Corrupt { .. }), "{err}");
+        assert!(err.to_string().contains("map.safetensors"), "{err}");
+    }
+    std::fs::write(&tensors, &good).unwrap();
+    assert!(Map::load(&dir, None).is_ok());
+    // A map written before the checksum existed still loads.
+    let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&manifest).unwrap();
+    json.as_object_mut().unwrap().remove("tensors_sha256");
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_string_pretty(&json).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        Map::load(&dir, None)
+            .unwrap()
+            .manifest
+            .tensors_sha256
+            .is_none()
+    );
     let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
     std::fs::write(
         dir.join("manifest.json"),
