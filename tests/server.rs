@@ -752,3 +752,58 @@ async fn the_load_generator_runs_a_bounded_test_without_errors() {
     assert_eq!(v["mode"], "open-loop");
     assert_eq!(v["ok"].as_u64(), Some(10), "{v}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damaged_map_is_refused_by_name_and_the_others_are_served() {
+    let Some(f) = fixture() else { return };
+    let dir = common::scratch("damaged-map");
+    let maps = dir.join("maps");
+    for name in ["kitchen", "broken"] {
+        let to = maps.join(name);
+        std::fs::create_dir_all(&to).unwrap();
+        for file in ["manifest.json", "map.safetensors"] {
+            std::fs::copy(f.maps.join("kitchen").join(file), to.join(file)).unwrap();
+        }
+    }
+    let tensors = maps.join("broken/map.safetensors");
+    let mut bytes = std::fs::read(&tensors).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x01;
+    std::fs::write(&tensors, bytes).unwrap();
+
+    let server = Server::start(
+        &Fixture {
+            dataset: f.dataset.clone(),
+            weights: f.weights.clone(),
+            maps: maps.clone(),
+        },
+        &[],
+    );
+    let mut client = server.client().await;
+    let listed: Vec<String> = client
+        .list_maps(proto::ListMapsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .maps
+        .into_iter()
+        .map(|m| m.map_id)
+        .collect();
+    assert_eq!(listed, ["kitchen"]);
+    let frame = &test_frames(f)[0];
+    let mut request = encoded(&frame.image, "damaged");
+    request.map_id = "broken".into();
+    let err = client.localize(request.clone()).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    assert!(
+        err.message().contains("failed to load") && err.message().contains("map.safetensors"),
+        "{}",
+        err.message()
+    );
+    // With a map missing, an empty id no longer means "the only map".
+    request.map_id = String::new();
+    let err = client.localize(request.clone()).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound, "{}", err.message());
+    request.map_id = "kitchen".into();
+    client.localize(request).await.unwrap();
+}

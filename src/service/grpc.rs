@@ -51,6 +51,8 @@ impl Default for Limits {
 pub struct Ready {
     /// Maps by id.
     pub maps: BTreeMap<String, Arc<LoadedMap>>,
+    /// Maps that failed to load, with the reason.
+    pub failed: BTreeMap<String, String>,
     /// One queue per backbone instance.
     pub batchers: Vec<Batcher>,
 }
@@ -108,7 +110,10 @@ impl Relocalizer {
     fn find_map(&self, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
         let ready = self.ready()?;
         if id.is_empty() {
+            // "The only map" only when no other map was meant to be there: with one failed,
+            // an empty id could silently answer from the wrong map.
             if ready.maps.len() == 1
+                && ready.failed.is_empty()
                 && let Some(m) = ready.maps.values().next()
             {
                 return Ok(m.clone());
@@ -118,6 +123,11 @@ impl Relocalizer {
                 "map_id is empty but {} maps are loaded ({}); name one",
                 ids.len(),
                 ids.join(", ")
+            )));
+        }
+        if let Some(reason) = ready.failed.get(id) {
+            return Err(ServeError::NotFound(format!(
+                "map {id:?} is not loaded: it failed to load: {reason}"
             )));
         }
         ready

@@ -45,11 +45,14 @@ pub struct BackboneInstance {
 pub struct Loaded {
     /// Maps by id.
     pub maps: BTreeMap<String, LoadedMap>,
+    /// Maps that failed to load, by id, with the reason (the others are served).
+    pub failed: BTreeMap<String, String>,
     /// Backbones, shared by the maps that need the same weights.
     pub backbones: Vec<BackboneInstance>,
 }
 
-/// Why the maps could not be loaded; the server refuses to start rather than serve a subset.
+/// Why a map (or every map) could not be loaded. One bad map does not stop the others; the
+/// server refuses to start only when no map loads.
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The maps directory cannot be read.
@@ -139,81 +142,102 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
     let mut by_weights: HashMap<(BackboneKind, String), usize> = HashMap::new();
     let mut backbones: Vec<BackboneInstance> = Vec::new();
     let mut maps = BTreeMap::new();
+    let mut failed = BTreeMap::new();
+    let mut first_error = None;
     for (id, path) in map_dirs(dir)? {
-        let wrap = |source| LoadError::Map {
-            id: id.clone(),
-            source: Box::new(source),
-        };
-        let manifest = Map::read_manifest(&path).map_err(wrap)?;
-        let key = (manifest.backbone, manifest.weights_sha256.clone());
-        let slot = match by_weights.get(&key) {
-            Some(&slot) => slot,
-            None => {
-                let preferred = opts.weights_dir.join(weights::file_name(manifest.backbone));
-                let mut file = None;
-                for c in std::iter::once(&preferred).chain(&candidates) {
-                    if !c.is_file() {
-                        continue;
-                    }
-                    let sha = match hashes.get(c) {
-                        Some(s) => s.clone(),
-                        None => {
-                            let s = weights::sha256_file(c)?;
-                            hashes.insert(c.clone(), s.clone());
-                            s
+        // One map's failure (a damaged file, missing weights) must not take the others down.
+        let mut load_one = || -> Result<LoadedMap, LoadError> {
+            let wrap = |source| LoadError::Map {
+                id: id.clone(),
+                source: Box::new(source),
+            };
+            let manifest = Map::read_manifest(&path).map_err(wrap)?;
+            let key = (manifest.backbone, manifest.weights_sha256.clone());
+            let slot = match by_weights.get(&key) {
+                Some(&slot) => slot,
+                None => {
+                    let preferred = opts.weights_dir.join(weights::file_name(manifest.backbone));
+                    let mut file = None;
+                    for c in std::iter::once(&preferred).chain(&candidates) {
+                        if !c.is_file() {
+                            continue;
                         }
-                    };
-                    if sha == manifest.weights_sha256 {
-                        file = Some(c.clone());
-                        break;
+                        let sha = match hashes.get(c) {
+                            Some(s) => s.clone(),
+                            None => {
+                                let s = weights::sha256_file(c)?;
+                                hashes.insert(c.clone(), s.clone());
+                                s
+                            }
+                        };
+                        if sha == manifest.weights_sha256 {
+                            file = Some(c.clone());
+                            break;
+                        }
                     }
-                }
-                let Some(file) = file else {
-                    return Err(LoadError::NoWeights {
-                        id,
-                        backbone: manifest.backbone,
-                        sha256: manifest.weights_sha256,
-                        dir: opts.weights_dir.clone(),
+                    let Some(file) = file else {
+                        return Err(LoadError::NoWeights {
+                            id: id.clone(),
+                            backbone: manifest.backbone,
+                            sha256: manifest.weights_sha256,
+                            dir: opts.weights_dir.clone(),
+                        });
+                    };
+                    tracing::info!(backbone = %manifest.backbone, weights = %file.display(), "loading backbone");
+                    let network = backbone::load(manifest.backbone, &file)?;
+                    backbones.push(BackboneInstance {
+                        name: format!(
+                            "{}@{}",
+                            manifest.backbone,
+                            &manifest.weights_sha256[..8.min(manifest.weights_sha256.len())]
+                        ),
+                        network,
                     });
-                };
-                tracing::info!(backbone = %manifest.backbone, weights = %file.display(), "loading backbone");
-                let network = backbone::load(manifest.backbone, &file)?;
-                backbones.push(BackboneInstance {
-                    name: format!(
-                        "{}@{}",
-                        manifest.backbone,
-                        &manifest.weights_sha256[..8.min(manifest.weights_sha256.len())]
-                    ),
-                    network,
-                });
-                by_weights.insert(key, backbones.len() - 1);
-                backbones.len() - 1
+                    by_weights.insert(key, backbones.len() - 1);
+                    backbones.len() - 1
+                }
+            };
+            let mut map = Map::load(&path, Some(&manifest.weights_sha256)).map_err(wrap)?;
+            map.store_features(opts.precision);
+            if map.len() > opts.hnsw_threshold {
+                map.use_hnsw(opts.hnsw);
             }
-        };
-        let mut map = Map::load(&path, Some(&manifest.weights_sha256)).map_err(wrap)?;
-        map.store_features(opts.precision);
-        if map.len() > opts.hnsw_threshold {
-            map.use_hnsw(opts.hnsw);
-        }
-        tracing::info!(
-            map = %id,
-            images = map.len(),
-            search = map.search_kind(),
-            feature_mib = map.index().bytes() as f64 / (1 << 20) as f64,
-            version = map.version(),
-            "loaded map"
-        );
-        maps.insert(
-            id.clone(),
-            LoadedMap {
-                id,
+            tracing::info!(
+                map = %id,
+                images = map.len(),
+                search = map.search_kind(),
+                feature_mib = map.index().bytes() as f64 / (1 << 20) as f64,
+                version = map.version(),
+                "loaded map"
+            );
+            Ok(LoadedMap {
+                id: id.clone(),
                 map,
                 backbone: slot,
-            },
-        );
+            })
+        };
+        match load_one() {
+            Ok(m) => {
+                maps.insert(id, m);
+            }
+            Err(e) => {
+                tracing::error!(map = %id, path = %path.display(), error = %e, "map not loaded; serving the others");
+                failed.insert(id, e.to_string());
+                first_error.get_or_insert(e);
+            }
+        }
+    }
+    if maps.is_empty()
+        && let Some(e) = first_error
+    {
+        return Err(e);
     }
     warm_up(&maps, &backbones)?;
-    Ok(Loaded { maps, backbones })
+    Ok(Loaded {
+        maps,
+        failed,
+        backbones,
+    })
 }
 
 /// One forward pass per backbone and one query per map, on a grey image.

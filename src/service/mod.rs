@@ -79,7 +79,8 @@ async fn set_health(reporter: &tonic_health::server::HealthReporter, status: Ser
 /// refuses new requests, lets admitted ones finish within the grace period, and returns.
 ///
 /// The maps load in the background; until they are loaded and warmed up, health says
-/// NOT_SERVING and Localize answers UNAVAILABLE. A map that fails to load stops the server.
+/// NOT_SERVING and Localize answers UNAVAILABLE. A map that fails to load is left out (logged,
+/// and its id answers NOT_FOUND with the reason); the server stops only if none loads.
 pub async fn serve(
     config: ServerConfig,
     listener: TcpListener,
@@ -111,7 +112,11 @@ pub async fn serve(
                 .into_iter()
                 .map(|(id, m)| (id, Arc::new(m)))
                 .collect();
-            Ok(grpc::Ready { maps, batchers })
+            Ok(grpc::Ready {
+                maps,
+                failed: loaded.failed,
+                batchers,
+            })
         })
     };
 
