@@ -182,21 +182,9 @@ impl Relocalizer {
             .get(map.backbone)
             .ok_or_else(|| ServeError::Internal("map without a backbone queue".into()))?;
         let pre = map.map.manifest.preprocess;
-        let input = tokio::task::spawn_blocking(move || -> Result<Vec<f32>, ServeError> {
-            let rgb = match image {
-                proto::localize_request::Image::Encoded(bytes) => {
-                    crate::image::decode(&bytes, limits)?
-                }
-                proto::localize_request::Image::Raw(raw) => {
-                    crate::image::from_raw_rgb8(raw.rgb8, raw.width, raw.height, limits)?
-                }
-            };
-            let mut input = Vec::new();
-            pre.to_chw(&rgb, &mut input)?;
-            Ok(input)
-        })
-        .await
-        .map_err(|e| ServeError::Internal(format!("decode task: {e}")))??;
+        let input = tokio::task::spawn_blocking(move || model_input(image, limits, pre))
+            .await
+            .map_err(|e| ServeError::Internal(format!("decode task: {e}")))??;
         let decode = received.elapsed();
         self.inner.metrics.stage("decode", decode);
 
@@ -258,6 +246,24 @@ impl Relocalizer {
         self.inner.metrics.request(&map_label, code);
         result.map_err(Status::from)
     }
+}
+
+/// A request's image as the backbone's input: decoded within `limits`, resized and normalised
+/// by `pre`. Everything a request's bytes can reach before the model runs.
+pub fn model_input(
+    image: proto::localize_request::Image,
+    limits: DecodeLimits,
+    pre: crate::image::Preprocess,
+) -> Result<Vec<f32>, ServeError> {
+    let rgb = match image {
+        proto::localize_request::Image::Encoded(bytes) => crate::image::decode(&bytes, limits)?,
+        proto::localize_request::Image::Raw(raw) => {
+            crate::image::from_raw_rgb8(raw.rgb8, raw.width, raw.height, limits)?
+        }
+    };
+    let mut input = Vec::new();
+    pre.to_chw(&rgb, &mut input)?;
+    Ok(input)
 }
 
 fn vector(v: [f64; 3]) -> proto::Vector3 {
