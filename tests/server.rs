@@ -807,3 +807,56 @@ async fn a_damaged_map_is_refused_by_name_and_the_others_are_served() {
     request.map_id = "kitchen".into();
     client.localize(request).await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_configured_token_is_required_and_health_stays_open() {
+    let Some(f) = fixture() else { return };
+    let dir = common::scratch("auth-token");
+    let token_file = dir.join("token");
+    std::fs::write(&token_file, "correct horse\n").unwrap();
+    let server = Server::start(f, &["--auth-token-file", token_file.to_str().unwrap()]);
+    // client() waits on grpc.health, which needs no token.
+    let mut client = server.client().await;
+    let frame = &test_frames(f)[0];
+    let with = |token: Option<&str>| {
+        let mut r = tonic::Request::new(encoded(&frame.image, "auth"));
+        if let Some(t) = token {
+            r.metadata_mut()
+                .insert("authorization", format!("Bearer {t}").parse().unwrap());
+        }
+        r
+    };
+    for bad in [None, Some("correct"), Some("correct horse battery")] {
+        let err = client.localize(with(bad)).await.unwrap_err();
+        assert_eq!(
+            err.code(),
+            Code::Unauthenticated,
+            "{bad:?}: {}",
+            err.message()
+        );
+    }
+    let err = client
+        .list_maps(proto::ListMapsRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    client.localize(with(Some("correct horse"))).await.unwrap();
+    // The load generator carries the token too.
+    let load = |token: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_posegnn-load"))
+            .args(["--target", &format!("http://{}", server.addr), "--images"])
+            .arg(&f.dataset)
+            .args(["--requests", "3", "--token", token, "--json"])
+            .arg(dir.join("load.json"))
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{out:?}");
+        serde_json::from_str::<serde_json::Value>(
+            &std::fs::read_to_string(dir.join("load.json")).unwrap(),
+        )
+        .unwrap()
+    };
+    assert_eq!(load("correct horse")["ok"], 3);
+    assert_eq!(load("wrong")["errors"]["Unauthenticated"], 3);
+}

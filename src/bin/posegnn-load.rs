@@ -14,6 +14,22 @@ use hdrhistogram::Histogram;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::pose::Pose;
 use posegnn::service::proto::relocalizer_client::RelocalizerClient;
+
+/// The client every task uses: each call carries the bearer token, if one was given.
+type Client = RelocalizerClient<tonic::service::interceptor::InterceptedService<Channel, Token>>;
+
+/// Adds `authorization: Bearer <token>` to every call.
+#[derive(Clone)]
+struct Token(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Token {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(t) = &self.0 {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        Ok(req)
+    }
+}
 use posegnn::service::proto::{LocalizeRequest, LocalizeResponse, localize_request::Image};
 use serde::Serialize;
 use tokio::sync::Mutex;
@@ -55,6 +71,9 @@ struct Args {
     /// Per-request deadline, milliseconds.
     #[arg(long, default_value_t = 30_000)]
     timeout_ms: u64,
+    /// Bearer token for a server started with an auth token.
+    #[arg(long, env = "POSEGNN_AUTH_TOKEN", hide_env_values = true)]
+    token: Option<String>,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -248,7 +267,13 @@ async fn main() -> Result<()> {
         .connect()
         .await
         .with_context(|| format!("connecting to {}", a.target))?;
-    let client = RelocalizerClient::new(channel)
+    let token = a
+        .token
+        .as_deref()
+        .map(|t| format!("Bearer {t}").parse())
+        .transpose()
+        .context("the token is not valid in a gRPC header")?;
+    let client = RelocalizerClient::with_interceptor(channel, Token(token))
         .max_decoding_message_size(64 << 20)
         .max_encoding_message_size(64 << 20);
     let timeout = Duration::from_millis(a.timeout_ms);
@@ -385,7 +410,7 @@ async fn main() -> Result<()> {
 }
 
 async fn unary_client(
-    mut client: RelocalizerClient<Channel>,
+    mut client: Client,
     items: &[Item],
     budget: &Budget,
     tally: &Mutex<Tally>,
@@ -404,7 +429,7 @@ async fn unary_client(
 
 /// One stream per client, one frame outstanding at a time (closed loop).
 async fn stream_client(
-    mut client: RelocalizerClient<Channel>,
+    mut client: Client,
     items: &[Item],
     budget: &Budget,
     tally: &Mutex<Tally>,

@@ -64,9 +64,29 @@ struct Args {
     /// After SIGINT/SIGTERM, how long in-flight requests may take to finish, milliseconds.
     #[arg(long, env = "POSEGNN_SHUTDOWN_GRACE_MS", default_value_t = 10_000)]
     shutdown_grace_ms: u64,
+    /// File holding the bearer token every Localize / ListMaps / GetMap call must carry
+    /// (`authorization: Bearer <token>`); health stays open. POSEGNN_AUTH_TOKEN gives it directly.
+    #[arg(long, env = "POSEGNN_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<PathBuf>,
     /// Log format.
     #[arg(long, env = "POSEGNN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Plain)]
     log_format: LogFormat,
+}
+
+/// The token from the file, else from POSEGNN_AUTH_TOKEN, trimmed; an empty one is an error
+/// rather than an open server the operator did not mean to run.
+fn auth_token(file: Option<&std::path::Path>) -> Result<Option<String>> {
+    let token = match file {
+        Some(path) => Some(
+            std::fs::read_to_string(path)
+                .with_context(|| format!("reading the auth token file {}", path.display()))?,
+        ),
+        None => std::env::var("POSEGNN_AUTH_TOKEN").ok(),
+    };
+    match token.map(|t| t.trim().to_string()) {
+        Some(t) if t.is_empty() => anyhow::bail!("the auth token is empty"),
+        t => Ok(t),
+    }
 }
 
 /// Resolves on SIGINT or SIGTERM.
@@ -117,6 +137,7 @@ async fn main() -> Result<()> {
             max_in_flight: a.queue_capacity,
         },
         shutdown_grace: Duration::from_millis(a.shutdown_grace_ms),
+        auth_token: auth_token(a.auth_token_file.as_deref())?,
     };
     let listener = TcpListener::bind(a.listen)
         .await

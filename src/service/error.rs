@@ -22,6 +22,9 @@ pub enum ServeError {
     /// The server is loading its maps or shutting down.
     #[error("{0}")]
     Unavailable(String),
+    /// The call carries no valid bearer token.
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
     /// The client's deadline passed before the pose was computed.
     #[error("the deadline passed before the pose was computed")]
     DeadlineExceeded,
@@ -38,6 +41,7 @@ impl ServeError {
             Self::NotFound(_) => Code::NotFound,
             Self::Overloaded(_) => Code::ResourceExhausted,
             Self::Unavailable(_) => Code::Unavailable,
+            Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::DeadlineExceeded => Code::DeadlineExceeded,
             Self::Internal(_) => Code::Internal,
         }
@@ -86,6 +90,10 @@ mod tests {
                 Code::InvalidArgument,
             ),
             (ServeError::NotFound("x".into()), Code::NotFound),
+            (
+                ServeError::Unauthenticated("x".into()),
+                Code::Unauthenticated,
+            ),
             (ServeError::Overloaded(3), Code::ResourceExhausted),
             (ServeError::Unavailable("x".into()), Code::Unavailable),
             (ServeError::DeadlineExceeded, Code::DeadlineExceeded),

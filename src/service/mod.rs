@@ -2,6 +2,7 @@
 //! health check, a batching queue per backbone on model threads, the `Relocalizer` RPCs, health,
 //! reflection, Prometheus metrics and a graceful, bounded shutdown.
 
+pub mod auth;
 pub mod batcher;
 pub mod error;
 pub mod grpc;
@@ -50,6 +51,8 @@ pub struct ServerConfig {
     pub limits: Limits,
     /// After the shutdown signal, how long in-flight requests may take to finish.
     pub shutdown_grace: Duration,
+    /// Bearer token every relocalizer call must carry; `None` leaves the service open.
+    pub auth_token: Option<String>,
 }
 
 /// Why the server stopped with an error.
@@ -133,10 +136,14 @@ pub async fn serve(
     let server = tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
-        .add_service(
+        .add_service(tonic::service::interceptor::InterceptedService::new(
             proto::relocalizer_server::RelocalizerServer::new(service.clone())
                 .max_decoding_message_size(config.limits.max_message_bytes),
-        )
+            {
+                let auth = auth::BearerAuth::new(config.auth_token.as_deref());
+                move |req| auth.check(req)
+            },
+        ))
         .serve_with_incoming_shutdown(incoming, async {
             let _ = stop_rx.await;
         });
