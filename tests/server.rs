@@ -860,3 +860,45 @@ async fn a_configured_token_is_required_and_health_stays_open() {
     assert_eq!(load("correct horse")["ok"], 3);
     assert_eq!(load("wrong")["errors"]["Unauthenticated"], 3);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_times_the_capacity_is_refused_fast_and_the_server_stays_up() {
+    let Some(f) = fixture() else { return };
+    // Capacity on these machines is ~25-40 answers/s; 300/s offered is roughly 10x.
+    let server = Server::start(f, &["--queue-capacity", "4"]);
+    server.client().await;
+    let dir = common::scratch("overload");
+    let out = Command::new(env!("CARGO_BIN_EXE_posegnn-load"))
+        .args(["--target", &format!("http://{}", server.addr), "--images"])
+        .arg(&f.dataset)
+        .args(["--rate", "300", "--concurrency", "512", "--duration", "5"])
+        .arg("--json")
+        .arg(dir.join("overload.json"))
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    println!("{}", String::from_utf8_lossy(&out.stdout));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("overload.json")).unwrap()).unwrap();
+    // Admitted requests are answered, the excess is refused as RESOURCE_EXHAUSTED, nothing else.
+    assert!(v["ok"].as_u64().unwrap() > 0, "{v}");
+    let errors = v["errors"].as_object().unwrap();
+    assert!(
+        errors["ResourceExhausted"].as_u64().unwrap() > v["ok"].as_u64().unwrap(),
+        "{v}"
+    );
+    assert_eq!(errors.len(), 1, "{v}");
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
+    let peak = status
+        .lines()
+        .find(|l| l.starts_with("VmHWM"))
+        .unwrap_or("");
+    println!("server {peak}");
+    // Still serving afterwards.
+    let probe = Command::new(env!("CARGO_BIN_EXE_posegnn-health"))
+        .args(["--addr", &server.addr])
+        .output()
+        .unwrap();
+    assert!(probe.status.success(), "{probe:?}");
+}

@@ -143,7 +143,11 @@ fn read_images(path: &Path, split_test: Option<PathBuf>) -> Result<Vec<Item>> {
 
 /// What every client records.
 struct Tally {
+    /// Answers with a pose.
     latency_us: Histogram<u64>,
+    /// Calls that ended in an error status (refusals, timeouts), kept apart so a fast refusal
+    /// does not flatter the answers' percentiles.
+    error_latency_us: Histogram<u64>,
     errors: BTreeMap<String, u64>,
     ok: u64,
     translation_m: Vec<f64>,
@@ -155,6 +159,7 @@ impl Tally {
     fn new() -> Result<Self> {
         Ok(Self {
             latency_us: Histogram::new_with_bounds(1, 3_600_000_000, 3)?,
+            error_latency_us: Histogram::new_with_bounds(1, 3_600_000_000, 3)?,
             errors: BTreeMap::new(),
             ok: 0,
             translation_m: Vec::new(),
@@ -169,10 +174,10 @@ impl Tally {
         item: &Item,
         answer: Result<LocalizeResponse, tonic::Status>,
     ) {
-        let us = started.elapsed().as_micros().max(1) as u64;
-        let _ = self.latency_us.record(us.min(3_600_000_000));
+        let us = (started.elapsed().as_micros().max(1) as u64).min(3_600_000_000);
         match answer {
             Ok(r) => {
+                let _ = self.latency_us.record(us);
                 self.ok += 1;
                 self.batch_sizes.push(r.batch_size);
                 if let (Some(truth), Some(p)) = (item.truth, r.pose)
@@ -183,7 +188,10 @@ impl Tally {
                     self.rotation_deg.push(pose.rotation_error_deg(&truth));
                 }
             }
-            Err(s) => *self.errors.entry(format!("{:?}", s.code())).or_default() += 1,
+            Err(s) => {
+                let _ = self.error_latency_us.record(us);
+                *self.errors.entry(format!("{:?}", s.code())).or_default() += 1;
+            }
         }
     }
 }
@@ -199,7 +207,10 @@ struct Report {
     ok: u64,
     errors: BTreeMap<String, u64>,
     throughput_per_s: f64,
+    /// Percentiles of the answers with a pose.
     latency_ms: BTreeMap<String, f64>,
+    /// Percentiles of the calls that ended in an error (empty when none did).
+    error_latency_ms: BTreeMap<String, f64>,
     mean_batch_size: f64,
     median_translation_m: Option<f64>,
     median_rotation_deg: Option<f64>,
@@ -344,19 +355,25 @@ async fn main() -> Result<()> {
     }
     let seconds = start.elapsed().as_secs_f64();
     let mut t = tally.lock().await;
-    let h = &t.latency_us;
-    let ms = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
-    let latency_ms: BTreeMap<String, f64> = [
-        ("p50", ms(0.5)),
-        ("p90", ms(0.9)),
-        ("p99", ms(0.99)),
-        ("p99.9", ms(0.999)),
-        ("max", h.max() as f64 / 1e3),
-        ("mean", h.mean() / 1e3),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
+    let percentiles = |h: &Histogram<u64>| -> BTreeMap<String, f64> {
+        if h.is_empty() {
+            return BTreeMap::new();
+        }
+        let ms = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+        [
+            ("p50", ms(0.5)),
+            ("p90", ms(0.9)),
+            ("p99", ms(0.99)),
+            ("p99.9", ms(0.999)),
+            ("max", h.max() as f64 / 1e3),
+            ("mean", h.mean() / 1e3),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    };
+    let latency_ms = percentiles(&t.latency_us);
+    let error_latency_ms = percentiles(&t.error_latency_us);
     let errors = t.errors.clone();
     let requests = t.ok + errors.values().sum::<u64>();
     let mean_batch = if t.batch_sizes.is_empty() {
@@ -378,6 +395,7 @@ async fn main() -> Result<()> {
         errors,
         throughput_per_s: t.ok as f64 / seconds,
         latency_ms,
+        error_latency_ms,
         mean_batch_size: mean_batch,
         median_translation_m: median(&mut t.translation_m),
         median_rotation_deg: median(&mut t.rotation_deg),
@@ -391,13 +409,24 @@ async fn main() -> Result<()> {
         report.ok,
         report.throughput_per_s
     );
-    let l = &report.latency_ms;
-    println!(
-        "latency ms: p50 {:.1}  p90 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  (mean batch {:.2})",
-        l["p50"], l["p90"], l["p99"], l["p99.9"], l["max"], report.mean_batch_size
-    );
+    let line = |l: &BTreeMap<String, f64>| {
+        format!(
+            "p50 {:.1}  p90 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
+            l["p50"], l["p90"], l["p99"], l["p99.9"], l["max"]
+        )
+    };
+    if !report.latency_ms.is_empty() {
+        println!(
+            "latency ms: {}  (mean batch {:.2})",
+            line(&report.latency_ms),
+            report.mean_batch_size
+        );
+    }
     if !report.errors.is_empty() {
         println!("errors: {:?}", report.errors);
+        if !report.error_latency_ms.is_empty() {
+            println!("errors' latency ms: {}", line(&report.error_latency_ms));
+        }
     }
     if let (Some(tr), Some(rot)) = (report.median_translation_m, report.median_rotation_deg) {
         println!("accuracy: median {tr:.3} m, {rot:.2} deg");
