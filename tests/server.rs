@@ -568,6 +568,14 @@ async fn sigterm_under_load_answers_every_accepted_request() {
             .unwrap()
             .success()
     );
+    // What a client sends after the signal is refused as UNAVAILABLE (retry elsewhere).
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let late = client
+        .clone()
+        .localize(encoded(&frames[0].image, "late"))
+        .await
+        .unwrap_err();
+    assert_eq!(late.code(), Code::Unavailable, "{}", late.message());
     let mut answered = 0;
     for t in tasks {
         let r = t.await.unwrap().unwrap();
@@ -587,6 +595,12 @@ async fn sigterm_under_load_answers_every_accepted_request() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "exit status {status}");
+    let gone = client
+        .clone()
+        .localize(encoded(&frames[0].image, "after exit"))
+        .await
+        .unwrap_err();
+    assert_eq!(gone.code(), Code::Unavailable, "{}", gone.message());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -95,6 +95,14 @@ impl Relocalizer {
         self.inner.shutting_down.store(true, Ordering::SeqCst);
     }
 
+    /// Resolves once no admitted request is in flight (after [`Relocalizer::begin_shutdown`]
+    /// nothing new is admitted, so this is the end of the drain).
+    pub async fn idle(&self) {
+        let all = u32::try_from(self.inner.limits.max_in_flight.max(1)).unwrap_or(u32::MAX);
+        // Holding every permit means every admitted request has let go of its own.
+        let _all = self.inner.admission.acquire_many(all).await;
+    }
+
     fn ready(&self) -> Result<&Ready, ServeError> {
         if self.inner.shutting_down.load(Ordering::SeqCst) {
             return Err(ServeError::Unavailable(

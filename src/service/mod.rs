@@ -172,8 +172,22 @@ pub async fn serve(
     tracing::info!(grace = ?config.shutdown_grace, "shutting down: refusing new requests");
     service.begin_shutdown();
     set_health(&reporter, ServingStatus::NotServing).await;
+    // Drain before closing the transport: while admitted requests finish, connections stay open
+    // and new calls are answered UNAVAILABLE (a client can tell "retry elsewhere" from a
+    // cancelled call, which is what an HTTP/2 GOAWAY makes of a request sent after it).
+    let deadline = tokio::time::Instant::now() + config.shutdown_grace;
+    let drained = tokio::time::timeout_at(deadline, async {
+        tokio::select! {
+            () = service.idle() => None,
+            r = &mut server => Some(r),
+        }
+    })
+    .await;
+    if let Ok(Some(r)) = drained {
+        return r.map_err(ServerError::from);
+    }
     let _ = stop_tx.send(());
-    let result = match tokio::time::timeout(config.shutdown_grace, &mut server).await {
+    let result = match tokio::time::timeout_at(deadline, &mut server).await {
         Ok(r) => r.map_err(ServerError::from),
         Err(_) => {
             tracing::warn!("grace period over; dropping the requests still in flight");
