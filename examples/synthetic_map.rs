@@ -13,7 +13,6 @@ use clap::Parser;
 use posegnn::backbone::{BackboneKind, weights};
 use posegnn::dataset::Frame;
 use posegnn::dataset::seven_scenes::SplitFiles;
-use posegnn::model::{Aggregation, HIDDEN, LayerKind};
 use posegnn::pose::Pose;
 use posegnn::train::{Extracted, MapOptions, TrainConfig, build_map_from_features};
 use rand::{Rng, SeedableRng, rngs::StdRng};
@@ -66,17 +65,8 @@ fn main() -> Result<()> {
         k: a.k,
         exclude_adjacent: 0,
         train: TrainConfig {
-            kind: LayerKind::Wl,
-            aggregation: Aggregation::Mean,
-            hidden: HIDDEN.to_vec(),
-            alpha: 10.0,
             epochs: 1,
-            lr: 1e-3,
-            weight_decay: 0.0,
-            dropout: 0.0,
-            seed: 0,
-            standardize: true,
-            ensemble: 1,
+            ..TrainConfig::default()
         },
         validation_fraction: 0.0,
         cache_dir: None,

@@ -14,7 +14,6 @@ use crate::dataset::seven_scenes::SplitFiles;
 use crate::dataset::synthetic::{self, SceneConfig};
 use crate::eval::Metrics;
 use crate::index::{HnswParams, Precision};
-use crate::model::{Aggregation, HIDDEN, LayerKind};
 use crate::pose::Pose;
 use crate::service::proto::relocalizer_client::RelocalizerClient;
 use crate::service::proto::{self, localize_request::Image};
@@ -157,17 +156,8 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         k: opts.k,
         exclude_adjacent: 5,
         train: TrainConfig {
-            kind: LayerKind::Wl,
-            aggregation: Aggregation::Mean,
-            hidden: HIDDEN.to_vec(),
-            alpha: 10.0,
             epochs: opts.epochs,
-            lr: 1e-3,
-            weight_decay: 0.0,
-            dropout: 0.0,
-            seed: 0,
-            standardize: true,
-            ensemble: 1,
+            ..TrainConfig::default()
         },
         validation_fraction: 0.0,
         cache_dir: Some(opts.dir.join("cache")),
@@ -205,7 +195,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         shutdown_grace: Duration::from_secs(5),
         auth_token: None,
     };
-    let (served, nearest, rpc_ms, startup_s, localize_s) =
+    let (served, nearest, mut rpc_ms, startup_s, localize_s) =
         runtime.block_on(serve_and_localize(config, &split.test, &train_poses))?;
     seconds.insert("serve", startup_s);
     seconds.insert("localize", localize_s);
@@ -227,7 +217,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         test_images: truth.len(),
         served: Metrics::new(&served, &truth),
         nearest_neighbor: Metrics::new(&nearest, &truth),
-        median_rpc_ms: median(rpc_ms),
+        median_rpc_ms: crate::eval::median(&mut rpc_ms),
         seconds,
     };
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
@@ -235,7 +225,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     Ok(report)
 }
 
-/// Writes the scene unless the same one (same README line, so same config) is already there.
+/// Writes the scene unless the same one (its config.json stamp matches) is already there.
 fn ensure_scene(dir: &Path, config: &SceneConfig, progress: bool) -> Result<(), DemoError> {
     let stamp = dir.join("config.json");
     let wanted = format!("{config:?}");
@@ -368,12 +358,4 @@ async fn wait_serving(
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     Err(DemoError::Server("not SERVING after 300 s".into()))
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }

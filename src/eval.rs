@@ -25,7 +25,8 @@ pub struct Metrics {
     pub within_10cm_10deg: f64,
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// Median (mean of the middle two for an even count); NaN when empty.
+pub(crate) fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }

@@ -49,6 +49,25 @@ pub struct TrainConfig {
     pub ensemble: usize,
 }
 
+impl Default for TrainConfig {
+    /// `posegnn-train`'s defaults: the settings chosen on validation (README).
+    fn default() -> Self {
+        Self {
+            kind: LayerKind::Wl,
+            aggregation: Aggregation::Mean,
+            hidden: crate::model::HIDDEN.to_vec(),
+            alpha: 10.0,
+            epochs: 500,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            dropout: 0.0,
+            seed: 0,
+            standardize: true,
+            ensemble: 1,
+        }
+    }
+}
+
 impl TrainConfig {
     /// The model's view of raw backbone features: standardised when configured.
     pub fn model_input(&self, training_features: &[f32], features: &[f32], dim: usize) -> Vec<f32> {

@@ -21,7 +21,6 @@ use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::dataset::synthetic::{Intrinsics, Scene, trajectory};
 use posegnn::image::DecodeLimits;
 use posegnn::map::Map;
-use posegnn::model::{Aggregation, LayerKind};
 use posegnn::pose::Pose;
 use posegnn::service::proto;
 use posegnn::train::{Extracted, MapOptions, TrainConfig, build_map_from_features};
@@ -312,17 +311,9 @@ fn tiny_map(dir: &Path) {
         k: 3,
         exclude_adjacent: 0,
         train: TrainConfig {
-            kind: LayerKind::Wl,
-            aggregation: Aggregation::Mean,
             hidden: vec![8, 8, 8],
-            alpha: 10.0,
             epochs: 2,
-            lr: 1e-3,
-            weight_decay: 0.0,
-            dropout: 0.0,
-            seed: 0,
-            standardize: true,
-            ensemble: 1,
+            ..TrainConfig::default()
         },
         validation_fraction: 0.0,
         cache_dir: None,

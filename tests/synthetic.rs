@@ -2,7 +2,7 @@
 //! points projected with the written poses land where the renderer drew them.
 
 use posegnn::dataset::seven_scenes::SplitFiles;
-use posegnn::dataset::synthetic::{self, INTRINSICS, Intrinsics, Marker, Scene, SceneConfig};
+use posegnn::dataset::synthetic::{self, Intrinsics, Marker, Scene, SceneConfig};
 use posegnn::pose::{Pose, matrix_from_quaternion};
 
 mod common;
@@ -103,12 +103,7 @@ fn markers_land_where_the_written_pose_projects_them() {
             colour,
         });
     }
-    let k = Intrinsics {
-        fx: INTRINSICS.fx / 2.0,
-        fy: INTRINSICS.fy / 2.0,
-        cx: 160.0,
-        cy: 120.0,
-    };
+    let k = Intrinsics::for_size(320, 240);
     let mut checked = 0;
     for frame in split.train.iter().chain(&split.test) {
         // The pose as read from the 7-Scenes files, not the one the renderer was given.

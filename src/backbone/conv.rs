@@ -357,6 +357,25 @@ fn pointwise(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
     k.broadcast_left(n)?.matmul(&x)?.reshape((n, c_out, h, w))
 }
 
+/// (N, C, H, W).
+type Dims4 = (usize, usize, usize, usize);
+
+/// The f32 values and (N, C, H, W) dims of a contiguous 4-d input of the custom op `op`.
+fn contiguous_nchw<'a>(
+    op: &str,
+    storage: &'a CpuStorage,
+    layout: &Layout,
+) -> Result<(&'a [f32], Dims4)> {
+    let dims = layout.shape().dims4()?;
+    let CpuStorage::F32(x) = storage else {
+        candle_core::bail!("{op}: only f32 is implemented");
+    };
+    let Some((x0, x1)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op}: the input must be contiguous");
+    };
+    Ok((&x[x0..x1], dims))
+}
+
 /// Unfolds (N, C, H, W) into the (N, C*kh*kw, OH*OW) matrix whose product with the weight
 /// (C_out, C*kh*kw) is the convolution, already in NCHW order. candle's own im2col writes the
 /// transposed layout (one pixel's taps contiguous), which costs a scattered write per tap and a
@@ -375,14 +394,7 @@ impl candle_core::CustomOp1 for Im2Col {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = layout.shape().dims4()?;
-        let CpuStorage::F32(x) = storage else {
-            candle_core::bail!("im2col: only f32 is implemented");
-        };
-        let Some((x0, x1)) = layout.contiguous_offsets() else {
-            candle_core::bail!("im2col: the input must be contiguous");
-        };
-        let x = &x[x0..x1];
+        let (x, (n, c, h, w)) = contiguous_nchw("im2col", storage, layout)?;
         let (kh, kw, s) = (self.kh, self.kw, self.stride);
         let (pt, _, oh) = self.padding.resolve(h, kh, s);
         let (pl, _, ow) = self.padding.resolve(w, kw, s);
@@ -439,19 +451,13 @@ impl candle_core::CustomOp1 for MaxPool {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = layout.shape().dims4()?;
-        let CpuStorage::F32(x) = storage else {
-            candle_core::bail!("max pool: only f32 is implemented");
-        };
-        let Some((x0, x1)) = layout.contiguous_offsets() else {
-            candle_core::bail!("max pool: the input must be contiguous");
-        };
+        let (x, (n, c, h, w)) = contiguous_nchw("max pool", storage, layout)?;
         let (k, s, p) = (self.k, self.stride, self.pad);
         if h + 2 * p < k || w + 2 * p < k || s == 0 || p >= k {
             candle_core::bail!("max pool: window {k}, stride {s}, padding {p} on {h}x{w}");
         }
         let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
-        let x = &x[x0..x1];
+
         let mut out = vec![0f32; n * c * oh * ow];
         out.par_chunks_mut(oh * ow)
             .enumerate()

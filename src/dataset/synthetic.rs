@@ -37,6 +37,18 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
+    /// The 7-Scenes camera for a `width` x `height` image: focal length scaled with the width
+    /// (so a smaller render sees the same view), principal point at the centre.
+    pub fn for_size(width: u32, height: u32) -> Self {
+        let s = width as f64 / 640.0;
+        Self {
+            fx: INTRINSICS.fx * s,
+            fy: INTRINSICS.fy * s,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+        }
+    }
+
     /// Pixel coordinates (continuous; pixel `(u, v)` covers `[u, u+1) x [v, v+1)`) of a point in
     /// the camera frame, or `None` behind the camera.
     pub fn project(&self, p: [f64; 3]) -> Option<(f64, f64)> {
@@ -736,14 +748,7 @@ pub fn write(
         return Err(SceneError::Config("images must be at least 16x16".into()));
     }
     let scene = Scene::new(config.seed);
-    // Intrinsics scale with the image, so a smaller test render sees the same view.
-    let s = config.width as f64 / 640.0;
-    let k = Intrinsics {
-        fx: INTRINSICS.fx * s,
-        fy: INTRINSICS.fy * s,
-        cx: config.width as f64 / 2.0,
-        cy: config.height as f64 / 2.0,
-    };
+    let k = Intrinsics::for_size(config.width, config.height);
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| SceneError::Io { path, source }
@@ -871,12 +876,7 @@ mod tests {
     fn textures_have_structure_not_flat_colour() {
         let scene = Scene::new(3);
         let pose = trajectory(3, 0, 10).unwrap()[0];
-        let quarter = Intrinsics {
-            fx: INTRINSICS.fx / 4.0,
-            fy: INTRINSICS.fy / 4.0,
-            cx: 80.0,
-            cy: 60.0,
-        };
+        let quarter = Intrinsics::for_size(160, 120);
         let img = scene.render(&pose, &quarter, 160, 120);
         let lum: Vec<f64> = img
             .pixels()
