@@ -15,6 +15,8 @@ use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::map::Map;
 use posegnn::pose::Pose;
 use posegnn::service::proto;
+use posegnn::service::proto::admin_client::AdminClient;
+use posegnn::service::proto::map_reload::Outcome;
 use posegnn::service::proto::relocalizer_client::RelocalizerClient;
 use tonic::Code;
 use tonic::transport::Channel;
@@ -110,14 +112,19 @@ impl Server {
         }
     }
 
-    async fn client(&self) -> RelocalizerClient<Channel> {
+    /// A channel to the server once it is SERVING.
+    async fn channel(&self) -> Channel {
         let channel = Channel::from_shared(format!("http://{}", self.addr))
             .unwrap()
             .connect()
             .await
             .unwrap();
         wait_serving(channel.clone()).await;
-        RelocalizerClient::new(channel)
+        channel
+    }
+
+    async fn client(&self) -> RelocalizerClient<Channel> {
+        RelocalizerClient::new(self.channel().await)
     }
 }
 
@@ -305,7 +312,7 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
         .unwrap_err();
     assert_eq!(err.code(), Code::NotFound);
 
-    // Reflection lists the relocalizer and health services.
+    // Reflection lists the relocalizer, admin and health services.
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
@@ -338,6 +345,14 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
         names.contains(&"grpc.health.v1.Health".to_string()),
         "{names:?}"
     );
+    assert!(names.contains(&"posegnn.v1.Admin".to_string()), "{names:?}");
+
+    // Without a token the admin calls are off.
+    let err = AdminClient::new(server.channel().await)
+        .reload_maps(proto::ReloadMapsRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::PermissionDenied, "{}", err.message());
 
     // The container health probe built from the project agrees.
     let probe = |addr: &str, service: &str| {
@@ -915,4 +930,211 @@ async fn ten_times_the_capacity_is_refused_fast_and_the_server_stays_up() {
         .output()
         .unwrap();
     assert!(probe.status.success(), "{probe:?}");
+}
+
+/// Copies a map directory's two files.
+fn copy_map(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for file in ["manifest.json", "map.safetensors"] {
+        std::fs::copy(from.join(file), to.join(file)).unwrap();
+    }
+}
+
+/// Rewrites a map's low-confidence threshold: a valid change of the manifest that every answer
+/// shows, so a test can tell which version of the map answered.
+fn set_threshold(map: &Path, threshold: f32) {
+    let path = map.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["training"]["low_confidence_distance"] = serde_json::json!(threshold);
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn maps_reload_under_load_without_a_failed_request() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let Some(f) = fixture() else { return };
+    let dir = common::scratch("reload");
+    let maps = dir.join("maps");
+    let kitchen = maps.join("kitchen");
+    copy_map(&f.maps.join("kitchen"), &kitchen);
+    set_threshold(&kitchen, 11.0);
+    let token_file = dir.join("token");
+    std::fs::write(&token_file, "reload me").unwrap();
+    let fixture = Fixture {
+        dataset: f.dataset.clone(),
+        weights: f.weights.clone(),
+        maps: maps.clone(),
+    };
+    let server = Server::start(
+        &fixture,
+        &["--auth-token-file", token_file.to_str().unwrap()],
+    );
+    let channel = server.channel().await;
+    let authed = |token: &str| {
+        let value: tonic::metadata::MetadataValue<_> = format!("Bearer {token}").parse().unwrap();
+        move |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert("authorization", value.clone());
+            Ok(r)
+        }
+    };
+    let mut admin = AdminClient::with_interceptor(channel.clone(), authed("reload me"));
+    let err = AdminClient::with_interceptor(channel.clone(), authed("guess"))
+        .reload_maps(proto::ReloadMapsRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+
+    // Four clients localize in "kitchen" the whole time; every answer must be a pose.
+    let stop = Arc::new(AtomicBool::new(false));
+    let frames = test_frames(f);
+    let load: Vec<_> = (0..4)
+        .map(|c| {
+            let mut client =
+                RelocalizerClient::with_interceptor(channel.clone(), authed("reload me"));
+            let stop = stop.clone();
+            let frames = frames.clone();
+            tokio::spawn(async move {
+                let mut seen = Vec::new();
+                let mut i = c;
+                while !stop.load(Ordering::SeqCst) {
+                    let mut req = encoded(&frames[i % frames.len()].image, &i.to_string());
+                    req.map_id = "kitchen".into();
+                    let r = client.localize(req).await.map(|r| r.into_inner());
+                    seen.push(r.map(|r| r.confidence.unwrap().low_confidence_distance));
+                    i += 4;
+                }
+                seen
+            })
+        })
+        .collect();
+    let threshold_now = || {
+        let mut client = RelocalizerClient::with_interceptor(channel.clone(), authed("reload me"));
+        let frame = frames[0].image.clone();
+        async move {
+            let mut req = encoded(&frame, "probe");
+            req.map_id = "kitchen".into();
+            let r = client.localize(req).await.unwrap().into_inner();
+            r.confidence.unwrap().low_confidence_distance
+        }
+    };
+    let reload = |admin: &mut AdminClient<_>| {
+        let mut admin = admin.clone();
+        async move {
+            admin
+                .reload_maps(proto::ReloadMapsRequest {})
+                .await
+                .map(|r| {
+                    r.into_inner()
+                        .maps
+                        .into_iter()
+                        .map(|m| {
+                            (
+                                m.map_id,
+                                Outcome::try_from(m.outcome).unwrap(),
+                                m.kept_previous,
+                                m.message,
+                            )
+                        })
+                        .collect::<Vec<_>>()
+                })
+        }
+    };
+    let outcomes = |v: &[(String, Outcome, bool, String)]| -> Vec<(String, Outcome, bool)> {
+        v.iter().map(|(id, o, k, _)| (id.clone(), *o, *k)).collect()
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    // 1. A changed map and a new one.
+    set_threshold(&kitchen, 22.0);
+    copy_map(&f.maps.join("kitchen"), &maps.join("annex"));
+    let r = reload(&mut admin).await.unwrap();
+    assert_eq!(
+        outcomes(&r),
+        [
+            ("annex".into(), Outcome::Loaded, false),
+            ("kitchen".into(), Outcome::Updated, false)
+        ]
+    );
+    assert_eq!(threshold_now().await, 22.0);
+    let mut client = RelocalizerClient::with_interceptor(channel.clone(), authed("reload me"));
+    let listed: Vec<String> = client
+        .list_maps(proto::ListMapsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .maps
+        .into_iter()
+        .map(|m| m.map_id)
+        .collect();
+    assert_eq!(listed, ["annex", "kitchen"]);
+
+    // 2. Nothing changed: nothing is loaded again.
+    let r = reload(&mut admin).await.unwrap();
+    assert!(r.iter().all(|m| m.1 == Outcome::Unchanged), "{r:?}");
+
+    // 3. A damaged new version: refused by name, the previous one keeps serving.
+    set_threshold(&kitchen, 33.0);
+    let tensors = kitchen.join("map.safetensors");
+    let good = std::fs::read(&tensors).unwrap();
+    let mut bad = good.clone();
+    let end = bad.len() - 1;
+    bad[end] ^= 0x40;
+    std::fs::write(&tensors, &bad).unwrap();
+    std::fs::remove_dir_all(maps.join("annex")).unwrap();
+    let r = reload(&mut admin).await.unwrap();
+    assert_eq!(
+        outcomes(&r),
+        [
+            ("annex".into(), Outcome::Removed, false),
+            ("kitchen".into(), Outcome::Failed, true)
+        ]
+    );
+    assert!(r[1].3.contains("map.safetensors"), "{}", r[1].3);
+    assert_eq!(threshold_now().await, 22.0);
+
+    // 4. A maps directory that cannot be read: FAILED_PRECONDITION, nothing changes.
+    let moved = dir.join("maps-moved");
+    std::fs::rename(&maps, &moved).unwrap();
+    let err = reload(&mut admin).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{}", err.message());
+    std::fs::rename(&moved, &maps).unwrap();
+    assert_eq!(threshold_now().await, 22.0);
+
+    // 5. SIGHUP reloads too: the repaired map comes in.
+    std::fs::write(&tensors, &good).unwrap();
+    set_threshold(&kitchen, 44.0);
+    let pid = server.child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-HUP", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let start = Instant::now();
+    while threshold_now().await != 44.0 {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "SIGHUP did not reload"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    stop.store(true, Ordering::SeqCst);
+    let mut answers = 0;
+    let mut versions = std::collections::BTreeSet::new();
+    for t in load {
+        for r in t.await.unwrap() {
+            let threshold = r.unwrap_or_else(|e| panic!("a request failed during reloads: {e:?}"));
+            versions.insert(threshold as u32);
+            answers += 1;
+        }
+    }
+    eprintln!("{answers} answers during the reloads, thresholds seen {versions:?}");
+    assert!(
+        versions.contains(&11) && versions.contains(&22),
+        "{versions:?}"
+    );
 }

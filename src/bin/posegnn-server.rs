@@ -138,6 +138,7 @@ async fn main() -> Result<()> {
         },
         shutdown_grace: Duration::from_millis(a.shutdown_grace_ms),
         auth_token: auth_token(a.auth_token_file.as_deref())?,
+        reload_on_sighup: true,
     };
     let listener = TcpListener::bind(a.listen)
         .await

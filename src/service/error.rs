@@ -25,6 +25,12 @@ pub enum ServeError {
     /// The call carries no valid bearer token.
     #[error("unauthenticated: {0}")]
     Unauthenticated(String),
+    /// The call is authenticated but not allowed (admin RPCs on a server without a token).
+    #[error("permission denied: {0}")]
+    PermissionDenied(String),
+    /// A reload could not read the maps at all; the previous maps are still served.
+    #[error("reload failed, the previous maps are still served: {0}")]
+    ReloadFailed(String),
     /// The client's deadline passed before the pose was computed.
     #[error("the deadline passed before the pose was computed")]
     DeadlineExceeded,
@@ -42,6 +48,8 @@ impl ServeError {
             Self::Overloaded(_) => Code::ResourceExhausted,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Unauthenticated(_) => Code::Unauthenticated,
+            Self::PermissionDenied(_) => Code::PermissionDenied,
+            Self::ReloadFailed(_) => Code::FailedPrecondition,
             Self::DeadlineExceeded => Code::DeadlineExceeded,
             Self::Internal(_) => Code::Internal,
         }
@@ -95,6 +103,14 @@ mod tests {
                 Code::Unauthenticated,
             ),
             (ServeError::Overloaded(3), Code::ResourceExhausted),
+            (
+                ServeError::PermissionDenied("x".into()),
+                Code::PermissionDenied,
+            ),
+            (
+                ServeError::ReloadFailed("x".into()),
+                Code::FailedPrecondition,
+            ),
             (ServeError::Unavailable("x".into()), Code::Unavailable),
             (ServeError::DeadlineExceeded, Code::DeadlineExceeded),
             (ServeError::Internal("x".into()), Code::Internal),

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use tokio::sync::{Semaphore, mpsc, oneshot};
@@ -47,18 +47,20 @@ impl Default for Limits {
     }
 }
 
-/// What exists once the maps are loaded.
+/// What exists once the maps are loaded: one consistent set, replaced whole by a reload.
 pub struct Ready {
     /// Maps by id.
     pub maps: BTreeMap<String, Arc<LoadedMap>>,
     /// Maps that failed to load, with the reason.
     pub failed: BTreeMap<String, String>,
-    /// One queue per backbone instance.
-    pub batchers: Vec<Batcher>,
+    /// One queue per backbone instance, by [`LoadedMap::backbone`].
+    pub batchers: BTreeMap<String, Arc<Batcher>>,
 }
 
 struct Inner {
-    ready: OnceLock<Ready>,
+    /// Every request takes a snapshot (an `Arc` clone under a short read lock) and works on
+    /// it to the end, so a reload's swap never changes a map under a request in flight.
+    ready: RwLock<Option<Arc<Ready>>>,
     shutting_down: AtomicBool,
     admission: Arc<Semaphore>,
     metrics: Arc<Metrics>,
@@ -76,7 +78,7 @@ impl Relocalizer {
     pub fn new(limits: Limits, metrics: Arc<Metrics>) -> Self {
         Self {
             inner: Arc::new(Inner {
-                ready: OnceLock::new(),
+                ready: RwLock::new(None),
                 shutting_down: AtomicBool::new(false),
                 admission: Arc::new(Semaphore::new(limits.max_in_flight.max(1))),
                 metrics,
@@ -85,9 +87,17 @@ impl Relocalizer {
         }
     }
 
-    /// Starts serving the loaded maps.
+    /// Serves `ready` from now on, in place of what was served before (requests in flight
+    /// keep the set they started with).
     pub fn set_ready(&self, ready: Ready) {
-        let _ = self.inner.ready.set(ready);
+        let ready = Some(Arc::new(ready));
+        // A panic elsewhere while holding the lock cannot leave the Option half-written.
+        let old = std::mem::replace(
+            &mut *self.inner.ready.write().unwrap_or_else(|e| e.into_inner()),
+            ready,
+        );
+        // The old set (and any backbone thread only it used) is released outside the lock.
+        drop(old);
     }
 
     /// New requests are refused with UNAVAILABLE from now on; admitted ones finish.
@@ -103,7 +113,8 @@ impl Relocalizer {
         let _all = self.inner.admission.acquire_many(all).await;
     }
 
-    fn ready(&self) -> Result<&Ready, ServeError> {
+    /// The set of maps being served now.
+    pub fn ready(&self) -> Result<Arc<Ready>, ServeError> {
         if self.inner.shutting_down.load(Ordering::SeqCst) {
             return Err(ServeError::Unavailable(
                 "the server is shutting down".into(),
@@ -111,38 +122,14 @@ impl Relocalizer {
         }
         self.inner
             .ready
-            .get()
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
             .ok_or_else(|| ServeError::Unavailable("the server is still loading its maps".into()))
     }
 
     fn find_map(&self, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
-        let ready = self.ready()?;
-        if id.is_empty() {
-            // "The only map" only when no other map was meant to be there: with one failed,
-            // an empty id could silently answer from the wrong map.
-            if ready.maps.len() == 1
-                && ready.failed.is_empty()
-                && let Some(m) = ready.maps.values().next()
-            {
-                return Ok(m.clone());
-            }
-            let ids: Vec<&str> = ready.maps.keys().map(String::as_str).collect();
-            return Err(ServeError::NotFound(format!(
-                "map_id is empty but {} maps are loaded ({}); name one",
-                ids.len(),
-                ids.join(", ")
-            )));
-        }
-        if let Some(reason) = ready.failed.get(id) {
-            return Err(ServeError::NotFound(format!(
-                "map {id:?} is not loaded: it failed to load: {reason}"
-            )));
-        }
-        ready
-            .maps
-            .get(id)
-            .cloned()
-            .ok_or_else(|| ServeError::NotFound(format!("no map {id:?} is loaded")))
+        find_map(&*self.ready()?, id)
     }
 
     /// Localizes one request; `deadline` comes from the call's grpc-timeout.
@@ -152,7 +139,8 @@ impl Relocalizer {
         deadline: Option<Instant>,
     ) -> Result<proto::LocalizeResponse, ServeError> {
         let received = Instant::now();
-        let map = self.find_map(&req.map_id)?;
+        let ready = self.ready()?;
+        let map = find_map(&ready, &req.map_id)?;
         let k = match req.k as usize {
             0 => None,
             k if k > self.inner.limits.max_k => {
@@ -184,10 +172,9 @@ impl Relocalizer {
         let limits = DecodeLimits {
             max_pixels: self.inner.limits.max_pixels,
         };
-        let ready = self.ready()?;
         let batcher = ready
             .batchers
-            .get(map.backbone)
+            .get(&map.backbone)
             .ok_or_else(|| ServeError::Internal("map without a backbone queue".into()))?;
         let pre = map.map.manifest.preprocess;
         let input = tokio::task::spawn_blocking(move || model_input(image, limits, pre))
@@ -254,6 +241,36 @@ impl Relocalizer {
         self.inner.metrics.request(&map_label, code);
         result.map_err(Status::from)
     }
+}
+
+/// The map a request names in `ready`; an empty id means the only map, if there is one.
+fn find_map(ready: &Ready, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
+    if id.is_empty() {
+        // "The only map" only when no other map was meant to be there: with one failed,
+        // an empty id could silently answer from the wrong map.
+        if ready.maps.len() == 1
+            && ready.failed.is_empty()
+            && let Some(m) = ready.maps.values().next()
+        {
+            return Ok(m.clone());
+        }
+        let ids: Vec<&str> = ready.maps.keys().map(String::as_str).collect();
+        return Err(ServeError::NotFound(format!(
+            "map_id is empty but {} maps are loaded ({}); name one",
+            ids.len(),
+            ids.join(", ")
+        )));
+    }
+    if let Some(reason) = ready.failed.get(id) {
+        return Err(ServeError::NotFound(format!(
+            "map {id:?} is not loaded: it failed to load: {reason}"
+        )));
+    }
+    ready
+        .maps
+        .get(id)
+        .cloned()
+        .ok_or_else(|| ServeError::NotFound(format!("no map {id:?} is loaded")))
 }
 
 /// A request's image as the backbone's input: decoded within `limits`, resized and normalised

@@ -1,8 +1,13 @@
 //! Loading the served maps: every map directory under `--maps`, one backbone instance per
-//! distinct (backbone, weights), HNSW search for the large ones, and a warm-up pass.
+//! distinct (backbone, weights), HNSW search for the large ones, and a warm-up pass. A reload
+//! goes through the same code, given what is already loaded, so unchanged maps and backbones
+//! are kept rather than loaded twice.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use sha2::{Digest, Sha256};
 
 use crate::backbone::{self, Backbone, BackboneKind, weights};
 use crate::index::{HnswParams, Precision};
@@ -14,8 +19,11 @@ pub struct LoadedMap {
     pub id: String,
     /// The map.
     pub map: Map,
-    /// Which backbone queue serves it (index into [`Loaded::backbones`]).
-    pub backbone: usize,
+    /// Which backbone queue serves it: the key of its backbone and weights.
+    pub backbone: String,
+    /// SHA-256 of the manifest file it was loaded from: a reload keeps the map when it is
+    /// unchanged (the manifest records the tensor file's checksum, so it changes with it).
+    pub manifest_sha256: String,
 }
 
 /// How maps are loaded.
@@ -35,20 +43,52 @@ pub struct LoadOptions {
 
 /// One distinct backbone and the weights it was loaded from.
 pub struct BackboneInstance {
-    /// e.g. `efficientnet-lite0@dc113b01`.
+    /// The key maps refer to it by: `<backbone>@<weights SHA-256>`.
+    pub key: String,
+    /// A short name for threads and metrics, e.g. `efficientnet-lite0@dc113b01`.
     pub name: String,
     /// The network.
     pub network: Box<dyn Backbone>,
 }
 
+/// What happened to one map in a load or reload.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outcome {
+    /// Loaded for the first time.
+    Loaded,
+    /// Loaded again: its files changed.
+    Updated,
+    /// Kept as it was: its manifest is unchanged.
+    Unchanged,
+    /// Its directory is gone; no longer served.
+    Removed,
+    /// Loading failed; `kept_previous` says whether the previous version still serves.
+    Failed {
+        /// Why.
+        reason: String,
+        /// The earlier version of the map is still served.
+        kept_previous: bool,
+    },
+}
+
 /// Everything loaded.
 pub struct Loaded {
     /// Maps by id.
-    pub maps: BTreeMap<String, LoadedMap>,
-    /// Maps that failed to load, by id, with the reason (the others are served).
+    pub maps: BTreeMap<String, Arc<LoadedMap>>,
+    /// Maps that failed to load and have no earlier version to serve, with the reason.
     pub failed: BTreeMap<String, String>,
-    /// Backbones, shared by the maps that need the same weights.
+    /// Backbones this load had to create (those of `previous` are not repeated).
     pub backbones: Vec<BackboneInstance>,
+    /// What happened to each map id, sorted by id.
+    pub outcomes: Vec<(String, Outcome)>,
+}
+
+/// What an earlier load left, for a reload to reuse.
+pub struct Previous<'a> {
+    /// The maps being served.
+    pub maps: &'a BTreeMap<String, Arc<LoadedMap>>,
+    /// Keys of the backbones already running.
+    pub backbones: BTreeSet<String>,
 }
 
 /// Why a map (or every map) could not be loaded. One bad map does not stop the others; the
@@ -124,84 +164,126 @@ pub fn map_dirs(dir: &Path) -> Result<Vec<(String, PathBuf)>, LoadError> {
     Ok(found)
 }
 
-/// Loads every map under `dir` and the backbones they need, then runs one warm-up query
-/// through each map so the first client does not pay for lazy initialisation.
-pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
-    let mut candidates = opts.weights.clone();
-    if let Ok(entries) = std::fs::read_dir(&opts.weights_dir) {
-        let mut files: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-            .collect();
-        files.sort();
-        candidates.extend(files);
+/// Finds weight files by SHA-256 among the candidates, hashing each at most once.
+struct WeightFinder<'a> {
+    opts: &'a LoadOptions,
+    candidates: Vec<PathBuf>,
+    hashes: HashMap<PathBuf, String>,
+}
+
+impl<'a> WeightFinder<'a> {
+    fn new(opts: &'a LoadOptions) -> Self {
+        let mut candidates = opts.weights.clone();
+        if let Ok(entries) = std::fs::read_dir(&opts.weights_dir) {
+            let mut files: Vec<PathBuf> = entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                .collect();
+            files.sort();
+            candidates.extend(files);
+        }
+        Self {
+            opts,
+            candidates,
+            hashes: HashMap::new(),
+        }
     }
-    // Hash each candidate once, lazily: a directory of several backbones costs only what the
-    // maps need.
-    let mut hashes: HashMap<PathBuf, String> = HashMap::new();
-    let mut by_weights: HashMap<(BackboneKind, String), usize> = HashMap::new();
+
+    /// The file with these weights: the backbone's usual file name first, then the others.
+    /// Hashing is lazy, so a directory of several backbones costs only what the maps need.
+    fn find(&mut self, kind: BackboneKind, sha256: &str) -> Result<Option<PathBuf>, LoadError> {
+        let preferred = self.opts.weights_dir.join(weights::file_name(kind));
+        for c in std::iter::once(&preferred).chain(&self.candidates) {
+            if !c.is_file() {
+                continue;
+            }
+            let sha = match self.hashes.get(c) {
+                Some(s) => s.clone(),
+                None => {
+                    let s = weights::sha256_file(c)?;
+                    self.hashes.insert(c.clone(), s.clone());
+                    s
+                }
+            };
+            if sha == sha256 {
+                return Ok(Some(c.clone()));
+            }
+        }
+        Ok(None)
+    }
+}
+
+fn manifest_sha256(dir: &Path) -> Result<String, MapError> {
+    let path = dir.join(MANIFEST_FILE);
+    let bytes = std::fs::read(&path).map_err(|source| MapError::Io { path, source })?;
+    Ok(format!("{:x}", Sha256::digest(&bytes)))
+}
+
+/// Loads every map under `dir` and the backbones they need, then warms up what is new (one
+/// forward pass per new backbone, one query per new map) so the first client does not pay
+/// for lazy initialisation. With `previous`, unchanged maps and running backbones are reused,
+/// and a map that fails to load keeps its previous version.
+pub fn load(
+    dir: &Path,
+    opts: &LoadOptions,
+    previous: Option<&Previous<'_>>,
+) -> Result<Loaded, LoadError> {
+    let mut finder = WeightFinder::new(opts);
     let mut backbones: Vec<BackboneInstance> = Vec::new();
     let mut maps = BTreeMap::new();
     let mut failed = BTreeMap::new();
+    let mut outcomes = Vec::new();
+    let mut fresh = Vec::new();
     let mut first_error = None;
-    for (id, path) in map_dirs(dir)? {
+    let found = map_dirs(dir)?;
+    for (id, path) in &found {
+        let old = previous.and_then(|p| p.maps.get(id));
+        let wrap = |source| LoadError::Map {
+            id: id.clone(),
+            source: Box::new(source),
+        };
+        let sha = manifest_sha256(path).map_err(wrap);
+        if let (Ok(sha), Some(old)) = (&sha, old)
+            && old.manifest_sha256 == *sha
+        {
+            maps.insert(id.clone(), old.clone());
+            outcomes.push((id.clone(), Outcome::Unchanged));
+            continue;
+        }
         // One map's failure (a damaged file, missing weights) must not take the others down.
-        let mut load_one = || -> Result<LoadedMap, LoadError> {
-            let wrap = |source| LoadError::Map {
-                id: id.clone(),
-                source: Box::new(source),
-            };
-            let manifest = Map::read_manifest(&path).map_err(wrap)?;
-            let key = (manifest.backbone, manifest.weights_sha256.clone());
-            let slot = match by_weights.get(&key) {
-                Some(&slot) => slot,
-                None => {
-                    let preferred = opts.weights_dir.join(weights::file_name(manifest.backbone));
-                    let mut file = None;
-                    for c in std::iter::once(&preferred).chain(&candidates) {
-                        if !c.is_file() {
-                            continue;
-                        }
-                        let sha = match hashes.get(c) {
-                            Some(s) => s.clone(),
-                            None => {
-                                let s = weights::sha256_file(c)?;
-                                hashes.insert(c.clone(), s.clone());
-                                s
-                            }
-                        };
-                        if sha == manifest.weights_sha256 {
-                            file = Some(c.clone());
-                            break;
-                        }
-                    }
-                    let Some(file) = file else {
-                        return Err(LoadError::NoWeights {
-                            id: id.clone(),
-                            backbone: manifest.backbone,
-                            sha256: manifest.weights_sha256,
-                            dir: opts.weights_dir.clone(),
-                        });
-                    };
-                    tracing::info!(backbone = %manifest.backbone, weights = %file.display(), "loading backbone");
-                    let network = backbone::load(manifest.backbone, &file)?;
-                    backbones.push(BackboneInstance {
-                        name: format!(
-                            "{}@{}",
-                            manifest.backbone,
-                            &manifest.weights_sha256[..8.min(manifest.weights_sha256.len())]
-                        ),
-                        network,
+        let mut load_one = |manifest_sha256: String| -> Result<LoadedMap, LoadError> {
+            let manifest = Map::read_manifest(path).map_err(wrap)?;
+            let key = format!("{}@{}", manifest.backbone, manifest.weights_sha256);
+            let running = previous.is_some_and(|p| p.backbones.contains(&key))
+                || backbones.iter().any(|b| b.key == key);
+            if !running {
+                let Some(file) = finder.find(manifest.backbone, &manifest.weights_sha256)? else {
+                    return Err(LoadError::NoWeights {
+                        id: id.clone(),
+                        backbone: manifest.backbone,
+                        sha256: manifest.weights_sha256,
+                        dir: opts.weights_dir.clone(),
                     });
-                    by_weights.insert(key, backbones.len() - 1);
-                    backbones.len() - 1
-                }
-            };
-            let mut map = Map::load(&path, Some(&manifest.weights_sha256)).map_err(wrap)?;
+                };
+                tracing::info!(backbone = %manifest.backbone, weights = %file.display(), "loading backbone");
+                let network = backbone::load(manifest.backbone, &file)?;
+                warm_up_backbone(network.as_ref())?;
+                backbones.push(BackboneInstance {
+                    name: format!(
+                        "{}@{}",
+                        manifest.backbone,
+                        &manifest.weights_sha256[..8.min(manifest.weights_sha256.len())]
+                    ),
+                    key: key.clone(),
+                    network,
+                });
+            }
+            let mut map = Map::load(path, Some(&manifest.weights_sha256)).map_err(wrap)?;
             map.store_features(opts.precision);
             if map.len() > opts.hnsw_threshold {
                 map.use_hnsw(opts.hnsw);
             }
+            warm_up_map(&map).map_err(wrap)?;
             tracing::info!(
                 map = %id,
                 images = map.len(),
@@ -213,55 +295,76 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Loaded, LoadError> {
             Ok(LoadedMap {
                 id: id.clone(),
                 map,
-                backbone: slot,
+                backbone: key,
+                manifest_sha256,
             })
         };
-        match load_one() {
+        match sha.and_then(&mut load_one) {
             Ok(m) => {
-                maps.insert(id, m);
+                maps.insert(id.clone(), Arc::new(m));
+                fresh.push(id.clone());
+                let outcome = if old.is_some() {
+                    Outcome::Updated
+                } else {
+                    Outcome::Loaded
+                };
+                outcomes.push((id.clone(), outcome));
             }
             Err(e) => {
                 tracing::error!(map = %id, path = %path.display(), error = %e, "map not loaded; serving the others");
-                failed.insert(id, e.to_string());
+                if let Some(old) = old {
+                    maps.insert(id.clone(), old.clone());
+                } else {
+                    failed.insert(id.clone(), e.to_string());
+                }
+                outcomes.push((
+                    id.clone(),
+                    Outcome::Failed {
+                        reason: e.to_string(),
+                        kept_previous: old.is_some(),
+                    },
+                ));
                 first_error.get_or_insert(e);
             }
         }
+    }
+    if let Some(p) = previous {
+        for id in p.maps.keys() {
+            if !found.iter().any(|(f, _)| f == id) {
+                outcomes.push((id.clone(), Outcome::Removed));
+            }
+        }
+        outcomes.sort_by(|a, b| a.0.cmp(&b.0));
     }
     if maps.is_empty()
         && let Some(e) = first_error
     {
         return Err(e);
     }
-    warm_up(&maps, &backbones)?;
+    // Backbones loaded only for maps that then failed are not kept running.
+    backbones.retain(|b| maps.values().any(|m| m.backbone == b.key));
     Ok(Loaded {
         maps,
         failed,
         backbones,
+        outcomes,
     })
 }
 
-/// One forward pass per backbone and one query per map, on a grey image.
-fn warm_up(
-    maps: &BTreeMap<String, LoadedMap>,
-    backbones: &[BackboneInstance],
-) -> Result<(), LoadError> {
-    for m in maps.values() {
-        let net = &backbones[m.backbone].network;
-        let pre = net.preprocess();
-        let grey = image::RgbImage::from_pixel(pre.width, pre.height, image::Rgb([128, 128, 128]));
-        let wrap = |source| LoadError::Map {
-            id: m.id.clone(),
-            source: Box::new(source),
-        };
-        let batch = pre
-            .batch(std::slice::from_ref(&grey))
-            .map_err(|e| wrap(MapError::Model(candle_core::Error::Msg(e.to_string()))))?;
-        let pooled = net.forward(&batch)?.pooled;
-        let feature = pooled
-            .flatten_all()
-            .and_then(|t| t.to_vec1::<f32>())
-            .map_err(|e| wrap(MapError::Model(e)))?;
-        m.map.localize(&feature, None).map_err(wrap)?;
-    }
+/// One forward pass on a grey image.
+fn warm_up_backbone(net: &dyn Backbone) -> Result<(), LoadError> {
+    let pre = net.preprocess();
+    let grey = image::RgbImage::from_pixel(pre.width, pre.height, image::Rgb([128, 128, 128]));
+    let batch = pre.batch(std::slice::from_ref(&grey)).map_err(|e| {
+        backbone::BackboneError::Forward(candle_core::Error::Msg(format!("warm-up input: {e}")))
+    })?;
+    net.forward(&batch)?;
+    Ok(())
+}
+
+/// One query with the map's first training feature: search, graph and heads all run once.
+fn warm_up_map(map: &Map) -> Result<(), MapError> {
+    let feature = map.index().row(0).into_owned();
+    map.localize(&feature, None)?;
     Ok(())
 }

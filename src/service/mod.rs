@@ -8,6 +8,7 @@ pub mod error;
 pub mod grpc;
 pub mod maps;
 pub mod metrics;
+pub mod reload;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -51,8 +52,11 @@ pub struct ServerConfig {
     pub limits: Limits,
     /// After the shutdown signal, how long in-flight requests may take to finish.
     pub shutdown_grace: Duration,
-    /// Bearer token every relocalizer call must carry; `None` leaves the service open.
+    /// Bearer token every relocalizer and admin call must carry; `None` leaves the
+    /// relocalizer open and turns the admin service off.
     pub auth_token: Option<String>,
+    /// Reload the maps on SIGHUP (the server binary; not for a server inside another program).
+    pub reload_on_sighup: bool,
 }
 
 /// Why the server stopped with an error.
@@ -100,28 +104,20 @@ pub async fn serve(
         .build_v1()?;
     let metrics_task = metrics_listener.map(|l| tokio::spawn(metrics::serve(l, metrics.clone())));
 
+    let reloader = Arc::new(reload::Reloader::new(
+        config.maps.clone(),
+        config.load.clone(),
+        config.batch,
+        metrics.clone(),
+        service.clone(),
+    ));
     let load = {
-        let config = config.clone();
-        let metrics = metrics.clone();
-        tokio::task::spawn_blocking(move || -> Result<grpc::Ready, ServerError> {
-            let loaded = maps::load(&config.maps, &config.load)?;
-            let batchers = loaded
-                .backbones
-                .into_iter()
-                .map(|b| batcher::Batcher::spawn(&b.name, b.network, config.batch, metrics.clone()))
-                .collect::<Result<Vec<_>, _>>()?;
-            let maps = loaded
-                .maps
-                .into_iter()
-                .map(|(id, m)| (id, Arc::new(m)))
-                .collect();
-            Ok(grpc::Ready {
-                maps,
-                failed: loaded.failed,
-                batchers,
-            })
-        })
+        let reloader = reloader.clone();
+        tokio::spawn(async move { reloader.load_initial().await })
     };
+    let sighup_task = config
+        .reload_on_sighup
+        .then(|| tokio::spawn(reload_on_sighup(reloader.clone())));
 
     // Our own listener bypasses tonic's socket set-up: without TCP_NODELAY, Nagle's algorithm
     // and the client's delayed ACK added ~40 ms to every answer (measured: 104 ms at the client
@@ -133,6 +129,8 @@ pub async fn serve(
         })
     });
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let auth = auth::BearerAuth::new(config.auth_token.as_deref());
+    let admin = reload::Admin::new(reloader, config.auth_token.is_some());
     let server = tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
@@ -140,9 +138,13 @@ pub async fn serve(
             proto::relocalizer_server::RelocalizerServer::new(service.clone())
                 .max_decoding_message_size(config.limits.max_message_bytes),
             {
-                let auth = auth::BearerAuth::new(config.auth_token.as_deref());
+                let auth = auth.clone();
                 move |req| auth.check(req)
             },
+        ))
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            proto::admin_server::AdminServer::new(admin),
+            move |req| auth.check(req),
         ))
         .serve_with_incoming_shutdown(incoming, async {
             let _ = stop_rx.await;
@@ -197,5 +199,25 @@ pub async fn serve(
     if let Some(t) = metrics_task {
         t.abort();
     }
+    if let Some(t) = sighup_task {
+        t.abort();
+    }
     result
+}
+
+/// Reloads the maps on every SIGHUP; a failed reload is logged and the old maps keep serving.
+async fn reload_on_sighup(reloader: Arc<reload::Reloader>) {
+    let mut hup = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::warn!("cannot listen for SIGHUP, reload by signal is off: {e}");
+            return;
+        }
+    };
+    while hup.recv().await.is_some() {
+        tracing::info!("SIGHUP: reloading the maps");
+        if let Err(e) = reloader.reload().await {
+            tracing::error!("reload failed: {e}");
+        }
+    }
 }
