@@ -66,3 +66,33 @@ impl CacheArgs {
         })
     }
 }
+
+/// TLS flags of the tools that call a server (`posegnn-load`, `posegnn-health`); any of them
+/// turns TLS on.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ClientTlsArgs {
+    /// PEM CA certificate(s) the server's certificate must chain to.
+    #[arg(long, env = "POSEGNN_CLIENT_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+    /// PEM client certificate, for a server that requires mutual TLS.
+    #[arg(long, env = "POSEGNN_CLIENT_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM key of the client certificate.
+    #[arg(long, env = "POSEGNN_CLIENT_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// Name the server's certificate must carry (default: the host in the address).
+    #[arg(long, env = "POSEGNN_CLIENT_TLS_DOMAIN")]
+    pub tls_domain: Option<String>,
+}
+
+impl ClientTlsArgs {
+    /// The TLS set-up these flags describe.
+    pub fn tls(&self) -> crate::service::tls::ClientTls {
+        crate::service::tls::ClientTls {
+            ca: self.tls_ca.clone(),
+            cert: self.tls_cert.clone(),
+            key: self.tls_key.clone(),
+            domain: self.tls_domain.clone(),
+        }
+    }
+}

@@ -194,6 +194,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         limits: Limits::default(),
         shutdown_grace: Duration::from_secs(5),
         auth_token: None,
+        tls: None,
         reload_on_sighup: false,
     };
     let (served, nearest, mut rpc_ms, startup_s, localize_s) =

@@ -1138,3 +1138,224 @@ async fn maps_reload_under_load_without_a_failed_request() {
         "{versions:?}"
     );
 }
+
+/// A test PKI written as PEM files: a CA, a server certificate for localhost / 127.0.0.1, a
+/// client certificate from the same CA and one from a CA the server does not trust.
+struct Pki {
+    ca: PathBuf,
+    server: (PathBuf, PathBuf),
+    client: (PathBuf, PathBuf),
+    stranger: (PathBuf, PathBuf),
+}
+
+fn pki(dir: &Path) -> Pki {
+    use rcgen::{
+        BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose,
+        IsCa, KeyPair,
+    };
+    std::fs::create_dir_all(dir).unwrap();
+    let write = |name: &str, pem: String| {
+        let path = dir.join(name);
+        std::fs::write(&path, pem).unwrap();
+        path
+    };
+    let ca = |name: &str| {
+        let mut p = CertificateParams::new(Vec::<String>::new()).unwrap();
+        p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        p.distinguished_name.push(DnType::CommonName, name);
+        CertifiedIssuer::self_signed(p, KeyPair::generate().unwrap()).unwrap()
+    };
+    let leaf = |issuer: &CertifiedIssuer<'_, KeyPair>,
+                names: &[&str],
+                usage: ExtendedKeyUsagePurpose,
+                file: &str| {
+        let key = KeyPair::generate().unwrap();
+        let mut p = CertificateParams::new(names.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+            .unwrap();
+        p.extended_key_usages = vec![usage];
+        let cert = p.signed_by(&key, issuer).unwrap();
+        (
+            write(&format!("{file}.crt"), cert.pem()),
+            write(&format!("{file}.key"), key.serialize_pem()),
+        )
+    };
+    let trusted = ca("posegnn test CA");
+    let other = ca("someone else's CA");
+    Pki {
+        ca: write("ca.crt", trusted.as_ref().pem()),
+        server: leaf(
+            &trusted,
+            &["localhost", "127.0.0.1"],
+            ExtendedKeyUsagePurpose::ServerAuth,
+            "server",
+        ),
+        client: leaf(
+            &trusted,
+            &["robot-7"],
+            ExtendedKeyUsagePurpose::ClientAuth,
+            "client",
+        ),
+        stranger: leaf(
+            &other,
+            &["intruder"],
+            ExtendedKeyUsagePurpose::ClientAuth,
+            "stranger",
+        ),
+    }
+}
+
+/// Localizes one frame over `tls`; the error's text when any step fails.
+async fn localize_over(
+    addr: &str,
+    tls: &posegnn::service::tls::ClientTls,
+    image: &Path,
+) -> Result<proto::LocalizeResponse, String> {
+    let channel = tls
+        .endpoint(addr)
+        .map_err(|e| e.to_string())?
+        .connect()
+        .await
+        .map_err(|e| format!("connect: {e:?}"))?;
+    wait_serving(channel.clone()).await;
+    RelocalizerClient::new(channel)
+        .localize(encoded(image, "tls"))
+        .await
+        .map(|r| r.into_inner())
+        .map_err(|s| format!("{:?}: {}", s.code(), s.message()))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_and_mutual_tls_let_in_only_who_they_should() {
+    use posegnn::service::tls::ClientTls;
+    let Some(f) = fixture() else { return };
+    let dir = common::scratch("tls");
+    let pki = pki(&dir);
+    let image = test_frames(f)[0].image.clone();
+    let path = |p: &PathBuf| p.to_str().unwrap().to_string();
+    let trusting = ClientTls {
+        ca: Some(pki.ca.clone()),
+        domain: Some("localhost".into()),
+        ..ClientTls::default()
+    };
+
+    // Server TLS: a client that trusts the CA gets its pose; a plaintext client does not.
+    let server = Server::start(
+        f,
+        &[
+            "--tls-cert",
+            &path(&pki.server.0),
+            "--tls-key",
+            &path(&pki.server.1),
+        ],
+    );
+    let r = localize_over(&server.addr, &trusting, &image)
+        .await
+        .unwrap();
+    assert!(r.pose.is_some());
+    let by_ip = ClientTls {
+        domain: None,
+        ..trusting.clone()
+    };
+    localize_over(&server.addr, &by_ip, &image).await.unwrap();
+    let plain = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let err = RelocalizerClient::new(plain)
+        .localize(encoded(&image, "plain"))
+        .await
+        .unwrap_err();
+    assert_ne!(err.code(), Code::Ok);
+    let untrusting = ClientTls {
+        ca: Some(pki.stranger.0.clone()),
+        domain: Some("localhost".into()),
+        ..ClientTls::default()
+    };
+    assert!(
+        tokio::time::timeout(Duration::from_secs(10), async {
+            untrusting.endpoint(&server.addr).unwrap().connect().await
+        })
+        .await
+        .unwrap()
+        .is_err(),
+        "a client that does not trust the server's CA connected"
+    );
+    // The tools speak TLS too.
+    let health = Command::new(env!("CARGO_BIN_EXE_posegnn-health"))
+        .args(["--addr", &server.addr, "--tls-ca", &path(&pki.ca)])
+        .args(["--tls-domain", "localhost", "--timeout-ms", "5000"])
+        .output()
+        .unwrap();
+    assert!(health.status.success(), "{health:?}");
+    let load = Command::new(env!("CARGO_BIN_EXE_posegnn-load"))
+        .args(["--target", &format!("https://{}", server.addr)])
+        .args(["--tls-ca", &path(&pki.ca), "--tls-domain", "localhost"])
+        .arg("--images")
+        .arg(&f.dataset)
+        .args(["--requests", "3", "--json"])
+        .arg(dir.join("load.json"))
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(load.status.success(), "{load:?}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("load.json")).unwrap()).unwrap();
+    assert_eq!(report["ok"], 3, "{report}");
+    drop(server);
+
+    // Mutual TLS: only a client certificate from the trusted CA gets in.
+    let server = Server::start(
+        f,
+        &[
+            "--tls-cert",
+            &path(&pki.server.0),
+            "--tls-key",
+            &path(&pki.server.1),
+            "--tls-client-ca",
+            &path(&pki.ca),
+        ],
+    );
+    let with_cert = |(cert, key): &(PathBuf, PathBuf)| ClientTls {
+        cert: Some(cert.clone()),
+        key: Some(key.clone()),
+        ..trusting.clone()
+    };
+    localize_over(&server.addr, &with_cert(&pki.client), &image)
+        .await
+        .unwrap();
+    for (who, tls) in [
+        ("no certificate", trusting.clone()),
+        ("a stranger's certificate", with_cert(&pki.stranger)),
+    ] {
+        let attempt = async {
+            let channel = tls.endpoint(&server.addr).unwrap().connect().await;
+            match channel {
+                Err(e) => Err(format!("{e:?}")),
+                Ok(c) => RelocalizerClient::new(c)
+                    .localize(encoded(&image, "intruder"))
+                    .await
+                    .map(drop)
+                    .map_err(|s| format!("{:?}", s.code())),
+            }
+        };
+        let result = tokio::time::timeout(Duration::from_secs(10), attempt)
+            .await
+            .unwrap();
+        assert!(result.is_err(), "{who} was let in");
+    }
+    drop(server);
+
+    // A TLS file that cannot be read stops the start at once, naming it.
+    let out = Command::new(env!("CARGO_BIN_EXE_posegnn-server"))
+        .args(["--maps"])
+        .arg(&f.maps)
+        .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
+        .args(["--tls-cert", "/no/such/cert.pem", "--tls-key"])
+        .arg(&pki.server.1)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("/no/such/cert.pem"), "{stderr}");
+}

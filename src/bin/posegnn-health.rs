@@ -13,7 +13,7 @@ use tonic_health::pb::health_client::HealthClient;
 #[derive(Parser)]
 #[command(version, about)]
 struct Args {
-    /// Server address, host:port.
+    /// Server address, host:port (or a URL).
     #[arg(long, default_value = "127.0.0.1:50051")]
     addr: String,
     /// Service to ask about; empty means the whole server.
@@ -22,16 +22,16 @@ struct Args {
     /// Give up after this many milliseconds (connect and answer together).
     #[arg(long, default_value_t = 1000)]
     timeout_ms: u64,
+    #[command(flatten)]
+    tls: posegnn::cli::ClientTlsArgs,
 }
 
 async fn check(a: &Args) -> Result<i32, String> {
-    let uri = if a.addr.contains("://") {
-        a.addr.clone()
-    } else {
-        format!("http://{}", a.addr)
-    };
-    let channel = tonic::transport::Endpoint::from_shared(uri)
-        .map_err(|e| format!("bad address {:?}: {e}", a.addr))?
+    let channel = a
+        .tls
+        .tls()
+        .endpoint(&a.addr)
+        .map_err(|e| format!("bad address or TLS files ({}): {e}", a.addr))?
         .connect()
         .await
         .map_err(|e| format!("cannot connect to {}: {e}", a.addr))?;

@@ -39,9 +39,11 @@ use tonic::transport::Channel;
 #[derive(Parser)]
 #[command(version)]
 struct Args {
-    /// Server address.
+    /// Server address (`https://` with the TLS flags).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     target: String,
+    #[command(flatten)]
+    tls: posegnn::cli::ClientTlsArgs,
     /// A dataset directory (its test split is sent, with ground truth), a directory of JPEG /
     /// PNG files, or a text file listing image paths.
     #[arg(long)]
@@ -274,7 +276,10 @@ async fn main() -> Result<()> {
     if items.is_empty() {
         bail!("no images found in {}", a.images.display());
     }
-    let channel = Channel::from_shared(a.target.clone())?
+    let channel = a
+        .tls
+        .tls()
+        .endpoint(&a.target)?
         .connect()
         .await
         .with_context(|| format!("connecting to {}", a.target))?;

@@ -9,6 +9,7 @@ use clap::Parser;
 use posegnn::backbone::weights;
 use posegnn::cli::LogFormat;
 use posegnn::index::{HnswParams, Precision};
+use posegnn::service::tls::ServerTls;
 use posegnn::service::{BatchConfig, Limits, LoadOptions, ServerConfig, serve};
 use tokio::net::TcpListener;
 
@@ -68,6 +69,15 @@ struct Args {
     /// (`authorization: Bearer <token>`); health stays open. POSEGNN_AUTH_TOKEN gives it directly.
     #[arg(long, env = "POSEGNN_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
+    /// PEM certificate chain for TLS on the gRPC port (with --tls-key); plaintext without.
+    #[arg(long, env = "POSEGNN_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "POSEGNN_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// PEM CA certificate(s): clients must present a certificate signed by one (mutual TLS).
+    #[arg(long, env = "POSEGNN_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
     /// Log format.
     #[arg(long, env = "POSEGNN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Plain)]
     log_format: LogFormat,
@@ -138,6 +148,14 @@ async fn main() -> Result<()> {
         },
         shutdown_grace: Duration::from_millis(a.shutdown_grace_ms),
         auth_token: auth_token(a.auth_token_file.as_deref())?,
+        tls: match (a.tls_cert, a.tls_key) {
+            (Some(cert), Some(key)) => Some(ServerTls {
+                cert,
+                key,
+                client_ca: a.tls_client_ca,
+            }),
+            _ => None,
+        },
         reload_on_sighup: true,
     };
     let listener = TcpListener::bind(a.listen)

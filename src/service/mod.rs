@@ -9,6 +9,7 @@ pub mod grpc;
 pub mod maps;
 pub mod metrics;
 pub mod reload;
+pub mod tls;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -55,6 +56,8 @@ pub struct ServerConfig {
     /// Bearer token every relocalizer and admin call must carry; `None` leaves the
     /// relocalizer open and turns the admin service off.
     pub auth_token: Option<String>,
+    /// TLS on the gRPC port; `None` serves plaintext (put TLS in front of it then).
+    pub tls: Option<tls::ServerTls>,
     /// Reload the maps on SIGHUP (the server binary; not for a server inside another program).
     pub reload_on_sighup: bool,
 }
@@ -71,6 +74,9 @@ pub enum ServerError {
     /// Building the reflection service failed.
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
+    /// The TLS files were refused.
+    #[error(transparent)]
+    Tls(#[from] tls::TlsError),
     /// Starting a model thread failed.
     #[error("starting a model thread: {0}")]
     Thread(#[from] std::io::Error),
@@ -94,6 +100,12 @@ pub async fn serve(
     metrics_listener: Option<TcpListener>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
+    // Bad TLS files fail the start at once, before minutes of map loading.
+    let tls = config
+        .tls
+        .as_ref()
+        .map(tls::ServerTls::config)
+        .transpose()?;
     let metrics = Arc::new(Metrics::new());
     let service = Relocalizer::new(config.limits, metrics.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
@@ -131,7 +143,11 @@ pub async fn serve(
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let auth = auth::BearerAuth::new(config.auth_token.as_deref());
     let admin = reload::Admin::new(reloader, config.auth_token.is_some());
-    let server = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    let server = builder
         .add_service(health)
         .add_service(reflection)
         .add_service(tonic::service::interceptor::InterceptedService::new(
