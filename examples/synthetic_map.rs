@@ -58,6 +58,7 @@ fn main() -> Result<()> {
         });
     }
     let opts = MapOptions {
+        family: posegnn::train::Family::NodePose,
         dataset: PathBuf::from("synthetic"),
         split: SplitFiles::default(),
         backbone: kind,
@@ -76,6 +77,7 @@ fn main() -> Result<()> {
     let built = build_map_from_features(
         &opts,
         Extracted {
+            cells: None,
             train_frames: &frames,
             train_features: &features,
             val_frames: &[],

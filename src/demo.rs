@@ -149,6 +149,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     let maps_dir = opts.dir.join("maps");
     let map_dir = maps_dir.join("demo");
     let built = crate::train::build_map(&MapOptions {
+        family: crate::train::Family::NodePose,
         dataset: scene_dir.clone(),
         split: SplitFiles::default(),
         backbone,

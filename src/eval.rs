@@ -336,15 +336,17 @@ pub struct Evaluation {
     pub mlp: Vec<Pose>,
 }
 
-/// Localizes every query (features row-major) with the map's GNN and both baselines.
+/// Localizes every query (features row-major; for a graph-pose map also its feature-map
+/// cells) with the map's GNN and both baselines.
 pub fn evaluate(
     map: &crate::map::Map,
     features: &[f32],
+    cells: Option<&[f32]>,
     truth: &[Pose],
 ) -> Result<Evaluation, crate::map::MapError> {
     let dim = map.index().dim();
     let model: Vec<Pose> = map
-        .localize(features, None)?
+        .localize_cells(features, cells, None)?
         .into_iter()
         .map(|l| l.pose)
         .collect();

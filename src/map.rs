@@ -15,7 +15,7 @@ use crate::graph::Neighborhoods;
 use crate::image::Preprocess;
 use crate::index::{ExactIndex, IndexError, Neighbor, Precision};
 use crate::model::layers::Adjacency;
-use crate::model::{LayerKind, NodePose, NodePoseConfig};
+use crate::model::{GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig, Readout};
 use crate::pose::{Pose, PoseError};
 use crate::train::{TrainConfig, Trained};
 
@@ -104,9 +104,28 @@ pub enum MapError {
     /// The model produced no valid pose.
     #[error("the model produced an invalid pose: {0}")]
     Pose(#[from] PoseError),
+    /// A graph-pose map was queried without the query's feature-map cells.
+    #[error("a graph-pose map needs each query's feature-map cells ({cells} x {dim} values)")]
+    NeedsCells {
+        /// Cells per image.
+        cells: usize,
+        /// Values per cell.
+        dim: usize,
+    },
     /// The model failed.
     #[error("model error: {0}")]
     Model(#[from] candle_core::Error),
+}
+
+/// The graph-pose part of a manifest: each image is a graph of its feature map's cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GraphPoseSpec {
+    /// Cells per image (49 for a 7x7 feature map).
+    pub cells: usize,
+    /// Neighbours of each cell among the image's other cells.
+    pub k: usize,
+    /// Graph-level readout.
+    pub readout: Readout,
 }
 
 /// Facts about the training data and the run, kept for reports and the server's confidence.
@@ -142,7 +161,7 @@ pub struct Manifest {
     pub format_version: u32,
     /// posegnn version that wrote it.
     pub library_version: String,
-    /// Model family (`node-pose`).
+    /// Model family: `node-pose`, or `graph-pose` (then [`Manifest::graph_pose`] says how).
     pub model: String,
     /// Backbone the features come from.
     pub backbone: BackboneKind,
@@ -162,6 +181,9 @@ pub struct Manifest {
     pub training: TrainingSummary,
     /// The GNN and both baselines on the frames held out of training, if any were.
     pub validation: Option<crate::eval::Report>,
+    /// For a graph-pose map: the cell graph's shape.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub graph_pose: Option<GraphPoseSpec>,
     /// SHA-256 of `map.safetensors`, written by [`Map::save`] and checked by [`Map::load`]
     /// (absent in maps written before it existed, which load unchecked).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -188,11 +210,22 @@ struct Member {
     cache: Vec<Tensor>,
 }
 
+/// One graph-pose network of the map's ensemble.
+struct CellMember {
+    model: GraphPose,
+    tensors: HashMap<String, Tensor>,
+}
+
 /// A loaded (or freshly trained) map.
 pub struct Map {
     /// The manifest.
     pub manifest: Manifest,
+    /// Node-pose networks (empty in a graph-pose map).
     members: Vec<Member>,
+    /// Graph-pose networks (empty in a node-pose map).
+    cell_members: Vec<CellMember>,
+    /// Standardisation of graph-pose cells, stored: the training cells are not.
+    cell_standardize: Option<crate::model::Standardize>,
     mlp: Vec<Member>,
     index: Arc<ExactIndex>,
     poses: Vec<Pose>,
@@ -255,6 +288,42 @@ impl Map {
             frame_ids,
             graph.indices.clone(),
             None,
+            None,
+        )
+    }
+
+    /// Assembles a graph-pose map: the graph-pose ensemble, the mlp baseline over pooled
+    /// features, the training set (searched for the confidence and the neighbours returned),
+    /// and the cells' standardisation.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_graph_pose(
+        manifest: Manifest,
+        nets: &[Trained<GraphPose>],
+        mlp: &[Trained],
+        features: Vec<f32>,
+        poses: Vec<Pose>,
+        frame_ids: Vec<String>,
+        graph: &Neighborhoods,
+        cell_standardize: Option<crate::model::Standardize>,
+    ) -> Result<Self, MapError> {
+        let gp = nets
+            .iter()
+            .map(|m| varmap_tensors(&m.varmap))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let mlp = mlp
+            .iter()
+            .map(|m| varmap_tensors(&m.varmap))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Self::assemble(
+            manifest,
+            gp,
+            mlp,
+            features,
+            poses,
+            frame_ids,
+            graph.indices.clone(),
+            None,
+            cell_standardize,
         )
     }
 
@@ -268,6 +337,7 @@ impl Map {
         frame_ids: Vec<String>,
         neighbors: Vec<u32>,
         caches: Option<Vec<Vec<Tensor>>>,
+        cell_standardize: Option<crate::model::Standardize>,
     ) -> Result<Self, MapError> {
         if model_tensors.is_empty() || model_tensors.len() != mlp_tensors.len() {
             return Err(MapError::Model(candle_core::Error::Msg(format!(
@@ -298,7 +368,30 @@ impl Map {
             .then(|| crate::model::Standardize::fit(&index.data(), manifest.input_dim));
         let mut caches = caches.map(Vec::into_iter);
         let mut members = Vec::with_capacity(model_tensors.len());
-        for tensors in model_tensors {
+        let mut cell_members = Vec::new();
+        if let Some(spec) = manifest.graph_pose {
+            let config = GraphPoseConfig {
+                kind: manifest.train.kind,
+                aggregation: manifest.train.aggregation,
+                input_dim: manifest.input_dim,
+                hidden: manifest.train.hidden.clone(),
+                k: spec.k,
+                readout: spec.readout,
+            };
+            for tensors in &model_tensors {
+                let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &Device::Cpu);
+                cell_members.push(CellMember {
+                    model: GraphPose::new(config.clone(), vb)?,
+                    tensors: tensors.clone(),
+                });
+            }
+        }
+        let node_tensors = if manifest.graph_pose.is_some() {
+            Vec::new()
+        } else {
+            model_tensors
+        };
+        for tensors in node_tensors {
             let model = model_from(&tensors, config(manifest.train.kind))?;
             let cache = match caches.as_mut().and_then(Iterator::next) {
                 Some(c) => c,
@@ -332,6 +425,8 @@ impl Map {
         Ok(Self {
             manifest,
             members,
+            cell_members,
+            cell_standardize,
             mlp,
             index: Arc::new(index),
             poses,
@@ -425,6 +520,11 @@ impl Map {
                 tensors.insert(format!("cache.{i}.layer{l}"), c.clone());
             }
         }
+        for (i, m) in self.cell_members.iter().enumerate() {
+            for (k, v) in &m.tensors {
+                tensors.insert(format!("model.{i}.{k}"), v.clone());
+            }
+        }
         for (i, m) in self.mlp.iter().enumerate() {
             for (k, v) in &m.tensors {
                 tensors.insert(format!("baseline_mlp.{i}.{k}"), v.clone());
@@ -432,6 +532,17 @@ impl Map {
         }
         let n = self.len();
         let dev = Device::Cpu;
+        if let Some(s) = &self.cell_standardize {
+            let (mean, inv_std) = s.parts();
+            tensors.insert(
+                "cells.mean".into(),
+                Tensor::from_slice(mean, mean.len(), &dev)?,
+            );
+            tensors.insert(
+                "cells.inv_std".into(),
+                Tensor::from_slice(inv_std, inv_std.len(), &dev)?,
+            );
+        }
         tensors.insert(
             "train.features".into(),
             Tensor::from_slice(&self.index.data(), (n, self.index.dim()), &dev)?,
@@ -562,13 +673,34 @@ impl Map {
         let neighbors = take("train.neighbors")?.to_vec1::<u32>().map_err(bad)?;
         let ids = take("train.frame_ids")?.to_vec1::<u8>().map_err(bad)?;
         let n_layers = manifest.train.hidden.len();
-        let caches = (0..manifest.train.ensemble)
-            .map(|i| {
-                (0..n_layers)
-                    .map(|l| take(&format!("cache.{i}.layer{l}")))
-                    .collect::<Result<Vec<_>, _>>()
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let graph_pose = manifest.graph_pose.is_some();
+        let caches = if graph_pose {
+            None
+        } else {
+            Some(
+                (0..manifest.train.ensemble)
+                    .map(|i| {
+                        (0..n_layers)
+                            .map(|l| take(&format!("cache.{i}.layer{l}")))
+                            .collect::<Result<Vec<_>, _>>()
+                    })
+                    .collect::<Result<Vec<_>, _>>()?,
+            )
+        };
+        let cell_standardize = if graph_pose && manifest.train.standardize {
+            let mean = take("cells.mean")?.to_vec1::<f32>().map_err(bad)?;
+            let inv_std = take("cells.inv_std")?.to_vec1::<f32>().map_err(bad)?;
+            if mean.len() != manifest.input_dim || inv_std.len() != manifest.input_dim {
+                return Err(bad(candle_core::Error::Msg(format!(
+                    "cell statistics of {} values for features of {}",
+                    mean.len(),
+                    manifest.input_dim
+                ))));
+            }
+            Some(crate::model::Standardize::from_parts(mean, inv_std))
+        } else {
+            None
+        };
         let frame_ids: Vec<String> = String::from_utf8_lossy(&ids)
             .split('\n')
             .map(str::to_string)
@@ -603,7 +735,8 @@ impl Map {
             poses,
             frame_ids,
             neighbors,
-            Some(caches),
+            caches,
+            cell_standardize,
         )
         .map_err(|e| match e {
             MapError::Model(source) => bad(source),
@@ -668,14 +801,84 @@ impl Map {
     }
 
     /// Localizes B queries (features row-major, B x D) with the map's GNN: each query joins the
-    /// graph through its `k` (default: the map's K) nearest training images.
+    /// graph through its `k` (default: the map's K) nearest training images. Node-pose maps
+    /// only; a graph-pose map needs [`Map::localize_cells`].
     pub fn localize(
         &self,
         features: &[f32],
         k: Option<usize>,
     ) -> Result<Vec<Localization>, MapError> {
+        self.localize_cells(features, None, k)
+    }
+
+    /// Localizes B queries given their pooled features and, for a graph-pose map, their
+    /// feature-map cells (B x cells x D, row-major; ignored by a node-pose map).
+    pub fn localize_cells(
+        &self,
+        features: &[f32],
+        cells: Option<&[f32]>,
+        k: Option<usize>,
+    ) -> Result<Vec<Localization>, MapError> {
         let neighbors = self.search(features, k)?;
-        self.localize_with(features, neighbors)
+        self.localize_query(features, cells, neighbors)
+    }
+
+    /// Whether queries need their feature-map cells (a graph-pose map): cells per image.
+    pub fn cells_per_image(&self) -> Option<usize> {
+        self.manifest.graph_pose.map(|g| g.cells)
+    }
+
+    /// Localizes queries whose neighbours [`Map::search`] found, with their cells for a
+    /// graph-pose map. The neighbours are what the answer's confidence is judged by in both.
+    pub fn localize_query(
+        &self,
+        features: &[f32],
+        cells: Option<&[f32]>,
+        neighbors: Vec<Vec<Neighbor>>,
+    ) -> Result<Vec<Localization>, MapError> {
+        let Some(spec) = self.manifest.graph_pose else {
+            return self.localize_with(features, neighbors);
+        };
+        let dim = self.manifest.input_dim;
+        let b = neighbors.len();
+        let need = MapError::NeedsCells {
+            cells: spec.cells,
+            dim,
+        };
+        let Some(cells) = cells else {
+            return Err(need);
+        };
+        if b == 0 {
+            return Ok(Vec::new());
+        }
+        if cells.len() != b * spec.cells * dim {
+            return Err(need);
+        }
+        let adjacency: Vec<f32> = cells
+            .chunks_exact(spec.cells * dim)
+            .flat_map(|img| crate::model::graph_pose::cell_adjacency(img, dim, spec.k))
+            .collect();
+        let input = match &self.cell_standardize {
+            Some(s) => s.apply(cells),
+            None => cells.to_vec(),
+        };
+        let dev = Device::Cpu;
+        let x = Tensor::from_vec(input, (b, spec.cells, dim), &dev)?;
+        let a = Tensor::from_vec(adjacency, (b, spec.cells, spec.cells), &dev)?;
+        let preds = self
+            .cell_members
+            .iter()
+            .map(|m| m.model.forward(&x, &a, None))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self::combine(&preds)?
+            .into_iter()
+            .zip(neighbors)
+            .map(|((pose, spread_m), neighbors)| Localization {
+                pose,
+                neighbors,
+                spread_m,
+            })
+            .collect())
     }
 
     /// The `k` (default: the map's K) nearest training images of each query, nearest first, by
@@ -709,6 +912,12 @@ impl Map {
         features: &[f32],
         neighbors: Vec<Vec<Neighbor>>,
     ) -> Result<Vec<Localization>, MapError> {
+        if let Some(spec) = self.manifest.graph_pose {
+            return Err(MapError::NeedsCells {
+                cells: spec.cells,
+                dim: self.manifest.input_dim,
+            });
+        }
         let dim = self.index.dim();
         let b = neighbors.len();
         if b == 0 {

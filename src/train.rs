@@ -18,9 +18,12 @@ use crate::index::ExactIndex;
 use crate::map::{Manifest, Map, TrainingSummary};
 use crate::model::layers::Adjacency;
 use crate::model::{
-    Aggregation, Dropout, LayerKind, NodePose, NodePoseConfig, pose_loss, seed_parameters,
+    Aggregation, Dropout, GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig, Readout,
+    pose_loss, seed_parameters,
 };
 use crate::pose::Pose;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng, rngs::StdRng};
 
 /// Training hyper-parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,6 +50,17 @@ pub struct TrainConfig {
     pub standardize: bool,
     /// Networks trained with seeds `seed`, `seed + 1`, ...; the map averages their poses.
     pub ensemble: usize,
+    /// Probability of dropping each training edge, drawn anew every epoch (node-pose); the
+    /// kept edges are scaled by 1 / (1 - p).
+    #[serde(default)]
+    pub edge_dropout: f32,
+    /// Graphs per optimiser step (graph-pose; node-pose trains on the whole graph at once).
+    #[serde(default = "default_graph_batch")]
+    pub graph_batch: usize,
+}
+
+fn default_graph_batch() -> usize {
+    32
 }
 
 impl Default for TrainConfig {
@@ -64,6 +78,8 @@ impl Default for TrainConfig {
             seed: 0,
             standardize: true,
             ensemble: 1,
+            edge_dropout: 0.0,
+            graph_batch: default_graph_batch(),
         }
     }
 }
@@ -133,11 +149,11 @@ pub fn training_adjacency(neighbors: &[u32], k: usize, n: usize) -> candle_core:
 }
 
 /// A trained model with its parameters.
-pub struct Trained {
+pub struct Trained<M = NodePose> {
     /// The parameters (names as in the checkpoint).
     pub varmap: VarMap,
     /// The model.
-    pub model: NodePose,
+    pub model: M,
     /// Loss of the last epoch.
     pub final_loss: f32,
     /// Loss after every epoch.
@@ -172,24 +188,12 @@ pub fn train(
         },
     )?;
     let mut dropout = Dropout::new(config.dropout, config.seed.wrapping_add(1));
-    let bar = match label {
-        Some(l) => {
-            let bar = ProgressBar::new(config.epochs as u64);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{prefix} [{bar:30}] epoch {pos}/{len} {msg} eta {eta}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-            );
-            bar.set_prefix(l.to_string());
-            bar
-        }
-        None => ProgressBar::hidden(),
-    };
+    let bar = epoch_bar(config.epochs, label);
+    let mut edge_rng = StdRng::seed_from_u64(config.seed.wrapping_add(2));
     let mut losses = Vec::with_capacity(config.epochs);
     for _ in 0..config.epochs {
-        let pred = model.forward_graph(&graph.features, &graph.adjacency, Some(&mut dropout))?;
+        let adjacency = drop_edges(&graph.adjacency, config.edge_dropout, &mut edge_rng)?;
+        let pred = model.forward_graph(&graph.features, &adjacency, Some(&mut dropout))?;
         let loss = pose_loss(&pred, &graph.positions, &graph.orientations, config.alpha)?;
         opt.backward_step(&loss)?;
         let value = loss.to_scalar::<f32>()?;
@@ -208,6 +212,177 @@ pub fn train(
         losses,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The adjacency with each edge dropped with probability `p` and the rest scaled by
+/// 1 / (1 - p), so a node's expected message sum is unchanged.
+fn drop_edges(adjacency: &Adjacency, p: f32, rng: &mut StdRng) -> candle_core::Result<Adjacency> {
+    if p <= 0.0 {
+        return Ok(adjacency.clone());
+    }
+    let Adjacency::Dense { matrix, k } = adjacency else {
+        candle_core::bail!(
+            "edge dropout needs the dense training adjacency (graphs up to 8192 nodes)"
+        );
+    };
+    let keep = 1.0 / (1.0 - p);
+    let mask: Vec<f32> = (0..matrix.elem_count())
+        .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+        .collect();
+    Ok(Adjacency::Dense {
+        matrix: (matrix * Tensor::from_vec(mask, matrix.shape(), matrix.device())?)?,
+        k: *k,
+    })
+}
+
+/// Graph-pose training data: every image's cells (standardised when configured) and the kNN
+/// adjacency among them.
+#[derive(Debug, Clone)]
+pub struct CellGraphs {
+    /// Cells, (M, n, D).
+    pub cells: Tensor,
+    /// Adjacency per image, (M, n, n).
+    pub adjacency: Tensor,
+    /// Target positions (M, 3).
+    pub positions: Tensor,
+    /// Target unit quaternions (M, 4).
+    pub orientations: Tensor,
+    /// Neighbours per cell.
+    pub k: usize,
+}
+
+impl CellGraphs {
+    /// Packs `model_cells` (M x n x D, already standardised) with adjacencies built from the
+    /// raw cells `raw_cells` (the graph is the backbone's geometry, not the model's input).
+    pub fn new(
+        raw_cells: &[f32],
+        model_cells: &[f32],
+        n: usize,
+        dim: usize,
+        k: usize,
+        poses: &[Pose],
+    ) -> candle_core::Result<Self> {
+        let m = poses.len();
+        if raw_cells.len() != m * n * dim || model_cells.len() != raw_cells.len() {
+            candle_core::bail!(
+                "{} cell values for {m} images of {n} cells of {dim}",
+                raw_cells.len()
+            );
+        }
+        let adjacency: Vec<f32> = raw_cells
+            .chunks_exact(n * dim)
+            .flat_map(|img| crate::model::graph_pose::cell_adjacency(img, dim, k))
+            .collect();
+        let dev = Device::Cpu;
+        let positions: Vec<f32> = poses
+            .iter()
+            .flat_map(|p| p.position.map(|v| v as f32))
+            .collect();
+        let orientations: Vec<f32> = poses
+            .iter()
+            .flat_map(|p| p.rotation.map(|v| v as f32))
+            .collect();
+        Ok(Self {
+            cells: Tensor::from_slice(model_cells, (m, n, dim), &dev)?,
+            adjacency: Tensor::from_vec(adjacency, (m, n, n), &dev)?,
+            positions: Tensor::from_vec(positions, (m, 3), &dev)?,
+            orientations: Tensor::from_vec(orientations, (m, 4), &dev)?,
+            k: k.min(n.saturating_sub(1)),
+        })
+    }
+}
+
+/// Trains a graph-pose model: `config.epochs` passes over the images in shuffled mini-batches
+/// of `config.graph_batch` graphs, one Adam step each.
+pub fn train_graph_pose(
+    config: &TrainConfig,
+    graphs: &CellGraphs,
+    readout: Readout,
+    label: Option<&str>,
+) -> candle_core::Result<Trained<GraphPose>> {
+    let start = Instant::now();
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let (m, _, dim) = graphs.cells.dims3()?;
+    let model = GraphPose::new(
+        GraphPoseConfig {
+            kind: config.kind,
+            aggregation: config.aggregation,
+            input_dim: dim,
+            hidden: config.hidden.clone(),
+            k: graphs.k,
+            readout,
+        },
+        vb,
+    )?;
+    seed_parameters(&varmap, config.seed)?;
+    let mut opt = AdamW::new(
+        varmap.all_vars(),
+        ParamsAdamW {
+            lr: config.lr,
+            weight_decay: config.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let mut dropout = Dropout::new(config.dropout, config.seed.wrapping_add(1));
+    let mut rng = StdRng::seed_from_u64(config.seed.wrapping_add(3));
+    let batch = config.graph_batch.max(1);
+    let bar = epoch_bar(config.epochs, label);
+    let mut losses = Vec::with_capacity(config.epochs);
+    let mut order: Vec<u32> = (0..m as u32).collect();
+    for _ in 0..config.epochs {
+        order.shuffle(&mut rng);
+        let mut sum = 0.0;
+        for chunk in order.chunks(batch) {
+            let idx = Tensor::from_slice(chunk, chunk.len(), &Device::Cpu)?;
+            let pred = model.forward(
+                &graphs.cells.index_select(&idx, 0)?,
+                &graphs.adjacency.index_select(&idx, 0)?,
+                Some(&mut dropout),
+            )?;
+            let loss = pose_loss(
+                &pred,
+                &graphs.positions.index_select(&idx, 0)?,
+                &graphs.orientations.index_select(&idx, 0)?,
+                config.alpha,
+            )?;
+            opt.backward_step(&loss)?;
+            sum += loss.to_scalar::<f32>()? * chunk.len() as f32;
+        }
+        let value = sum / m.max(1) as f32;
+        if !value.is_finite() {
+            candle_core::bail!("training diverged (loss {value}); lower the learning rate");
+        }
+        losses.push(value);
+        bar.set_message(format!("loss {value:.4}"));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(Trained {
+        varmap,
+        model,
+        final_loss: losses.last().copied().unwrap_or(f32::NAN),
+        losses,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+fn epoch_bar(epochs: usize, label: Option<&str>) -> ProgressBar {
+    match label {
+        Some(l) => {
+            let bar = ProgressBar::new(epochs as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{prefix} [{bar:30}] epoch {pos}/{len} {msg} eta {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+            );
+            bar.set_prefix(l.to_string());
+            bar
+        }
+        None => ProgressBar::hidden(),
+    }
 }
 
 /// Trains `config.ensemble` models, member i with seed `config.seed + i`, one after another
@@ -235,9 +410,35 @@ pub fn train_ensemble(
         .collect()
 }
 
+/// Which model a map holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    /// Node-pose: every training image a node of one kNN graph; a query joins it.
+    NodePose,
+    /// Graph-pose: every image its own graph of feature-map cells.
+    GraphPose {
+        /// Neighbours of each cell among its image's other cells.
+        k: usize,
+        /// Graph-level readout.
+        readout: Readout,
+    },
+}
+
+impl Family {
+    /// The manifest's name for it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::NodePose => "node-pose",
+            Family::GraphPose { .. } => "graph-pose",
+        }
+    }
+}
+
 /// Everything `posegnn-train` needs to build a map.
 #[derive(Debug, Clone)]
 pub struct MapOptions {
+    /// Node-pose or graph-pose.
+    pub family: Family,
     /// The dataset directory.
     pub dataset: PathBuf,
     /// Explicit split files.
@@ -291,6 +492,12 @@ pub enum BuildError {
     Options(String),
 }
 
+/// The trained GNN ensemble of either family.
+enum Gnn {
+    Node(Vec<Trained>),
+    Graph(Vec<Trained<GraphPose>>, Option<crate::model::Standardize>),
+}
+
 /// A built map, with its validation metrics when part of the training split was held out.
 pub struct Built {
     /// The map (not yet saved).
@@ -336,16 +543,47 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
     .map_err(Box::new)?;
     let dim = backbone.feature_dim();
     let (train_features, val_features) = all.split_at(train_frames.len() * dim);
+    let cells = match opts.family {
+        Family::NodePose => None,
+        Family::GraphPose { .. } => Some(
+            crate::dataset::features::extract_cells(
+                backbone.as_ref(),
+                &all_frames,
+                cache.as_ref(),
+                opts.batch_size,
+                opts.progress,
+            )
+            .map_err(Box::new)?,
+        ),
+    };
+    let split_cells = cells
+        .as_ref()
+        .map(|(c, n)| (c.split_at(train_frames.len() * n * dim), *n));
     let from = Extracted {
         train_frames: &train_frames,
         train_features,
         val_frames: &val_frames,
         val_features,
+        cells: split_cells.map(|((train, val), per_image)| Cells {
+            train,
+            val,
+            per_image,
+        }),
         dim,
         weights_sha256,
         preprocess: backbone.preprocess(),
     };
     build_map_from_features(opts, from)
+}
+
+/// Feature-map cells of the training and validation frames, for a graph-pose map.
+pub struct Cells<'a> {
+    /// Training frames' cells, (M x per_image x D).
+    pub train: &'a [f32],
+    /// Validation frames' cells.
+    pub val: &'a [f32],
+    /// Cells per image.
+    pub per_image: usize,
 }
 
 /// Features already extracted for a map: the training frames' (and validation frames') rows.
@@ -358,6 +596,8 @@ pub struct Extracted<'a> {
     pub val_frames: &'a [crate::dataset::Frame],
     /// Their features.
     pub val_features: &'a [f32],
+    /// Feature-map cells, needed by a graph-pose map.
+    pub cells: Option<Cells<'a>>,
     /// Feature dimension.
     pub dim: usize,
     /// SHA-256 of the backbone weights the features came from.
@@ -374,6 +614,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         train_features,
         val_frames,
         val_features,
+        cells,
         dim,
         weights_sha256,
         preprocess,
@@ -405,11 +646,49 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
     let model_features = opts.train.model_input(train_features, train_features, dim);
     let tg = TrainGraph::new(&model_features, dim, &graph.indices, opts.k, &poses)?;
     let label = |s: &str| opts.progress.then(|| s.to_string());
-    let gnn = train_ensemble(
-        &opts.train,
-        &tg,
-        label(&format!("training {}", opts.train.kind)).as_deref(),
-    )?;
+    let gnn_label = label(&format!(
+        "training {} {}",
+        opts.family.name(),
+        opts.train.kind
+    ));
+    let (gnn, graph_pose) = match opts.family {
+        Family::NodePose => (
+            Gnn::Node(train_ensemble(&opts.train, &tg, gnn_label.as_deref())?),
+            None,
+        ),
+        Family::GraphPose { k, readout } => {
+            let Some(c) = &cells else {
+                return Err(BuildError::Options(
+                    "a graph-pose map needs the training frames' feature-map cells".into(),
+                ));
+            };
+            let standardize = opts
+                .train
+                .standardize
+                .then(|| crate::model::Standardize::fit(c.train, dim));
+            let model_cells = match &standardize {
+                Some(s) => s.apply(c.train),
+                None => c.train.to_vec(),
+            };
+            let graphs = CellGraphs::new(c.train, &model_cells, c.per_image, dim, k, &poses)?;
+            drop(model_cells);
+            let nets = (0..opts.train.ensemble.max(1))
+                .map(|i| {
+                    let member = TrainConfig {
+                        seed: opts.train.seed.wrapping_add(i as u64),
+                        ..opts.train.clone()
+                    };
+                    train_graph_pose(&member, &graphs, readout, gnn_label.as_deref())
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let spec = crate::map::GraphPoseSpec {
+                cells: c.per_image,
+                k: graphs.k,
+                readout,
+            };
+            (Gnn::Graph(nets, standardize), Some(spec))
+        }
+    };
     let mlp_config = TrainConfig {
         kind: LayerKind::Mlp,
         ..opts.train.clone()
@@ -417,6 +696,13 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
     let mlp = train_ensemble(&mlp_config, &tg, label("training mlp baseline").as_deref())?;
     let total = |t: &[Trained]| t.iter().map(|m| m.seconds).sum::<f64>();
     let mean_loss = |t: &[Trained]| t.iter().map(|m| m.final_loss).sum::<f32>() / t.len() as f32;
+    let (gnn_seconds, gnn_loss) = match &gnn {
+        Gnn::Node(t) => (total(t), mean_loss(t)),
+        Gnn::Graph(t, _) => (
+            t.iter().map(|m| m.seconds).sum::<f64>(),
+            t.iter().map(|m| m.final_loss).sum::<f32>() / t.len() as f32,
+        ),
+    };
 
     let axis = |f: fn(f64, f64) -> f64, init: f64| -> [f64; 3] {
         std::array::from_fn(|a| poses.iter().map(|p| p.position[a]).fold(init, f))
@@ -424,7 +710,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
     let manifest = Manifest {
         format_version: crate::map::FORMAT_VERSION,
         library_version: env!("CARGO_PKG_VERSION").to_string(),
-        model: "node-pose".into(),
+        model: opts.family.name().into(),
         backbone: opts.backbone,
         weights_sha256,
         preprocess,
@@ -437,30 +723,44 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
             n_images: train_frames.len(),
             position_min: axis(f64::min, f64::INFINITY),
             position_max: axis(f64::max, f64::NEG_INFINITY),
-            seconds: total(&gnn),
-            final_loss: mean_loss(&gnn),
+            seconds: gnn_seconds,
+            final_loss: gnn_loss,
             mlp_final_loss: mean_loss(&mlp),
             median_nn_feature_distance: nn_dist[nn_dist.len() / 2],
             low_confidence_distance: p95,
         },
         validation: None,
+        graph_pose,
         tensors_sha256: None,
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();
-    let mut map = Map::new(
-        manifest,
-        &gnn,
-        &mlp,
-        train_features.to_vec(),
-        poses,
-        ids,
-        &graph,
-    )?;
+    let mut map = match &gnn {
+        Gnn::Node(nets) => Map::new(
+            manifest,
+            nets,
+            &mlp,
+            train_features.to_vec(),
+            poses,
+            ids,
+            &graph,
+        )?,
+        Gnn::Graph(nets, standardize) => Map::new_graph_pose(
+            manifest,
+            nets,
+            &mlp,
+            train_features.to_vec(),
+            poses,
+            ids,
+            &graph,
+            standardize.clone(),
+        )?,
+    };
     let validation = if val_frames.is_empty() {
         None
     } else {
         let truth: Vec<Pose> = val_frames.iter().map(|f| f.pose).collect();
-        Some(crate::eval::evaluate(&map, val_features, &truth)?.report)
+        let val_cells = cells.as_ref().map(|c| c.val);
+        Some(crate::eval::evaluate(&map, val_features, val_cells, &truth)?.report)
     };
     map.manifest.validation = validation;
     Ok(Built {

@@ -304,6 +304,7 @@ fn tiny_map(dir: &Path) {
         .collect();
     let features: Vec<f32> = (0..n * 8).map(|_| rng.random_range(-1.0..1.0)).collect();
     let opts = MapOptions {
+        family: posegnn::train::Family::NodePose,
         dataset: "fuzz".into(),
         split: SplitFiles::default(),
         backbone: BackboneKind::EfficientNetLite0,
@@ -323,6 +324,7 @@ fn tiny_map(dir: &Path) {
     let built = build_map_from_features(
         &opts,
         Extracted {
+            cells: None,
             train_frames: &frames,
             train_features: &features,
             val_frames: &[],

@@ -57,6 +57,7 @@ fn config(kind: LayerKind, epochs: usize) -> TrainConfig {
         seed: 3,
         standardize: true,
         ensemble: 1,
+        ..TrainConfig::default()
     }
 }
 
@@ -115,6 +116,7 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
             low_confidence_distance: 0.3,
         },
         validation: None,
+        graph_pose: None,
         tensors_sha256: None,
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();

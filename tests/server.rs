@@ -1359,3 +1359,78 @@ async fn tls_and_mutual_tls_let_in_only_who_they_should() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("/no/such/cert.pem"), "{stderr}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_graph_pose_map_is_served_through_the_same_protocol() {
+    let Some(f) = fixture() else { return };
+    let dir = common::scratch("graph-pose-served");
+    let maps = dir.join("maps");
+    let out = Command::new(env!("CARGO_BIN_EXE_posegnn-train"))
+        .arg("--dataset")
+        .arg(&f.dataset)
+        .arg("--weights")
+        .arg(&f.weights)
+        .arg("--out")
+        .arg(maps.join("cells"))
+        .args(["--model", "graph-pose", "--k", "5", "--epochs", "10"])
+        .args(["--graph-batch", "8", "--quiet"])
+        .env("POSEGNN_CACHE_DIR", dir.join("cache"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let map = Map::load(&maps.join("cells"), None).unwrap();
+    assert_eq!(map.manifest.model, "graph-pose");
+    let net = backbone::load(map.manifest.backbone, &f.weights).unwrap();
+    let frames = test_frames(f);
+    let features = extract(net.as_ref(), &frames, None, 4, false).unwrap();
+    let (cells, _) =
+        posegnn::dataset::features::extract_cells(net.as_ref(), &frames, None, 4, false).unwrap();
+    let offline = map.localize_cells(&features, Some(&cells), None).unwrap();
+
+    let server = Server::start(
+        &Fixture {
+            dataset: f.dataset.clone(),
+            weights: f.weights.clone(),
+            maps: maps.clone(),
+        },
+        &[],
+    );
+    let mut client = server.client().await;
+    let info = client
+        .get_map(proto::GetMapRequest {
+            map_id: "cells".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.model_kind, "wl");
+    for (frame, want) in frames.iter().zip(&offline) {
+        let mut req = encoded(&frame.image, &frame.id);
+        req.return_neighbors = true;
+        let r = client.localize(req).await.unwrap().into_inner();
+        // Decoding the JPEG is the same code on both sides: the server's pose is the offline one.
+        assert_close(pose_of(&r), &want.pose, 1e-4, &frame.id);
+        assert_eq!(r.neighbors.len(), 5);
+    }
+    // posegnn-eval reads the cells for such a map by itself.
+    let eval = Command::new(env!("CARGO_BIN_EXE_posegnn-eval"))
+        .arg("--map")
+        .arg(maps.join("cells"))
+        .arg("--dataset")
+        .arg(&f.dataset)
+        .arg("--weights")
+        .arg(&f.weights)
+        .args(["--quiet", "--no-cache"])
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+    assert!(String::from_utf8_lossy(&eval.stdout).contains("graph-pose"));
+}

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Parser;
 use posegnn::backbone::{self, weights};
-use posegnn::dataset::features::{FeatureCache, extract};
+use posegnn::dataset::features::{FeatureCache, extract, extract_cells};
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::eval::{evaluate, plot, table};
 use posegnn::map::Map;
@@ -67,13 +67,18 @@ fn main() -> Result<()> {
         .dir()
         .map(|dir| FeatureCache::new(&dir, &a.dataset, manifest.backbone.name(), &sha));
     let features = extract(net.as_ref(), &test, cache.as_ref(), 8, !a.quiet)?;
+    let cells = match map.cells_per_image() {
+        Some(_) => Some(extract_cells(net.as_ref(), &test, cache.as_ref(), 8, !a.quiet)?.0),
+        None => None,
+    };
     let truth: Vec<Pose> = test.iter().map(|f| f.pose).collect();
-    let ev = evaluate(&map, &features, &truth)?;
+    let ev = evaluate(&map, &features, cells.as_deref(), &truth)?;
     let name = manifest.train.kind.name();
     println!(
-        "{} test images, map {} ({name}, K={}):",
+        "{} test images, map {} ({} {name}, K={}):",
         truth.len(),
         a.map.display(),
+        manifest.model,
         manifest.k
     );
     print!("{}", table(&ev.report, name));

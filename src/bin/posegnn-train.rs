@@ -7,9 +7,9 @@ use clap::Parser;
 use posegnn::backbone::{BackboneKind, weights};
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::model::{HIDDEN, LayerKind};
-use posegnn::train::{MapOptions, TrainConfig, build_map};
+use posegnn::train::{Family, MapOptions, TrainConfig, build_map};
 
-/// Train a node-pose map on a 7-Scenes or Cambridge Landmarks scene.
+/// Train a node-pose or graph-pose map on a 7-Scenes or Cambridge Landmarks scene.
 #[derive(Parser)]
 #[command(version)]
 struct Args {
@@ -31,9 +31,23 @@ struct Args {
     /// Output map directory.
     #[arg(long)]
     out: PathBuf,
-    /// Neighbours per node.
+    /// Model: node-pose (every image a node of one kNN graph) or graph-pose (every image a
+    /// graph of its 7x7 feature-map cells).
+    #[arg(long, default_value = "node-pose")]
+    model: String,
+    /// Neighbours per node of the training-image graph (node-pose's model; for graph-pose
+    /// maps it still sets the neighbours searched for the confidence).
     #[arg(long, default_value_t = 20)]
     k: usize,
+    /// Graph-pose: neighbours of each cell among its image's other cells.
+    #[arg(long, default_value_t = 8)]
+    cell_k: usize,
+    /// Graph-pose: readout over the cells, mean or max.
+    #[arg(long, default_value = "mean")]
+    readout: String,
+    /// Graph-pose: images per optimiser step.
+    #[arg(long, default_value_t = 32)]
+    graph_batch: usize,
     /// Weight of the orientation loss (10 indoors, 200 outdoors).
     #[arg(long, default_value_t = 10.0)]
     alpha: f64,
@@ -43,9 +57,10 @@ struct Args {
     /// Neighbour pooling of WL layers: mean or sum (the paper's).
     #[arg(long, default_value = "mean")]
     aggregation: String,
-    /// Full-graph epochs.
-    #[arg(long, default_value_t = 500)]
-    epochs: usize,
+    /// Epochs: full-graph steps for node-pose (default 500), passes over the images in
+    /// mini-batches for graph-pose (default 40).
+    #[arg(long)]
+    epochs: Option<usize>,
     /// Adam learning rate.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
@@ -55,6 +70,9 @@ struct Args {
     /// Dropout after each graph layer.
     #[arg(long, default_value_t = 0.0)]
     dropout: f32,
+    /// Node-pose: drop each training edge with this probability, anew every epoch.
+    #[arg(long, default_value_t = 0.0)]
+    edge_dropout: f32,
     /// Leave the node's own sequence within +-T frames out of its training neighbours.
     #[arg(long, default_value_t = 10)]
     exclude_adjacent: usize,
@@ -87,7 +105,20 @@ fn main() -> Result<()> {
     let backbone: BackboneKind = a.backbone.parse()?;
     let kind: LayerKind = a.gnn.parse().map_err(anyhow::Error::msg)?;
     let weights = a.weights.unwrap_or_else(|| weights::default_path(backbone));
+    let family = match a.model.as_str() {
+        "node-pose" | "node" => Family::NodePose,
+        "graph-pose" | "graph" => Family::GraphPose {
+            k: a.cell_k,
+            readout: a.readout.parse().map_err(anyhow::Error::msg)?,
+        },
+        other => anyhow::bail!("unknown model '{other}': expected node-pose or graph-pose"),
+    };
+    let epochs = a.epochs.unwrap_or(match family {
+        Family::NodePose => 500,
+        Family::GraphPose { .. } => 40,
+    });
     let opts = MapOptions {
+        family,
         dataset: a.dataset,
         split: SplitFiles {
             train: a.split_train,
@@ -102,13 +133,15 @@ fn main() -> Result<()> {
             aggregation: a.aggregation.parse().map_err(anyhow::Error::msg)?,
             hidden: HIDDEN.to_vec(),
             alpha: a.alpha,
-            epochs: a.epochs,
+            epochs,
             lr: a.lr,
             weight_decay: a.weight_decay,
             dropout: a.dropout,
             seed: a.seed,
             standardize: !a.no_standardize,
             ensemble: a.ensemble,
+            edge_dropout: a.edge_dropout,
+            graph_batch: a.graph_batch,
         },
         validation_fraction: a.validation_fraction,
         cache_dir: a.cache.dir(),
@@ -122,9 +155,10 @@ fn main() -> Result<()> {
         .with_context(|| format!("saving the map to {}", a.out.display()))?;
     let t = &built.map.manifest.training;
     println!(
-        "map: {} ({} training images, {} K={}, {:.1} s, final loss {:.4}, mlp baseline loss {:.4})",
+        "map: {} ({} training images, {} {} K={}, {:.1} s, final loss {:.4}, mlp baseline loss {:.4})",
         a.out.display(),
         t.n_images,
+        family.name(),
         kind,
         opts.k,
         t.seconds,

@@ -121,6 +121,25 @@ impl FeatureCache {
     }
 }
 
+/// Which of the backbone's outputs to extract.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    /// The pooled vector, D values per frame (node-pose's nodes).
+    Pooled,
+    /// The last feature map's cells channels-last, h*w x D values per frame (graph-pose's
+    /// nodes); 49 cells at 224x224.
+    Cells,
+}
+
+impl FeatureCache {
+    /// The cache of the feature maps' cells beside this pooled-feature cache.
+    pub fn cells(&self) -> Self {
+        Self {
+            path: self.path.with_extension("cells.safetensors"),
+        }
+    }
+}
+
 /// Pooled features of `frames`, (M x D) row-major in frame order, from the cache where present.
 pub fn extract(
     backbone: &dyn Backbone,
@@ -129,14 +148,58 @@ pub fn extract(
     batch_size: usize,
     progress: bool,
 ) -> Result<Vec<f32>, FeatureError> {
+    extract_output(
+        backbone,
+        frames,
+        cache,
+        batch_size,
+        progress,
+        Output::Pooled,
+    )
+}
+
+/// Feature-map cells of `frames`, (M x cells x D) row-major in frame order, and the number of
+/// cells per frame; cached in [`FeatureCache::cells`] of `cache`.
+pub fn extract_cells(
+    backbone: &dyn Backbone,
+    frames: &[Frame],
+    cache: Option<&FeatureCache>,
+    batch_size: usize,
+    progress: bool,
+) -> Result<(Vec<f32>, usize), FeatureError> {
+    let cells = cache.map(FeatureCache::cells);
+    let out = extract_output(
+        backbone,
+        frames,
+        cells.as_ref(),
+        batch_size,
+        progress,
+        Output::Cells,
+    )?;
+    let per_frame = out.len() / (frames.len() * backbone.feature_dim()).max(1);
+    Ok((out, per_frame))
+}
+
+fn extract_output(
+    backbone: &dyn Backbone,
+    frames: &[Frame],
+    cache: Option<&FeatureCache>,
+    batch_size: usize,
+    progress: bool,
+    output: Output,
+) -> Result<Vec<f32>, FeatureError> {
     let dim = backbone.feature_dim();
     let mut cached = match cache {
         Some(c) => c.load()?,
         None => HashMap::new(),
     };
+    let fits = |t: &Tensor| match output {
+        Output::Pooled => t.dims() == [dim],
+        Output::Cells => t.dims().len() == 2 && t.dims()[1] == dim,
+    };
     let missing: Vec<&Frame> = frames
         .iter()
-        .filter(|f| cached.get(&f.id).is_none_or(|t| t.dims() != [dim]))
+        .filter(|f| cached.get(&f.id).is_none_or(|t| !fits(t)))
         .collect();
     if !missing.is_empty() {
         let bar = if progress {
@@ -168,9 +231,16 @@ pub fn extract(
                 path: chunk[0].image.clone(),
                 source,
             })?;
-            let pooled = backbone.forward(&batch)?.pooled;
+            let features = backbone.forward(&batch)?;
             for (i, f) in chunk.iter().enumerate() {
-                let row = pooled.get(i).map_err(BackboneError::from)?;
+                let row = match output {
+                    Output::Pooled => features.pooled.get(i),
+                    Output::Cells => features
+                        .map
+                        .get(i)
+                        .and_then(|m| crate::model::graph_pose::cells(&m)),
+                }
+                .map_err(BackboneError::from)?;
                 cached.insert(f.id.clone(), row);
             }
             bar.inc(chunk.len() as u64);
@@ -183,7 +253,8 @@ pub fn extract(
     let mut out = Vec::with_capacity(frames.len() * dim);
     for f in frames {
         let row = cached[&f.id]
-            .to_vec1::<f32>()
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
             .map_err(BackboneError::from)?;
         out.extend_from_slice(&row);
     }

@@ -1,5 +1,6 @@
 //! Pose regression models over kNN graphs of image features, and their loss.
 
+pub mod graph_pose;
 pub mod layers;
 pub mod node_pose;
 
@@ -7,6 +8,7 @@ use candle_core::{D, Result, Tensor};
 use candle_nn::VarMap;
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
+pub use graph_pose::{GraphPose, GraphPoseConfig, Readout};
 pub use layers::{Aggregation, GraphConv, LayerKind};
 pub use node_pose::{HIDDEN, NodePose, NodePoseConfig, PosePrediction};
 
@@ -128,6 +130,16 @@ impl Standardize {
             mean: mean.iter().map(|m| (m / n) as f32).collect(),
             inv_std,
         }
+    }
+
+    /// From stored statistics (graph-pose maps keep them: their training cells are not stored).
+    pub fn from_parts(mean: Vec<f32>, inv_std: Vec<f32>) -> Self {
+        Self { mean, inv_std }
+    }
+
+    /// The per-dimension mean and inverse standard deviation.
+    pub fn parts(&self) -> (&[f32], &[f32]) {
+        (&self.mean, &self.inv_std)
     }
 
     /// Standardised copy of `features` (rows of the fitted dimension).

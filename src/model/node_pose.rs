@@ -33,6 +33,22 @@ pub struct PosePrediction {
     pub orientation: Tensor,
 }
 
+/// The position head's output and the orientation head's, normalised to a unit quaternion.
+pub fn pose_heads(
+    h: &Tensor,
+    head_position: &Linear,
+    head_orientation: &Linear,
+) -> Result<PosePrediction> {
+    let position = head_position.forward(h)?;
+    let q = head_orientation.forward(h)?;
+    // A small floor keeps the gradient finite for an all-zero output.
+    let norm = (q.sqr()?.sum_keepdim(D::Minus1)? + 1e-12)?.sqrt()?;
+    Ok(PosePrediction {
+        position,
+        orientation: q.broadcast_div(&norm)?,
+    })
+}
+
 /// The node-pose GNN.
 #[derive(Debug, Clone)]
 pub struct NodePose {
@@ -75,14 +91,7 @@ impl NodePose {
     }
 
     fn heads(&self, h: &Tensor) -> Result<PosePrediction> {
-        let position = self.head_position.forward(h)?;
-        let q = self.head_orientation.forward(h)?;
-        // A small floor keeps the gradient finite for an all-zero output.
-        let norm = (q.sqr()?.sum_keepdim(D::Minus1)? + 1e-12)?.sqrt()?;
-        Ok(PosePrediction {
-            position,
-            orientation: q.broadcast_div(&norm)?,
-        })
+        pose_heads(h, &self.head_position, &self.head_orientation)
     }
 
     /// Runs the whole graph: `x` (N, D) node features, `adjacency` over the rows of `x`, every

@@ -211,25 +211,44 @@ fn forward(
     let internal = |e: &dyn std::fmt::Display| ServeError::Internal(e.to_string());
     let batch =
         Tensor::from_vec(data, (jobs.len(), 3, h, w), &Device::Cpu).map_err(|e| internal(&e))?;
-    let pooled = backbone
-        .forward(&batch)
-        .map_err(|e| internal(&e))?
-        .pooled
-        .to_vec2::<f32>()
-        .map_err(|e| internal(&e))?;
+    let out = backbone.forward(&batch).map_err(|e| internal(&e))?;
+    let pooled = out.pooled.to_vec2::<f32>().map_err(|e| internal(&e))?;
+    // Graph-pose maps read the feature map's cells too; node-pose maps never pay for them.
+    let cells = jobs
+        .iter()
+        .enumerate()
+        .map(|(i, job)| {
+            job.map
+                .map
+                .cells_per_image()
+                .map(|_| {
+                    out.map
+                        .get(i)
+                        .and_then(|m| crate::model::graph_pose::cells(&m))
+                        .and_then(|c| c.flatten_all())
+                        .and_then(|c| c.to_vec1::<f32>())
+                        .map_err(|e| internal(&e))
+                })
+                .transpose()
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let extract = start.elapsed();
     metrics.batch(jobs.len());
     metrics.stage("extract", extract);
     Ok(jobs
         .iter()
         .zip(pooled)
-        .map(|(job, feature)| {
+        .zip(cells)
+        .map(|((job, feature), cells)| {
             let queue = start.saturating_duration_since(job.enqueued);
             let t = Instant::now();
             let neighbors = job.map.map.search(&feature, job.k)?;
             let search = t.elapsed();
             let t = Instant::now();
-            let mut found = job.map.map.localize_with(&feature, neighbors)?;
+            let mut found = job
+                .map
+                .map
+                .localize_query(&feature, cells.as_deref(), neighbors)?;
             let graph = t.elapsed();
             metrics.stage("search", search);
             metrics.stage("graph", graph);

@@ -362,9 +362,13 @@ fn warm_up_backbone(net: &dyn Backbone) -> Result<(), LoadError> {
     Ok(())
 }
 
-/// One query with the map's first training feature: search, graph and heads all run once.
+/// One query with the map's first training feature (and grey cells for a graph-pose map):
+/// search, graph and heads all run once.
 fn warm_up_map(map: &Map) -> Result<(), MapError> {
     let feature = map.index().row(0).into_owned();
-    map.localize(&feature, None)?;
+    let cells = map
+        .cells_per_image()
+        .map(|n| vec![0.5f32; n * feature.len()]);
+    map.localize_cells(&feature, cells.as_deref(), None)?;
     Ok(())
 }
