@@ -324,6 +324,99 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
     Ok(())
 }
 
+/// One line of [`plot_lines`]: a name, its points, and whether it is drawn dashed (baselines).
+pub struct Line<'a> {
+    /// Legend entry.
+    pub name: &'a str,
+    /// (x, y) points, in x order.
+    pub points: Vec<(f64, f64)>,
+    /// Drawn dashed, with no markers.
+    pub dashed: bool,
+}
+
+/// Draws lines over a logarithmic x axis (the study's error-against-K figure).
+pub fn plot_lines(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    lines: &[Line<'_>],
+) -> Result<(), PlotError> {
+    use plotters::prelude::*;
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    };
+    let text = register_font();
+    let root = BitMapBackend::new(path, (900, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let colors = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(255, 127, 14),
+        RGBColor(140, 86, 75),
+    ];
+    let pts = lines.iter().flat_map(|l| l.points.iter());
+    let (x0, x1) = pts
+        .clone()
+        .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let y1 = pts.fold(0.0f64, |a, p| a.max(p.1)) * 1.1;
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20);
+    if text {
+        builder
+            .caption(title, ("sans-serif", 22))
+            .x_label_area_size(40)
+            .y_label_area_size(55);
+    }
+    let mut chart = builder
+        .build_cartesian_2d(
+            (x0.max(1e-3)..x1.max(x0 * 1.01)).log_scale(),
+            0.0..y1.max(0.01),
+        )
+        .map_err(|e| err(&e))?;
+    let mut mesh = chart.configure_mesh();
+    if text {
+        mesh.x_desc(x_desc).y_desc(y_desc);
+    } else {
+        mesh.disable_x_axis().disable_y_axis();
+    }
+    mesh.draw().map_err(|e| err(&e))?;
+    for (i, line) in lines.iter().enumerate() {
+        let c = colors[i % colors.len()];
+        let style = c.stroke_width(if line.dashed { 1 } else { 2 });
+        let s = if line.dashed {
+            chart
+                .draw_series(DashedLineSeries::new(line.points.clone(), 8, 6, style))
+                .map_err(|e| err(&e))?
+        } else {
+            chart
+                .draw_series(LineSeries::new(line.points.clone(), style))
+                .map_err(|e| err(&e))?;
+            chart
+                .draw_series(line.points.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                .map_err(|e| err(&e))?
+        };
+        if text {
+            s.label(line.name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
 /// Predictions of the model and both baselines for a set of query features.
 pub struct Evaluation {
     /// Metrics of all three.
@@ -422,5 +515,31 @@ mod tests {
             );
             assert!(v["baselines"]["mlp"].get(key).is_some(), "{key}");
         }
+    }
+
+    #[test]
+    fn the_line_plot_is_a_png_with_every_line() {
+        let dir = std::env::temp_dir().join(format!("posegnn-lines-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("k.png");
+        let lines = [
+            Line {
+                name: "a",
+                points: vec![(1.0, 0.5), (10.0, 0.3), (50.0, 0.4)],
+                dashed: false,
+            },
+            Line {
+                name: "baseline",
+                points: vec![(1.0, 0.45), (50.0, 0.45)],
+                dashed: true,
+            },
+        ];
+        plot_lines(&path, "t", "K", "m", &lines).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (900, 600));
+        // Both colours were drawn: red for the first line, blue for the dashed one.
+        let has = |c: [u8; 3]| img.pixels().any(|p| p.0 == c);
+        assert!(has([214, 39, 40]) && has([31, 119, 180]));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -768,3 +768,38 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         map,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn edge_dropout_drops_edges_and_keeps_the_expected_sum() {
+        let n = 200;
+        let k = 10;
+        let neighbors: Vec<u32> = (0..n)
+            .flat_map(|i| (1..=k).map(move |j| ((i + j) % n) as u32))
+            .collect();
+        let a = Adjacency::dense(&neighbors, k, n).unwrap();
+        let mut rng = StdRng::seed_from_u64(1);
+        let Adjacency::Dense { matrix, .. } = drop_edges(&a, 0.3, &mut rng).unwrap() else {
+            panic!("dense in, dense out");
+        };
+        let v = matrix.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let kept = v.iter().filter(|&&x| x > 0.0).count() as f64 / (n * k) as f64;
+        assert!((kept - 0.7).abs() < 0.03, "kept {kept}");
+        let total: f32 = v.iter().sum();
+        assert!((total / (n * k) as f32 - 1.0).abs() < 0.05, "sum {total}");
+        // Only existing edges survive.
+        let Adjacency::Dense { matrix: orig, .. } = &a else {
+            unreachable!()
+        };
+        let o = orig.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(v.iter().zip(&o).all(|(d, o)| *d == 0.0 || *o > 0.0));
+        // p = 0 is the identity.
+        let Adjacency::Dense { matrix: same, .. } = drop_edges(&a, 0.0, &mut rng).unwrap() else {
+            panic!()
+        };
+        assert_eq!(same.flatten_all().unwrap().to_vec1::<f32>().unwrap(), o);
+    }
+}
