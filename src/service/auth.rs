@@ -81,4 +81,32 @@ mod tests {
         }
         assert!(BearerAuth::new(None).check(with(None)).is_ok());
     }
+
+    /// The timing check behind "no timing difference": run with
+    /// `cargo test --release --lib timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a measurement, not a check: prints ns per call"]
+    fn timing_of_right_and_wrong_tokens() {
+        let token = "0123456789abcdef0123456789abcdef";
+        let auth = BearerAuth::new(Some(token));
+        let cases = [
+            ("right", token.to_string()),
+            ("first byte wrong", format!("X{}", &token[1..])),
+            ("last byte wrong", format!("{}X", &token[..token.len() - 1])),
+            ("shorter", token[..8].to_string()),
+            ("longer", format!("{token}{token}")),
+        ];
+        let n = 200_000;
+        for round in 0..3 {
+            for (name, t) in &cases {
+                let header = format!("Bearer {t}");
+                let start = std::time::Instant::now();
+                for _ in 0..n {
+                    let _ = std::hint::black_box(auth.check(with(Some(&header))));
+                }
+                let ns = start.elapsed().as_nanos() as f64 / n as f64;
+                println!("round {round} {name:>17}: {ns:.0} ns per call");
+            }
+        }
+    }
 }
