@@ -252,6 +252,12 @@ fn varmap_tensors(varmap: &VarMap) -> candle_core::Result<HashMap<String, Tensor
         .collect())
 }
 
+fn ensemble_tensors<M>(
+    members: &[Trained<M>],
+) -> candle_core::Result<Vec<HashMap<String, Tensor>>> {
+    members.iter().map(|m| varmap_tensors(&m.varmap)).collect()
+}
+
 fn model_from(
     tensors: &HashMap<String, Tensor>,
     config: NodePoseConfig,
@@ -274,15 +280,10 @@ impl Map {
         frame_ids: Vec<String>,
         graph: &Neighborhoods,
     ) -> Result<Self, MapError> {
-        let tensors = |t: &[Trained]| {
-            t.iter()
-                .map(|m| varmap_tensors(&m.varmap))
-                .collect::<candle_core::Result<Vec<_>>>()
-        };
         Self::assemble(
             manifest,
-            tensors(gnn)?,
-            tensors(mlp)?,
+            ensemble_tensors(gnn)?,
+            ensemble_tensors(mlp)?,
             features,
             poses,
             frame_ids,
@@ -306,18 +307,10 @@ impl Map {
         graph: &Neighborhoods,
         cell_standardize: Option<crate::model::Standardize>,
     ) -> Result<Self, MapError> {
-        let gp = nets
-            .iter()
-            .map(|m| varmap_tensors(&m.varmap))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let mlp = mlp
-            .iter()
-            .map(|m| varmap_tensors(&m.varmap))
-            .collect::<candle_core::Result<Vec<_>>>()?;
         Self::assemble(
             manifest,
-            gp,
-            mlp,
+            ensemble_tensors(nets)?,
+            ensemble_tensors(mlp)?,
             features,
             poses,
             frame_ids,
@@ -369,27 +362,28 @@ impl Map {
         let mut caches = caches.map(Vec::into_iter);
         let mut members = Vec::with_capacity(model_tensors.len());
         let mut cell_members = Vec::new();
-        if let Some(spec) = manifest.graph_pose {
-            let config = GraphPoseConfig {
-                kind: manifest.train.kind,
-                aggregation: manifest.train.aggregation,
-                input_dim: manifest.input_dim,
-                hidden: manifest.train.hidden.clone(),
-                k: spec.k,
-                readout: spec.readout,
-            };
-            for tensors in &model_tensors {
-                let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &Device::Cpu);
-                cell_members.push(CellMember {
-                    model: GraphPose::new(config.clone(), vb)?,
-                    tensors: tensors.clone(),
-                });
+        // One family's networks: a graph-pose map's tensors build GraphPose members, a
+        // node-pose map's NodePose members with their cached messages.
+        let node_tensors = match manifest.graph_pose {
+            Some(spec) => {
+                let config = GraphPoseConfig {
+                    kind: manifest.train.kind,
+                    aggregation: manifest.train.aggregation,
+                    input_dim: manifest.input_dim,
+                    hidden: manifest.train.hidden.clone(),
+                    k: spec.k,
+                    readout: spec.readout,
+                };
+                for tensors in model_tensors {
+                    let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &Device::Cpu);
+                    cell_members.push(CellMember {
+                        model: GraphPose::new(config.clone(), vb)?,
+                        tensors,
+                    });
+                }
+                Vec::new()
             }
-        }
-        let node_tensors = if manifest.graph_pose.is_some() {
-            Vec::new()
-        } else {
-            model_tensors
+            None => model_tensors,
         };
         for tensors in node_tensors {
             let model = model_from(&tensors, config(manifest.train.kind))?;
@@ -800,6 +794,22 @@ impl Map {
             .collect()
     }
 
+    /// The ensemble's answers paired with each query's neighbours.
+    fn localizations(
+        preds: &[crate::model::PosePrediction],
+        neighbors: Vec<Vec<Neighbor>>,
+    ) -> Result<Vec<Localization>, MapError> {
+        Ok(Self::combine(preds)?
+            .into_iter()
+            .zip(neighbors)
+            .map(|((pose, spread_m), neighbors)| Localization {
+                pose,
+                neighbors,
+                spread_m,
+            })
+            .collect())
+    }
+
     /// Localizes B queries (features row-major, B x D) with the map's GNN: each query joins the
     /// graph through its `k` (default: the map's K) nearest training images. Node-pose maps
     /// only; a graph-pose map needs [`Map::localize_cells`].
@@ -870,15 +880,7 @@ impl Map {
             .iter()
             .map(|m| m.model.forward(&x, &a, None))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok(Self::combine(&preds)?
-            .into_iter()
-            .zip(neighbors)
-            .map(|((pose, spread_m), neighbors)| Localization {
-                pose,
-                neighbors,
-                spread_m,
-            })
-            .collect())
+        Self::localizations(&preds, neighbors)
     }
 
     /// The `k` (default: the map's K) nearest training images of each query, nearest first, by
@@ -948,15 +950,7 @@ impl Map {
                     .forward_query(&queries, &nb, &m.cache, self.manifest.k)
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok(Self::combine(&preds)?
-            .into_iter()
-            .zip(neighbors)
-            .map(|((pose, spread_m), neighbors)| Localization {
-                pose,
-                neighbors,
-                spread_m,
-            })
-            .collect())
+        Self::localizations(&preds, neighbors)
     }
 
     /// The retrieval baseline: the pose of the nearest training image.

@@ -162,56 +162,92 @@ pub struct Trained<M = NodePose> {
     pub seconds: f64,
 }
 
+/// What every training loop shares: the parameters, the optimiser, dropout, the progress bar
+/// and the loss log.
+struct Run {
+    start: Instant,
+    varmap: VarMap,
+    opt: AdamW,
+    dropout: Dropout,
+    bar: ProgressBar,
+    losses: Vec<f32>,
+}
+
+impl Run {
+    /// Builds the model under a fresh seeded parameter set and the optimiser over it.
+    fn begin<M>(
+        config: &TrainConfig,
+        label: Option<&str>,
+        build: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
+    ) -> candle_core::Result<(Self, M)> {
+        let start = Instant::now();
+        let varmap = VarMap::new();
+        let model = build(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+        seed_parameters(&varmap, config.seed)?;
+        let opt = AdamW::new(
+            varmap.all_vars(),
+            ParamsAdamW {
+                lr: config.lr,
+                weight_decay: config.weight_decay,
+                ..Default::default()
+            },
+        )?;
+        let run = Self {
+            start,
+            varmap,
+            opt,
+            dropout: Dropout::new(config.dropout, config.seed.wrapping_add(1)),
+            bar: epoch_bar(config.epochs, label),
+            losses: Vec::with_capacity(config.epochs),
+        };
+        Ok((run, model))
+    }
+
+    /// Records an epoch's loss; a non-finite one ends training with an error.
+    fn epoch(&mut self, value: f32) -> candle_core::Result<()> {
+        if !value.is_finite() {
+            candle_core::bail!("training diverged (loss {value}); lower the learning rate");
+        }
+        self.losses.push(value);
+        self.bar.set_message(format!("loss {value:.4}"));
+        self.bar.inc(1);
+        Ok(())
+    }
+
+    fn finish<M>(self, model: M) -> Trained<M> {
+        self.bar.finish_and_clear();
+        Trained {
+            varmap: self.varmap,
+            model,
+            final_loss: self.losses.last().copied().unwrap_or(f32::NAN),
+            losses: self.losses,
+            seconds: self.start.elapsed().as_secs_f64(),
+        }
+    }
+}
+
 /// Trains a node-pose model (or, with `LayerKind::Mlp`, the graph-free baseline) on the graph.
 pub fn train(
     config: &TrainConfig,
     graph: &TrainGraph,
     label: Option<&str>,
 ) -> candle_core::Result<Trained> {
-    let start = Instant::now();
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let model_config = NodePoseConfig {
         kind: config.kind,
         aggregation: config.aggregation,
         input_dim: graph.features.dim(1)?,
         hidden: config.hidden.clone(),
     };
-    let model = NodePose::new(model_config, vb)?;
-    seed_parameters(&varmap, config.seed)?;
-    let mut opt = AdamW::new(
-        varmap.all_vars(),
-        ParamsAdamW {
-            lr: config.lr,
-            weight_decay: config.weight_decay,
-            ..Default::default()
-        },
-    )?;
-    let mut dropout = Dropout::new(config.dropout, config.seed.wrapping_add(1));
-    let bar = epoch_bar(config.epochs, label);
+    let (mut run, model) = Run::begin(config, label, |vb| NodePose::new(model_config, vb))?;
     let mut edge_rng = StdRng::seed_from_u64(config.seed.wrapping_add(2));
-    let mut losses = Vec::with_capacity(config.epochs);
     for _ in 0..config.epochs {
         let adjacency = drop_edges(&graph.adjacency, config.edge_dropout, &mut edge_rng)?;
-        let pred = model.forward_graph(&graph.features, &adjacency, Some(&mut dropout))?;
+        let pred = model.forward_graph(&graph.features, &adjacency, Some(&mut run.dropout))?;
         let loss = pose_loss(&pred, &graph.positions, &graph.orientations, config.alpha)?;
-        opt.backward_step(&loss)?;
-        let value = loss.to_scalar::<f32>()?;
-        if !value.is_finite() {
-            candle_core::bail!("training diverged (loss {value}); lower the learning rate");
-        }
-        losses.push(value);
-        bar.set_message(format!("loss {value:.4}"));
-        bar.inc(1);
+        run.opt.backward_step(&loss)?;
+        run.epoch(loss.to_scalar::<f32>()?)?;
     }
-    bar.finish_and_clear();
-    Ok(Trained {
-        varmap,
-        model,
-        final_loss: losses.last().copied().unwrap_or(f32::NAN),
-        losses,
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    Ok(run.finish(model))
 }
 
 /// The adjacency with each edge dropped with probability `p` and the rest scaled by
@@ -300,45 +336,27 @@ pub fn train_graph_pose(
     readout: Readout,
     label: Option<&str>,
 ) -> candle_core::Result<Trained<GraphPose>> {
-    let start = Instant::now();
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let (m, _, dim) = graphs.cells.dims3()?;
-    let model = GraphPose::new(
-        GraphPoseConfig {
-            kind: config.kind,
-            aggregation: config.aggregation,
-            input_dim: dim,
-            hidden: config.hidden.clone(),
-            k: graphs.k,
-            readout,
-        },
-        vb,
-    )?;
-    seed_parameters(&varmap, config.seed)?;
-    let mut opt = AdamW::new(
-        varmap.all_vars(),
-        ParamsAdamW {
-            lr: config.lr,
-            weight_decay: config.weight_decay,
-            ..Default::default()
-        },
-    )?;
-    let mut dropout = Dropout::new(config.dropout, config.seed.wrapping_add(1));
+    let model_config = GraphPoseConfig {
+        kind: config.kind,
+        aggregation: config.aggregation,
+        input_dim: dim,
+        hidden: config.hidden.clone(),
+        k: graphs.k,
+        readout,
+    };
+    let (mut run, model) = Run::begin(config, label, |vb| GraphPose::new(model_config, vb))?;
     let mut rng = StdRng::seed_from_u64(config.seed.wrapping_add(3));
-    let batch = config.graph_batch.max(1);
-    let bar = epoch_bar(config.epochs, label);
-    let mut losses = Vec::with_capacity(config.epochs);
     let mut order: Vec<u32> = (0..m as u32).collect();
     for _ in 0..config.epochs {
         order.shuffle(&mut rng);
         let mut sum = 0.0;
-        for chunk in order.chunks(batch) {
+        for chunk in order.chunks(config.graph_batch.max(1)) {
             let idx = Tensor::from_slice(chunk, chunk.len(), &Device::Cpu)?;
             let pred = model.forward(
                 &graphs.cells.index_select(&idx, 0)?,
                 &graphs.adjacency.index_select(&idx, 0)?,
-                Some(&mut dropout),
+                Some(&mut run.dropout),
             )?;
             let loss = pose_loss(
                 &pred,
@@ -346,25 +364,12 @@ pub fn train_graph_pose(
                 &graphs.orientations.index_select(&idx, 0)?,
                 config.alpha,
             )?;
-            opt.backward_step(&loss)?;
+            run.opt.backward_step(&loss)?;
             sum += loss.to_scalar::<f32>()? * chunk.len() as f32;
         }
-        let value = sum / m.max(1) as f32;
-        if !value.is_finite() {
-            candle_core::bail!("training diverged (loss {value}); lower the learning rate");
-        }
-        losses.push(value);
-        bar.set_message(format!("loss {value:.4}"));
-        bar.inc(1);
+        run.epoch(sum / m.max(1) as f32)?;
     }
-    bar.finish_and_clear();
-    Ok(Trained {
-        varmap,
-        model,
-        final_loss: losses.last().copied().unwrap_or(f32::NAN),
-        losses,
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    Ok(run.finish(model))
 }
 
 fn epoch_bar(epochs: usize, label: Option<&str>) -> ProgressBar {
@@ -392,6 +397,15 @@ pub fn train_ensemble(
     graph: &TrainGraph,
     label: Option<&str>,
 ) -> candle_core::Result<Vec<Trained>> {
+    ensemble(config, label, |member, label| train(member, graph, label))
+}
+
+/// Runs `train_one` for each ensemble member with its own seed and progress label.
+fn ensemble<M>(
+    config: &TrainConfig,
+    label: Option<&str>,
+    train_one: impl Fn(&TrainConfig, Option<&str>) -> candle_core::Result<Trained<M>>,
+) -> candle_core::Result<Vec<Trained<M>>> {
     if config.ensemble == 0 {
         candle_core::bail!("an ensemble needs at least one model");
     }
@@ -405,7 +419,7 @@ pub fn train_ensemble(
                 1 => l.to_string(),
                 n => format!("{l} {}/{n}", i + 1),
             });
-            train(&member, graph, label.as_deref())
+            train_one(&member, label.as_deref())
         })
         .collect()
 }
@@ -490,6 +504,14 @@ pub enum BuildError {
     /// The options are inconsistent.
     #[error("{0}")]
     Options(String),
+}
+
+fn total_seconds<M>(t: &[Trained<M>]) -> f64 {
+    t.iter().map(|m| m.seconds).sum()
+}
+
+fn mean_loss<M>(t: &[Trained<M>]) -> f32 {
+    t.iter().map(|m| m.final_loss).sum::<f32>() / t.len() as f32
 }
 
 /// The trained GNN ensemble of either family.
@@ -672,15 +694,9 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
             };
             let graphs = CellGraphs::new(c.train, &model_cells, c.per_image, dim, k, &poses)?;
             drop(model_cells);
-            let nets = (0..opts.train.ensemble.max(1))
-                .map(|i| {
-                    let member = TrainConfig {
-                        seed: opts.train.seed.wrapping_add(i as u64),
-                        ..opts.train.clone()
-                    };
-                    train_graph_pose(&member, &graphs, readout, gnn_label.as_deref())
-                })
-                .collect::<candle_core::Result<Vec<_>>>()?;
+            let nets = ensemble(&opts.train, gnn_label.as_deref(), |member, label| {
+                train_graph_pose(member, &graphs, readout, label)
+            })?;
             let spec = crate::map::GraphPoseSpec {
                 cells: c.per_image,
                 k: graphs.k,
@@ -694,14 +710,9 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         ..opts.train.clone()
     };
     let mlp = train_ensemble(&mlp_config, &tg, label("training mlp baseline").as_deref())?;
-    let total = |t: &[Trained]| t.iter().map(|m| m.seconds).sum::<f64>();
-    let mean_loss = |t: &[Trained]| t.iter().map(|m| m.final_loss).sum::<f32>() / t.len() as f32;
     let (gnn_seconds, gnn_loss) = match &gnn {
-        Gnn::Node(t) => (total(t), mean_loss(t)),
-        Gnn::Graph(t, _) => (
-            t.iter().map(|m| m.seconds).sum::<f64>(),
-            t.iter().map(|m| m.final_loss).sum::<f32>() / t.len() as f32,
-        ),
+        Gnn::Node(t) => (total_seconds(t), mean_loss(t)),
+        Gnn::Graph(t, _) => (total_seconds(t), mean_loss(t)),
     };
 
     let axis = |f: fn(f64, f64) -> f64, init: f64| -> [f64; 3] {

@@ -62,6 +62,17 @@ fn fixture() -> Option<&'static Fixture> {
         .as_ref()
 }
 
+impl Fixture {
+    /// The same dataset and weights with another maps directory.
+    fn with_maps(&self, maps: &Path) -> Fixture {
+        Fixture {
+            dataset: self.dataset.clone(),
+            weights: self.weights.clone(),
+            maps: maps.to_path_buf(),
+        }
+    }
+}
+
 /// A running server process, killed when dropped.
 struct Server {
     child: Child,
@@ -788,11 +799,7 @@ async fn a_damaged_map_is_refused_by_name_and_the_others_are_served() {
     let dir = common::scratch("damaged-map");
     let maps = dir.join("maps");
     for name in ["kitchen", "broken"] {
-        let to = maps.join(name);
-        std::fs::create_dir_all(&to).unwrap();
-        for file in ["manifest.json", "map.safetensors"] {
-            std::fs::copy(f.maps.join("kitchen").join(file), to.join(file)).unwrap();
-        }
+        copy_map(&f.maps.join("kitchen"), &maps.join(name));
     }
     let tensors = maps.join("broken/map.safetensors");
     let mut bytes = std::fs::read(&tensors).unwrap();
@@ -800,14 +807,7 @@ async fn a_damaged_map_is_refused_by_name_and_the_others_are_served() {
     bytes[middle] ^= 0x01;
     std::fs::write(&tensors, bytes).unwrap();
 
-    let server = Server::start(
-        &Fixture {
-            dataset: f.dataset.clone(),
-            weights: f.weights.clone(),
-            maps: maps.clone(),
-        },
-        &[],
-    );
+    let server = Server::start(&f.with_maps(&maps), &[]);
     let mut client = server.client().await;
     let listed: Vec<String> = client
         .list_maps(proto::ListMapsRequest {})
@@ -962,13 +962,8 @@ async fn maps_reload_under_load_without_a_failed_request() {
     set_threshold(&kitchen, 11.0);
     let token_file = dir.join("token");
     std::fs::write(&token_file, "reload me").unwrap();
-    let fixture = Fixture {
-        dataset: f.dataset.clone(),
-        weights: f.weights.clone(),
-        maps: maps.clone(),
-    };
     let server = Server::start(
-        &fixture,
+        &f.with_maps(&maps),
         &["--auth-token-file", token_file.to_str().unwrap()],
     );
     let channel = server.channel().await;
@@ -1391,14 +1386,7 @@ async fn a_graph_pose_map_is_served_through_the_same_protocol() {
         posegnn::dataset::features::extract_cells(net.as_ref(), &frames, None, 4, false).unwrap();
     let offline = map.localize_cells(&features, Some(&cells), None).unwrap();
 
-    let server = Server::start(
-        &Fixture {
-            dataset: f.dataset.clone(),
-            weights: f.weights.clone(),
-            maps: maps.clone(),
-        },
-        &[],
-    );
+    let server = Server::start(&f.with_maps(&maps), &[]);
     let mut client = server.client().await;
     let info = client
         .get_map(proto::GetMapRequest {
