@@ -119,21 +119,31 @@ impl TrainGraph {
     ) -> candle_core::Result<Self> {
         let n = poses.len();
         let dev = Device::Cpu;
-        let positions: Vec<f32> = poses
-            .iter()
-            .flat_map(|p| p.position.map(|v| v as f32))
-            .collect();
-        let orientations: Vec<f32> = poses
-            .iter()
-            .flat_map(|p| p.rotation.map(|v| v as f32))
-            .collect();
+        let (positions, orientations) = pose_targets(poses)?;
         Ok(Self {
             features: Tensor::from_slice(features, (n, dim), &dev)?,
             adjacency: training_adjacency(neighbors, k, n)?,
-            positions: Tensor::from_vec(positions, (n, 3), &dev)?,
-            orientations: Tensor::from_vec(orientations, (n, 4), &dev)?,
+            positions,
+            orientations,
         })
     }
+}
+
+/// Training targets: positions (N, 3) and unit quaternions (N, 4).
+fn pose_targets(poses: &[Pose]) -> candle_core::Result<(Tensor, Tensor)> {
+    let n = poses.len();
+    let positions: Vec<f32> = poses
+        .iter()
+        .flat_map(|p| p.position.map(|v| v as f32))
+        .collect();
+    let orientations: Vec<f32> = poses
+        .iter()
+        .flat_map(|p| p.rotation.map(|v| v as f32))
+        .collect();
+    Ok((
+        Tensor::from_vec(positions, (n, 3), &Device::Cpu)?,
+        Tensor::from_vec(orientations, (n, 4), &Device::Cpu)?,
+    ))
 }
 
 /// The adjacency used for training: dense up to 8192 nodes (a 256 MiB matrix), lists beyond.
@@ -310,19 +320,12 @@ impl CellGraphs {
             .flat_map(|img| crate::model::graph_pose::cell_adjacency(img, dim, k))
             .collect();
         let dev = Device::Cpu;
-        let positions: Vec<f32> = poses
-            .iter()
-            .flat_map(|p| p.position.map(|v| v as f32))
-            .collect();
-        let orientations: Vec<f32> = poses
-            .iter()
-            .flat_map(|p| p.rotation.map(|v| v as f32))
-            .collect();
+        let (positions, orientations) = pose_targets(poses)?;
         Ok(Self {
             cells: Tensor::from_slice(model_cells, (m, n, dim), &dev)?,
             adjacency: Tensor::from_vec(adjacency, (m, n, n), &dev)?,
-            positions: Tensor::from_vec(positions, (m, 3), &dev)?,
-            orientations: Tensor::from_vec(orientations, (m, 4), &dev)?,
+            positions,
+            orientations,
             k: k.min(n.saturating_sub(1)),
         })
     }
