@@ -4,9 +4,13 @@
 //! candle's `conv2d` with `groups == channels` runs one tiny convolution per channel, which made
 //! EfficientNet-Lite0 take ~0.9 s per image; [`DepthwiseConv2d`] is a direct kernel instead.
 
+use std::sync::Arc;
+
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
+
+use super::sgemm;
 
 /// How a convolution pads its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -243,9 +247,18 @@ pub struct ConvBn {
     weight: Tensor,
     /// (1, C_out, 1, 1).
     bias: Tensor,
+    /// The folded weight packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with
+    /// the bias as a plain vector; `None` keeps candle's matmul.
+    packed: Option<Arc<(sgemm::PackedWeights, Vec<f32>)>>,
     stride: usize,
     padding: Padding,
     depthwise: bool,
+}
+
+/// Whether dense convolutions use [`sgemm`] where the CPU allows: on unless the environment
+/// says `POSEGNN_KERNELS=stock` (candle's matmul everywhere, for comparisons and as a way out).
+fn fast_kernels() -> bool {
+    std::env::var("POSEGNN_KERNELS").map_or(true, |v| v != "stock")
 }
 
 /// Shape of a [`ConvBn`]: channels, kernel, stride, padding and whether it is depthwise.
@@ -311,9 +324,19 @@ impl ConvBn {
         let scale = gamma.div(&(var + eps)?.sqrt()?)?;
         let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
         let bias = (beta - mean.mul(&scale)?)?.reshape((1, c, 1, 1))?;
+        let packed = if spec.depthwise || !fast_kernels() || weight.device().is_cuda() {
+            None
+        } else {
+            let k = spec.c_in * spec.kernel * spec.kernel;
+            let w = weight.flatten_all()?.to_vec1::<f32>()?;
+            sgemm::PackedWeights::new(&w, c, k)
+                .map(|p| Ok::<_, candle_core::Error>(Arc::new((p, bias.flatten_all()?.to_vec1()?))))
+                .transpose()?
+        };
         Ok(Self {
             weight,
             bias,
+            packed,
             stride: spec.stride,
             padding: spec.padding,
             depthwise: spec.depthwise,
@@ -325,8 +348,51 @@ impl ConvBn {
         self.forward_act(x, Act::Identity)
     }
 
+    /// relu(conv(x) + shortcut): the last convolution of a residual block with its add and
+    /// ReLU applied as the product is stored.
+    pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {
+        if self.packed.is_some() {
+            return self.packed_forward(x, Act::Relu, Some(shortcut));
+        }
+        add_relu(self.forward(x)?, shortcut)
+    }
+
+    /// The [`sgemm`] path: the input as columns (itself for a 1x1 stride-1 convolution), one
+    /// product per image with bias, residual and activation applied on store.
+    fn packed_forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
+        let (_, _, kh, kw) = self.weight.dims4()?;
+        let (n, _, h, w) = x.dims4()?;
+        let (_, _, oh) = self.padding.resolve(h, kh, self.stride);
+        let (_, _, ow) = self.padding.resolve(w, kw, self.stride);
+        let cols = if kh == 1 && kw == 1 && self.stride == 1 {
+            x.contiguous()?
+        } else {
+            x.contiguous()?.apply_op1_no_bwd(&Im2Col {
+                kh,
+                kw,
+                stride: self.stride,
+                padding: self.padding,
+            })?
+        };
+        let Some(packed) = &self.packed else {
+            candle_core::bail!("packed_forward without packed weights");
+        };
+        let op = PackedConv {
+            packed: packed.clone(),
+            act,
+            out: (n, oh, ow),
+        };
+        match residual {
+            Some(r) => cols.apply_op2_no_bwd(&r.contiguous()?, &op),
+            None => cols.apply_op1_no_bwd(&op),
+        }
+    }
+
     /// Convolution with the folded batch norm, then `act`, the bias and activation in one pass.
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
+        if self.packed.is_some() {
+            return self.packed_forward(x, act, None);
+        }
         let (_, _, kh, kw) = self.weight.dims4()?;
         let y = if self.depthwise {
             let op = DepthwiseConv2d {
@@ -343,6 +409,70 @@ impl ConvBn {
         let y = y.contiguous()?;
         y.inplace_op2(&self.bias, &BiasAct(act))?;
         Ok(y)
+    }
+}
+
+/// A dense convolution's product through [`sgemm`] on its (N, K, OH*OW) columns, optionally
+/// with a residual (N, C_out, OH, OW) added before the activation.
+struct PackedConv {
+    packed: Arc<(sgemm::PackedWeights, Vec<f32>)>,
+    act: Act,
+    /// (N, OH, OW) of the output.
+    out: (usize, usize, usize),
+}
+
+impl PackedConv {
+    fn run(
+        &self,
+        x: &CpuStorage,
+        lx: &Layout,
+        residual: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (w, bias) = (&self.packed.0, &self.packed.1);
+        let (n, oh, ow) = self.out;
+        let CpuStorage::F32(x) = x else {
+            candle_core::bail!("packed conv: only f32 is implemented");
+        };
+        let Some((x0, x1)) = lx.contiguous_offsets() else {
+            candle_core::bail!("packed conv: the input must be contiguous");
+        };
+        let epi = sgemm::Epilogue {
+            bias,
+            residual,
+            act: self.act,
+        };
+        let y = sgemm::conv_product(w, &x[x0..x1], n, oh * ow, epi)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        Ok((CpuStorage::F32(y), Shape::from((n, w.rows(), oh, ow))))
+    }
+}
+
+impl candle_core::CustomOp1 for PackedConv {
+    fn name(&self) -> &'static str {
+        "packed-conv"
+    }
+
+    fn cpu_fwd(&self, x: &CpuStorage, lx: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(x, lx, None)
+    }
+}
+
+impl CustomOp2 for PackedConv {
+    fn name(&self) -> &'static str {
+        "packed-conv-add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        lx: &Layout,
+        r: &CpuStorage,
+        lr: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(r), Some((r0, r1))) = (r, lr.contiguous_offsets()) else {
+            candle_core::bail!("packed conv: the residual must be contiguous f32");
+        };
+        self.run(x, lx, Some(&r[r0..r1]))
     }
 }
 

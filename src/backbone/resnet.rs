@@ -61,12 +61,11 @@ impl Bottleneck {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.conv1.forward_act(x, Act::Relu)?;
         let y = self.conv2.forward_act(&y, Act::Relu)?;
-        let y = self.conv3.forward(&y)?;
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x)?,
             None => x.clone(),
         };
-        conv::add_relu(y, &shortcut)
+        self.conv3.forward_add_relu(&y, &shortcut)
     }
 }
 

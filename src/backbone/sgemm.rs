@@ -1,0 +1,618 @@
+//! The f32 matrix product behind every dense convolution: weights packed once at load, an
+//! AVX-512 micro-kernel, and the bias, activation and residual add applied as each tile is
+//! stored.
+//!
+//! A convolution is `out[image] = act(W · X[image] + bias (+ residual))` with W (C_out, K) and
+//! X (K, H*W). The `gemm` crate behind candle's `matmul` repacks W on every call, writes the
+//! product to a zeroed buffer that a second pass then reads again for the bias and activation,
+//! and splits two threads poorly on the thin shapes of a network's last stages (measured:
+//! 85-150 GFLOP/s on two cores where one core alone reaches 130-160). Here W is packed once
+//! into panels of [`MR`] rows, X is packed per block into panels of [`NR`] columns, and the
+//! work is split into one independent piece per thread (images first, then columns or rows),
+//! each with its own packing buffer: no barrier inside a product.
+//!
+//! CPUs without AVX-512 (and non-x86 builds) never reach the kernel: [`PackedWeights::new`]
+//! returns `None` there and the caller keeps candle's matmul.
+
+use rayon::prelude::*;
+
+use super::conv::Act;
+
+/// Rows of the output per micro-tile (output channels; every channel count of the three
+/// backbones is a multiple of 8, so no row is wasted).
+pub const MR: usize = 8;
+/// Columns of the output per micro-tile (pixels): two 16-lane registers.
+pub const NR: usize = 32;
+/// Depth of one packed block: a KC x NR panel of X (32 KiB) stays in the 48 KiB L1.
+const KC: usize = 256;
+/// Output rows swept per packed X block: MC x KC of W (192 KiB) stays in L2.
+const MC: usize = 192;
+/// Output columns per packed X block (KC x NC = 512 KiB, in L2 beside W's block).
+const NC: usize = 512;
+
+/// A (M, K) weight matrix packed for the kernel: cut into blocks of [`KC`] columns, each block
+/// a run of panels of [`MR`] rows stored k-major (`MR` values per k), the last panel
+/// zero-padded. Sweeping all rows of one K block is then one sequential read.
+#[derive(Debug, Clone)]
+pub struct PackedWeights {
+    m: usize,
+    k: usize,
+    data: Vec<f32>,
+}
+
+impl PackedWeights {
+    /// Packs a row-major (m, k) matrix; `None` when this CPU has no AVX-512 kernel.
+    pub fn new(w: &[f32], m: usize, k: usize) -> Option<Self> {
+        if !available() || w.len() != m * k || m == 0 || k == 0 {
+            return None;
+        }
+        let m_pad = m.div_ceil(MR) * MR;
+        let mut data = vec![0f32; m_pad * k];
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            let block = &mut data[pc * m_pad..(pc + kc) * m_pad];
+            for (panel, dst) in block.chunks_exact_mut(MR * kc).enumerate() {
+                for i in 0..MR.min(m - panel * MR) {
+                    let row = &w[(panel * MR + i) * k + pc..(panel * MR + i) * k + pc + kc];
+                    for (p, &v) in row.iter().enumerate() {
+                        dst[p * MR + i] = v;
+                    }
+                }
+            }
+        }
+        Some(Self { m, k, data })
+    }
+
+    /// The kc x MR micro-panel of rows `row..row + MR` for the K block starting at `pc`.
+    fn panel(&self, row: usize, pc: usize, kc: usize) -> &[f32] {
+        let at = pc * self.m.div_ceil(MR) * MR + row * kc;
+        &self.data[at..at + MR * kc]
+    }
+
+    /// Output rows (channels).
+    pub fn rows(&self) -> usize {
+        self.m
+    }
+
+    /// Inner dimension.
+    pub fn depth(&self) -> usize {
+        self.k
+    }
+}
+
+/// Whether the AVX-512 kernel can run on this CPU.
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// What happens to each output value as it is stored.
+#[derive(Debug, Clone, Copy)]
+pub struct Epilogue<'a> {
+    /// One bias per output row.
+    pub bias: &'a [f32],
+    /// Added before the activation, laid out like the output (a residual connection).
+    pub residual: Option<&'a [f32]>,
+    /// Applied last.
+    pub act: Act,
+}
+
+/// Why a product could not run: the operands do not fit together.
+#[derive(Debug, thiserror::Error)]
+#[error("sgemm: {0}")]
+pub struct ShapeError(String);
+
+/// `out[i] = act(W · X[i] + bias (+ residual[i]))` for `images` row-major (K, cols) matrices
+/// stored one after another in `x`; returns the (images, M, cols) result.
+pub fn conv_product(
+    w: &PackedWeights,
+    x: &[f32],
+    images: usize,
+    cols: usize,
+    epi: Epilogue,
+) -> Result<Vec<f32>, ShapeError> {
+    let (m, k) = (w.m, w.k);
+    if x.len() != images * k * cols {
+        return Err(ShapeError(format!(
+            "input of {} values is not {images} x {k} x {cols}",
+            x.len()
+        )));
+    }
+    if epi.bias.len() != m {
+        return Err(ShapeError(format!(
+            "{} biases for {m} rows",
+            epi.bias.len()
+        )));
+    }
+    if let Some(r) = epi.residual
+        && r.len() != images * m * cols
+    {
+        return Err(ShapeError(format!(
+            "residual of {} values is not {images} x {m} x {cols}",
+            r.len()
+        )));
+    }
+    let mut out = vec![0f32; images * m * cols];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let mut by_image: Vec<Vec<Piece>> = vec![Vec::new(); images];
+    for p in split(images, m, cols, rayon::current_num_threads()) {
+        by_image[p.image].push(p);
+    }
+    out.par_chunks_exact_mut(m * cols)
+        .zip(by_image)
+        .enumerate()
+        .for_each(|(image, (dst, pieces))| {
+            let xi = &x[image * k * cols..(image + 1) * k * cols];
+            let ri = epi
+                .residual
+                .map(|r| &r[image * m * cols..(image + 1) * m * cols]);
+            let dst = OutPtr {
+                ptr: dst.as_mut_ptr(),
+                len: dst.len(),
+            };
+            // Pieces of one image cover disjoint rectangles of its output (see `split`), and
+            // each writes only inside its own, so they may run side by side on one buffer.
+            pieces
+                .par_iter()
+                .for_each(|p| run_piece(w, xi, cols, epi, ri, *p, dst));
+        });
+    Ok(out)
+}
+
+/// One image's output buffer, written by the pieces of that image through raw pointers: two
+/// `&mut` slices of the same buffer may not coexist even when their writes are disjoint.
+#[derive(Debug, Clone, Copy)]
+struct OutPtr {
+    ptr: *mut f32,
+    len: usize,
+}
+// SAFETY: an `OutPtr` is only shared between the pieces of one image, which write disjoint
+// elements, while the buffer it points into is borrowed by `conv_product` for the whole loop.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// One thread's share: rows r0..r1 (multiples of MR but the end) and columns c0..c1 of one image.
+#[derive(Debug, Clone, Copy)]
+struct Piece {
+    image: usize,
+    r0: usize,
+    r1: usize,
+    c0: usize,
+    c1: usize,
+}
+
+/// Splits the product into at least `threads` pieces where that helps: whole images when there
+/// are enough of them, else each image into column bands (wide outputs) or row bands (thin ones).
+fn split(images: usize, m: usize, cols: usize, threads: usize) -> Vec<Piece> {
+    let parts = if images >= threads {
+        1
+    } else {
+        threads.div_ceil(images)
+    };
+    let mut pieces = Vec::new();
+    for image in 0..images {
+        let col_panels = cols.div_ceil(NR);
+        let row_panels = m.div_ceil(MR);
+        if parts > 1 && col_panels >= 4 * parts {
+            for i in 0..parts {
+                let (a, b) = (col_panels * i / parts, col_panels * (i + 1) / parts);
+                pieces.push(Piece {
+                    image,
+                    r0: 0,
+                    r1: m,
+                    c0: a * NR,
+                    c1: (b * NR).min(cols),
+                });
+            }
+        } else if parts > 1 && row_panels >= parts {
+            for i in 0..parts {
+                let (a, b) = (row_panels * i / parts, row_panels * (i + 1) / parts);
+                pieces.push(Piece {
+                    image,
+                    r0: a * MR,
+                    r1: (b * MR).min(m),
+                    c0: 0,
+                    c1: cols,
+                });
+            }
+        } else {
+            pieces.push(Piece {
+                image,
+                r0: 0,
+                r1: m,
+                c0: 0,
+                c1: cols,
+            });
+        }
+    }
+    pieces
+}
+
+thread_local! {
+    /// Each thread's packing buffer for X blocks, reused across calls.
+    static PACK: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// One piece, single-threaded: the blocked loops around the micro-kernel.
+fn run_piece(
+    w: &PackedWeights,
+    x: &[f32],
+    cols: usize,
+    epi: Epilogue,
+    residual: Option<&[f32]>,
+    piece: Piece,
+    out: OutPtr,
+) {
+    let k = w.k;
+    PACK.with_borrow_mut(|pack| {
+        for jc in (piece.c0..piece.c1).step_by(NC) {
+            let nc = NC.min(piece.c1 - jc);
+            let col_panels = nc.div_ceil(NR);
+            for pc in (0..k).step_by(KC) {
+                let kc = KC.min(k - pc);
+                pack_x(x, cols, pc, kc, jc, nc, pack);
+                let tile = |row: usize, jr: usize| {
+                    let col = jc + jr * NR;
+                    let t = Tile {
+                        row,
+                        col,
+                        rows: MR.min(w.m - row),
+                        cols: NR.min(jc + nc - col),
+                        ld: cols,
+                        first: pc == 0,
+                        last: pc + kc == k,
+                    };
+                    let b = &pack[jr * kc * NR..(jr + 1) * kc * NR];
+                    micro_kernel(kc, w.panel(row, pc, kc), b, out, residual, epi, t);
+                };
+                // Keep the smaller operand's micro-panel in L1 and stream the other one: wide
+                // outputs of few channels reuse one X panel across all weight panels, thin
+                // outputs of many channels (the last stages) one weight panel across all of X.
+                let rows = piece.r1 - piece.r0;
+                if rows > nc {
+                    for row in (piece.r0..piece.r1).step_by(MR) {
+                        for jr in 0..col_panels {
+                            tile(row, jr);
+                        }
+                    }
+                } else {
+                    for ic in (piece.r0..piece.r1).step_by(MC) {
+                        for jr in 0..col_panels {
+                            for row in (ic..(ic + MC).min(piece.r1)).step_by(MR) {
+                                tile(row, jr);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// Packs rows pc..pc+kc, columns jc..jc+nc of the row-major (K, cols) `x` into panels of NR
+/// columns (k-major inside a panel), zero-padding the last panel.
+fn pack_x(x: &[f32], cols: usize, pc: usize, kc: usize, jc: usize, nc: usize, pack: &mut Vec<f32>) {
+    let panels = nc.div_ceil(NR);
+    // Every value is overwritten below (the padding explicitly), so growing is the only
+    // initialisation the buffer needs.
+    if pack.len() < panels * kc * NR {
+        pack.resize(panels * kc * NR, 0.0);
+    }
+    // Row by row of X: each source row is read once, front to back, into all its panels.
+    let pack = &mut pack[..panels * kc * NR];
+    for p in 0..kc {
+        let src = &x[(pc + p) * cols + jc..(pc + p) * cols + jc + nc];
+        for (jr, chunk) in src.chunks(NR).enumerate() {
+            let d = &mut pack[jr * kc * NR + p * NR..jr * kc * NR + (p + 1) * NR];
+            if let (Ok(d), Ok(chunk)) = (
+                <&mut [f32; NR]>::try_from(&mut *d),
+                <&[f32; NR]>::try_from(chunk),
+            ) {
+                *d = *chunk;
+            } else {
+                d[..chunk.len()].copy_from_slice(chunk);
+                d[chunk.len()..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// Where a micro-tile sits in the output and which pass of the K blocks this is.
+#[derive(Debug, Clone, Copy)]
+struct Tile {
+    row: usize,
+    col: usize,
+    rows: usize,
+    cols: usize,
+    ld: usize,
+    first: bool,
+    last: bool,
+}
+
+/// One MR x NR output tile over one K block; dispatches to the AVX-512 kernel.
+fn micro_kernel(
+    kc: usize,
+    a: &[f32],
+    b: &[f32],
+    out: OutPtr,
+    residual: Option<&[f32]>,
+    epi: Epilogue,
+    t: Tile,
+) {
+    // Every index the kernel touches, checked once here so the kernel can use raw loads.
+    let end = (t.row + t.rows - 1) * t.ld + t.col + t.cols;
+    assert!(
+        a.len() == kc * MR
+            && b.len() == kc * NR
+            && t.rows <= MR
+            && t.cols <= NR
+            && t.rows > 0
+            && t.cols > 0
+            && t.col + t.cols <= t.ld
+            && end <= out.len
+            && residual.is_none_or(|r| r.len() >= end)
+            && epi.bias.len() >= t.row + t.rows,
+        "sgemm tile out of bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `PackedWeights::new` only exists where `available()` found AVX-512, and the
+    // assertion above bounds every load and store the kernel makes.
+    unsafe {
+        avx512::kernel(kc, a, b, out, residual, epi, t)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("PackedWeights cannot be built without AVX-512")
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{Act, Epilogue, MR, NR, OutPtr, Tile};
+
+    /// 16-lane vectors per tile row.
+    const NV: usize = NR / 16;
+
+    /// The 8 x 32 micro-kernel: 16 accumulators, per k two loads of X and eight broadcasts of W.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `a` holds kc*MR and `b` kc*NR values; the tile's rows and columns,
+    /// and the residual's, lie inside `out` (checked by the caller), and no other thread
+    /// writes this tile.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn kernel(
+        kc: usize,
+        a: &[f32],
+        b: &[f32],
+        out: OutPtr,
+        residual: Option<&[f32]>,
+        epi: Epilogue,
+        t: Tile,
+    ) {
+        // One lane mask per 16-column vector: full, partial at the tile's last column, or empty.
+        let mut mask = [0 as __mmask16; NV];
+        for (v, m) in mask.iter_mut().enumerate() {
+            let lanes = t.cols.saturating_sub(v * 16).min(16);
+            *m = ((1u32 << lanes) - 1) as __mmask16;
+        }
+        let o = out.ptr;
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        for (i, r) in acc.iter_mut().enumerate().take(t.rows) {
+            if t.first {
+                *r = [_mm512_set1_ps(epi.bias[t.row + i]); NV];
+            } else {
+                // SAFETY (all raw accesses below): inside `out` / `residual` / `a` / `b` by
+                // the caller's bounds check; masked lanes are not accessed.
+                let p = unsafe { o.add((t.row + i) * t.ld + t.col) };
+                for (v, rv) in r.iter_mut().enumerate() {
+                    *rv = unsafe { _mm512_maskz_loadu_ps(mask[v], p.add(16 * v)) };
+                }
+            }
+        }
+        let (ap, bp) = (a.as_ptr(), b.as_ptr());
+        for p in 0..kc {
+            // Both operands stream: fetch a line of each well ahead of use (past the end of
+            // this panel that is the start of the next one, which the next call reads). A
+            // prefetch never faults, so addresses past the buffers are harmless.
+            _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(p * MR + 64 * MR).cast());
+            _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(p * NR + 16 * NR).cast());
+            let mut bv = [_mm512_setzero_ps(); NV];
+            for (v, x) in bv.iter_mut().enumerate() {
+                *x = unsafe { _mm512_loadu_ps(bp.add(p * NR + 16 * v)) };
+            }
+            for (i, r) in acc.iter_mut().enumerate() {
+                let ai = _mm512_set1_ps(unsafe { *ap.add(p * MR + i) });
+                for (rv, x) in r.iter_mut().zip(bv) {
+                    *rv = _mm512_fmadd_ps(ai, x, *rv);
+                }
+            }
+        }
+        let zero = _mm512_setzero_ps();
+        let six = _mm512_set1_ps(6.0);
+        for (i, r) in acc.iter_mut().enumerate().take(t.rows) {
+            let at = (t.row + i) * t.ld + t.col;
+            for (v, rv) in r.iter_mut().enumerate() {
+                if t.last {
+                    if let Some(res) = residual {
+                        let q = unsafe { res.as_ptr().add(at + 16 * v) };
+                        *rv = _mm512_add_ps(*rv, unsafe { _mm512_maskz_loadu_ps(mask[v], q) });
+                    }
+                    *rv = match epi.act {
+                        Act::Identity => *rv,
+                        Act::Relu => _mm512_max_ps(*rv, zero),
+                        Act::Relu6 => _mm512_min_ps(_mm512_max_ps(*rv, zero), six),
+                    };
+                }
+                unsafe { _mm512_mask_storeu_ps(o.add(at + 16 * v), mask[v], *rv) };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(w: &[f32], x: &[f32], m: usize, k: usize, cols: usize, epi: Epilogue) -> Vec<f32> {
+        let images = x.len() / (k * cols);
+        let mut out = vec![0f32; images * m * cols];
+        for i in 0..images {
+            for r in 0..m {
+                for c in 0..cols {
+                    let mut s = epi.bias[r] as f64;
+                    for p in 0..k {
+                        s += w[r * k + p] as f64 * x[i * k * cols + p * cols + c] as f64;
+                    }
+                    let at = i * m * cols + r * cols + c;
+                    if let Some(res) = epi.residual {
+                        s += res[at] as f64;
+                    }
+                    let s = s as f32;
+                    out[at] = match epi.act {
+                        Act::Identity => s,
+                        Act::Relu => s.max(0.0),
+                        Act::Relu6 => s.clamp(0.0, 6.0),
+                    };
+                }
+            }
+        }
+        out
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_a_plain_triple_loop_on_ragged_shapes() {
+        if !available() {
+            eprintln!("SKIPPED: this CPU has no AVX-512, the kernel is never used here");
+            return;
+        }
+        // Rows not a multiple of MR, columns not of NR, depth over several KC blocks, one and
+        // several images, wide outputs split by columns and thin ones by rows.
+        for (images, m, k, cols) in [
+            (1, 8, 1, 1),
+            (1, 13, 7, 5),
+            (1, 64, 300, 49),
+            (2, 24, 600, 70),
+            (1, 40, 27, 1100),
+            (3, 200, 520, 33),
+            (1, 16, 64, 3136),
+        ] {
+            let w = values(m * k, 1);
+            let x = values(images * k * cols, 2);
+            let bias = values(m, 3);
+            let res = values(images * m * cols, 4);
+            let packed = PackedWeights::new(&w, m, k).expect("avx512 present");
+            for (act, residual) in [
+                (Act::Identity, None),
+                (Act::Relu, Some(&res[..])),
+                (Act::Relu6, None),
+            ] {
+                let epi = Epilogue {
+                    bias: &bias,
+                    residual,
+                    act,
+                };
+                let got = conv_product(&packed, &x, images, cols, epi).unwrap();
+                let want = reference(&w, &x, m, k, cols, epi);
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(
+                    worst < 1e-4 * (k as f32).sqrt(),
+                    "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn mismatched_operands_are_refused() {
+        if !available() {
+            return;
+        }
+        let packed = PackedWeights::new(&[1.0; 16 * 4], 16, 4).unwrap();
+        let bias = [0.0; 16];
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            act: Act::Identity,
+        };
+        assert!(conv_product(&packed, &[0.0; 4 * 10], 1, 9, epi).is_err());
+        let short = [0.0; 3];
+        let bad = Epilogue {
+            bias: &short,
+            ..epi
+        };
+        assert!(conv_product(&packed, &[0.0; 4 * 10], 1, 10, bad).is_err());
+        assert!(PackedWeights::new(&[1.0; 10], 3, 4).is_none());
+    }
+}
+#[cfg(test)]
+mod kernel_speed {
+    use super::*;
+
+    /// The micro-kernel on operands that sit in L1, against `examples/fma_peak`: what the
+    /// kernel reaches before memory has a say. A measurement, not a check:
+    /// `cargo test --release --lib kernel_alone -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn kernel_alone() {
+        if !available() {
+            return;
+        }
+        let kc = 256;
+        let a = vec![0.001f32; kc * MR];
+        let b = vec![0.002f32; kc * NR];
+        let bias = vec![0f32; MR];
+        let mut out = vec![0f32; MR * NR];
+        let o = OutPtr {
+            ptr: out.as_mut_ptr(),
+            len: out.len(),
+        };
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            act: Act::Identity,
+        };
+        let t = Tile {
+            row: 0,
+            col: 0,
+            rows: MR,
+            cols: NR,
+            ld: NR,
+            first: false,
+            last: false,
+        };
+        let n = 200_000;
+        let start = std::time::Instant::now();
+        for _ in 0..n {
+            micro_kernel(kc, &a, &b, o, None, epi, t);
+        }
+        let s = start.elapsed().as_secs_f64();
+        println!(
+            "kernel alone: {:.0} GFLOP/s",
+            (n * kc * MR * NR * 2) as f64 / s / 1e9
+        );
+    }
+}
