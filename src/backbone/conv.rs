@@ -10,7 +10,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, T
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::sgemm;
+use super::{sgemm, simd};
 
 /// How a convolution pads its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -77,65 +77,130 @@ impl CustomOp2 for DepthwiseConv2d {
         let s = self.stride;
         let (pt, _, oh) = self.padding.resolve(h, kh, s);
         let (pl, _, ow) = self.padding.resolve(w, kw, s);
-        // For each kernel column, the output columns whose input column is inside the image:
-        // computing these bounds once removes every bounds test from the inner loop.
-        let col_range: Vec<(usize, usize)> = (0..kw)
-            .map(|kx| {
-                let lo = pl.saturating_sub(kx).div_ceil(s);
-                let hi = ((w + pl).saturating_sub(kx)).div_ceil(s).min(ow);
-                (lo, hi.max(lo))
-            })
-            .collect();
+        let g = DwGeometry {
+            h,
+            w,
+            kh,
+            kw,
+            s,
+            pt,
+            pl,
+            oh,
+            ow,
+        };
         let mut out = vec![0f32; n * c * oh * ow];
         out.par_chunks_mut(oh * ow)
             .enumerate()
             .for_each_init(Vec::new, |phases, (plane, dst)| {
                 let src = &x[plane * h * w..(plane + 1) * h * w];
                 let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
-                for oy in 0..oh {
-                    let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
-                    for ky in 0..kh {
-                        let iy = oy * s + ky;
-                        if iy < pt || iy - pt >= h {
-                            continue;
-                        }
-                        let src_row = &src[(iy - pt) * w..(iy - pt + 1) * w];
-                        // With stride s, kernel column kx reads input columns ox*s + kx - pl:
-                        // one residue class mod s. Splitting the row into its s phases once
-                        // makes every (kx, row) product a contiguous multiply-add the
-                        // compiler vectorises.
-                        let row_phases: &[f32] = if s == 1 {
-                            src_row
-                        } else {
-                            phases.clear();
-                            for r in 0..s {
-                                phases.extend(src_row.iter().skip(r).step_by(s));
-                            }
-                            phases
-                        };
-                        let phase_start = |r: usize| {
-                            (0..r)
-                                .map(|q| w.saturating_sub(q).div_ceil(s))
-                                .sum::<usize>()
-                        };
-                        for (kx, &(lo, hi)) in col_range.iter().enumerate() {
-                            if lo >= hi {
-                                continue;
-                            }
-                            let wgt = filt[ky * kw + kx];
-                            // Input column of output lo, and its place inside its phase.
-                            let first = lo * s + kx - pl;
-                            let (r, q) = (first % s, first / s);
-                            let base = phase_start(r) + q;
-                            let src = &row_phases[base..base + (hi - lo)];
-                            for (d, v) in dst_row[lo..hi].iter_mut().zip(src) {
-                                *d += wgt * v;
-                            }
-                        }
-                    }
-                }
+                simd::depthwise_plane_avx512(&g, src, filt, dst, phases);
             });
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+}
+
+/// A depthwise convolution's geometry, resolved once per call.
+#[derive(Debug, Clone, Copy)]
+pub struct DwGeometry {
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) kh: usize,
+    pub(crate) kw: usize,
+    pub(crate) s: usize,
+    pub(crate) pt: usize,
+    pub(crate) pl: usize,
+    pub(crate) oh: usize,
+    pub(crate) ow: usize,
+}
+
+/// Copies one plane into `padded` (see [`depthwise_plane`]); returns (phase length, row length).
+pub fn pad_plane(g: &DwGeometry, src: &[f32], padded: &mut Vec<f32>) -> (usize, usize) {
+    let DwGeometry {
+        h,
+        w,
+        kh,
+        kw,
+        s,
+        pt,
+        pl,
+        oh,
+        ow,
+    } = *g;
+    // Phase r of a padded row holds padded columns r, r + s, ...; output ox reads phase kx % s
+    // at ox + kx / s. Whole groups of DW_LANES outputs are read, so phases are padded to them.
+    let phase_len = ow.div_ceil(DW_LANES) * DW_LANES + (kw - 1) / s + 1;
+    let row_len = s * phase_len;
+    let rows = (oh - 1) * s + kh;
+    padded.clear();
+    padded.resize(rows * row_len, 0.0);
+    for (py, row) in padded.chunks_exact_mut(row_len).enumerate() {
+        let Some(iy) = py.checked_sub(pt).filter(|&iy| iy < h) else {
+            continue;
+        };
+        let src_row = &src[iy * w..(iy + 1) * w];
+        if s == 1 {
+            row[pl..pl + w].copy_from_slice(src_row);
+            continue;
+        }
+        for (r, phase) in row.chunks_exact_mut(phase_len).enumerate() {
+            // Padded column r + s * j is input column r + s * j - pl.
+            let j0 = pl.saturating_sub(r).div_ceil(s);
+            let first = r + s * j0 - pl;
+            for (d, &v) in phase[j0..]
+                .iter_mut()
+                .zip(src_row.iter().skip(first).step_by(s))
+            {
+                *d = v;
+            }
+        }
+    }
+    (phase_len, row_len)
+}
+
+/// Output columns computed together: one 16-lane register (four 4-lane ones on baseline x86-64).
+const DW_LANES: usize = 16;
+
+/// One channel plane of a depthwise convolution into `dst`.
+///
+/// The plane is first copied into `padded`: zero rows and columns around it, each row split
+/// into its `s` phases (input columns of one residue mod s), so that for every tap the inputs
+/// of DW_LANES neighbouring outputs are DW_LANES contiguous values and no bound is tested. Each
+/// group of outputs then sums all kh * kw taps in registers and is stored once; adding tap by
+/// tap into `dst` cost a load and a store of the output per tap.
+#[inline(always)]
+pub fn depthwise_plane(
+    g: &DwGeometry,
+    src: &[f32],
+    filt: &[f32],
+    dst: &mut [f32],
+    padded: &mut Vec<f32>,
+) {
+    let DwGeometry {
+        kh, kw, s, oh, ow, ..
+    } = *g;
+    let (phase_len, row_len) = pad_plane(g, src, padded);
+    let groups = ow.div_ceil(DW_LANES);
+    for oy in 0..oh {
+        let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
+        for group in 0..groups {
+            let ox0 = group * DW_LANES;
+            let mut acc = [0f32; DW_LANES];
+            for ky in 0..kh {
+                let row = &padded[(oy * s + ky) * row_len..(oy * s + ky + 1) * row_len];
+                for kx in 0..kw {
+                    let wgt = filt[ky * kw + kx];
+                    let at = (kx % s) * phase_len + kx / s + ox0;
+                    let x: &[f32; DW_LANES] =
+                        row[at..at + DW_LANES].try_into().expect("DW_LANES values");
+                    for (a, v) in acc.iter_mut().zip(x) {
+                        *a += wgt * v;
+                    }
+                }
+            }
+            let n = DW_LANES.min(ow - ox0);
+            dst_row[ox0..ox0 + n].copy_from_slice(&acc[..n]);
+        }
     }
 }
 

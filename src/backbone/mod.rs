@@ -8,6 +8,7 @@ pub mod efficientnet_lite;
 pub mod mobilenet_v2;
 pub mod resnet;
 pub mod sgemm;
+pub mod simd;
 pub mod weights;
 
 use std::fmt;
