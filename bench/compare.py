@@ -1,6 +1,14 @@
-"""Times PyTorch and onnxruntime on the same backbones and weights as posegnn, on this machine.
+"""Times posegnn, PyTorch and onnxruntime on the same backbones and weights, alternating, and
+prints the ratios.
 
-    python bench/compare.py [--shared ../shared] [--threads 2] [--json out.json]
+    cargo build --release --example backbone_time --example fma_peak
+    python bench/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
+
+Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own
+kernels) and posegnn with candle's stock matmul (`POSEGNN_KERNELS=stock`), one after the other,
+so slow and fast phases of a noisy machine fall on every implementation alike; the table shows
+the median over rounds. The floor is the model's FLOPs (counted by PyTorch) at this machine's
+fp32 peak (`examples/fma_peak`).
 
 ResNet50 uses the golden seeded weights (the arithmetic is what is timed; real ImageNet weights
 cost the same). EfficientNet-Lite0 uses the real weights through a PyTorch definition written
@@ -8,7 +16,7 @@ here (TF "same" padding, ReLU6, eps 1e-3), checked against the golden reference 
 Both are exported to ONNX for onnxruntime. Each figure is the median of repeated forward passes
 after warm-up, in milliseconds per batch and per image.
 """
-import argparse, json, os, platform, statistics, tempfile, time
+import argparse, json, os, platform, re, statistics, subprocess, tempfile, time
 
 import numpy as np
 import onnxruntime as ort
@@ -116,16 +124,58 @@ def models(shared):
     return {"resnet50": ResNetTrunk(r).eval(), "efficientnet_lite0": e}
 
 
+OURS_NAME = {"resnet50": "resnet50", "efficientnet_lite0": "efficientnet-lite0"}
+WEIGHTS = {"resnet50": "golden/resnet50_random_f16.safetensors",
+           "efficientnet_lite0": "weights/efficientnet_lite0.safetensors"}
+
+
+def ours_ms(binary, shared, name, batch, reps, threads, stock):
+    env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
+    if stock:
+        env["POSEGNN_KERNELS"] = "stock"
+    out = subprocess.run([binary, OURS_NAME[name], os.path.join(shared, WEIGHTS[name]),
+                          str(batch), str(reps)], env=env, check=True, capture_output=True,
+                         text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["ms_per_batch"]
+
+
+def peak_gflops(binary):
+    if not os.path.exists(binary):
+        return None
+    out = subprocess.run([binary], check=True, capture_output=True, text=True).stdout
+    found = re.findall(r"([0-9]+) thread\(s\): ([0-9.]+) GFLOP/s", out)
+    return max(float(g) for _, g in found) if found else None
+
+
+def flops(model):
+    from torch.utils.flop_counter import FlopCounterMode
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(torch.randn(1, 3, 224, 224))
+    return counter.get_total_flops()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--shared", default=os.environ.get("POSEGNN_SHARED_DIR", "../shared"))
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--ours", default="target/release/examples/backbone_time",
+                    help="posegnn's timing binary (cargo build --release --example backbone_time)")
+    ap.add_argument("--peak", default="target/release/examples/fma_peak")
     ap.add_argument("--json")
     args = ap.parse_args()
+    if not os.path.exists(args.ours):
+        raise SystemExit(f"{args.ours} not found: run `cargo build --release --example "
+                         "backbone_time --example fma_peak` first")
     torch.set_num_threads(args.threads)
-    rows = []
+    peak = peak_gflops(args.peak)
+    times = {}  # (model, batch, impl) -> [ms per batch, one per round]
+    gflop = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, model in models(args.shared).items():
+        sessions = {}
+        all_models = models(args.shared)
+        for name, model in all_models.items():
+            gflop[name] = flops(model) / 1e9
             onnx_path = os.path.join(tmp, f"{name}.onnx")
             torch.onnx.export(model, torch.randn(1, 3, 224, 224), onnx_path, dynamo=False,
                               input_names=["x"], output_names=["y"],
@@ -133,21 +183,50 @@ def main():
             so = ort.SessionOptions()
             so.intra_op_num_threads = args.threads
             so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            sess = ort.InferenceSession(onnx_path, so, providers=["CPUExecutionProvider"])
-            for batch in (1, 8):
-                x = torch.randn(batch, 3, 224, 224)
-                xn = x.numpy()
-                reps = 20 if batch == 1 else 6
-                if name == "efficientnet_lite0":
-                    reps *= 4
-                with torch.inference_mode():
-                    pt = median_ms(lambda: model(x), 3, reps)
-                ox = median_ms(lambda: sess.run(None, {"x": xn}), 3, reps)
-                for impl, ms in (("pytorch", pt), ("onnxruntime", ox)):
-                    rows.append({"model": name, "batch": batch, "impl": impl,
-                                 "ms_per_batch": round(ms, 2), "ms_per_image": round(ms / batch, 2)})
-                    print(f"{name}/batch{batch} {impl:12s} {ms:8.2f} ms/batch {ms / batch:8.2f} ms/image")
+            sessions[name] = ort.InferenceSession(onnx_path, so, providers=["CPUExecutionProvider"])
+        for r in range(args.rounds):
+            for name, model in all_models.items():
+                sess = sessions[name]
+                for batch in (1, 8):
+                    x = torch.randn(batch, 3, 224, 224)
+                    xn = x.numpy()
+                    reps = 20 if batch == 1 else 6
+                    if name == "efficientnet_lite0":
+                        reps *= 4
+                    with torch.inference_mode():
+                        pt = median_ms(lambda: model(x), 3, reps)
+                    ox = median_ms(lambda: sess.run(None, {"x": xn}), 3, reps)
+                    us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, False)
+                    st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, True)
+                    for impl, ms in (("pytorch", pt), ("onnxruntime", ox), ("posegnn", us),
+                                     ("candle-stock", st)):
+                        times.setdefault((name, batch, impl), []).append(ms)
+                    print(f"round {r + 1} {name}/batch{batch}: posegnn {us / batch:.2f}, "
+                          f"stock candle {st / batch:.2f}, onnxruntime {ox / batch:.2f}, "
+                          f"PyTorch {pt / batch:.2f} ms/image", flush=True)
+    rows = []
+    print()
+    print("| model | batch | posegnn ms/image | stock candle | PyTorch | onnxruntime | floor | "
+          "posegnn / onnxruntime | posegnn / PyTorch |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name in gflop:
+        for batch in (1, 8):
+            med = {impl: statistics.median(times[(name, batch, impl)]) / batch
+                   for impl in ("posegnn", "candle-stock", "pytorch", "onnxruntime")}
+            floor = gflop[name] / peak * 1e3 if peak else None
+            for impl, ms in med.items():
+                rows.append({"model": name, "batch": batch, "impl": impl,
+                             "ms_per_image": round(ms, 2),
+                             "rounds": [round(t / batch, 2) for t in times[(name, batch, impl)]]})
+            fl = f"{floor:.1f}" if floor else "-"
+            print(f"| {name} | {batch} | {med['posegnn']:.2f} | {med['candle-stock']:.2f} | "
+                  f"{med['pytorch']:.2f} | {med['onnxruntime']:.2f} | {fl} | "
+                  f"{med['posegnn'] / med['onnxruntime']:.2f}x | {med['posegnn'] / med['pytorch']:.2f}x |")
+    print(f"\n{args.threads} threads, {args.rounds} rounds (medians); GFLOP per image: "
+          + ", ".join(f"{n} {g:.2f}" for n, g in gflop.items())
+          + (f"; fp32 peak {peak:.0f} GFLOP/s (examples/fma_peak)" if peak else ""))
     info = {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
+            "rounds": args.rounds, "peak_gflops": peak, "gflop_per_image": gflop,
             "torch": torch.__version__, "onnxruntime": ort.__version__, "rows": rows}
     if args.json:
         with open(args.json, "w") as f:

@@ -427,17 +427,24 @@ impl ConvBn {
     fn packed_forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
         let (_, _, kh, kw) = self.weight.dims4()?;
         let (n, _, h, w) = x.dims4()?;
-        let (_, _, oh) = self.padding.resolve(h, kh, self.stride);
-        let (_, _, ow) = self.padding.resolve(w, kw, self.stride);
-        let cols = if kh == 1 && kw == 1 && self.stride == 1 {
-            x.contiguous()?
+        let (c, s) = (x.dim(1)?, self.stride);
+        let (pad_top, _, oh) = self.padding.resolve(h, kh, s);
+        let (pad_left, _, ow) = self.padding.resolve(w, kw, s);
+        let input = if kh == 1 && kw == 1 && s == 1 {
+            sgemm::Input::Matrix { cols: h * w }
         } else {
-            x.contiguous()?.apply_op1_no_bwd(&Im2Col {
+            sgemm::Input::Unfold(sgemm::Unfold {
+                c,
+                h,
+                w,
                 kh,
                 kw,
-                stride: self.stride,
-                padding: self.padding,
-            })?
+                stride: s,
+                pad_top,
+                pad_left,
+                oh,
+                ow,
+            })
         };
         let Some(packed) = &self.packed else {
             candle_core::bail!("packed_forward without packed weights");
@@ -445,8 +452,10 @@ impl ConvBn {
         let op = PackedConv {
             packed: packed.clone(),
             act,
+            input,
             out: (n, oh, ow),
         };
+        let cols = x.contiguous()?;
         match residual {
             Some(r) => cols.apply_op2_no_bwd(&r.contiguous()?, &op),
             None => cols.apply_op1_no_bwd(&op),
@@ -482,6 +491,7 @@ impl ConvBn {
 struct PackedConv {
     packed: Arc<(sgemm::PackedWeights, Vec<f32>)>,
     act: Act,
+    input: sgemm::Input,
     /// (N, OH, OW) of the output.
     out: (usize, usize, usize),
 }
@@ -506,7 +516,7 @@ impl PackedConv {
             residual,
             act: self.act,
         };
-        let y = sgemm::conv_product(w, &x[x0..x1], n, oh * ow, epi)
+        let y = sgemm::conv_product(w, &x[x0..x1], n, self.input, epi)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         Ok((CpuStorage::F32(y), Shape::from((n, w.rows(), oh, ow))))
     }

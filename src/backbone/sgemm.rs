@@ -108,19 +108,80 @@ pub struct Epilogue<'a> {
 #[error("sgemm: {0}")]
 pub struct ShapeError(String);
 
-/// `out[i] = act(W · X[i] + bias (+ residual[i]))` for `images` row-major (K, cols) matrices
-/// stored one after another in `x`; returns the (images, M, cols) result.
+/// How the product's right-hand side X (K, cols) is read from each image's input.
+#[derive(Debug, Clone, Copy)]
+pub enum Input {
+    /// X is stored as it is, row-major (a 1x1 stride-1 convolution: its input).
+    Matrix {
+        /// Columns of X (pixels).
+        cols: usize,
+    },
+    /// X is the im2col unfolding of a (C, H, W) image, read straight from the image while
+    /// packing: no unfolded copy is ever written.
+    Unfold(Unfold),
+}
+
+/// A dense convolution's geometry: X's row (c, ky, kx) and column (oy, ox) hold input pixel
+/// (c, oy * stride + ky - pad_top, ox * stride + kx - pad_left), zero outside the image.
+#[derive(Debug, Clone, Copy)]
+pub struct Unfold {
+    /// Input channels, height, width.
+    pub c: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Kernel height.
+    pub kh: usize,
+    /// Kernel width.
+    pub kw: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero rows above the image.
+    pub pad_top: usize,
+    /// Zero columns left of the image.
+    pub pad_left: usize,
+    /// Output height.
+    pub oh: usize,
+    /// Output width.
+    pub ow: usize,
+}
+
+impl Input {
+    /// (rows of X, columns of X, input values per image).
+    fn dims(&self, k: usize) -> (usize, usize, usize) {
+        match *self {
+            Input::Matrix { cols } => (k, cols, k * cols),
+            Input::Unfold(u) => (u.c * u.kh * u.kw, u.oh * u.ow, u.c * u.h * u.w),
+        }
+    }
+}
+
+/// `out[i] = act(W · X[i] + bias (+ residual[i]))` for `images` inputs stored one after
+/// another in `x`, X read as `input` says; returns the (images, M, cols) result.
 pub fn conv_product(
     w: &PackedWeights,
     x: &[f32],
     images: usize,
-    cols: usize,
+    input: Input,
     epi: Epilogue,
 ) -> Result<Vec<f32>, ShapeError> {
-    let (m, k) = (w.m, w.k);
-    if x.len() != images * k * cols {
+    let (rows, cols, per_image) = input.dims(w.k);
+    if rows != w.k {
         return Err(ShapeError(format!(
-            "input of {} values is not {images} x {k} x {cols}",
+            "the input unfolds into {rows} rows, the weights have {}",
+            w.k
+        )));
+    }
+    if let Input::Unfold(u) = input
+        && (u.stride == 0 || u.kh == 0 || u.kw == 0)
+    {
+        return Err(ShapeError(format!("degenerate convolution {u:?}")));
+    }
+    let m = w.m;
+    if x.len() != images * per_image {
+        return Err(ShapeError(format!(
+            "input of {} values is not {images} x {per_image}",
             x.len()
         )));
     }
@@ -150,7 +211,7 @@ pub fn conv_product(
         .zip(by_image)
         .enumerate()
         .for_each(|(image, (dst, pieces))| {
-            let xi = &x[image * k * cols..(image + 1) * k * cols];
+            let xi = &x[image * per_image..(image + 1) * per_image];
             let ri = epi
                 .residual
                 .map(|r| &r[image * m * cols..(image + 1) * m * cols]);
@@ -162,7 +223,7 @@ pub fn conv_product(
             // each writes only inside its own, so they may run side by side on one buffer.
             pieces
                 .par_iter()
-                .for_each(|p| run_piece(w, xi, cols, epi, ri, *p, dst));
+                .for_each(|p| run_piece(w, xi, input, epi, ri, *p, dst));
         });
     Ok(out)
 }
@@ -245,20 +306,24 @@ thread_local! {
 fn run_piece(
     w: &PackedWeights,
     x: &[f32],
-    cols: usize,
+    input: Input,
     epi: Epilogue,
     residual: Option<&[f32]>,
     piece: Piece,
     out: OutPtr,
 ) {
     let k = w.k;
+    let (_, cols, _) = input.dims(k);
     PACK.with_borrow_mut(|pack| {
         for jc in (piece.c0..piece.c1).step_by(NC) {
             let nc = NC.min(piece.c1 - jc);
             let col_panels = nc.div_ceil(NR);
             for pc in (0..k).step_by(KC) {
                 let kc = KC.min(k - pc);
-                pack_x(x, cols, pc, kc, jc, nc, pack);
+                match input {
+                    Input::Matrix { cols } => pack_x(x, cols, pc, kc, jc, nc, pack),
+                    Input::Unfold(u) => pack_unfold(x, &u, pc, kc, jc, nc, pack),
+                }
                 let tile = |row: usize, jr: usize| {
                     let col = jc + jr * NR;
                     let t = Tile {
@@ -320,6 +385,62 @@ fn pack_x(x: &[f32], cols: usize, pc: usize, kc: usize, jc: usize, nc: usize, pa
             } else {
                 d[..chunk.len()].copy_from_slice(chunk);
                 d[chunk.len()..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// Packs rows pc..pc+kc, columns jc..jc+nc of the im2col unfolding of the (C, H, W) image `x`
+/// like [`pack_x`], reading the image directly.
+fn pack_unfold(
+    x: &[f32],
+    u: &Unfold,
+    pc: usize,
+    kc: usize,
+    jc: usize,
+    nc: usize,
+    pack: &mut Vec<f32>,
+) {
+    let panels = nc.div_ceil(NR);
+    if pack.len() < panels * kc * NR {
+        pack.resize(panels * kc * NR, 0.0);
+    }
+    // The block sits in L2; zeroing it first leaves only the pixels inside the image to write.
+    let pack = &mut pack[..panels * kc * NR];
+    pack.fill(0.0);
+    let (taps, s) = (u.kh * u.kw, u.stride);
+    let (first_row, last_row) = (jc / u.ow, (jc + nc - 1) / u.ow);
+    for p in 0..kc {
+        let q = pc + p;
+        let (ch, ky, kx) = (q / taps, q % taps / u.kw, q % u.kw);
+        let plane = &x[ch * u.h * u.w..(ch + 1) * u.h * u.w];
+        // Output columns whose input column is inside the image.
+        let lo = u.pad_left.saturating_sub(kx).div_ceil(s);
+        let hi = (u.w + u.pad_left).saturating_sub(kx).div_ceil(s).min(u.ow);
+        for oy in first_row..=last_row {
+            let iy = oy * s + ky;
+            if iy < u.pad_top || iy - u.pad_top >= u.h || lo >= hi {
+                continue;
+            }
+            let src_row = &plane[(iy - u.pad_top) * u.w..(iy - u.pad_top + 1) * u.w];
+            let row_start = oy * u.ow;
+            let (mut j, end) = ((row_start + lo).max(jc), (row_start + hi).min(jc + nc));
+            // Runs of outputs that stay inside one panel are contiguous in the pack.
+            while j < end {
+                let d = j - jc;
+                let (panel, lane) = (d / NR, d % NR);
+                let run = (end - j).min(NR - lane);
+                let at = panel * kc * NR + p * NR + lane;
+                let dst = &mut pack[at..at + run];
+                let ix = (j - row_start) * s + kx - u.pad_left;
+                if s == 1 {
+                    dst.copy_from_slice(&src_row[ix..ix + run]);
+                } else {
+                    for (d, &v) in dst.iter_mut().zip(src_row[ix..].iter().step_by(s)) {
+                        *d = v;
+                    }
+                }
+                j += run;
             }
         }
     }
@@ -531,7 +652,7 @@ mod tests {
                     residual,
                     act,
                 };
-                let got = conv_product(&packed, &x, images, cols, epi).unwrap();
+                let got = conv_product(&packed, &x, images, Input::Matrix { cols }, epi).unwrap();
                 let want = reference(&w, &x, m, k, cols, epi);
                 let worst = got
                     .iter()
@@ -558,13 +679,14 @@ mod tests {
             residual: None,
             act: Act::Identity,
         };
-        assert!(conv_product(&packed, &[0.0; 4 * 10], 1, 9, epi).is_err());
+        let cols = |cols| Input::Matrix { cols };
+        assert!(conv_product(&packed, &[0.0; 4 * 10], 1, cols(9), epi).is_err());
         let short = [0.0; 3];
         let bad = Epilogue {
             bias: &short,
             ..epi
         };
-        assert!(conv_product(&packed, &[0.0; 4 * 10], 1, 10, bad).is_err());
+        assert!(conv_product(&packed, &[0.0; 4 * 10], 1, cols(10), bad).is_err());
         assert!(PackedWeights::new(&[1.0; 10], 3, 4).is_none());
     }
 }
