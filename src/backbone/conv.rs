@@ -37,13 +37,16 @@ impl Padding {
 
 /// Depthwise 2-D convolution (one k x k filter per channel, no bias) as a candle custom op.
 ///
-/// Inputs: x (N, C, H, W) and weight (C, 1, kh, kw), both f32.
+/// Inputs: x (N, C, H, W) and weight (C, 1, kh, kw), both f32; as a three-input op also a
+/// per-channel bias (C), added before `act` as each output is stored.
 #[derive(Debug, Clone, Copy)]
 pub struct DepthwiseConv2d {
     /// Stride, the same along both axes.
     pub stride: usize,
     /// Padding rule.
     pub padding: Padding,
+    /// Applied to each output as it is stored.
+    pub act: Act,
 }
 
 impl CustomOp2 for DepthwiseConv2d {
@@ -57,6 +60,40 @@ impl CustomOp2 for DepthwiseConv2d {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.run(s1, l1, s2, l2, None)
+    }
+}
+
+impl candle_core::CustomOp3 for DepthwiseConv2d {
+    fn name(&self) -> &'static str {
+        "depthwise-conv2d-bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(b), Some((b0, b1))) = (s3, l3.contiguous_offsets()) else {
+            candle_core::bail!("depthwise-conv2d: the bias must be contiguous f32");
+        };
+        self.run(s1, l1, s2, l2, Some(&b[b0..b1]))
+    }
+}
+
+impl DepthwiseConv2d {
+    fn run(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = l1.shape().dims4()?;
         let (wc, one, kh, kw) = l2.shape().dims4()?;
@@ -74,6 +111,11 @@ impl CustomOp2 for DepthwiseConv2d {
             candle_core::bail!("depthwise-conv2d: inputs must be contiguous");
         };
         let (x, k) = (&x[x0..x1], &k[k0..k1]);
+        if let Some(b) = bias
+            && b.len() != c
+        {
+            candle_core::bail!("depthwise-conv2d: {} biases for {c} channels", b.len());
+        }
         let s = self.stride;
         let (pt, _, oh) = self.padding.resolve(h, kh, s);
         let (pl, _, ow) = self.padding.resolve(w, kw, s);
@@ -94,7 +136,11 @@ impl CustomOp2 for DepthwiseConv2d {
             .for_each_init(Vec::new, |phases, (plane, dst)| {
                 let src = &x[plane * h * w..(plane + 1) * h * w];
                 let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
-                simd::depthwise_plane_avx512(&g, src, filt, dst, phases);
+                let epi = DwEpilogue {
+                    bias: bias.map_or(0.0, |b| b[plane % c]),
+                    act: self.act,
+                };
+                simd::depthwise_plane_avx512(&g, src, filt, epi, dst, phases);
             });
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
     }
@@ -112,6 +158,25 @@ pub struct DwGeometry {
     pub(crate) pl: usize,
     pub(crate) oh: usize,
     pub(crate) ow: usize,
+}
+
+/// What a depthwise plane's outputs get as they are stored: the channel's bias, then `act`.
+#[derive(Debug, Clone, Copy)]
+pub struct DwEpilogue {
+    pub(crate) bias: f32,
+    pub(crate) act: Act,
+}
+
+impl DwEpilogue {
+    #[inline(always)]
+    fn apply(self, v: f32) -> f32 {
+        let v = v + self.bias;
+        match self.act {
+            Act::Identity => v,
+            Act::Relu => v.max(0.0),
+            Act::Relu6 => v.clamp(0.0, 6.0),
+        }
+    }
 }
 
 /// Copies one plane into `padded` (see [`depthwise_plane`]); returns (phase length, row length).
@@ -173,6 +238,7 @@ pub fn depthwise_plane(
     g: &DwGeometry,
     src: &[f32],
     filt: &[f32],
+    epi: DwEpilogue,
     dst: &mut [f32],
     padded: &mut Vec<f32>,
 ) {
@@ -199,7 +265,9 @@ pub fn depthwise_plane(
                 }
             }
             let n = DW_LANES.min(ow - ox0);
-            dst_row[ox0..ox0 + n].copy_from_slice(&acc[..n]);
+            for (d, &a) in dst_row[ox0..ox0 + n].iter_mut().zip(&acc) {
+                *d = epi.apply(a);
+            }
         }
     }
 }
@@ -468,13 +536,16 @@ impl ConvBn {
             return self.packed_forward(x, act, None);
         }
         let (_, _, kh, kw) = self.weight.dims4()?;
-        let y = if self.depthwise {
+        if self.depthwise {
             let op = DepthwiseConv2d {
                 stride: self.stride,
                 padding: self.padding,
+                act,
             };
-            x.contiguous()?.apply_op2_no_bwd(&self.weight, &op)?
-        } else if kh == 1 && kw == 1 && self.stride == 1 {
+            let bias = self.bias.flatten_all()?;
+            return x.contiguous()?.apply_op3_no_bwd(&self.weight, &bias, &op);
+        }
+        let y = if kh == 1 && kw == 1 && self.stride == 1 {
             pointwise(x, &self.weight)?
         } else {
             im2col_conv(x, &self.weight, self.stride, self.padding)?
@@ -829,7 +900,11 @@ mod tests {
                     ] {
                         let x = Tensor::randn(0f32, 1., (n, c, h, w), &dev).unwrap();
                         let k = Tensor::randn(0f32, 1., (c, 1, kernel, kernel), &dev).unwrap();
-                        let op = DepthwiseConv2d { stride, padding };
+                        let op = DepthwiseConv2d {
+                            stride,
+                            padding,
+                            act: Act::Identity,
+                        };
                         let ours = x.apply_op2_no_bwd(&k, &op).unwrap();
                         let reference = stock_depthwise(&x, &k, stride, padding);
                         assert_eq!(
@@ -938,6 +1013,7 @@ mod tests {
         let op = DepthwiseConv2d {
             stride: 1,
             padding: Padding::TfSame,
+            act: Act::Identity,
         };
         let wrong_channels = Tensor::zeros((3, 1, 3, 3), DType::F32, &dev).unwrap();
         assert!(x.apply_op2_no_bwd(&wrong_channels, &op).is_err());

@@ -5,7 +5,7 @@
 //! body again inside a `#[target_feature]` function gives 16-lane code, used only where the
 //! CPU reports AVX-512.
 
-use super::conv::{DwGeometry, depthwise_plane};
+use super::conv::{DwEpilogue, DwGeometry, depthwise_plane};
 
 /// Whether this CPU runs the AVX-512 versions (checked once; the answer never changes).
 pub fn has_avx512() -> bool {
@@ -29,23 +29,24 @@ pub fn depthwise_plane_avx512(
     g: &DwGeometry,
     src: &[f32],
     filt: &[f32],
+    epi: DwEpilogue,
     dst: &mut [f32],
     phases: &mut Vec<f32>,
 ) {
     #[cfg(target_arch = "x86_64")]
     if has_avx512() && g.kh * g.kw <= wide::MAX_TAPS {
         // SAFETY: the CPU has every feature the function is compiled for (checked just above).
-        return unsafe { wide::depthwise_plane(g, src, filt, dst, phases) };
+        return unsafe { wide::depthwise_plane(g, src, filt, epi, dst, phases) };
     }
-    depthwise_plane(g, src, filt, dst, phases)
+    depthwise_plane(g, src, filt, epi, dst, phases)
 }
 
 #[cfg(target_arch = "x86_64")]
 mod wide {
     use std::arch::x86_64::*;
 
-    use super::DwGeometry;
-    use crate::backbone::conv::pad_plane;
+    use super::{DwEpilogue, DwGeometry};
+    use crate::backbone::conv::{Act, pad_plane};
 
     /// Taps handled here (7x7 at most); larger kernels take the baseline path.
     pub(super) const MAX_TAPS: usize = 49;
@@ -56,9 +57,15 @@ mod wide {
         g: &DwGeometry,
         src: &[f32],
         filt: &[f32],
+        epi: DwEpilogue,
         dst: &mut [f32],
         padded: &mut Vec<f32>,
     ) {
+        let (bias, zero, six) = (
+            _mm512_set1_ps(epi.bias),
+            _mm512_setzero_ps(),
+            _mm512_set1_ps(6.0),
+        );
         let DwGeometry {
             kh, kw, s, oh, ow, ..
         } = *g;
@@ -82,6 +89,12 @@ mod wide {
                     let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
                     acc = _mm512_fmadd_ps(_mm512_set1_ps(wgt), v, acc);
                 }
+                acc = _mm512_add_ps(acc, bias);
+                acc = match epi.act {
+                    Act::Identity => acc,
+                    Act::Relu => _mm512_max_ps(acc, zero),
+                    Act::Relu6 => _mm512_min_ps(_mm512_max_ps(acc, zero), six),
+                };
                 let out = &mut dst_row[ox0..(ox0 + 16).min(ow)];
                 let mask = ((1u32 << out.len()) - 1) as __mmask16;
                 // SAFETY: the mask covers exactly `out.len()` lanes of `out`.
