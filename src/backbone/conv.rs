@@ -131,9 +131,9 @@ impl DepthwiseConv2d {
             ow,
         };
         let mut out = vec![0f32; n * c * oh * ow];
-        out.par_chunks_mut(oh * ow)
-            .enumerate()
-            .for_each_init(Vec::new, |phases, (plane, dst)| {
+        out.par_chunks_mut(oh * ow).enumerate().for_each_init(
+            DwScratch::default,
+            |phases, (plane, dst)| {
                 let src = &x[plane * h * w..(plane + 1) * h * w];
                 let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
                 let epi = DwEpilogue {
@@ -141,13 +141,14 @@ impl DepthwiseConv2d {
                     act: self.act,
                 };
                 simd::depthwise_plane_avx512(&g, src, filt, epi, dst, phases);
-            });
+            },
+        );
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
     }
 }
 
 /// A depthwise convolution's geometry, resolved once per call.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DwGeometry {
     pub(crate) h: usize,
     pub(crate) w: usize,
@@ -179,8 +180,16 @@ impl DwEpilogue {
     }
 }
 
-/// Copies one plane into `padded` (see [`depthwise_plane`]); returns (phase length, row length).
-pub fn pad_plane(g: &DwGeometry, src: &[f32], padded: &mut Vec<f32>) -> (usize, usize) {
+/// One thread's padded plane, kept between planes of one geometry: every plane writes the same
+/// positions, so the zeros around them need writing only when the geometry changes.
+#[derive(Debug, Default)]
+pub struct DwScratch {
+    geometry: Option<DwGeometry>,
+    pub(crate) data: Vec<f32>,
+}
+
+/// Copies one plane into `scratch` (see [`depthwise_plane`]); returns (phase length, row length).
+pub fn pad_plane(g: &DwGeometry, src: &[f32], scratch: &mut DwScratch) -> (usize, usize) {
     let DwGeometry {
         h,
         w,
@@ -197,9 +206,12 @@ pub fn pad_plane(g: &DwGeometry, src: &[f32], padded: &mut Vec<f32>) -> (usize, 
     let phase_len = ow.div_ceil(DW_LANES) * DW_LANES + (kw - 1) / s + 1;
     let row_len = s * phase_len;
     let rows = (oh - 1) * s + kh;
-    padded.clear();
-    padded.resize(rows * row_len, 0.0);
-    for (py, row) in padded.chunks_exact_mut(row_len).enumerate() {
+    if scratch.geometry != Some(*g) {
+        scratch.data.clear();
+        scratch.data.resize(rows * row_len, 0.0);
+        scratch.geometry = Some(*g);
+    }
+    for (py, row) in scratch.data.chunks_exact_mut(row_len).enumerate() {
         let Some(iy) = py.checked_sub(pt).filter(|&iy| iy < h) else {
             continue;
         };
@@ -240,12 +252,13 @@ pub fn depthwise_plane(
     filt: &[f32],
     epi: DwEpilogue,
     dst: &mut [f32],
-    padded: &mut Vec<f32>,
+    scratch: &mut DwScratch,
 ) {
     let DwGeometry {
         kh, kw, s, oh, ow, ..
     } = *g;
-    let (phase_len, row_len) = pad_plane(g, src, padded);
+    let (phase_len, row_len) = pad_plane(g, src, scratch);
+    let padded = &scratch.data;
     let groups = ow.div_ceil(DW_LANES);
     for oy in 0..oh {
         let dst_row = &mut dst[oy * ow..(oy + 1) * ow];

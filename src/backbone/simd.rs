@@ -5,7 +5,7 @@
 //! body again inside a `#[target_feature]` function gives 16-lane code, used only where the
 //! CPU reports AVX-512.
 
-use super::conv::{DwEpilogue, DwGeometry, depthwise_plane};
+use super::conv::{DwEpilogue, DwGeometry, DwScratch, depthwise_plane};
 
 /// Whether this CPU runs the AVX-512 versions (checked once; the answer never changes).
 pub fn has_avx512() -> bool {
@@ -31,7 +31,7 @@ pub fn depthwise_plane_avx512(
     filt: &[f32],
     epi: DwEpilogue,
     dst: &mut [f32],
-    phases: &mut Vec<f32>,
+    phases: &mut DwScratch,
 ) {
     #[cfg(target_arch = "x86_64")]
     if has_avx512() && g.kh * g.kw <= wide::MAX_TAPS {
@@ -45,7 +45,7 @@ pub fn depthwise_plane_avx512(
 mod wide {
     use std::arch::x86_64::*;
 
-    use super::{DwEpilogue, DwGeometry};
+    use super::{DwEpilogue, DwGeometry, DwScratch};
     use crate::backbone::conv::{Act, pad_plane};
 
     /// Taps handled here (7x7 at most); larger kernels take the baseline path.
@@ -59,7 +59,7 @@ mod wide {
         filt: &[f32],
         epi: DwEpilogue,
         dst: &mut [f32],
-        padded: &mut Vec<f32>,
+        scratch: &mut DwScratch,
     ) {
         let (bias, zero, six) = (
             _mm512_set1_ps(epi.bias),
@@ -69,7 +69,8 @@ mod wide {
         let DwGeometry {
             kh, kw, s, oh, ow, ..
         } = *g;
-        let (phase_len, row_len) = pad_plane(g, src, padded);
+        let (phase_len, row_len) = pad_plane(g, src, scratch);
+        let padded = &scratch.data;
         // Where each tap's inputs start relative to its output row's first padded row: no
         // division in the loop (the stride is only known at run time).
         let mut taps = [(0usize, 0f32); MAX_TAPS];
