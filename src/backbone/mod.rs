@@ -152,7 +152,7 @@ impl Backbone for ResNet50 {
         BackboneKind::ResNet50
     }
     fn forward(&self, images: &Tensor) -> Result<Features, BackboneError> {
-        Ok(ResNet50::forward(self, images)?)
+        on_pool(|| Ok(ResNet50::forward(self, images)?))
     }
 }
 
@@ -161,7 +161,7 @@ impl Backbone for EfficientNetLite0 {
         BackboneKind::EfficientNetLite0
     }
     fn forward(&self, images: &Tensor) -> Result<Features, BackboneError> {
-        Ok(EfficientNetLite0::forward(self, images)?)
+        on_pool(|| Ok(EfficientNetLite0::forward(self, images)?))
     }
 }
 
@@ -170,8 +170,16 @@ impl Backbone for MobileNetV2 {
         BackboneKind::MobileNetV2
     }
     fn forward(&self, images: &Tensor) -> Result<Features, BackboneError> {
-        Ok(MobileNetV2::forward(self, images)?)
+        on_pool(|| Ok(MobileNetV2::forward(self, images)?))
     }
+}
+
+/// Runs a forward pass on a thread of rayon's pool rather than the caller's: every layer's
+/// parallel loop then starts from inside the pool, where the other workers are still spinning
+/// from the previous layer, instead of waking a sleeping pool from outside and sleeping until
+/// it is done, twice per layer (measured: see BENCHMARKS.md, issue 5).
+fn on_pool<T: Send>(forward: impl FnOnce() -> T + Send) -> T {
+    rayon::scope(|_| forward())
 }
 
 /// Memory-maps a safetensors file as f32 weights on the CPU.
