@@ -5,7 +5,8 @@ prints the ratios.
     python bench/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
 
 Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own
-kernels) and posegnn with candle's stock matmul (`POSEGNN_KERNELS=stock`), one after the other,
+kernels) and posegnn with candle's matmul for the dense convolutions (`POSEGNN_KERNELS=stock`,
+the path before backbone/sgemm.rs), one after the other,
 so slow and fast phases of a noisy machine fall on every implementation alike; the table shows
 the median over rounds. The floor is the model's FLOPs (counted by PyTorch) at this machine's
 fp32 peak (`examples/fma_peak`).
@@ -199,27 +200,27 @@ def main():
                     us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, False)
                     st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, True)
                     for impl, ms in (("pytorch", pt), ("onnxruntime", ox), ("posegnn", us),
-                                     ("candle-stock", st)):
+                                     ("candle-matmul", st)):
                         times.setdefault((name, batch, impl), []).append(ms)
                     print(f"round {r + 1} {name}/batch{batch}: posegnn {us / batch:.2f}, "
-                          f"stock candle {st / batch:.2f}, onnxruntime {ox / batch:.2f}, "
+                          f"candle matmul {st / batch:.2f}, onnxruntime {ox / batch:.2f}, "
                           f"PyTorch {pt / batch:.2f} ms/image", flush=True)
     rows = []
     print()
-    print("| model | batch | posegnn ms/image | stock candle | PyTorch | onnxruntime | floor | "
+    print("| model | batch | posegnn ms/image | posegnn, candle matmul | PyTorch | onnxruntime | floor | "
           "posegnn / onnxruntime | posegnn / PyTorch |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in gflop:
         for batch in (1, 8):
             med = {impl: statistics.median(times[(name, batch, impl)]) / batch
-                   for impl in ("posegnn", "candle-stock", "pytorch", "onnxruntime")}
+                   for impl in ("posegnn", "candle-matmul", "pytorch", "onnxruntime")}
             floor = gflop[name] / peak * 1e3 if peak else None
             for impl, ms in med.items():
                 rows.append({"model": name, "batch": batch, "impl": impl,
                              "ms_per_image": round(ms, 2),
                              "rounds": [round(t / batch, 2) for t in times[(name, batch, impl)]]})
             fl = f"{floor:.1f}" if floor else "-"
-            print(f"| {name} | {batch} | {med['posegnn']:.2f} | {med['candle-stock']:.2f} | "
+            print(f"| {name} | {batch} | {med['posegnn']:.2f} | {med['candle-matmul']:.2f} | "
                   f"{med['pytorch']:.2f} | {med['onnxruntime']:.2f} | {fl} | "
                   f"{med['posegnn'] / med['onnxruntime']:.2f}x | {med['posegnn'] / med['pytorch']:.2f}x |")
     print(f"\n{args.threads} threads, {args.rounds} rounds (medians); GFLOP per image: "

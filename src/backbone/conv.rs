@@ -390,15 +390,24 @@ pub fn add_relu(y: Tensor, x: &Tensor) -> Result<Tensor> {
 /// [`ConvBn::new`], so one struct serves torchvision and TF-style layouts alike.
 #[derive(Debug, Clone)]
 pub struct ConvBn {
-    weight: Tensor,
+    weight: Weight,
     /// (1, C_out, 1, 1).
     bias: Tensor,
-    /// The folded weight packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with
-    /// the bias as a plain vector; `None` keeps candle's matmul.
-    packed: Option<Arc<(sgemm::PackedWeights, Vec<f32>)>>,
+    /// Square kernel size.
+    kernel: usize,
     stride: usize,
     padding: Padding,
     depthwise: bool,
+}
+
+/// A [`ConvBn`]'s folded weight in one form only (ResNet50's are 100 MB; both would double it).
+#[derive(Debug, Clone)]
+enum Weight {
+    /// (C_out, C_in / groups, k, k) for candle's matmul and the depthwise kernel.
+    Tensor(Tensor),
+    /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with the bias as a
+    /// plain vector.
+    Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
 }
 
 /// Whether dense convolutions use [`sgemm`] where the CPU allows: on unless the environment
@@ -474,15 +483,16 @@ impl ConvBn {
             None
         } else {
             let k = spec.c_in * spec.kernel * spec.kernel;
-            let w = weight.flatten_all()?.to_vec1::<f32>()?;
-            sgemm::PackedWeights::new(&w, c, k)
-                .map(|p| Ok::<_, candle_core::Error>(Arc::new((p, bias.flatten_all()?.to_vec1()?))))
-                .transpose()?
+            sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1::<f32>()?, c, k)
+        };
+        let weight = match packed {
+            Some(p) => Weight::Packed(Arc::new((p, bias.flatten_all()?.to_vec1()?))),
+            None => Weight::Tensor(weight),
         };
         Ok(Self {
             weight,
             bias,
-            packed,
+            kernel: spec.kernel,
             stride: spec.stride,
             padding: spec.padding,
             depthwise: spec.depthwise,
@@ -497,16 +507,22 @@ impl ConvBn {
     /// relu(conv(x) + shortcut): the last convolution of a residual block with its add and
     /// ReLU applied as the product is stored.
     pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {
-        if self.packed.is_some() {
-            return self.packed_forward(x, Act::Relu, Some(shortcut));
+        if let Weight::Packed(packed) = &self.weight {
+            return self.packed_forward(packed, x, Act::Relu, Some(shortcut));
         }
         add_relu(self.forward(x)?, shortcut)
     }
 
     /// The [`sgemm`] path: the input as columns (itself for a 1x1 stride-1 convolution), one
     /// product per image with bias, residual and activation applied on store.
-    fn packed_forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
-        let (_, _, kh, kw) = self.weight.dims4()?;
+    fn packed_forward(
+        &self,
+        packed: &Arc<(sgemm::PackedWeights, Vec<f32>)>,
+        x: &Tensor,
+        act: Act,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (kh, kw) = (self.kernel, self.kernel);
         let (n, _, h, w) = x.dims4()?;
         let (c, s) = (x.dim(1)?, self.stride);
         let (pad_top, _, oh) = self.padding.resolve(h, kh, s);
@@ -527,9 +543,6 @@ impl ConvBn {
                 ow,
             })
         };
-        let Some(packed) = &self.packed else {
-            candle_core::bail!("packed_forward without packed weights");
-        };
         let op = PackedConv {
             packed: packed.clone(),
             act,
@@ -545,10 +558,11 @@ impl ConvBn {
 
     /// Convolution with the folded batch norm, then `act`, the bias and activation in one pass.
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
-        if self.packed.is_some() {
-            return self.packed_forward(x, act, None);
-        }
-        let (_, _, kh, kw) = self.weight.dims4()?;
+        let weight = match &self.weight {
+            Weight::Packed(packed) => return self.packed_forward(packed, x, act, None),
+            Weight::Tensor(w) => w,
+        };
+        let (_, _, kh, kw) = weight.dims4()?;
         if self.depthwise {
             let op = DepthwiseConv2d {
                 stride: self.stride,
@@ -556,12 +570,12 @@ impl ConvBn {
                 act,
             };
             let bias = self.bias.flatten_all()?;
-            return x.contiguous()?.apply_op3_no_bwd(&self.weight, &bias, &op);
+            return x.contiguous()?.apply_op3_no_bwd(weight, &bias, &op);
         }
         let y = if kh == 1 && kw == 1 && self.stride == 1 {
-            pointwise(x, &self.weight)?
+            pointwise(x, weight)?
         } else {
-            im2col_conv(x, &self.weight, self.stride, self.padding)?
+            im2col_conv(x, weight, self.stride, self.padding)?
         };
         // The product is a fresh tensor nobody else holds, so it may be modified in place.
         let y = y.contiguous()?;
