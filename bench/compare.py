@@ -5,8 +5,9 @@ prints the ratios.
     python bench/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
 
 Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own
-kernels) and posegnn with candle's matmul for the dense convolutions (`POSEGNN_KERNELS=stock`,
-the path before backbone/sgemm.rs), one after the other,
+kernels), posegnn with candle's matmul for the dense convolutions (`POSEGNN_KERNELS=stock`,
+the path before backbone/sgemm.rs) and posegnn's opt-in bf16 AMX path
+(`POSEGNN_KERNELS=bf16-amx`; f32 where the CPU has no AMX), one after the other,
 so slow and fast phases of a noisy machine fall on every implementation alike; the table shows
 the median over rounds. The floor is the model's FLOPs (counted by PyTorch) at this machine's
 fp32 peak (`examples/fma_peak`).
@@ -130,10 +131,8 @@ WEIGHTS = {"resnet50": "golden/resnet50_random_f16.safetensors",
            "efficientnet_lite0": "weights/efficientnet_lite0.safetensors"}
 
 
-def ours_ms(binary, shared, name, batch, reps, threads, stock):
-    env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
-    if stock:
-        env["POSEGNN_KERNELS"] = "stock"
+def ours_ms(binary, shared, name, batch, reps, threads, kernels):
+    env = dict(os.environ, RAYON_NUM_THREADS=str(threads), POSEGNN_KERNELS=kernels)
     out = subprocess.run([binary, OURS_NAME[name], os.path.join(shared, WEIGHTS[name]),
                           str(batch), str(reps)], env=env, check=True, capture_output=True,
                          text=True).stdout
@@ -197,23 +196,26 @@ def main():
                     with torch.inference_mode():
                         pt = median_ms(lambda: model(x), 3, reps)
                     ox = median_ms(lambda: sess.run(None, {"x": xn}), 3, reps)
-                    us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, False)
-                    st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, True)
+                    us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "fast")
+                    st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "stock")
+                    bf = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "bf16-amx")
                     for impl, ms in (("pytorch", pt), ("onnxruntime", ox), ("posegnn", us),
-                                     ("candle-matmul", st)):
+                                     ("candle-matmul", st), ("posegnn-bf16-amx", bf)):
                         times.setdefault((name, batch, impl), []).append(ms)
                     print(f"round {r + 1} {name}/batch{batch}: posegnn {us / batch:.2f}, "
-                          f"candle matmul {st / batch:.2f}, onnxruntime {ox / batch:.2f}, "
-                          f"PyTorch {pt / batch:.2f} ms/image", flush=True)
+                          f"bf16 AMX {bf / batch:.2f}, candle matmul {st / batch:.2f}, "
+                          f"onnxruntime {ox / batch:.2f}, PyTorch {pt / batch:.2f} ms/image",
+                          flush=True)
     rows = []
     print()
     print("| model | batch | posegnn ms/image | posegnn, candle matmul | PyTorch | onnxruntime | floor | "
-          "posegnn / onnxruntime | posegnn / PyTorch |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "posegnn / onnxruntime | posegnn / PyTorch | posegnn bf16 (AMX, opt-in) | bf16 / onnxruntime |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in gflop:
         for batch in (1, 8):
             med = {impl: statistics.median(times[(name, batch, impl)]) / batch
-                   for impl in ("posegnn", "candle-matmul", "pytorch", "onnxruntime")}
+                   for impl in ("posegnn", "candle-matmul", "pytorch", "onnxruntime",
+                                "posegnn-bf16-amx")}
             floor = gflop[name] / peak * 1e3 if peak else None
             for impl, ms in med.items():
                 rows.append({"model": name, "batch": batch, "impl": impl,
@@ -222,7 +224,8 @@ def main():
             fl = f"{floor:.1f}" if floor else "-"
             print(f"| {name} | {batch} | {med['posegnn']:.2f} | {med['candle-matmul']:.2f} | "
                   f"{med['pytorch']:.2f} | {med['onnxruntime']:.2f} | {fl} | "
-                  f"{med['posegnn'] / med['onnxruntime']:.2f}x | {med['posegnn'] / med['pytorch']:.2f}x |")
+                  f"{med['posegnn'] / med['onnxruntime']:.2f}x | {med['posegnn'] / med['pytorch']:.2f}x | "
+                  f"{med['posegnn-bf16-amx']:.2f} | {med['posegnn-bf16-amx'] / med['onnxruntime']:.2f}x |")
     print(f"\n{args.threads} threads, {args.rounds} rounds (medians); GFLOP per image: "
           + ", ".join(f"{n} {g:.2f}" for n, g in gflop.items())
           + (f"; fp32 peak {peak:.0f} GFLOP/s (examples/fma_peak)" if peak else ""))

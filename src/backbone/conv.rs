@@ -410,10 +410,35 @@ enum Weight {
     Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
 }
 
-/// Whether dense convolutions use [`sgemm`] where the CPU allows: on unless the environment
-/// says `POSEGNN_KERNELS=stock` (candle's matmul everywhere, for comparisons and as a way out).
-fn fast_kernels() -> bool {
-    std::env::var("POSEGNN_KERNELS").map_or(true, |v| v != "stock")
+/// Which kernels the dense convolutions use, from `POSEGNN_KERNELS`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernels {
+    /// Candle's matmul everywhere (`stock`): for comparisons and as a way out.
+    Stock,
+    /// [`sgemm`] in f32 where the CPU has AVX-512 (`fast`, the default).
+    Fast,
+    /// [`sgemm::amx`] in bf16 where the CPU has AMX (`bf16-amx`): faster, the features change
+    /// slightly (BENCHMARKS.md measures by how much), never on unless asked.
+    Bf16Amx,
+}
+
+fn kernels() -> Kernels {
+    static CHOICE: std::sync::OnceLock<Kernels> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| match std::env::var("POSEGNN_KERNELS").as_deref() {
+        Ok("stock") => Kernels::Stock,
+        Ok("bf16-amx") if sgemm::amx::available() => Kernels::Bf16Amx,
+        Ok("bf16-amx") => {
+            tracing::warn!(
+                "POSEGNN_KERNELS=bf16-amx: no AMX on this CPU (or not permitted), using f32"
+            );
+            Kernels::Fast
+        }
+        Ok("fast") | Err(_) => Kernels::Fast,
+        Ok(other) => {
+            tracing::warn!("POSEGNN_KERNELS={other}: expected fast, bf16-amx or stock; using fast");
+            Kernels::Fast
+        }
+    })
 }
 
 /// Shape of a [`ConvBn`]: channels, kernel, stride, padding and whether it is depthwise.
@@ -479,11 +504,14 @@ impl ConvBn {
         let scale = gamma.div(&(var + eps)?.sqrt()?)?;
         let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
         let bias = (beta - mean.mul(&scale)?)?.reshape((1, c, 1, 1))?;
-        let packed = if spec.depthwise || !fast_kernels() || weight.device().is_cuda() {
-            None
-        } else {
-            let k = spec.c_in * spec.kernel * spec.kernel;
-            sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1::<f32>()?, c, k)
+        let k = spec.c_in * spec.kernel * spec.kernel;
+        let packed = match kernels() {
+            _ if spec.depthwise || weight.device().is_cuda() => None,
+            Kernels::Stock => None,
+            Kernels::Fast => sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1()?, c, k),
+            Kernels::Bf16Amx => {
+                sgemm::PackedWeights::bf16_amx(&weight.flatten_all()?.to_vec1()?, c, k)
+            }
         };
         let weight = match packed {
             Some(p) => Weight::Packed(Arc::new((p, bias.flatten_all()?.to_vec1()?))),

@@ -38,6 +38,8 @@ pub struct PackedWeights {
     m: usize,
     k: usize,
     data: Vec<f32>,
+    /// The weights as bf16 pairs for the AMX kernel (then `data` is empty), see [`amx`].
+    amx: Option<Vec<u32>>,
 }
 
 impl PackedWeights {
@@ -60,7 +62,31 @@ impl PackedWeights {
                 }
             }
         }
-        Some(Self { m, k, data })
+        Some(Self {
+            m,
+            k,
+            data,
+            amx: None,
+        })
+    }
+
+    /// Packs a row-major (m, k) matrix for the AMX bf16 kernel; `None` where the CPU (or the
+    /// kernel's permission) has no AMX.
+    pub fn bf16_amx(w: &[f32], m: usize, k: usize) -> Option<Self> {
+        if !amx::available() || !available() || w.len() != m * k || m == 0 || k == 0 {
+            return None;
+        }
+        Some(Self {
+            m,
+            k,
+            data: Vec::new(),
+            amx: Some(amx::pack_weights(w, m, k)),
+        })
+    }
+
+    /// Whether the product runs on the AMX tiles in bf16.
+    pub fn is_bf16(&self) -> bool {
+        self.amx.is_some()
     }
 
     /// The kc x MR micro-panel of rows `row..row + MR` for the K block starting at `pc`.
@@ -204,7 +230,8 @@ pub fn conv_product(
         return Ok(out);
     }
     let mut by_image: Vec<Vec<Piece>> = vec![Vec::new(); images];
-    for p in split(images, m, cols, rayon::current_num_threads()) {
+    let row_unit = if w.is_bf16() { amx::ROWS } else { MR };
+    for p in split(images, m, cols, rayon::current_num_threads(), row_unit) {
         by_image[p.image].push(p);
     }
     out.par_chunks_exact_mut(m * cols)
@@ -221,9 +248,10 @@ pub fn conv_product(
             };
             // Pieces of one image cover disjoint rectangles of its output (see `split`), and
             // each writes only inside its own, so they may run side by side on one buffer.
-            pieces
-                .par_iter()
-                .for_each(|p| run_piece(w, xi, input, epi, ri, *p, dst));
+            pieces.par_iter().for_each(|p| match &w.amx {
+                Some(a) => amx::run_piece(a, w.m, w.k, xi, input, epi, ri, *p, dst),
+                None => run_piece(w, xi, input, epi, ri, *p, dst),
+            });
         });
     Ok(out)
 }
@@ -231,7 +259,7 @@ pub fn conv_product(
 /// One image's output buffer, written by the pieces of that image through raw pointers: two
 /// `&mut` slices of the same buffer may not coexist even when their writes are disjoint.
 #[derive(Debug, Clone, Copy)]
-struct OutPtr {
+pub(crate) struct OutPtr {
     ptr: *mut f32,
     len: usize,
 }
@@ -242,7 +270,7 @@ unsafe impl Sync for OutPtr {}
 
 /// One thread's share: rows r0..r1 (multiples of MR but the end) and columns c0..c1 of one image.
 #[derive(Debug, Clone, Copy)]
-struct Piece {
+pub(crate) struct Piece {
     image: usize,
     r0: usize,
     r1: usize,
@@ -252,7 +280,7 @@ struct Piece {
 
 /// Splits the product into at least `threads` pieces where that helps: whole images when there
 /// are enough of them, else each image into column bands (wide outputs) or row bands (thin ones).
-fn split(images: usize, m: usize, cols: usize, threads: usize) -> Vec<Piece> {
+fn split(images: usize, m: usize, cols: usize, threads: usize, row_unit: usize) -> Vec<Piece> {
     let parts = if images >= threads {
         1
     } else {
@@ -261,7 +289,7 @@ fn split(images: usize, m: usize, cols: usize, threads: usize) -> Vec<Piece> {
     let mut pieces = Vec::new();
     for image in 0..images {
         let col_panels = cols.div_ceil(NR);
-        let row_panels = m.div_ceil(MR);
+        let row_panels = m.div_ceil(row_unit);
         if parts > 1 && col_panels >= 4 * parts {
             for i in 0..parts {
                 let (a, b) = (col_panels * i / parts, col_panels * (i + 1) / parts);
@@ -278,8 +306,8 @@ fn split(images: usize, m: usize, cols: usize, threads: usize) -> Vec<Piece> {
                 let (a, b) = (row_panels * i / parts, row_panels * (i + 1) / parts);
                 pieces.push(Piece {
                     image,
-                    r0: a * MR,
-                    r1: (b * MR).min(m),
+                    r0: a * row_unit,
+                    r1: (b * row_unit).min(m),
                     c0: 0,
                     c1: cols,
                 });
@@ -364,7 +392,15 @@ fn run_piece(
 
 /// Packs rows pc..pc+kc, columns jc..jc+nc of the row-major (K, cols) `x` into panels of NR
 /// columns (k-major inside a panel), zero-padding the last panel.
-fn pack_x(x: &[f32], cols: usize, pc: usize, kc: usize, jc: usize, nc: usize, pack: &mut Vec<f32>) {
+pub(crate) fn pack_x(
+    x: &[f32],
+    cols: usize,
+    pc: usize,
+    kc: usize,
+    jc: usize,
+    nc: usize,
+    pack: &mut Vec<f32>,
+) {
     let panels = nc.div_ceil(NR);
     // Every value is overwritten below (the padding explicitly), so growing is the only
     // initialisation the buffer needs.
@@ -392,7 +428,7 @@ fn pack_x(x: &[f32], cols: usize, pc: usize, kc: usize, jc: usize, nc: usize, pa
 
 /// Packs rows pc..pc+kc, columns jc..jc+nc of the im2col unfolding of the (C, H, W) image `x`
 /// like [`pack_x`], reading the image directly.
-fn pack_unfold(
+pub(crate) fn pack_unfold(
     x: &[f32],
     u: &Unfold,
     pc: usize,
@@ -441,6 +477,401 @@ fn pack_unfold(
                     }
                 }
                 j += run;
+            }
+        }
+    }
+}
+
+/// The bf16 product on the AMX tile unit (`tdpbf16ps`: a 16 x 16 f32 tile += 16 x 32 by
+/// 32 x 16 bf16 in one instruction), behind `POSEGNN_KERNELS=bf16-amx`.
+///
+/// Weights: per panel of 16 rows, per block of 32 k, 16 rows x 16 u32 (bf16 pairs of k 2q,
+/// 2q + 1), one tile load. X: packed in f32 by [`pack_x`] / [`pack_unfold`], then rewritten as
+/// per panel of 16 columns, per block of 32 k, 16 pair rows x 16 columns. A micro-tile is
+/// 32 x 32 (four accumulator tiles) over the whole depth, stored once through a 4 KiB buffer
+/// where bias, residual and activation are applied.
+pub mod amx {
+    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, pack_unfold, pack_x};
+    use crate::backbone::conv::Act;
+
+    /// Rows (and columns) of a micro-tile.
+    pub const ROWS: usize = 32;
+    /// k values per tile block.
+    const KB: usize = 32;
+    /// Columns packed per block of X.
+    const NCA: usize = 256;
+
+    /// Whether AMX-BF16 is present and this process may use it (Linux asks for it once).
+    pub fn available() -> bool {
+        static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *OK.get_or_init(|| {
+            #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+            {
+                // CPUID leaf 7: EDX bit 22 AMX-BF16, bit 24 AMX-TILE (the std detection macro
+                // does not know AMX on stable Rust yet).
+                let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
+                if edx & (1 << 22) == 0 || edx & (1 << 24) == 0 {
+                    return false;
+                }
+                const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+                const XFEATURE_XTILEDATA: libc::c_long = 18;
+                // SAFETY: arch_prctl with these arguments only asks the kernel to allow the
+                // AMX state for this process; it touches no memory of ours.
+                let rc = unsafe {
+                    libc::syscall(
+                        libc::SYS_arch_prctl,
+                        ARCH_REQ_XCOMP_PERM,
+                        XFEATURE_XTILEDATA,
+                    )
+                };
+                rc == 0
+            }
+            #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+            {
+                false
+            }
+        })
+    }
+
+    /// bf16 bits of an f32, rounded to nearest even.
+    fn bf16(v: f32) -> u32 {
+        if v.is_nan() {
+            return 0x7FC0;
+        }
+        let b = v.to_bits();
+        (b + 0x7FFF + ((b >> 16) & 1)) >> 16
+    }
+
+    /// Weights in tile order (see the module docs); rows padded to 32, depth to 32.
+    pub(super) fn pack_weights(w: &[f32], m: usize, k: usize) -> Vec<u32> {
+        let (panels, blocks) = (m.div_ceil(ROWS) * 2, k.div_ceil(KB));
+        let mut out = vec![0u32; panels * blocks * 256];
+        for r in 0..m {
+            let (panel, i) = (r / 16, r % 16);
+            for q in 0..k.div_ceil(2) {
+                let lo = bf16(w[r * k + 2 * q]);
+                let hi = if 2 * q + 1 < k {
+                    bf16(w[r * k + 2 * q + 1])
+                } else {
+                    0
+                };
+                let (b, qq) = (q / 16, q % 16);
+                out[((panel * blocks + b) * 16 + i) * 16 + qq] = lo | hi << 16;
+            }
+        }
+        out
+    }
+
+    thread_local! {
+        static F32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+        static TILES: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// One piece on the tile unit (rows r0..r1 start at a multiple of 32).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run_piece(
+        a: &[u32],
+        m: usize,
+        k: usize,
+        x: &[f32],
+        input: Input,
+        epi: Epilogue,
+        residual: Option<&[f32]>,
+        piece: Piece,
+        out: OutPtr,
+    ) {
+        let (_, cols, _) = input.dims(k);
+        let blocks = k.div_ceil(KB);
+        F32.with_borrow_mut(|pack| {
+            TILES.with_borrow_mut(|tiles| {
+                for jc in (piece.c0..piece.c1).step_by(NCA) {
+                    let nc = NCA.min(piece.c1 - jc);
+                    let groups = nc.div_ceil(ROWS);
+                    if tiles.len() < groups * 2 * blocks * 256 {
+                        tiles.resize(groups * 2 * blocks * 256, 0);
+                    }
+                    // Every pair row below k / 2 is written below; those past it, in the last
+                    // block, must read as zero.
+                    let pairs = k.div_ceil(2);
+                    for panel in 0..groups * 2 {
+                        let last = &mut tiles[((panel * blocks + blocks - 1) * 16) * 16..][..256];
+                        last[(pairs - (blocks - 1) * 16) * 16..].fill(0);
+                    }
+                    for pc in (0..k).step_by(KC) {
+                        let kc = KC.min(k - pc);
+                        match input {
+                            Input::Matrix { cols } => pack_x(x, cols, pc, kc, jc, nc, pack),
+                            Input::Unfold(u) => pack_unfold(x, &u, pc, kc, jc, nc, pack),
+                        }
+                        // f32 panels of NR = 32 columns, kc deep -> pair rows of 16 columns.
+                        for g in 0..groups {
+                            let src = &pack[g * kc * NR..(g + 1) * kc * NR];
+                            for q in 0..kc.div_ceil(2) {
+                                let (b, qq) = ((pc / 2 + q) / 16, (pc / 2 + q) % 16);
+                                let lo = &src[2 * q * NR..(2 * q + 1) * NR];
+                                let hi = src.get((2 * q + 1) * NR..(2 * q + 2) * NR);
+                                for half in 0..2 {
+                                    let at = (((g * 2 + half) * blocks + b) * 16 + qq) * 16;
+                                    let h = hi.map(|h| &h[half * 16..half * 16 + 16]);
+                                    pair_row(
+                                        &lo[half * 16..half * 16 + 16],
+                                        h,
+                                        &mut tiles[at..at + 16],
+                                    );
+                                }
+                            }
+                        }
+                    }
+                    let mut c = [0f32; ROWS * ROWS];
+                    // SAFETY: AMX was permitted when these weights were packed (`available`).
+                    unsafe { tile_config() };
+                    for row in (piece.r0..piece.r1).step_by(ROWS) {
+                        let pa = row / 16;
+                        let a0 = &a[pa * blocks * 256..(pa + 1) * blocks * 256];
+                        let a1 = &a[(pa + 1) * blocks * 256..(pa + 2) * blocks * 256];
+                        for g in 0..groups {
+                            let b0 = &tiles[g * 2 * blocks * 256..(g * 2 + 1) * blocks * 256];
+                            let b1 = &tiles[(g * 2 + 1) * blocks * 256..(g * 2 + 2) * blocks * 256];
+                            // SAFETY: AMX permission was granted (`available`, checked when
+                            // these weights were packed) and every operand holds `blocks`
+                            // tiles of 1 KiB; `c` holds the four 1 KiB result tiles.
+                            unsafe { tile_product(a0, a1, b0, b1, blocks, &mut c) };
+                            let col = jc + g * ROWS;
+                            store(
+                                &c,
+                                row,
+                                ROWS.min(m - row),
+                                col,
+                                ROWS.min(jc + nc - col),
+                                cols,
+                                epi,
+                                residual,
+                                out,
+                            );
+                        }
+                    }
+                    // SAFETY: as for `tile_config`; no tile is used after this.
+                    unsafe { tile_release() };
+                }
+            })
+        });
+    }
+
+    /// Configures this thread's tiles: palette 1, all eight 16 rows of 64 bytes.
+    ///
+    /// # Safety
+    /// AMX is permitted for this process.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn tile_config() {
+        let mut cfg = [0u8; 64];
+        cfg[0] = 1;
+        for t in 0..8 {
+            cfg[16 + 2 * t] = 64;
+            cfg[48 + t] = 16;
+        }
+        // SAFETY: reads the 64-byte configuration; the caller guarantees AMX is permitted.
+        unsafe {
+            std::arch::asm!("ldtilecfg [{cfg}]", cfg = in(reg) cfg.as_ptr(), options(nostack))
+        };
+    }
+
+    /// Returns this thread's tiles to their initial state (no AMX state is saved at switches).
+    ///
+    /// # Safety
+    /// AMX is permitted for this process.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn tile_release() {
+        // SAFETY: the caller guarantees AMX is permitted.
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    }
+
+    /// Four 16 x 16 accumulators over `blocks` tile blocks: c = [a0; a1] x [b0, b1].
+    ///
+    /// # Safety
+    /// AMX is permitted for this process and [`tile_config`] ran on this thread since the last
+    /// [`tile_release`]; a0, a1, b0, b1 hold `blocks` * 256 values.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn tile_product(
+        a0: &[u32],
+        a1: &[u32],
+        b0: &[u32],
+        b1: &[u32],
+        blocks: usize,
+        c: &mut [f32; ROWS * ROWS],
+    ) {
+        assert!(blocks > 0 && [a0, a1, b0, b1].iter().all(|t| t.len() == blocks * 256));
+        let cp = c.as_mut_ptr();
+        // SAFETY: the caller guarantees AMX, the configuration and the operand sizes; the four
+        // stores write the 32 x 32 f32 `c` (row stride 128 bytes).
+        unsafe {
+            std::arch::asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                "2:",
+                "tileloadd tmm4, [{a0} + {s64}]",
+                "tileloadd tmm5, [{a1} + {s64}]",
+                "tileloadd tmm6, [{b0} + {s64}]",
+                "tileloadd tmm7, [{b1} + {s64}]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "add {a0}, 1024",
+                "add {a1}, 1024",
+                "add {b0}, 1024",
+                "add {b1}, 1024",
+                "dec {n}",
+                "jnz 2b",
+                "tilestored [{c0} + {s128}], tmm0",
+                "tilestored [{c1} + {s128}], tmm1",
+                "tilestored [{c2} + {s128}], tmm2",
+                "tilestored [{c3} + {s128}], tmm3",
+                a0 = inout(reg) a0.as_ptr() => _,
+                a1 = inout(reg) a1.as_ptr() => _,
+                b0 = inout(reg) b0.as_ptr() => _,
+                b1 = inout(reg) b1.as_ptr() => _,
+                n = inout(reg) blocks => _,
+                s64 = in(reg) 64usize,
+                s128 = in(reg) 128usize,
+                c0 = in(reg) cp,
+                c1 = in(reg) cp.add(16),
+                c2 = in(reg) cp.add(16 * ROWS),
+                c3 = in(reg) cp.add(16 * ROWS + 16),
+                options(nostack),
+            );
+        }
+    }
+
+    /// 16 bf16 pairs: low halves from `lo`, high halves from `hi` (zero when absent).
+    fn pair_row(lo: &[f32], hi: Option<&[f32]>, out: &mut [u32]) {
+        #[cfg(target_arch = "x86_64")]
+        if wide_available() {
+            // SAFETY: the CPU has AVX-512F/BW/BF16 (checked just above).
+            return unsafe { pair_row_wide(lo, hi, out) };
+        }
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = bf16(lo[j]) | hi.map_or(0, |h| bf16(h[j])) << 16;
+        }
+    }
+
+    /// Whether the vector conversion (AVX512-BF16) and store (AVX-512BW) can run.
+    fn wide_available() -> bool {
+        static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *OK.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                std::arch::is_x86_feature_detected!("avx512bf16")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                false
+            }
+        })
+    }
+
+    /// [`pair_row`] with `vcvtne2ps2bf16` (the same rounding, nearest even) and one permute.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    fn pair_row_wide(lo: &[f32], hi: Option<&[f32]>, out: &mut [u32]) {
+        use std::arch::x86_64::*;
+        assert!(lo.len() == 16 && out.len() == 16 && hi.is_none_or(|h| h.len() == 16));
+        // cvtne2ps_pbh(h, l) holds the 16 values of l, then those of h; the permute puts
+        // l[j] and h[j] side by side.
+        let idx = _mm512_set_epi16(
+            31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20,
+            4, 19, 3, 18, 2, 17, 1, 16, 0,
+        );
+        // SAFETY: all three slices hold exactly 16 values (asserted above).
+        unsafe {
+            let l = _mm512_loadu_ps(lo.as_ptr());
+            let h = hi.map_or(_mm512_setzero_ps(), |h| _mm512_loadu_ps(h.as_ptr()));
+            let b = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(h, l));
+            _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_permutexvar_epi16(idx, b));
+        }
+    }
+
+    /// The AVX-512 body of [`store`] (its bounds asserted by the caller).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    fn store_wide(
+        c: &[f32; ROWS * ROWS],
+        row: usize,
+        rows: usize,
+        col: usize,
+        ncols: usize,
+        ld: usize,
+        epi: Epilogue,
+        residual: Option<&[f32]>,
+        out: OutPtr,
+    ) {
+        use std::arch::x86_64::*;
+        let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
+        let mask = |v: usize| ((1u32 << ncols.saturating_sub(16 * v).min(16)) - 1) as __mmask16;
+        for i in 0..rows {
+            let at = (row + i) * ld + col;
+            for v in 0..2 {
+                let m = mask(v);
+                // SAFETY: AVX-512 is present (checked above); masked lanes are not touched
+                // and the others lie inside `c`, `residual` and `out` (asserted above);
+                // only this piece writes this tile.
+                unsafe {
+                    let mut x = _mm512_loadu_ps(c[i * ROWS + 16 * v..].as_ptr());
+                    x = _mm512_add_ps(x, _mm512_set1_ps(epi.bias[row + i]));
+                    if let Some(r) = residual {
+                        let q = r.as_ptr().add(at + 16 * v);
+                        x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(m, q));
+                    }
+                    x = match epi.act {
+                        Act::Identity => x,
+                        Act::Relu => _mm512_max_ps(x, zero),
+                        Act::Relu6 => _mm512_min_ps(_mm512_max_ps(x, zero), six),
+                    };
+                    _mm512_mask_storeu_ps(out.ptr.add(at + 16 * v), m, x);
+                }
+            }
+        }
+    }
+
+    /// Writes a finished 32 x 32 tile (rows x cols valid) with bias, residual and activation.
+    #[allow(clippy::too_many_arguments)]
+    fn store(
+        c: &[f32; ROWS * ROWS],
+        row: usize,
+        rows: usize,
+        col: usize,
+        ncols: usize,
+        ld: usize,
+        epi: Epilogue,
+        residual: Option<&[f32]>,
+        out: OutPtr,
+    ) {
+        assert!((row + rows - 1) * ld + col + ncols <= out.len && col + ncols <= ld);
+        assert!(residual.is_none_or(|r| r.len() >= (row + rows - 1) * ld + col + ncols));
+        assert!(epi.bias.len() >= row + rows && ncols <= ROWS);
+        #[cfg(target_arch = "x86_64")]
+        if wide_available() {
+            // SAFETY: AVX-512 is present (checked just above); the bounds were asserted.
+            return unsafe { store_wide(c, row, rows, col, ncols, ld, epi, residual, out) };
+        }
+        for i in 0..rows {
+            let bias = epi.bias[row + i];
+            let at = (row + i) * ld + col;
+            for j in 0..ncols {
+                let mut v = c[i * ROWS + j] + bias;
+                if let Some(r) = residual {
+                    v += r[at + j];
+                }
+                v = match epi.act {
+                    Act::Identity => v,
+                    Act::Relu => v.max(0.0),
+                    Act::Relu6 => v.clamp(0.0, 6.0),
+                };
+                // SAFETY: inside `out` (asserted above); only this piece writes this tile.
+                unsafe { *out.ptr.add(at + j) = v };
             }
         }
     }
@@ -662,6 +1093,55 @@ mod tests {
                 assert!(
                     worst < 1e-4 * (k as f32).sqrt(),
                     "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn amx_bf16_product_is_the_f32_one_to_bf16_precision() {
+        if !amx::available() {
+            eprintln!(
+                "SKIPPED: no AMX on this CPU (or not permitted), the AMX kernel is never used"
+            );
+            return;
+        }
+        let bf = |v: f32| {
+            let b = v.to_bits();
+            f32::from_bits(((b + 0x7FFF + ((b >> 16) & 1)) >> 16) << 16)
+        };
+        // Odd depth, several K blocks, rows and columns not multiples of 32, several images,
+        // a wide output split by columns, a thin one by rows.
+        for (images, m, k, cols) in [
+            (1, 8, 1, 1),
+            (1, 13, 7, 5),
+            (2, 24, 601, 70),
+            (1, 64, 147, 1100),
+            (1, 200, 520, 33),
+        ] {
+            let w = values(m * k, 5);
+            let x = values(images * k * cols, 6);
+            let bias = values(m, 7);
+            let res = values(images * m * cols, 8);
+            for (act, residual) in [(Act::Relu, Some(&res[..])), (Act::Relu6, None)] {
+                let epi = Epilogue {
+                    bias: &bias,
+                    residual,
+                    act,
+                };
+                let packed = PackedWeights::bf16_amx(&w, m, k).unwrap();
+                let got = conv_product(&packed, &x, images, Input::Matrix { cols }, epi).unwrap();
+                // Against the operands rounded the same way only the summation order differs.
+                let round = |v: &[f32]| v.iter().map(|&a| bf(a)).collect::<Vec<_>>();
+                let want = reference(&round(&w), &round(&x), m, k, cols, epi);
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(
+                    worst < 1e-4 * (k as f32).sqrt(),
+                    "{images}x{m}x{k}x{cols}: {worst}"
                 );
             }
         }
