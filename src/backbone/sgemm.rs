@@ -534,7 +534,7 @@ pub mod amx {
     }
 
     /// bf16 bits of an f32, rounded to nearest even.
-    fn bf16(v: f32) -> u32 {
+    pub(super) fn bf16(v: f32) -> u32 {
         if v.is_nan() {
             return 0x7FC0;
         }
@@ -836,6 +836,28 @@ pub mod amx {
         }
     }
 
+    // Elsewhere `available()` is false, so none of these is ever reached; they exist so the
+    // crate builds for every target.
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn tile_config() {
+        unreachable!("AMX is x86-64 only")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn tile_release() {
+        unreachable!("AMX is x86-64 only")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn tile_product(
+        _: &[u32],
+        _: &[u32],
+        _: &[u32],
+        _: &[u32],
+        _: usize,
+        _: &mut [f32; ROWS * ROWS],
+    ) {
+        unreachable!("AMX is x86-64 only")
+    }
+
     /// Writes a finished 32 x 32 tile (rows x cols valid) with bias, residual and activation.
     #[allow(clippy::too_many_arguments)]
     fn store(
@@ -1039,6 +1061,13 @@ mod tests {
         out
     }
 
+    fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    }
+
     fn values(n: usize, seed: u32) -> Vec<f32> {
         let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
         (0..n)
@@ -1085,11 +1114,7 @@ mod tests {
                 };
                 let got = conv_product(&packed, &x, images, Input::Matrix { cols }, epi).unwrap();
                 let want = reference(&w, &x, m, k, cols, epi);
-                let worst = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0f32, f32::max);
+                let worst = max_abs_diff(&got, &want);
                 assert!(
                     worst < 1e-4 * (k as f32).sqrt(),
                     "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
@@ -1106,10 +1131,7 @@ mod tests {
             );
             return;
         }
-        let bf = |v: f32| {
-            let b = v.to_bits();
-            f32::from_bits(((b + 0x7FFF + ((b >> 16) & 1)) >> 16) << 16)
-        };
+        let bf = |v: f32| f32::from_bits(amx::bf16(v) << 16);
         // Odd depth, several K blocks, rows and columns not multiples of 32, several images,
         // a wide output split by columns, a thin one by rows.
         for (images, m, k, cols) in [
@@ -1134,14 +1156,10 @@ mod tests {
                 // Against the operands rounded the same way only the summation order differs.
                 let round = |v: &[f32]| v.iter().map(|&a| bf(a)).collect::<Vec<_>>();
                 let want = reference(&round(&w), &round(&x), m, k, cols, epi);
-                let worst = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0f32, f32::max);
+                let worst = max_abs_diff(&got, &want);
                 assert!(
                     worst < 1e-4 * (k as f32).sqrt(),
-                    "{images}x{m}x{k}x{cols}: {worst}"
+                    "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
                 );
             }
         }
