@@ -491,7 +491,7 @@ pub(crate) fn pack_unfold(
 /// 32 x 32 (four accumulator tiles) over the whole depth, stored once through a 4 KiB buffer
 /// where bias, residual and activation are applied.
 pub mod amx {
-    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, pack_unfold, pack_x};
+    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, pack_unfold};
     use crate::backbone::conv::Act;
 
     /// Rows (and columns) of a micro-tile.
@@ -597,12 +597,40 @@ pub mod amx {
                         let last = &mut tiles[((panel * blocks + blocks - 1) * 16) * 16..][..256];
                         last[(pairs - (blocks - 1) * 16) * 16..].fill(0);
                     }
-                    for pc in (0..k).step_by(KC) {
-                        let kc = KC.min(k - pc);
-                        match input {
-                            Input::Matrix { cols } => pack_x(x, cols, pc, kc, jc, nc, pack),
-                            Input::Unfold(u) => pack_unfold(x, &u, pc, kc, jc, nc, pack),
+                    if let Input::Matrix { cols } = input {
+                        // A 1x1 convolution's input is X itself: its rows pair up directly.
+                        for q in 0..pairs {
+                            let (b, qq) = (q / 16, q % 16);
+                            let lo_row = &x[2 * q * cols..(2 * q + 1) * cols];
+                            let hi_row = x.get((2 * q + 1) * cols..(2 * q + 2) * cols);
+                            for panel in 0..groups * 2 {
+                                let c0 = jc + panel * 16;
+                                let at = ((panel * blocks + b) * 16 + qq) * 16;
+                                let width = 16.min((jc + nc).saturating_sub(c0));
+                                if width == 16 {
+                                    let hi = hi_row.map(|h| &h[c0..c0 + 16]);
+                                    pair_row(&lo_row[c0..c0 + 16], hi, &mut tiles[at..at + 16]);
+                                } else {
+                                    // Past the last column: zero-padded copies.
+                                    let (mut lo_pad, mut hi_pad) = ([0f32; 16], [0f32; 16]);
+                                    if width > 0 {
+                                        lo_pad[..width].copy_from_slice(&lo_row[c0..c0 + width]);
+                                        if let Some(h) = hi_row {
+                                            hi_pad[..width].copy_from_slice(&h[c0..c0 + width]);
+                                        }
+                                    }
+                                    let hi = hi_row.map(|_| &hi_pad[..]);
+                                    pair_row(&lo_pad, hi, &mut tiles[at..at + 16]);
+                                }
+                            }
                         }
+                    }
+                    for pc in (0..k).step_by(KC) {
+                        let Input::Unfold(u) = input else {
+                            break;
+                        };
+                        let kc = KC.min(k - pc);
+                        pack_unfold(x, &u, pc, kc, jc, nc, pack);
                         // f32 panels of NR = 32 columns, kc deep -> pair rows of 16 columns.
                         for g in 0..groups {
                             let src = &pack[g * kc * NR..(g + 1) * kc * NR];
@@ -1162,6 +1190,64 @@ mod tests {
                     "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn packing_from_the_image_equals_packing_its_unfolded_matrix() {
+        if !available() {
+            return;
+        }
+        // 3 x 9 x 11 image, 3x3 kernel, stride 2, one zero row / column of padding.
+        let (c, h, w, kh, kw, stride, pad) = (3, 9, 11, 3, 3, 2, 1);
+        let (oh, ow) = (
+            (h + 2 * pad - kh) / stride + 1,
+            (w + 2 * pad - kw) / stride + 1,
+        );
+        let image = values(c * h * w, 9);
+        let k = c * kh * kw;
+        let mut unfolded = vec![0f32; k * oh * ow];
+        for ch in 0..c {
+            for ky in 0..kh {
+                for kx in 0..kw {
+                    for oy in 0..oh {
+                        for ox in 0..ow {
+                            let (iy, ix) = (oy * stride + ky, ox * stride + kx);
+                            if iy >= pad && ix >= pad && iy - pad < h && ix - pad < w {
+                                unfolded[((ch * kh + ky) * kw + kx) * oh * ow + oy * ow + ox] =
+                                    image[(ch * h + iy - pad) * w + ix - pad];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let unfold = Unfold {
+            c,
+            h,
+            w,
+            kh,
+            kw,
+            stride,
+            pad_top: pad,
+            pad_left: pad,
+            oh,
+            ow,
+        };
+        let (m, weights, bias) = (16, values(16 * k, 10), values(16, 11));
+        let epi = Epilogue {
+            bias: &bias,
+            residual: None,
+            act: Act::Identity,
+        };
+        let mut packings = vec![PackedWeights::new(&weights, m, k).unwrap()];
+        packings.extend(PackedWeights::bf16_amx(&weights, m, k));
+        for packed in &packings {
+            let direct = conv_product(packed, &image, 1, Input::Unfold(unfold), epi).unwrap();
+            let cols = Input::Matrix { cols: oh * ow };
+            let via_matrix = conv_product(packed, &unfolded, 1, cols, epi).unwrap();
+            let worst = max_abs_diff(&direct, &via_matrix);
+            assert!(worst < 1e-5, "bf16 {}: {worst}", packed.is_bf16());
         }
     }
 
