@@ -676,13 +676,27 @@ async fn a_python_grpcio_client_localizes_an_image() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
     let Some(f) = fixture() else { return };
-    let server = Server::start(f, &["--max-batch", "1"]);
+    let server = Server::start(f, &["--max-batch", "1", "--queue-capacity", "128"]);
     let client = server.client().await;
     let frames = test_frames(f);
-    // Keep the model thread busy for ~0.6 s, then ask for an answer within 200 ms. (The server
+    // Keep the model thread busy for ~0.8 s, then ask for an answer within 200 ms. (The server
     // answers 10 ms before the deadline; a much shorter timeout lets the client's own timer win,
-    // and tonic's client reports that as CANCELLED.)
-    let busy: Vec<_> = (0..10)
+    // and tonic's client reports that as CANCELLED.) How many requests that takes depends on how
+    // fast this machine runs the backbone, so one warm request is timed first.
+    let mut warm = client.clone();
+    warm.localize(encoded(&frames[0].image, "warm-up"))
+        .await
+        .unwrap();
+    let timing = warm
+        .localize(encoded(&frames[0].image, "timed"))
+        .await
+        .unwrap()
+        .into_inner()
+        .timing
+        .unwrap();
+    let per_request_ms = (timing.extract_us as f64 / 1e3).max(1.0);
+    let busy_requests = ((800.0 / per_request_ms).ceil() as usize).clamp(10, 120);
+    let busy: Vec<_> = (0..busy_requests)
         .map(|i| {
             let mut c = client.clone();
             let req = encoded(&frames[i % frames.len()].image, &i.to_string());
