@@ -99,11 +99,6 @@ impl PackedWeights {
     pub fn rows(&self) -> usize {
         self.m
     }
-
-    /// Inner dimension.
-    pub fn depth(&self) -> usize {
-        self.k
-    }
 }
 
 /// Whether the AVX-512 kernel can run on this CPU.
@@ -390,6 +385,15 @@ fn run_piece(
     });
 }
 
+/// The first `len` values of a reused buffer, growing it when it is shorter (the contents are
+/// whatever the last use left: callers overwrite what they read).
+pub(crate) fn grown<T: Copy + Default>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
+    if buf.len() < len {
+        buf.resize(len, T::default());
+    }
+    &mut buf[..len]
+}
+
 /// Packs rows pc..pc+kc, columns jc..jc+nc of the row-major (K, cols) `x` into panels of NR
 /// columns (k-major inside a panel), zero-padding the last panel.
 pub(crate) fn pack_x(
@@ -401,14 +405,9 @@ pub(crate) fn pack_x(
     nc: usize,
     pack: &mut Vec<f32>,
 ) {
-    let panels = nc.div_ceil(NR);
-    // Every value is overwritten below (the padding explicitly), so growing is the only
-    // initialisation the buffer needs.
-    if pack.len() < panels * kc * NR {
-        pack.resize(panels * kc * NR, 0.0);
-    }
+    // Every value is overwritten below (the padding explicitly).
+    let pack = grown(pack, nc.div_ceil(NR) * kc * NR);
     // Row by row of X: each source row is read once, front to back, into all its panels.
-    let pack = &mut pack[..panels * kc * NR];
     for p in 0..kc {
         let src = &x[(pc + p) * cols + jc..(pc + p) * cols + jc + nc];
         for (jr, chunk) in src.chunks(NR).enumerate() {
@@ -437,12 +436,8 @@ pub(crate) fn pack_unfold(
     nc: usize,
     pack: &mut Vec<f32>,
 ) {
-    let panels = nc.div_ceil(NR);
-    if pack.len() < panels * kc * NR {
-        pack.resize(panels * kc * NR, 0.0);
-    }
     // The block sits in L2; zeroing it first leaves only the pixels inside the image to write.
-    let pack = &mut pack[..panels * kc * NR];
+    let pack = grown(pack, nc.div_ceil(NR) * kc * NR);
     pack.fill(0.0);
     let (taps, s) = (u.kh * u.kw, u.stride);
     let (first_row, last_row) = (jc / u.ow, (jc + nc - 1) / u.ow);
@@ -491,7 +486,7 @@ pub(crate) fn pack_unfold(
 /// 32 x 32 (four accumulator tiles) over the whole depth, stored once through a 4 KiB buffer
 /// where bias, residual and activation are applied.
 pub mod amx {
-    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, pack_unfold};
+    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, Unfold, grown, pack_unfold};
     use crate::backbone::conv::Act;
 
     /// Rows (and columns) of a micro-tile.
@@ -587,9 +582,7 @@ pub mod amx {
                 for jc in (piece.c0..piece.c1).step_by(NCA) {
                     let nc = NCA.min(piece.c1 - jc);
                     let groups = nc.div_ceil(ROWS);
-                    if tiles.len() < groups * 2 * blocks * 256 {
-                        tiles.resize(groups * 2 * blocks * 256, 0);
-                    }
+                    let tiles = grown(tiles, groups * 2 * blocks * 256);
                     // Every pair row below k / 2 is written below; those past it, in the last
                     // block, must read as zero.
                     let pairs = k.div_ceil(2);
@@ -597,58 +590,11 @@ pub mod amx {
                         let last = &mut tiles[((panel * blocks + blocks - 1) * 16) * 16..][..256];
                         last[(pairs - (blocks - 1) * 16) * 16..].fill(0);
                     }
-                    if let Input::Matrix { cols } = input {
-                        // A 1x1 convolution's input is X itself: its rows pair up directly.
-                        for q in 0..pairs {
-                            let (b, qq) = (q / 16, q % 16);
-                            let lo_row = &x[2 * q * cols..(2 * q + 1) * cols];
-                            let hi_row = x.get((2 * q + 1) * cols..(2 * q + 2) * cols);
-                            for panel in 0..groups * 2 {
-                                let c0 = jc + panel * 16;
-                                let at = ((panel * blocks + b) * 16 + qq) * 16;
-                                let width = 16.min((jc + nc).saturating_sub(c0));
-                                if width == 16 {
-                                    let hi = hi_row.map(|h| &h[c0..c0 + 16]);
-                                    pair_row(&lo_row[c0..c0 + 16], hi, &mut tiles[at..at + 16]);
-                                } else {
-                                    // Past the last column: zero-padded copies.
-                                    let (mut lo_pad, mut hi_pad) = ([0f32; 16], [0f32; 16]);
-                                    if width > 0 {
-                                        lo_pad[..width].copy_from_slice(&lo_row[c0..c0 + width]);
-                                        if let Some(h) = hi_row {
-                                            hi_pad[..width].copy_from_slice(&h[c0..c0 + width]);
-                                        }
-                                    }
-                                    let hi = hi_row.map(|_| &hi_pad[..]);
-                                    pair_row(&lo_pad, hi, &mut tiles[at..at + 16]);
-                                }
-                            }
+                    match input {
+                        Input::Matrix { cols } => {
+                            pair_matrix(x, cols, jc, nc, blocks, pairs, tiles);
                         }
-                    }
-                    for pc in (0..k).step_by(KC) {
-                        let Input::Unfold(u) = input else {
-                            break;
-                        };
-                        let kc = KC.min(k - pc);
-                        pack_unfold(x, &u, pc, kc, jc, nc, pack);
-                        // f32 panels of NR = 32 columns, kc deep -> pair rows of 16 columns.
-                        for g in 0..groups {
-                            let src = &pack[g * kc * NR..(g + 1) * kc * NR];
-                            for q in 0..kc.div_ceil(2) {
-                                let (b, qq) = ((pc / 2 + q) / 16, (pc / 2 + q) % 16);
-                                let lo = &src[2 * q * NR..(2 * q + 1) * NR];
-                                let hi = src.get((2 * q + 1) * NR..(2 * q + 2) * NR);
-                                for half in 0..2 {
-                                    let at = (((g * 2 + half) * blocks + b) * 16 + qq) * 16;
-                                    let h = hi.map(|h| &h[half * 16..half * 16 + 16]);
-                                    pair_row(
-                                        &lo[half * 16..half * 16 + 16],
-                                        h,
-                                        &mut tiles[at..at + 16],
-                                    );
-                                }
-                            }
-                        }
+                        Input::Unfold(u) => pair_unfold(x, &u, k, jc, nc, blocks, pack, tiles),
                     }
                     let mut c = [0f32; ROWS * ROWS];
                     // SAFETY: AMX was permitted when these weights were packed (`available`).
@@ -683,6 +629,77 @@ pub mod amx {
                 }
             })
         });
+    }
+
+    /// Tiles of X for a 1x1 convolution, whose input is X itself: its rows pair up directly.
+    fn pair_matrix(
+        x: &[f32],
+        cols: usize,
+        jc: usize,
+        nc: usize,
+        blocks: usize,
+        pairs: usize,
+        tiles: &mut [u32],
+    ) {
+        let groups = nc.div_ceil(ROWS);
+        for q in 0..pairs {
+            let (b, qq) = (q / 16, q % 16);
+            let lo_row = &x[2 * q * cols..(2 * q + 1) * cols];
+            let hi_row = x.get((2 * q + 1) * cols..(2 * q + 2) * cols);
+            for panel in 0..groups * 2 {
+                let c0 = jc + panel * 16;
+                let at = ((panel * blocks + b) * 16 + qq) * 16;
+                let width = 16.min((jc + nc).saturating_sub(c0));
+                if width == 16 {
+                    let hi = hi_row.map(|h| &h[c0..c0 + 16]);
+                    pair_row(&lo_row[c0..c0 + 16], hi, &mut tiles[at..at + 16]);
+                } else {
+                    // Past the last column: zero-padded copies.
+                    let (mut lo_pad, mut hi_pad) = ([0f32; 16], [0f32; 16]);
+                    if width > 0 {
+                        lo_pad[..width].copy_from_slice(&lo_row[c0..c0 + width]);
+                        if let Some(h) = hi_row {
+                            hi_pad[..width].copy_from_slice(&h[c0..c0 + width]);
+                        }
+                    }
+                    let hi = hi_row.map(|_| &hi_pad[..]);
+                    pair_row(&lo_pad, hi, &mut tiles[at..at + 16]);
+                }
+            }
+        }
+    }
+
+    /// Tiles of X unfolded from the image: packed in f32 per K block, then paired up.
+    #[allow(clippy::too_many_arguments)]
+    fn pair_unfold(
+        x: &[f32],
+        u: &Unfold,
+        k: usize,
+        jc: usize,
+        nc: usize,
+        blocks: usize,
+        pack: &mut Vec<f32>,
+        tiles: &mut [u32],
+    ) {
+        let groups = nc.div_ceil(ROWS);
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            pack_unfold(x, u, pc, kc, jc, nc, pack);
+            // f32 panels of NR = 32 columns, kc deep -> pair rows of 16 columns.
+            for g in 0..groups {
+                let src = &pack[g * kc * NR..(g + 1) * kc * NR];
+                for q in 0..kc.div_ceil(2) {
+                    let (b, qq) = ((pc / 2 + q) / 16, (pc / 2 + q) % 16);
+                    let lo = &src[2 * q * NR..(2 * q + 1) * NR];
+                    let hi = src.get((2 * q + 1) * NR..(2 * q + 2) * NR);
+                    for half in 0..2 {
+                        let at = (((g * 2 + half) * blocks + b) * 16 + qq) * 16;
+                        let h = hi.map(|h| &h[half * 16..half * 16 + 16]);
+                        pair_row(&lo[half * 16..half * 16 + 16], h, &mut tiles[at..at + 16]);
+                    }
+                }
+            }
+        }
     }
 
     /// Configures this thread's tiles: palette 1, all eight 16 rows of 64 bytes.
