@@ -23,11 +23,9 @@ use super::conv::Act;
 pub const MR: usize = 8;
 /// Columns of the output per micro-tile (pixels): two 16-lane registers.
 pub const NR: usize = 32;
-/// Depth of one packed block: a KC x NR panel of X (32 KiB) stays in the 48 KiB L1.
+/// Depth of one packed block: a KC x MR weight panel (8 KiB) stays in L1 while X streams.
 const KC: usize = 256;
-/// Output rows swept per packed X block: MC x KC of W (192 KiB) stays in L2.
-const MC: usize = 192;
-/// Output columns per packed X block (KC x NC = 512 KiB, in L2 beside W's block).
+/// Output columns per packed X block (KC x NC = 512 KiB, in L2, swept once per weight panel).
 const NC: usize = 512;
 
 /// A (M, K) weight matrix packed for the kernel: cut into blocks of [`KC`] columns, each block
@@ -361,23 +359,15 @@ fn run_piece(
                     let b = &pack[jr * kc * NR..(jr + 1) * kc * NR];
                     micro_kernel(kc, w.panel(row, pc, kc), b, out, residual, epi, t);
                 };
-                // Keep the smaller operand's micro-panel in L1 and stream the other one: wide
-                // outputs of few channels reuse one X panel across all weight panels, thin
-                // outputs of many channels (the last stages) one weight panel across all of X.
-                let rows = piece.r1 - piece.r0;
-                if rows > nc {
-                    for row in (piece.r0..piece.r1).step_by(MR) {
-                        for jr in 0..col_panels {
-                            tile(row, jr);
-                        }
-                    }
-                } else {
-                    for ic in (piece.r0..piece.r1).step_by(MC) {
-                        for jr in 0..col_panels {
-                            for row in (ic..(ic + MC).min(piece.r1)).step_by(MR) {
-                                tile(row, jr);
-                            }
-                        }
+                // One weight panel stays in L1 while the row of tiles sweeps the packed X
+                // block in L2: the tiles' stores then run along eight output rows at a time.
+                // Sweeping a column of tiles instead (one X panel in L1, the weights streaming)
+                // scatters each sweep's stores over every output row, up to 192 streams, and
+                // measured half as fast on ResNet50's wide 1x1 layers (K = 64: 59 -> 112
+                // GFLOP/s).
+                for row in (piece.r0..piece.r1).step_by(MR) {
+                    for jr in 0..col_panels {
+                        tile(row, jr);
                     }
                 }
             }
