@@ -218,16 +218,25 @@ pub fn conv_product(
             r.len()
         )));
     }
-    let mut out = vec![0f32; images * m * cols];
-    if out.is_empty() {
-        return Ok(out);
+    let len = images * m * cols;
+    if len == 0 {
+        return Ok(Vec::new());
     }
+    // Not zeroed first: this thread would then own every line of the buffer, and the other
+    // core would fetch each of its lines across before overwriting it (measured on ResNet50's
+    // K = 64 layers alone: 655 -> 217-254 us with two threads; one thread took 250).
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    let spare = &mut out.spare_capacity_mut()[..len];
+    // Under test an element no piece writes reads as NaN, which every product test catches.
+    #[cfg(test)]
+    spare.fill(std::mem::MaybeUninit::new(f32::NAN));
     let mut by_image: Vec<Vec<Piece>> = vec![Vec::new(); images];
     let row_unit = if w.is_bf16() { amx::ROWS } else { MR };
     for p in split(images, m, cols, rayon::current_num_threads(), row_unit) {
         by_image[p.image].push(p);
     }
-    out.par_chunks_exact_mut(m * cols)
+    spare
+        .par_chunks_exact_mut(m * cols)
         .zip(by_image)
         .enumerate()
         .for_each(|(image, (dst, pieces))| {
@@ -236,7 +245,7 @@ pub fn conv_product(
                 .residual
                 .map(|r| &r[image * m * cols..(image + 1) * m * cols]);
             let dst = OutPtr {
-                ptr: dst.as_mut_ptr(),
+                ptr: dst.as_mut_ptr().cast::<f32>(),
                 len: dst.len(),
             };
             // Pieces of one image cover disjoint rectangles of its output (see `split`), and
@@ -246,6 +255,11 @@ pub fn conv_product(
                 None => run_piece(w, xi, input, epi, ri, *p, dst),
             });
         });
+    // SAFETY: every element is written by now. `split` covers each image's M x cols with
+    // pieces; `run_piece` stores every element of its piece in the first K block (its tiles
+    // of `rows` x `cols` tile the piece, stored whole when `first`), and `amx::run_piece`
+    // stores each 32 x 32 tile of its piece once. A panic in a piece never gets here.
+    unsafe { out.set_len(len) };
     Ok(out)
 }
 
@@ -1100,7 +1114,8 @@ mod tests {
         a.iter()
             .zip(b)
             .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max)
+            // A NaN (an element no piece wrote, see `conv_product`) must not vanish in max.
+            .fold(0f32, |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) })
     }
 
     fn values(n: usize, seed: u32) -> Vec<f32> {
