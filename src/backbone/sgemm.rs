@@ -1115,7 +1115,10 @@ mod tests {
             .zip(b)
             .map(|(x, y)| (x - y).abs())
             // A NaN (an element no piece wrote, see `conv_product`) must not vanish in max.
-            .fold(0f32, |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) })
+            .fold(
+                0f32,
+                |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) },
+            )
     }
 
     fn values(n: usize, seed: u32) -> Vec<f32> {
