@@ -133,14 +133,14 @@ impl DepthwiseConv2d {
         let mut out = vec![0f32; n * c * oh * ow];
         out.par_chunks_mut(oh * ow).enumerate().for_each_init(
             DwScratch::default,
-            |phases, (plane, dst)| {
+            |scratch, (plane, dst)| {
                 let src = &x[plane * h * w..(plane + 1) * h * w];
                 let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
                 let epi = DwEpilogue {
                     bias: bias.map_or(0.0, |b| b[plane % c]),
                     act: self.act,
                 };
-                simd::depthwise_plane_avx512(&g, src, filt, epi, dst, phases);
+                simd::depthwise_plane_avx512(&g, src, filt, epi, dst, scratch);
             },
         );
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))

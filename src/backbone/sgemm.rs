@@ -1121,6 +1121,15 @@ mod tests {
             )
     }
 
+    /// The product of depth `k` agrees with the reference to f32 summation error.
+    fn assert_close(got: &[f32], want: &[f32], k: usize, what: &str) {
+        let worst = max_abs_diff(got, want);
+        assert!(
+            worst < 1e-4 * (k as f32).sqrt(),
+            "{what}: max error {worst}"
+        );
+    }
+
     fn values(n: usize, seed: u32) -> Vec<f32> {
         let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
         (0..n)
@@ -1167,11 +1176,7 @@ mod tests {
                 };
                 let got = conv_product(&packed, &x, images, Input::Matrix { cols }, epi).unwrap();
                 let want = reference(&w, &x, m, k, cols, epi);
-                let worst = max_abs_diff(&got, &want);
-                assert!(
-                    worst < 1e-4 * (k as f32).sqrt(),
-                    "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
-                );
+                assert_close(&got, &want, k, &format!("{images}x{m}x{k}x{cols} {act:?}"));
             }
         }
     }
@@ -1209,11 +1214,7 @@ mod tests {
                 // Against the operands rounded the same way only the summation order differs.
                 let round = |v: &[f32]| v.iter().map(|&a| bf(a)).collect::<Vec<_>>();
                 let want = reference(&round(&w), &round(&x), m, k, cols, epi);
-                let worst = max_abs_diff(&got, &want);
-                assert!(
-                    worst < 1e-4 * (k as f32).sqrt(),
-                    "{images}x{m}x{k}x{cols} {act:?}: max error {worst}"
-                );
+                assert_close(&got, &want, k, &format!("{images}x{m}x{k}x{cols} {act:?}"));
             }
         }
     }

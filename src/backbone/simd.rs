@@ -31,14 +31,14 @@ pub fn depthwise_plane_avx512(
     filt: &[f32],
     epi: DwEpilogue,
     dst: &mut [f32],
-    phases: &mut DwScratch,
+    scratch: &mut DwScratch,
 ) {
     #[cfg(target_arch = "x86_64")]
     if has_avx512() && g.kh * g.kw <= wide::MAX_TAPS {
         // SAFETY: the CPU has every feature the function is compiled for (checked just above).
-        return unsafe { wide::depthwise_plane(g, src, filt, epi, dst, phases) };
+        return unsafe { wide::depthwise_plane(g, src, filt, epi, dst, scratch) };
     }
-    depthwise_plane(g, src, filt, epi, dst, phases)
+    depthwise_plane(g, src, filt, epi, dst, scratch)
 }
 
 #[cfg(target_arch = "x86_64")]
