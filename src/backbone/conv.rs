@@ -10,7 +10,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, T
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::{sgemm, simd};
+use super::{nchwc, sgemm, simd};
 
 /// How a convolution pads its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -408,6 +408,8 @@ enum Weight {
     /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with the bias as a
     /// plain vector.
     Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
+    /// Packed for the blocked-layout kernel: this layer reads and writes NCHWc tensors.
+    Direct(Arc<nchwc::DirectConv>),
 }
 
 /// Which kernels the dense convolutions use, from `POSEGNN_KERNELS`.
@@ -439,6 +441,28 @@ fn kernels() -> Kernels {
             Kernels::Fast
         }
     })
+}
+
+/// Whether the dense convolutions of ResNet50 run on the blocked layout ([`nchwc`]): the
+/// default `fast` kernels on a CPU with AVX-512.
+pub fn nchwc_enabled() -> bool {
+    kernels() == Kernels::Fast && nchwc::available()
+}
+
+/// The (C_out, C_in / groups, k, k) weight with the batch norm folded in, and the (1, C, 1, 1)
+/// bias: w' = w * gamma / sqrt(var + eps), b' = beta - mean * gamma / sqrt(var + eps).
+fn fold(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<(Tensor, Tensor)> {
+    let per_group = if spec.depthwise { 1 } else { spec.c_in };
+    let weight = conv.get((spec.c_out, per_group, spec.kernel, spec.kernel), "weight")?;
+    let c = spec.c_out;
+    let gamma = bn.get(c, "weight")?;
+    let beta = bn.get(c, "bias")?;
+    let mean = bn.get(c, "running_mean")?;
+    let var = bn.get(c, "running_var")?;
+    let scale = gamma.div(&(var + eps)?.sqrt()?)?;
+    let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
+    let bias = (beta - mean.mul(&scale)?)?.reshape((1, c, 1, 1))?;
+    Ok((weight, bias))
 }
 
 /// Shape of a [`ConvBn`]: channels, kernel, stride, padding and whether it is depthwise.
@@ -494,17 +518,8 @@ impl ConvBn {
     /// Loads `{conv}.weight` and the batch-norm parameters and statistics under `bn`, and folds
     /// them together.
     pub fn new(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
-        let per_group = if spec.depthwise { 1 } else { spec.c_in };
-        let weight = conv.get((spec.c_out, per_group, spec.kernel, spec.kernel), "weight")?;
-        let c = spec.c_out;
-        let gamma = bn.get(c, "weight")?;
-        let beta = bn.get(c, "bias")?;
-        let mean = bn.get(c, "running_mean")?;
-        let var = bn.get(c, "running_var")?;
-        let scale = gamma.div(&(var + eps)?.sqrt()?)?;
-        let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
-        let bias = (beta - mean.mul(&scale)?)?.reshape((1, c, 1, 1))?;
-        let k = spec.c_in * spec.kernel * spec.kernel;
+        let (weight, bias) = fold(spec, eps, conv, bn)?;
+        let (c, k) = (spec.c_out, spec.c_in * spec.kernel * spec.kernel);
         let packed = match kernels() {
             _ if spec.depthwise || weight.device().is_cuda() => None,
             Kernels::Stock => None,
@@ -517,14 +532,58 @@ impl ConvBn {
             Some(p) => Weight::Packed(Arc::new((p, bias.flatten_all()?.to_vec1()?))),
             None => Weight::Tensor(weight),
         };
-        Ok(Self {
+        Ok(Self::with_weight(spec, weight, bias))
+    }
+
+    /// Like [`ConvBn::new`], for the blocked layout ([`nchwc`]): the layer then reads NCHWc
+    /// tensors whose zero border is its padding (planar ones for the stem) and writes
+    /// `out_border` zeros around its output. Fails where [`nchwc_enabled`] is false or the
+    /// shape has no blocked kernel.
+    pub fn nchwc(
+        spec: ConvSpec,
+        eps: f64,
+        conv: VarBuilder,
+        bn: VarBuilder,
+        out_border: usize,
+    ) -> Result<Self> {
+        let Padding::Symmetric(pad) = spec.padding else {
+            candle_core::bail!("nchwc: only symmetric padding is implemented");
+        };
+        if spec.depthwise || !nchwc_enabled() {
+            candle_core::bail!("nchwc: no blocked kernel for {spec:?} here");
+        }
+        let (weight, bias) = fold(spec, eps, conv, bn)?;
+        let g = nchwc::Geometry {
+            c_in: spec.c_in,
+            c_out: spec.c_out,
+            kernel: spec.kernel,
+            stride: spec.stride,
+            pad,
+            planar: !spec.c_in.is_multiple_of(nchwc::LANES),
+            out_border,
+        };
+        let direct = nchwc::DirectConv::new(
+            g,
+            &weight.flatten_all()?.to_vec1()?,
+            bias.flatten_all()?.to_vec1()?,
+        )
+        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        Ok(Self::with_weight(
+            spec,
+            Weight::Direct(Arc::new(direct)),
+            bias,
+        ))
+    }
+
+    fn with_weight(spec: ConvSpec, weight: Weight, bias: Tensor) -> Self {
+        Self {
             weight,
             bias,
             kernel: spec.kernel,
             stride: spec.stride,
             padding: spec.padding,
             depthwise: spec.depthwise,
-        })
+        }
     }
 
     /// Convolution with the folded batch norm.
@@ -535,8 +594,12 @@ impl ConvBn {
     /// relu(conv(x) + shortcut): the last convolution of a residual block with its add and
     /// ReLU applied as the product is stored.
     pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {
-        if let Weight::Packed(packed) = &self.weight {
-            return self.packed_forward(packed, x, Act::Relu, Some(shortcut));
+        match &self.weight {
+            Weight::Packed(packed) => {
+                return self.packed_forward(packed, x, Act::Relu, Some(shortcut));
+            }
+            Weight::Direct(direct) => return direct.forward(x, Act::Relu, Some(shortcut)),
+            Weight::Tensor(_) => {}
         }
         add_relu(self.forward(x)?, shortcut)
     }
@@ -588,6 +651,7 @@ impl ConvBn {
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
         let weight = match &self.weight {
             Weight::Packed(packed) => return self.packed_forward(packed, x, act, None),
+            Weight::Direct(direct) => return direct.forward(x, act, None),
             Weight::Tensor(w) => w,
         };
         let (_, _, kh, kw) = weight.dims4()?;

@@ -6,6 +6,7 @@
 pub mod conv;
 pub mod efficientnet_lite;
 pub mod mobilenet_v2;
+pub mod nchwc;
 pub mod resnet;
 pub mod sgemm;
 pub mod simd;

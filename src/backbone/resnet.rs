@@ -6,6 +6,7 @@ use candle_nn::VarBuilder;
 
 use super::Features;
 use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
+use super::nchwc;
 
 const BN_EPS: f64 = 1e-5;
 const EXPANSION: usize = 4;
@@ -20,15 +21,19 @@ struct Bottleneck {
 }
 
 impl Bottleneck {
-    fn new(c_in: usize, width: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(
+        c_in: usize,
+        width: usize,
+        stride: usize,
+        blocked: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let c_out = width * EXPANSION;
         let cb = |spec, i: usize| {
-            ConvBn::new(
-                spec,
-                BN_EPS,
-                vb.pp(format!("conv{i}")),
-                vb.pp(format!("bn{i}")),
-            )
+            let (conv, bn) = (vb.pp(format!("conv{i}")), vb.pp(format!("bn{i}")));
+            // conv1 writes the zero border that is conv2's padding.
+            let border = usize::from(i == 1);
+            unit(spec, conv, bn, blocked, border)
         };
         let conv1 = cb(ConvSpec::dense(c_in, width, 1, 1, Padding::Symmetric(0)), 1)?;
         let conv2 = cb(
@@ -41,12 +46,8 @@ impl Bottleneck {
         )?;
         let downsample = if stride != 1 || c_in != c_out {
             let spec = ConvSpec::dense(c_in, c_out, 1, stride, Padding::Symmetric(0));
-            Some(ConvBn::new(
-                spec,
-                BN_EPS,
-                vb.pp("downsample.0"),
-                vb.pp("downsample.1"),
-            )?)
+            let (conv, bn) = (vb.pp("downsample.0"), vb.pp("downsample.1"));
+            Some(unit(spec, conv, bn, blocked, 0)?)
         } else {
             None
         };
@@ -69,12 +70,31 @@ impl Bottleneck {
     }
 }
 
+/// A convolution + batch norm, on the blocked layout when `blocked` (writing `border` zeros
+/// around its output there).
+fn unit(
+    spec: ConvSpec,
+    conv: VarBuilder,
+    bn: VarBuilder,
+    blocked: bool,
+    border: usize,
+) -> Result<ConvBn> {
+    if blocked {
+        ConvBn::nchwc(spec, BN_EPS, conv, bn, border)
+    } else {
+        ConvBn::new(spec, BN_EPS, conv, bn)
+    }
+}
+
 /// ResNet50 trunk, with the ImageNet classifier `fc` when the checkpoint has one.
 #[derive(Debug, Clone)]
 pub struct ResNet50 {
     conv1: ConvBn,
     layers: Vec<Vec<Bottleneck>>,
     fc: Option<candle_nn::Linear>,
+    /// Every convolution runs on NCHWc tensors ([`nchwc`]), the input and the last map are
+    /// converted at the ends.
+    blocked: bool,
 }
 
 impl ResNet50 {
@@ -83,11 +103,14 @@ impl ResNet50 {
 
     /// Loads the network; `fc` is optional.
     pub fn new(vb: VarBuilder) -> Result<Self> {
-        let conv1 = ConvBn::new(
+        let blocked = conv::nchwc_enabled();
+        // The stem writes the zero border the max pool reads as its padding.
+        let conv1 = unit(
             ConvSpec::dense(3, 64, 7, 2, Padding::Symmetric(3)),
-            BN_EPS,
             vb.pp("conv1"),
             vb.pp("bn1"),
+            blocked,
+            1,
         )?;
         let mut layers = Vec::with_capacity(4);
         let mut c_in = 64;
@@ -99,27 +122,46 @@ impl ResNet50 {
             let mut layer = Vec::with_capacity(blocks);
             for b in 0..blocks {
                 let s = if b == 0 { stride } else { 1 };
-                layer.push(Bottleneck::new(c_in, width, s, vb_l.pp(b.to_string()))?);
+                layer.push(Bottleneck::new(
+                    c_in,
+                    width,
+                    s,
+                    blocked,
+                    vb_l.pp(b.to_string()),
+                )?);
                 c_in = width * EXPANSION;
             }
             layers.push(layer);
         }
         let fc = conv::optional_linear(&vb.pp("fc"), Self::DIM, 1000)?;
-        Ok(Self { conv1, layers, fc })
+        Ok(Self {
+            conv1,
+            layers,
+            fc,
+            blocked,
+        })
     }
 
     /// Runs the trunk on a normalised (N, 3, H, W) batch.
     pub fn forward(&self, x: &Tensor) -> Result<Features> {
         conv::check_input(x)?;
-        let x = self.conv1.forward_act(x, Act::Relu)?;
-        let mut x = conv::max_pool2d(&x, 3, 2, 1)?;
+        let mut x = if self.blocked {
+            // The stem reads the planar image with its padding of 3 as a zero border.
+            let x = x.pad_with_zeros(2, 3, 3)?.pad_with_zeros(3, 3, 3)?;
+            // Its output is non-negative (ReLU), as the blocked max pool requires.
+            nchwc::max_pool(&self.conv1.forward_act(&x, Act::Relu)?, 3, 2)?
+        } else {
+            let x = self.conv1.forward_act(x, Act::Relu)?;
+            conv::max_pool2d(&x, 3, 2, 1)?
+        };
         for layer in &self.layers {
             for block in layer {
                 x = block.forward(&x)?;
             }
         }
-        let pooled = conv::global_avg_pool(&x)?;
-        Ok(Features { pooled, map: x })
+        let map = if self.blocked { nchwc::to_nchw(&x)? } else { x };
+        let pooled = conv::global_avg_pool(&map)?;
+        Ok(Features { pooled, map })
     }
 
     /// ImageNet logits from pooled features, when the checkpoint carries `fc`.

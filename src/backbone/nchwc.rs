@@ -1,0 +1,710 @@
+//! NCHWc: activations blocked by 16 channels, (N, C/16, H, W, 16), and a direct convolution
+//! on that layout, for ResNet50 on CPUs with AVX-512.
+//!
+//! In NCHW a convolution is a matrix product whose right-hand side must first be packed (or
+//! unfolded) into panels; that packing, its memory traffic and the ragged tiles of the small
+//! late-stage maps cost ResNet50 ~35 % of the micro-kernel's speed inside the network (see
+//! BENCHMARKS.md, issue 5). Blocked by 16 channels, one pixel's 16 channels are one 64-byte
+//! line: the kernel broadcasts input values straight from the activation, multiplies them by
+//! pre-packed 16-channel weight vectors, and a tile of 4 x 16 output channels by 6 pixels lives
+//! in 24 registers for the whole depth (no packing, no partial sums in memory, each output line
+//! written once). A 3x3 tap is only an offset into the input, because every convolution reads an
+//! input whose zero border is already its padding: the convolution before it wrote that border.
+//!
+//! The 3-channel stem reads the planar (N, 3, H, W) image instead (one "block" per channel).
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::conv::Act;
+
+/// Channels per block: one 16-lane vector.
+pub const LANES: usize = 16;
+/// Output channel blocks per tile (64 channels).
+const GROUP: usize = 4;
+/// Output pixels per tile: 4 x 6 accumulators plus 4 weight vectors fit the 32 registers.
+const PX: usize = 6;
+
+/// 16 channels, aligned to a cache line so that a weight vector never splits across two.
+#[repr(C, align(64))]
+#[derive(Debug, Clone, Copy)]
+struct Lanes([f32; LANES]);
+
+/// Whether this CPU runs the blocked kernels (AVX-512F).
+pub fn available() -> bool {
+    super::sgemm::available()
+}
+
+/// The geometry of a [`DirectConv`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Geometry {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels (a multiple of 64).
+    pub c_out: usize,
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride along both axes.
+    pub stride: usize,
+    /// Zero padding on every side; the input must carry exactly this border.
+    pub pad: usize,
+    /// The input is planar (N, C, H, W) rather than blocked (the stem).
+    pub planar: bool,
+    /// Zero border written around the output, for the next layer's padding.
+    pub out_border: usize,
+}
+
+/// A convolution with its batch norm folded in, weights packed for the blocked kernel.
+#[derive(Debug, Clone)]
+pub struct DirectConv {
+    g: Geometry,
+    /// [group][input block][ky][kx][input lane][GROUP] vectors of 16 output channels.
+    weights: Vec<Lanes>,
+    /// One bias per output channel.
+    bias: Vec<f32>,
+}
+
+/// (N, blocks, Hp, Wp) of an input.
+type Dims = (usize, usize, usize, usize);
+
+/// Why a convolution cannot run on the blocked kernel.
+#[derive(Debug, thiserror::Error)]
+#[error("nchwc: {0}")]
+pub struct Unsupported(String);
+
+impl DirectConv {
+    /// Packs a folded (c_out, c_in, k, k) weight and its bias.
+    pub fn new(
+        g: Geometry,
+        weight: &[f32],
+        bias: Vec<f32>,
+    ) -> std::result::Result<Self, Unsupported> {
+        let lanes = if g.planar { 1 } else { LANES };
+        let k = g.kernel;
+        if !available() {
+            return Err(Unsupported("this CPU has no AVX-512".into()));
+        }
+        if g.c_out == 0
+            || !g.c_out.is_multiple_of(GROUP * LANES)
+            || g.c_in == 0
+            || !g.c_in.is_multiple_of(lanes)
+        {
+            return Err(Unsupported(format!("channels {} -> {}", g.c_in, g.c_out)));
+        }
+        if k == 0 || g.stride == 0 || g.pad >= k {
+            return Err(Unsupported(format!(
+                "kernel {k} stride {} pad {}",
+                g.stride, g.pad
+            )));
+        }
+        if weight.len() != g.c_out * g.c_in * k * k || bias.len() != g.c_out {
+            return Err(Unsupported(format!(
+                "{} weights and {} biases for {g:?}",
+                weight.len(),
+                bias.len()
+            )));
+        }
+        let blocks = g.c_in / lanes;
+        let mut weights = vec![Lanes([0.0; LANES]); g.c_out / LANES * blocks * k * k * lanes];
+        for co in 0..g.c_out {
+            let (group, f, lane) = (co / (GROUP * LANES), co / LANES % GROUP, co % LANES);
+            for ci in 0..g.c_in {
+                let (b, i) = (ci / lanes, ci % lanes);
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let at =
+                            ((((group * blocks + b) * k + ky) * k + kx) * lanes + i) * GROUP + f;
+                        weights[at].0[lane] = weight[((co * g.c_in + ci) * k + ky) * k + kx];
+                    }
+                }
+            }
+        }
+        Ok(Self { g, weights, bias })
+    }
+
+    /// The layer's geometry.
+    pub fn geometry(&self) -> Geometry {
+        self.g
+    }
+
+    /// `act(conv(x) + bias (+ residual))` on a blocked (or, for the stem, planar) batch.
+    pub fn forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
+        let op = ConvOp { conv: self, act };
+        let x = x.contiguous()?;
+        match residual {
+            Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &op),
+            None => x.apply_op1_no_bwd(&op),
+        }
+    }
+
+    /// Runs the layer on contiguous input values of shape `dims` (N, blocks, Hp, Wp).
+    fn run(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        act: Act,
+        residual: Option<&[f32]>,
+    ) -> Result<(Vec<f32>, Shape)> {
+        let g = self.g;
+        let lanes = if g.planar { 1 } else { LANES };
+        let (n, blocks, hp, wp) = dims;
+        let (k, s, ob) = (g.kernel, g.stride, g.out_border);
+        if blocks * lanes != g.c_in || x.len() != n * blocks * hp * wp * lanes {
+            candle_core::bail!("nchwc conv: input {dims:?} x {lanes} for {g:?}");
+        }
+        // The border is the padding: an input smaller than it, or than one window, is refused.
+        if hp < k.max(2 * g.pad + 1) || wp < k.max(2 * g.pad + 1) {
+            candle_core::bail!(
+                "nchwc conv: input {hp}x{wp} (border {}) for kernel {k}",
+                g.pad
+            );
+        }
+        let (oh, ow) = ((hp - k) / s + 1, (wp - k) / s + 1);
+        let (ohp, owp) = (oh + 2 * ob, ow + 2 * ob);
+        let out_blocks = g.c_out / LANES;
+        let len = n * out_blocks * ohp * owp * LANES;
+        if residual.is_some_and(|r| r.len() != len) {
+            candle_core::bail!("nchwc conv: residual is not the output's shape");
+        }
+        let shape = Shape::from((n, out_blocks, ohp, owp, LANES));
+        if len == 0 {
+            return Ok((Vec::new(), shape));
+        }
+        // Not zeroed first (the zeroing thread would own every line the other core then
+        // writes, see `sgemm::conv_product`): every element is written by exactly one row below.
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let spare = &mut out.spare_capacity_mut()[..len];
+        #[cfg(test)]
+        spare.fill(std::mem::MaybeUninit::new(f32::NAN));
+        let dst = OutPtr(spare.as_mut_ptr().cast::<f32>());
+        let groups = g.c_out / (GROUP * LANES);
+        let rows = Rows {
+            conv: self,
+            x,
+            residual,
+            act,
+            lanes,
+            hp,
+            wp,
+            oh,
+            ow,
+            ohp,
+            owp,
+            in_blocks: blocks,
+        };
+        // Rows in (image, group, row) order: a thread's contiguous share keeps one group's
+        // weights hot in its L2 while it sweeps the rows.
+        (0..n * groups * oh).into_par_iter().for_each(|unit| {
+            let (oy, group, image) = (unit % oh, unit / oh % groups, unit / (oh * groups));
+            // SAFETY: `Rows::run` writes only the output rows of (image, group, oy), disjoint
+            // between units, inside the `len` elements bounded above.
+            unsafe { rows.run(image, group, oy, dst) };
+        });
+        // SAFETY: the units cover every (image, group, output row); each writes its row's
+        // interior and left / right border in all GROUP blocks of the group, and the units of
+        // the first and last rows also the top and bottom border rows: all `len` elements.
+        unsafe { out.set_len(len) };
+        Ok((out, shape))
+    }
+}
+
+/// The output buffer, written through a raw pointer by the rows, which write disjoint elements.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: shared only between the rows of one `DirectConv::run`, which write disjoint elements
+// while `run` holds the buffer.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// Everything one output row needs, validated by `DirectConv::run`.
+struct Rows<'a> {
+    conv: &'a DirectConv,
+    x: &'a [f32],
+    residual: Option<&'a [f32]>,
+    act: Act,
+    lanes: usize,
+    hp: usize,
+    wp: usize,
+    oh: usize,
+    ow: usize,
+    ohp: usize,
+    owp: usize,
+    in_blocks: usize,
+}
+
+impl Rows<'_> {
+    /// Output row `oy` of the GROUP blocks of `group` in `image`, with its border.
+    ///
+    /// # Safety
+    /// `out` holds the full output of the shape `DirectConv::run` computed, and no other
+    /// thread writes this row.
+    unsafe fn run(&self, image: usize, group: usize, oy: usize, out: OutPtr) {
+        let g = &self.conv.g;
+        let (k, s, ob, l) = (g.kernel, g.stride, g.out_border, self.lanes);
+        let plane_out = self.ohp * self.owp * LANES;
+        let out_blocks = g.c_out / LANES;
+        let first_block = image * out_blocks + group * GROUP;
+        let geo = Tile {
+            blocks: self.in_blocks,
+            block_stride: self.hp * self.wp * l,
+            row_stride: self.wp * l,
+            px_stride: s * l,
+            kernel: k,
+            plane_out,
+            act: self.act,
+        };
+        let x_row = (image * self.in_blocks * self.hp + oy * s) * self.wp * l;
+        let out_row = first_block * plane_out + ((oy + ob) * self.owp + ob) * LANES;
+        let per_group = self.in_blocks * k * k * l * GROUP;
+        let w = self.conv.weights[group * per_group..]
+            .as_ptr()
+            .cast::<f32>();
+        let bias = self.conv.bias[group * GROUP * LANES..].as_ptr();
+        // Tiles of near-equal width (56 = 6 x 6 + 4 x 5, not 9 x 6 + 2): a narrow tile does
+        // little arithmetic per weight vector it streams from L2. A 7-wide map runs as two
+        // half-group tiles of 2 blocks x 7 pixels instead of 4 x 4 and 4 x 3, for the same
+        // reason.
+        let half = self.ow <= 8;
+        let tiles = if half { 1 } else { self.ow.div_ceil(PX) };
+        let mut ox = 0;
+        for t in 0..tiles {
+            let px = (self.ow * (t + 1)) / tiles - (self.ow * t) / tiles;
+            let x = self.x[x_row + ox * s * l..].as_ptr();
+            for part in 0..if half { 2 } else { 1 } {
+                let at = out_row + ox * LANES + part * 2 * plane_out;
+                // SAFETY (pointer offsets): inside `out` / `residual`, which have the output's
+                // shape; the tile's stores reach GROUP blocks x px pixels of this row.
+                let o = unsafe { out.0.add(at) };
+                let r = self.residual.map_or(std::ptr::null(), |r| r[at..].as_ptr());
+                let w = w.wrapping_add(part * 2 * LANES);
+                let bias = bias.wrapping_add(part * 2 * LANES);
+                // SAFETY: AVX-512 was checked when the weights were packed; the input reads
+                // stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <= wp of
+                // each block (`run` derived oh and ow so), the weights hold `per_group`
+                // vectors for this group and the bias GROUP * LANES values.
+                unsafe {
+                    match (half, px, l) {
+                        (false, 6, LANES) => tile::<6, LANES, 4>(&geo, x, w, bias, r, o),
+                        (false, 5, LANES) => tile::<5, LANES, 4>(&geo, x, w, bias, r, o),
+                        (false, 4, LANES) => tile::<4, LANES, 4>(&geo, x, w, bias, r, o),
+                        (false, 3, LANES) => tile::<3, LANES, 4>(&geo, x, w, bias, r, o),
+                        (false, 6, _) => tile::<6, 1, 4>(&geo, x, w, bias, r, o),
+                        (false, 5, _) => tile::<5, 1, 4>(&geo, x, w, bias, r, o),
+                        (false, 4, _) => tile::<4, 1, 4>(&geo, x, w, bias, r, o),
+                        (false, _, _) => tile::<3, 1, 4>(&geo, x, w, bias, r, o),
+                        (true, 8, LANES) => tile::<8, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 7, LANES) => tile::<7, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 6, LANES) => tile::<6, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 5, LANES) => tile::<5, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 4, LANES) => tile::<4, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 3, LANES) => tile::<3, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 2, LANES) => tile::<2, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, _, LANES) => tile::<1, LANES, 2>(&geo, x, w, bias, r, o),
+                        (true, 8, _) => tile::<8, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, 7, _) => tile::<7, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, 6, _) => tile::<6, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, 5, _) => tile::<5, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, 4, _) => tile::<4, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, 3, _) => tile::<3, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, 2, _) => tile::<2, 1, 2>(&geo, x, w, bias, r, o),
+                        (true, _, _) => tile::<1, 1, 2>(&geo, x, w, bias, r, o),
+                    }
+                }
+            }
+            ox += px;
+        }
+        if ob == 0 {
+            return;
+        }
+        // The border: this row's left and right margins, and the top / bottom margin rows when
+        // this is the first / last row.
+        for f in 0..GROUP {
+            let plane = (first_block + f) * plane_out;
+            let zero = |row: usize, c0: usize, c1: usize| {
+                let at = plane + (row * self.owp + c0) * LANES;
+                // SAFETY: inside block `first_block + f` of the output, row < ohp, c1 <= owp.
+                unsafe { std::ptr::write_bytes(out.0.add(at), 0, (c1 - c0) * LANES) };
+            };
+            zero(oy + ob, 0, ob);
+            zero(oy + ob, ob + self.ow, self.owp);
+            if oy == 0 {
+                (0..ob).for_each(|row| zero(row, 0, self.owp));
+            }
+            if oy + 1 == self.oh {
+                (ob + self.oh..self.ohp).for_each(|row| zero(row, 0, self.owp));
+            }
+        }
+    }
+}
+
+/// Strides of one tile's operands, in f32 elements.
+struct Tile {
+    /// Input blocks (channels / lanes).
+    blocks: usize,
+    block_stride: usize,
+    row_stride: usize,
+    /// Between neighbouring output pixels' inputs (stride x lanes).
+    px_stride: usize,
+    kernel: usize,
+    /// Between output blocks.
+    plane_out: usize,
+    act: Act,
+}
+
+/// One tile: G x 16 output channels (of a group of GROUP x 16) by `N` pixels, over the whole
+/// depth.
+///
+/// # Safety
+/// AVX-512F is present; `x` reads `blocks` blocks x `kernel` rows x (`(N - 1) * px_stride +
+/// kernel * L`) values inside the input; `w` holds blocks * kernel^2 * L * GROUP vectors,
+/// 64-byte aligned, of which each step reads the first G; `bias` G * 16 values; `out` (and
+/// `res` unless null) G blocks x N pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+// Indexing by pixel and block keeps the accumulators a fixed grid the compiler holds in
+// registers once the constant-bound loops are unrolled.
+#[allow(clippy::needless_range_loop)]
+unsafe fn tile<const N: usize, const L: usize, const G: usize>(
+    t: &Tile,
+    x: *const f32,
+    w: *const f32,
+    bias: *const f32,
+    res: *const f32,
+    out: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); N]; G];
+    // SAFETY (all raw accesses below): within the bounds the caller guarantees.
+    for (f, a) in acc.iter_mut().enumerate() {
+        *a = [unsafe { _mm512_loadu_ps(bias.add(f * LANES)) }; N];
+    }
+    let mut wp = w;
+    for b in 0..t.blocks {
+        let xb = unsafe { x.add(b * t.block_stride) };
+        for ky in 0..t.kernel {
+            let xr = unsafe { xb.add(ky * t.row_stride) };
+            for kx in 0..t.kernel {
+                let xk = unsafe { xr.add(kx * L) };
+                for i in 0..L {
+                    let wv: [__m512; G] =
+                        std::array::from_fn(|f| unsafe { _mm512_load_ps(wp.add(f * LANES)) });
+                    wp = unsafe { wp.add(GROUP * LANES) };
+                    for p in 0..N {
+                        let v = _mm512_set1_ps(unsafe { *xk.add(p * t.px_stride + i) });
+                        for f in 0..G {
+                            acc[f][p] = _mm512_fmadd_ps(wv[f], v, acc[f][p]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let zero = _mm512_setzero_ps();
+    let six = _mm512_set1_ps(6.0);
+    for (f, a) in acc.iter().enumerate() {
+        for (p, &v) in a.iter().enumerate() {
+            let at = f * t.plane_out + p * LANES;
+            let mut v = v;
+            if !res.is_null() {
+                v = _mm512_add_ps(v, unsafe { _mm512_loadu_ps(res.add(at)) });
+            }
+            v = match t.act {
+                Act::Identity => v,
+                Act::Relu => _mm512_max_ps(v, zero),
+                Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
+            };
+            unsafe { _mm512_storeu_ps(out.add(at), v) };
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn tile<const N: usize, const L: usize, const G: usize>(
+    _: &Tile,
+    _: *const f32,
+    _: *const f32,
+    _: *const f32,
+    _: *const f32,
+    _: *mut f32,
+) {
+    unreachable!("DirectConv cannot be built without AVX-512")
+}
+
+/// A [`DirectConv`] as a candle op: one input, or two with the residual.
+struct ConvOp<'a> {
+    conv: &'a DirectConv,
+    act: Act,
+}
+
+impl ConvOp<'_> {
+    /// The input's values and (N, blocks, Hp, Wp).
+    fn input<'s>(&self, s: &'s CpuStorage, l: &Layout) -> Result<(&'s [f32], Dims)> {
+        let dims = if self.conv.g.planar {
+            l.shape().dims4()?
+        } else {
+            let (n, b, h, w, lanes) = l.shape().dims5()?;
+            if lanes != LANES {
+                candle_core::bail!("nchwc: blocks of {lanes} channels, expected {LANES}");
+            }
+            (n, b, h, w)
+        };
+        let (CpuStorage::F32(x), Some((a, b))) = (s, l.contiguous_offsets()) else {
+            candle_core::bail!("nchwc: inputs must be contiguous f32");
+        };
+        Ok((&x[a..b], dims))
+    }
+}
+
+impl CustomOp1 for ConvOp<'_> {
+    fn name(&self) -> &'static str {
+        "nchwc-conv"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, dims) = self.input(s, l)?;
+        let (y, shape) = self.conv.run(x, dims, self.act, None)?;
+        Ok((CpuStorage::F32(y), shape))
+    }
+}
+
+impl CustomOp2 for ConvOp<'_> {
+    fn name(&self) -> &'static str {
+        "nchwc-conv-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, dims) = self.input(s1, l1)?;
+        let (CpuStorage::F32(r), Some((a, b))) = (s2, l2.contiguous_offsets()) else {
+            candle_core::bail!("nchwc: the residual must be contiguous f32");
+        };
+        let (y, shape) = self.conv.run(x, dims, self.act, Some(&r[a..b]))?;
+        if l2.shape() != &shape {
+            candle_core::bail!("nchwc: residual {:?} for output {shape:?}", l2.shape());
+        }
+        Ok((CpuStorage::F32(y), shape))
+    }
+}
+
+/// Max pooling of a blocked, non-negative batch (after a ReLU) whose zero border is the
+/// padding: a zero there never beats the window's real values, as -inf padding would not.
+#[derive(Debug, Clone, Copy)]
+struct MaxPool {
+    k: usize,
+    stride: usize,
+}
+
+impl CustomOp1 for MaxPool {
+    fn name(&self) -> &'static str {
+        "nchwc-max-pool"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, blocks, hp, wp, lanes) = l.shape().dims5()?;
+        let (CpuStorage::F32(x), Some((a, b))) = (s, l.contiguous_offsets()) else {
+            candle_core::bail!("nchwc max pool: the input must be contiguous f32");
+        };
+        let (k, st) = (self.k, self.stride);
+        if lanes != LANES || hp < k || wp < k || st == 0 {
+            candle_core::bail!("nchwc max pool: window {k} stride {st} on {:?}", l.shape());
+        }
+        let x = &x[a..b];
+        let (oh, ow) = ((hp - k) / st + 1, (wp - k) / st + 1);
+        let mut out = vec![0f32; n * blocks * oh * ow * LANES];
+        out.par_chunks_mut(oh * ow * LANES)
+            .zip(x.par_chunks(hp * wp * LANES))
+            .for_each(|(dst, src)| {
+                for (o, d) in dst.chunks_exact_mut(LANES).enumerate() {
+                    let (oy, ox) = (o / ow, o % ow);
+                    let mut m = [f32::NEG_INFINITY; LANES];
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let at = ((oy * st + ky) * wp + ox * st + kx) * LANES;
+                            for (m, &v) in m.iter_mut().zip(&src[at..at + LANES]) {
+                                *m = m.max(v);
+                            }
+                        }
+                    }
+                    d.copy_from_slice(&m);
+                }
+            });
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((n, blocks, oh, ow, LANES)),
+        ))
+    }
+}
+
+/// `MaxPool2d(k, stride, pad)` on a blocked batch carrying a zero border of `pad`; its values
+/// must be non-negative (the output of a ReLU).
+pub fn max_pool(x: &Tensor, k: usize, stride: usize) -> Result<Tensor> {
+    x.contiguous()?.apply_op1_no_bwd(&MaxPool { k, stride })
+}
+
+/// (N, C, H, W) -> (N, C/16, H + 2 border, W + 2 border, 16) with a zero border.
+pub fn from_nchw(x: &Tensor, border: usize) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    if c % LANES != 0 {
+        candle_core::bail!("nchwc: {c} channels are not a multiple of {LANES}");
+    }
+    x.reshape((n, c / LANES, LANES, h, w))?
+        .permute((0, 1, 3, 4, 2))?
+        .pad_with_zeros(2, border, border)?
+        .pad_with_zeros(3, border, border)?
+        .contiguous()
+}
+
+/// (N, C/16, H, W, 16) without border -> (N, C, H, W).
+pub fn to_nchw(x: &Tensor) -> Result<Tensor> {
+    let (n, blocks, h, w, lanes) = x.dims5()?;
+    x.permute((0, 1, 4, 2, 3))?
+        .contiguous()?
+        .reshape((n, blocks * lanes, h, w))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
+        d.to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(|v| if v.is_nan() { f32::INFINITY } else { v })
+            .fold(0.0, f32::max)
+    }
+
+    /// Every geometry ResNet50 uses, on ragged sizes: the blocked convolution against candle's.
+    #[test]
+    fn direct_convolution_matches_candle_on_every_geometry() {
+        if !available() {
+            return;
+        }
+        let dev = Device::Cpu;
+        // (c_in, c_out, kernel, stride, pad, planar, out_border, h, w, residual)
+        let cases = [
+            (32, 64, 1, 1, 0, false, 0, 9, 13, false),
+            (32, 128, 1, 1, 0, false, 1, 7, 8, false),
+            (48, 64, 1, 2, 0, false, 0, 11, 14, false),
+            (16, 64, 3, 1, 1, false, 0, 10, 17, true),
+            (32, 64, 3, 2, 1, false, 0, 14, 15, false),
+            (3, 64, 7, 2, 3, true, 1, 23, 30, false),
+            (64, 192, 1, 1, 0, false, 0, 5, 7, true),
+            (16, 64, 1, 1, 0, false, 2, 3, 2, true),
+            (3, 64, 3, 1, 1, true, 0, 4, 6, false),
+        ];
+        for (i, (c_in, c_out, k, s, pad, planar, ob, h, w, with_res)) in
+            cases.into_iter().enumerate()
+        {
+            let g = Geometry {
+                c_in,
+                c_out,
+                kernel: k,
+                stride: s,
+                pad,
+                planar,
+                out_border: ob,
+            };
+            let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, k, k), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
+            let conv = DirectConv::new(
+                g,
+                &weight.flatten_all().unwrap().to_vec1().unwrap(),
+                bias.to_vec1().unwrap(),
+            )
+            .unwrap();
+            let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
+            let mut want = x
+                .conv2d(&weight, pad, s, 1, 1)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
+                .unwrap();
+            let residual = with_res.then(|| Tensor::randn(0f32, 1., want.dims(), &dev).unwrap());
+            if let Some(r) = &residual {
+                want = (want + r).unwrap();
+            }
+            let want = want.relu().unwrap();
+            let input = if planar {
+                x.pad_with_zeros(2, pad, pad)
+                    .unwrap()
+                    .pad_with_zeros(3, pad, pad)
+                    .unwrap()
+            } else {
+                from_nchw(&x, pad).unwrap()
+            };
+            let res = residual.map(|r| from_nchw(&r, ob).unwrap());
+            let got = conv.forward(&input, Act::Relu, res.as_ref()).unwrap();
+            let (_, _, gh, gw, _) = got.dims5().unwrap();
+            let (_, _, oh, ow) = want.dims4().unwrap();
+            assert_eq!((gh, gw), (oh + 2 * ob, ow + 2 * ob), "case {i}");
+            // The border is zero; the interior is the convolution.
+            let interior = got.narrow(2, ob, oh).unwrap().narrow(3, ob, ow).unwrap();
+            let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
+            assert!(err < 1e-4, "case {i} {g:?}: {err}");
+            let total = got
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let inner = interior
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                (total - inner).abs() < 1e-3 * total.max(1.0),
+                "case {i}: border not zero"
+            );
+        }
+    }
+
+    #[test]
+    fn blocked_max_pool_matches_the_planar_one_after_a_relu() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (2, 32, 11, 12), &dev)
+            .unwrap()
+            .relu()
+            .unwrap();
+        let want = super::super::conv::max_pool2d(&x, 3, 2, 1).unwrap();
+        let got = to_nchw(&max_pool(&from_nchw(&x, 1).unwrap(), 3, 2).unwrap()).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(max_abs_diff(&got, &want), 0.0);
+    }
+
+    #[test]
+    fn unsupported_shapes_and_mismatched_inputs_are_refused() {
+        if !available() {
+            return;
+        }
+        let g = Geometry {
+            c_in: 16,
+            c_out: 48,
+            kernel: 1,
+            stride: 1,
+            pad: 0,
+            planar: false,
+            out_border: 0,
+        };
+        assert!(DirectConv::new(g, &[0.0; 16 * 48], vec![0.0; 48]).is_err());
+        let g = Geometry { c_out: 64, ..g };
+        let conv = DirectConv::new(g, &[0.0; 16 * 64], vec![0.0; 64]).unwrap();
+        let dev = Device::Cpu;
+        let wrong = Tensor::zeros((1, 2, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
+        assert!(conv.forward(&wrong, Act::Relu, None).is_err());
+        let right = Tensor::zeros((1, 1, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
+        let bad_res = Tensor::zeros((1, 4, 3, 4, LANES), candle_core::DType::F32, &dev).unwrap();
+        assert!(conv.forward(&right, Act::Relu, Some(&bad_res)).is_err());
+        assert!(conv.forward(&right, Act::Relu, None).is_ok());
+    }
+}
