@@ -4,7 +4,7 @@
 //! `cargo run --release --example backbone_time -- BACKBONE WEIGHTS BATCH [REPS]`
 //!
 //! Random normal input (the arithmetic does not depend on the values), three warm-up passes,
-//! then REPS (default 20) timed passes; the median is reported. `POSEGNN_KERNELS=stock` times
+//! then REPS (default 20) timed passes; the median is reported, and the fastest pass. `POSEGNN_KERNELS=stock` times
 //! candle's own matmul path instead of ours.
 
 use std::time::Instant;
@@ -40,8 +40,9 @@ fn main() -> Result<()> {
     ms.sort_by(f64::total_cmp);
     let median = ms[ms.len() / 2];
     println!(
-        "{{\"model\": \"{kind}\", \"batch\": {batch}, \"reps\": {reps}, \"ms_per_batch\": {median:.3}, \"ms_per_image\": {:.3}, \"kernels\": \"{}\"}}",
+        "{{\"model\": \"{kind}\", \"batch\": {batch}, \"reps\": {reps}, \"ms_per_batch\": {median:.3}, \"ms_per_image\": {:.3}, \"fastest_ms_per_batch\": {:.3}, \"kernels\": \"{}\"}}",
         median / batch as f64,
+        ms[0],
         std::env::var("POSEGNN_KERNELS").unwrap_or_else(|_| "fast".into())
     );
     Ok(())

@@ -20,8 +20,12 @@ use super::conv::Act;
 
 /// Channels per block: one 16-lane vector.
 pub const LANES: usize = 16;
-/// Output channel blocks per tile (64 channels).
+/// Output channel blocks per group (64 channels): the unit of work and of weight packing.
 const GROUP: usize = 4;
+/// A group's weights above this are packed in groups of 2 blocks instead (ResNet50's last
+/// stage, 1.2 MB per 3x3 group): two groups must fit in L2 at once, the one in use and the
+/// next one being prefetched.
+const GROUP_BYTES: usize = 640 << 10;
 /// Output pixels per tile: 4 x 6 accumulators plus 4 weight vectors fit the 32 registers.
 const PX: usize = 6;
 
@@ -58,8 +62,11 @@ pub struct Geometry {
 #[derive(Debug, Clone)]
 pub struct DirectConv {
     g: Geometry,
-    /// [group][input block][ky][kx][input lane][GROUP] vectors of 16 output channels.
+    /// [group][input block][ky][kx][input lane][block in group] vectors of 16 output
+    /// channels.
     weights: Vec<Lanes>,
+    /// Output blocks per group: GROUP, or 2 for large weights (see [`GROUP_BYTES`]).
+    group: usize,
     /// One bias per output channel.
     bias: Vec<f32>,
 }
@@ -105,21 +112,27 @@ impl DirectConv {
             )));
         }
         let blocks = g.c_in / lanes;
+        let per_group = g.c_in * k * k * GROUP * LANES * std::mem::size_of::<f32>();
+        let gb = if per_group > GROUP_BYTES { 2 } else { GROUP };
         let mut weights = vec![Lanes([0.0; LANES]); g.c_out / LANES * blocks * k * k * lanes];
         for co in 0..g.c_out {
-            let (group, f, lane) = (co / (GROUP * LANES), co / LANES % GROUP, co % LANES);
+            let (group, f, lane) = (co / (gb * LANES), co / LANES % gb, co % LANES);
             for ci in 0..g.c_in {
                 let (b, i) = (ci / lanes, ci % lanes);
                 for ky in 0..k {
                     for kx in 0..k {
-                        let at =
-                            ((((group * blocks + b) * k + ky) * k + kx) * lanes + i) * GROUP + f;
+                        let at = ((((group * blocks + b) * k + ky) * k + kx) * lanes + i) * gb + f;
                         weights[at].0[lane] = weight[((co * g.c_in + ci) * k + ky) * k + kx];
                     }
                 }
             }
         }
-        Ok(Self { g, weights, bias })
+        Ok(Self {
+            g,
+            weights,
+            group: gb,
+            bias,
+        })
     }
 
     /// The layer's geometry.
@@ -177,7 +190,7 @@ impl DirectConv {
         #[cfg(test)]
         spare.fill(std::mem::MaybeUninit::new(f32::NAN));
         let dst = OutPtr(spare.as_mut_ptr().cast::<f32>());
-        let groups = g.c_out / (GROUP * LANES);
+        let groups = g.c_out / (self.group * LANES);
         let rows = Rows {
             conv: self,
             x,
@@ -201,7 +214,7 @@ impl DirectConv {
             unsafe { rows.run(image, group, oy, dst) };
         });
         // SAFETY: the units cover every (image, group, output row); each writes its row's
-        // interior and left / right border in all GROUP blocks of the group, and the units of
+        // interior and left / right border in all blocks of the group, and the units of
         // the first and last rows also the top and bottom border rows: all `len` elements.
         unsafe { out.set_len(len) };
         Ok((out, shape))
@@ -233,81 +246,111 @@ struct Rows<'a> {
 }
 
 impl Rows<'_> {
-    /// Output row `oy` of the GROUP blocks of `group` in `image`, with its border.
+    /// Output row `oy` of the blocks of `group` in `image`, with its border.
     ///
     /// # Safety
     /// `out` holds the full output of the shape `DirectConv::run` computed, and no other
     /// thread writes this row.
     unsafe fn run(&self, image: usize, group: usize, oy: usize, out: OutPtr) {
         let g = &self.conv.g;
-        let (k, s, ob, l) = (g.kernel, g.stride, g.out_border, self.lanes);
+        let (k, s, ob, l, gb) = (
+            g.kernel,
+            g.stride,
+            g.out_border,
+            self.lanes,
+            self.conv.group,
+        );
         let plane_out = self.ohp * self.owp * LANES;
         let out_blocks = g.c_out / LANES;
-        let first_block = image * out_blocks + group * GROUP;
+        let groups = out_blocks / gb;
+        let first_block = image * out_blocks + group * gb;
+        let x_row = (image * self.in_blocks * self.hp + oy * s) * self.wp * l;
+        let out_row = first_block * plane_out + ((oy + ob) * self.owp + ob) * LANES;
+        let per_group = self.in_blocks * k * k * l * gb;
+        let weights = self.conv.weights.as_ptr().cast::<f32>();
+        let w = self.conv.weights[group * per_group..]
+            .as_ptr()
+            .cast::<f32>();
+        let bias = self.conv.bias[group * gb * LANES..].as_ptr();
+        // Tiles of near-equal width (56 = 6 x 6 + 4 x 5, not 9 x 6 + 2): a narrow tile does
+        // little arithmetic per weight vector it streams from L2. A group of 4 on a map of at
+        // most 8 columns runs as two tiles of 2 blocks x the whole row, for the same reason.
+        let (tile_blocks, parts, widest) = match (gb, self.ow <= 8) {
+            (GROUP, false) => (GROUP, 1, PX),
+            (GROUP, true) => (2, 2, 8),
+            _ => (2, 1, 8),
+        };
+        let tiles = self.ow.div_ceil(widest);
+        // While rows 1.. of this group compute from L2, they prefetch the next group's
+        // weights from memory in equal shares: otherwise each group's first row waits on
+        // memory with the arithmetic idle (ResNet50 reads its 100 MB of weights once a pass).
+        let taps = self.in_blocks * k * k;
+        // One vector of `weights` is one 64-byte line.
+        let lines = per_group;
+        let share = if groups > 1 && oy > 0 {
+            lines.div_ceil(self.oh - 1)
+        } else {
+            0
+        };
         let geo = Tile {
             blocks: self.in_blocks,
             block_stride: self.hp * self.wp * l,
             row_stride: self.wp * l,
             px_stride: s * l,
             kernel: k,
+            w_step: gb * LANES,
+            prefetch_per_tap: share.div_ceil(tiles * parts * taps),
             plane_out,
             act: self.act,
         };
-        let x_row = (image * self.in_blocks * self.hp + oy * s) * self.wp * l;
-        let out_row = first_block * plane_out + ((oy + ob) * self.owp + ob) * LANES;
-        let per_group = self.in_blocks * k * k * l * GROUP;
-        let w = self.conv.weights[group * per_group..]
-            .as_ptr()
-            .cast::<f32>();
-        let bias = self.conv.bias[group * GROUP * LANES..].as_ptr();
-        // Tiles of near-equal width (56 = 6 x 6 + 4 x 5, not 9 x 6 + 2): a narrow tile does
-        // little arithmetic per weight vector it streams from L2. A 7-wide map runs as two
-        // half-group tiles of 2 blocks x 7 pixels instead of 4 x 4 and 4 x 3, for the same
-        // reason.
-        let half = self.ow <= 8;
-        let tiles = if half { 1 } else { self.ow.div_ceil(PX) };
+        let next = weights.wrapping_add(
+            ((group + 1) % groups) * per_group * LANES + (oy.max(1) - 1) * share * LANES,
+        );
         let mut ox = 0;
         for t in 0..tiles {
             let px = (self.ow * (t + 1)) / tiles - (self.ow * t) / tiles;
             let x = self.x[x_row + ox * s * l..].as_ptr();
-            for part in 0..if half { 2 } else { 1 } {
-                let at = out_row + ox * LANES + part * 2 * plane_out;
+            for part in 0..parts {
+                let at = out_row + ox * LANES + part * tile_blocks * plane_out;
                 // SAFETY (pointer offsets): inside `out` / `residual`, which have the output's
-                // shape; the tile's stores reach GROUP blocks x px pixels of this row.
+                // shape; the tile's stores reach `tile_blocks` blocks x px pixels of this row.
                 let o = unsafe { out.0.add(at) };
                 let r = self.residual.map_or(std::ptr::null(), |r| r[at..].as_ptr());
-                let w = w.wrapping_add(part * 2 * LANES);
-                let bias = bias.wrapping_add(part * 2 * LANES);
+                let w = w.wrapping_add(part * tile_blocks * LANES);
+                let bias = bias.wrapping_add(part * tile_blocks * LANES);
+                // Prefetching never faults: past the weights' end it is only wasted.
+                let pf =
+                    next.wrapping_add((t * parts + part) * taps * geo.prefetch_per_tap * LANES);
                 // SAFETY: AVX-512 was checked when the weights were packed; the input reads
                 // stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <= wp of
                 // each block (`run` derived oh and ow so), the weights hold `per_group`
-                // vectors for this group and the bias GROUP * LANES values.
+                // vectors for this group and the bias gb * LANES values.
                 unsafe {
-                    match (half, px, l) {
-                        (false, 6, LANES) => tile::<6, LANES, 4>(&geo, x, w, bias, r, o),
-                        (false, 5, LANES) => tile::<5, LANES, 4>(&geo, x, w, bias, r, o),
-                        (false, 4, LANES) => tile::<4, LANES, 4>(&geo, x, w, bias, r, o),
-                        (false, 3, LANES) => tile::<3, LANES, 4>(&geo, x, w, bias, r, o),
-                        (false, 6, _) => tile::<6, 1, 4>(&geo, x, w, bias, r, o),
-                        (false, 5, _) => tile::<5, 1, 4>(&geo, x, w, bias, r, o),
-                        (false, 4, _) => tile::<4, 1, 4>(&geo, x, w, bias, r, o),
-                        (false, _, _) => tile::<3, 1, 4>(&geo, x, w, bias, r, o),
-                        (true, 8, LANES) => tile::<8, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 7, LANES) => tile::<7, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 6, LANES) => tile::<6, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 5, LANES) => tile::<5, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 4, LANES) => tile::<4, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 3, LANES) => tile::<3, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 2, LANES) => tile::<2, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, _, LANES) => tile::<1, LANES, 2>(&geo, x, w, bias, r, o),
-                        (true, 8, _) => tile::<8, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, 7, _) => tile::<7, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, 6, _) => tile::<6, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, 5, _) => tile::<5, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, 4, _) => tile::<4, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, 3, _) => tile::<3, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, 2, _) => tile::<2, 1, 2>(&geo, x, w, bias, r, o),
-                        (true, _, _) => tile::<1, 1, 2>(&geo, x, w, bias, r, o),
+                    match (tile_blocks, px, l) {
+                        (GROUP, 6, LANES) => tile::<6, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, 5, LANES) => tile::<5, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, 4, LANES) => tile::<4, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, 3, LANES) => tile::<3, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, 6, _) => tile::<6, 1, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, 5, _) => tile::<5, 1, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, 4, _) => tile::<4, 1, 4>(&geo, x, w, bias, r, o, pf),
+                        (GROUP, _, _) => tile::<3, 1, 4>(&geo, x, w, bias, r, o, pf),
+                        (_, 8, LANES) => tile::<8, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 7, LANES) => tile::<7, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 6, LANES) => tile::<6, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 5, LANES) => tile::<5, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 4, LANES) => tile::<4, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 3, LANES) => tile::<3, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 2, LANES) => tile::<2, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, _, LANES) => tile::<1, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 8, _) => tile::<8, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 7, _) => tile::<7, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 6, _) => tile::<6, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 5, _) => tile::<5, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 4, _) => tile::<4, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 3, _) => tile::<3, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, 2, _) => tile::<2, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        (_, _, _) => tile::<1, 1, 2>(&geo, x, w, bias, r, o, pf),
                     }
                 }
             }
@@ -318,7 +361,7 @@ impl Rows<'_> {
         }
         // The border: this row's left and right margins, and the top / bottom margin rows when
         // this is the first / last row.
-        for f in 0..GROUP {
+        for f in 0..gb {
             let plane = (first_block + f) * plane_out;
             let zero = |row: usize, c0: usize, c1: usize| {
                 let at = plane + (row * self.owp + c0) * LANES;
@@ -346,19 +389,23 @@ struct Tile {
     /// Between neighbouring output pixels' inputs (stride x lanes).
     px_stride: usize,
     kernel: usize,
+    /// Between one input lane's weight vectors and the next's (the group's width).
+    w_step: usize,
+    /// Lines of the next group's weights prefetched per (block, ky, kx).
+    prefetch_per_tap: usize,
     /// Between output blocks.
     plane_out: usize,
     act: Act,
 }
 
-/// One tile: G x 16 output channels (of a group of GROUP x 16) by `N` pixels, over the whole
-/// depth.
+/// One tile: G x 16 output channels by `N` pixels, over the whole depth, prefetching lines
+/// from `pf` on.
 ///
 /// # Safety
 /// AVX-512F is present; `x` reads `blocks` blocks x `kernel` rows x (`(N - 1) * px_stride +
-/// kernel * L`) values inside the input; `w` holds blocks * kernel^2 * L * GROUP vectors,
-/// 64-byte aligned, of which each step reads the first G; `bias` G * 16 values; `out` (and
-/// `res` unless null) G blocks x N pixels.
+/// kernel * L`) values inside the input; `w` holds blocks * kernel^2 * L steps of `w_step`
+/// values, 64-byte aligned, of which each step reads the first G vectors; `bias` G * 16
+/// values; `out` (and `res` unless null) G blocks x N pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 // Indexing by pixel and block keeps the accumulators a fixed grid the compiler holds in
@@ -371,8 +418,10 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     bias: *const f32,
     res: *const f32,
     out: *mut f32,
+    pf: *const f32,
 ) {
     use std::arch::x86_64::*;
+    let mut pf = pf;
     let mut acc = [[_mm512_setzero_ps(); N]; G];
     // SAFETY (all raw accesses below): within the bounds the caller guarantees.
     for (f, a) in acc.iter_mut().enumerate() {
@@ -385,10 +434,14 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
             let xr = unsafe { xb.add(ky * t.row_stride) };
             for kx in 0..t.kernel {
                 let xk = unsafe { xr.add(kx * L) };
+                for _ in 0..t.prefetch_per_tap {
+                    _mm_prefetch::<_MM_HINT_T1>(pf.cast());
+                    pf = pf.wrapping_add(LANES);
+                }
                 for i in 0..L {
                     let wv: [__m512; G] =
                         std::array::from_fn(|f| unsafe { _mm512_load_ps(wp.add(f * LANES)) });
-                    wp = unsafe { wp.add(GROUP * LANES) };
+                    wp = unsafe { wp.add(t.w_step) };
                     for p in 0..N {
                         let v = _mm512_set1_ps(unsafe { *xk.add(p * t.px_stride + i) });
                         for f in 0..G {
@@ -426,6 +479,7 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     _: *const f32,
     _: *const f32,
     _: *mut f32,
+    _: *const f32,
 ) {
     unreachable!("DirectConv cannot be built without AVX-512")
 }
@@ -599,6 +653,9 @@ mod tests {
             (64, 192, 1, 1, 0, false, 0, 5, 7, true),
             (16, 64, 1, 1, 0, false, 2, 3, 2, true),
             (3, 64, 3, 1, 1, true, 0, 4, 6, false),
+            // Weights packed in groups of 2 blocks, on a narrow and a wide map.
+            (512, 64, 3, 1, 1, false, 1, 5, 6, true),
+            (512, 128, 3, 2, 1, false, 0, 9, 20, false),
         ];
         for (i, (c_in, c_out, k, s, pad, planar, ob, h, w, with_res)) in
             cases.into_iter().enumerate()
@@ -647,7 +704,9 @@ mod tests {
             // The border is zero; the interior is the convolution.
             let interior = got.narrow(2, ob, oh).unwrap().narrow(3, ob, ow).unwrap();
             let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
-            assert!(err < 1e-4, "case {i} {g:?}: {err}");
+            // f32 rounding grows with the depth of the sum (~sqrt(K) ulps of its size).
+            let tol = 2e-5 * ((c_in * k * k) as f32).sqrt();
+            assert!(err < tol, "case {i} {g:?}: {err} (tolerance {tol})");
             let total = got
                 .abs()
                 .unwrap()
@@ -706,5 +765,76 @@ mod tests {
         let bad_res = Tensor::zeros((1, 4, 3, 4, LANES), candle_core::DType::F32, &dev).unwrap();
         assert!(conv.forward(&right, Act::Relu, Some(&bad_res)).is_err());
         assert!(conv.forward(&right, Act::Relu, None).is_ok());
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    use candle_core::Device;
+
+    /// ResNet50 layer shapes alone, on one thread and on the pool, in GFLOP/s. A measurement,
+    /// not a check: `cargo test --release --lib direct_conv_alone -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn direct_conv_alone() {
+        if !available() {
+            return;
+        }
+        let dev = Device::Cpu;
+        // (c_in, c_out, kernel, stride, pad, h)
+        for (c_in, c_out, k, s, pad, h) in [
+            (64, 64, 1, 1, 0, 56),
+            (256, 64, 1, 1, 0, 56),
+            (64, 256, 1, 1, 0, 56),
+            (64, 64, 3, 1, 1, 56),
+            (256, 256, 3, 1, 1, 14),
+            (1024, 256, 1, 1, 0, 14),
+            (512, 512, 3, 1, 1, 7),
+            (64, 64, 3, 1, 1, 7),
+            (128, 128, 3, 1, 1, 7),
+            (512, 512, 3, 1, 1, 14),
+            (512, 64, 3, 1, 1, 7),
+            (2048, 512, 1, 1, 0, 7),
+            (512, 2048, 1, 1, 0, 7),
+        ] {
+            let g = Geometry {
+                c_in,
+                c_out,
+                kernel: k,
+                stride: s,
+                pad,
+                planar: false,
+                out_border: 0,
+            };
+            let w = vec![0.01f32; c_out * c_in * k * k];
+            let conv = DirectConv::new(g, &w, vec![0.0; c_out]).unwrap();
+            let x = from_nchw(
+                &Tensor::ones((1, c_in, h, h), candle_core::DType::F32, &dev).unwrap(),
+                pad,
+            )
+            .unwrap();
+            let flops = 2.0 * (c_out * c_in * k * k * h * h / (s * s)) as f64;
+            let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{h}:");
+            for threads in [1, 2] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                // The fastest of many single passes: this machine's noise only ever adds time.
+                let mut best = f64::MAX;
+                for _ in 0..(4e9 / flops) as usize + 20 {
+                    let t = std::time::Instant::now();
+                    pool.install(|| conv.forward(&x, Act::Relu, None).unwrap());
+                    best = best.min(t.elapsed().as_secs_f64());
+                }
+                line += &format!(
+                    " {threads}T {:.0} GF/s ({:.0} us)",
+                    flops / best / 1e9,
+                    best * 1e6
+                );
+            }
+            println!("{line}");
+        }
     }
 }
