@@ -570,22 +570,16 @@ impl CustomOp1 for MaxPool {
         let x = &x[a..b];
         let (oh, ow) = ((hp - k) / st + 1, (wp - k) / st + 1);
         let mut out = vec![0f32; n * blocks * oh * ow * LANES];
+        let plane = Plane { ow, wp, k, st };
         out.par_chunks_mut(oh * ow * LANES)
             .zip(x.par_chunks(hp * wp * LANES))
             .for_each(|(dst, src)| {
-                for (o, d) in dst.chunks_exact_mut(LANES).enumerate() {
-                    let (oy, ox) = (o / ow, o % ow);
-                    let mut m = [f32::NEG_INFINITY; LANES];
-                    for ky in 0..k {
-                        for kx in 0..k {
-                            let at = ((oy * st + ky) * wp + ox * st + kx) * LANES;
-                            for (m, &v) in m.iter_mut().zip(&src[at..at + LANES]) {
-                                *m = m.max(v);
-                            }
-                        }
-                    }
-                    d.copy_from_slice(&m);
+                #[cfg(target_arch = "x86_64")]
+                if available() {
+                    // SAFETY: the CPU has AVX-512F (checked just above).
+                    return unsafe { max_pool_plane_avx512(&plane, src, dst) };
                 }
+                max_pool_plane(&plane, src, dst);
             });
         Ok((
             CpuStorage::F32(out),
@@ -594,10 +588,124 @@ impl CustomOp1 for MaxPool {
     }
 }
 
+/// One block's plane of a max pool: output width, padded input width, window, stride.
+struct Plane {
+    ow: usize,
+    wp: usize,
+    k: usize,
+    st: usize,
+}
+
+/// Max of each window, 16 channels at a time.
+fn max_pool_plane(g: &Plane, src: &[f32], dst: &mut [f32]) {
+    for (o, d) in dst.chunks_exact_mut(LANES).enumerate() {
+        let (oy, ox) = (o / g.ow, o % g.ow);
+        let mut m = [f32::NEG_INFINITY; LANES];
+        for ky in 0..g.k {
+            for kx in 0..g.k {
+                let at = ((oy * g.st + ky) * g.wp + ox * g.st + kx) * LANES;
+                for (m, &v) in m.iter_mut().zip(&src[at..at + LANES]) {
+                    *m = m.max(v);
+                }
+            }
+        }
+        d.copy_from_slice(&m);
+    }
+}
+
+/// [`max_pool_plane`] on 16-lane registers, one `vmaxps` per window tap (the crate's baseline
+/// SSE2 build would take four).
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn max_pool_plane_avx512(g: &Plane, src: &[f32], dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let oh = dst.len() / LANES / g.ow;
+    // Every window read below lies inside the plane (the caller derived oh and ow from it).
+    assert!(
+        oh == 0
+            || ((oh - 1) * g.st + g.k - 1) * g.wp * LANES + ((g.ow - 1) * g.st + g.k) * LANES
+                <= src.len(),
+        "max pool window out of bounds"
+    );
+    let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+    for oy in 0..oh {
+        for ox in 0..g.ow {
+            let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
+            for ky in 0..g.k {
+                let row = (oy * g.st + ky) * g.wp + ox * g.st;
+                for kx in 0..g.k {
+                    // SAFETY: inside `src` by the assertion above.
+                    m = _mm512_max_ps(m, unsafe { _mm512_loadu_ps(s.add((row + kx) * LANES)) });
+                }
+            }
+            // SAFETY: oy * ow + ox < dst.len() / LANES.
+            unsafe { _mm512_storeu_ps(d.add((oy * g.ow + ox) * LANES), m) };
+        }
+    }
+}
+
 /// `MaxPool2d(k, stride, pad)` on a blocked batch carrying a zero border of `pad`; its values
 /// must be non-negative (the output of a ReLU).
 pub fn max_pool(x: &Tensor, k: usize, stride: usize) -> Result<Tensor> {
     x.contiguous()?.apply_op1_no_bwd(&MaxPool { k, stride })
+}
+
+/// Zero padding of `p` around each plane of a planar (N, C, H, W) batch, in one pass (candle's
+/// `pad_with_zeros` copies the whole batch once per axis): the stem's input.
+pub fn pad_planar(x: &Tensor, p: usize) -> Result<Tensor> {
+    x.contiguous()?.apply_op1_no_bwd(&PadPlanar(p))
+}
+
+struct PadPlanar(usize);
+
+impl CustomOp1 for PadPlanar {
+    fn name(&self) -> &'static str {
+        "pad-planar"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = l.shape().dims4()?;
+        let (CpuStorage::F32(x), Some((a, b))) = (s, l.contiguous_offsets()) else {
+            candle_core::bail!("pad: the input must be contiguous f32");
+        };
+        let p = self.0;
+        let (hp, wp) = (h + 2 * p, w + 2 * p);
+        let mut out = vec![0f32; n * c * hp * wp];
+        if w > 0 {
+            out.par_chunks_mut(hp * wp)
+                .zip(x[a..b].par_chunks(h * w))
+                .for_each(|(dst, src)| {
+                    for (y, row) in src.chunks_exact(w).enumerate() {
+                        let at = (y + p) * wp + p;
+                        dst[at..at + w].copy_from_slice(row);
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, c, hp, wp))))
+    }
+}
+
+/// The mean over H and W of a blocked (N, C/16, H, W, 16) batch without border, (N, C).
+pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
+    let (n, blocks, h, w, lanes) = x.dims5()?;
+    if lanes != LANES || h * w == 0 {
+        candle_core::bail!("nchwc average pool on {:?}", x.shape());
+    }
+    let x = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = vec![0f32; n * blocks * LANES];
+    for (mean, plane) in out
+        .chunks_exact_mut(LANES)
+        .zip(x.chunks_exact(h * w * LANES))
+    {
+        for px in plane.chunks_exact(LANES) {
+            mean.iter_mut().zip(px).for_each(|(m, v)| *m += v);
+        }
+        mean.iter_mut().for_each(|m| *m /= (h * w) as f32);
+    }
+    Tensor::from_vec(out, (n, blocks * LANES), &candle_core::Device::Cpu)
 }
 
 /// (N, C, H, W) -> (N, C/16, H + 2 border, W + 2 border, 16) with a zero border.
@@ -616,9 +724,23 @@ pub fn from_nchw(x: &Tensor, border: usize) -> Result<Tensor> {
 /// (N, C/16, H, W, 16) without border -> (N, C, H, W).
 pub fn to_nchw(x: &Tensor) -> Result<Tensor> {
     let (n, blocks, h, w, lanes) = x.dims5()?;
-    x.permute((0, 1, 4, 2, 3))?
-        .contiguous()?
-        .reshape((n, blocks * lanes, h, w))
+    if lanes != LANES {
+        candle_core::bail!("nchwc: blocks of {lanes} channels, expected {LANES}");
+    }
+    // candle's strided copy of the permuted view took ~150 us for ResNet50's 7x7 map.
+    let x = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = vec![0f32; x.len()];
+    for (dst, src) in out
+        .chunks_exact_mut(LANES * h * w)
+        .zip(x.chunks_exact(LANES * h * w))
+    {
+        for (p, px) in src.chunks_exact(LANES).enumerate() {
+            for (l, &v) in px.iter().enumerate() {
+                dst[l * h * w + p] = v;
+            }
+        }
+    }
+    Tensor::from_vec(out, (n, blocks * LANES, h, w), &candle_core::Device::Cpu)
 }
 
 #[cfg(test)]
@@ -739,6 +861,22 @@ mod tests {
         let got = to_nchw(&max_pool(&from_nchw(&x, 1).unwrap(), 3, 2).unwrap()).unwrap();
         assert_eq!(got.dims(), want.dims());
         assert_eq!(max_abs_diff(&got, &want), 0.0);
+    }
+
+    #[test]
+    fn padding_pooling_and_layout_changes_match_candle() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (2, 32, 5, 7), &dev).unwrap();
+        let padded = x
+            .pad_with_zeros(2, 3, 3)
+            .unwrap()
+            .pad_with_zeros(3, 3, 3)
+            .unwrap();
+        assert_eq!(max_abs_diff(&pad_planar(&x, 3).unwrap(), &padded), 0.0);
+        let blocked = from_nchw(&x, 0).unwrap();
+        assert_eq!(max_abs_diff(&to_nchw(&blocked).unwrap(), &x), 0.0);
+        let mean = x.mean((2, 3)).unwrap();
+        assert!(max_abs_diff(&global_avg_pool(&blocked).unwrap(), &mean) < 1e-6);
     }
 
     #[test]

@@ -147,7 +147,7 @@ impl ResNet50 {
         conv::check_input(x)?;
         let mut x = if self.blocked {
             // The stem reads the planar image with its padding of 3 as a zero border.
-            let x = x.pad_with_zeros(2, 3, 3)?.pad_with_zeros(3, 3, 3)?;
+            let x = nchwc::pad_planar(x, 3)?;
             // Its output is non-negative (ReLU), as the blocked max pool requires.
             nchwc::max_pool(&self.conv1.forward_act(&x, Act::Relu)?, 3, 2)?
         } else {
@@ -159,9 +159,15 @@ impl ResNet50 {
                 x = block.forward(&x)?;
             }
         }
-        let map = if self.blocked { nchwc::to_nchw(&x)? } else { x };
-        let pooled = conv::global_avg_pool(&map)?;
-        Ok(Features { pooled, map })
+        if self.blocked {
+            let pooled = nchwc::global_avg_pool(&x)?;
+            return Ok(Features {
+                pooled,
+                map: nchwc::to_nchw(&x)?,
+            });
+        }
+        let pooled = conv::global_avg_pool(&x)?;
+        Ok(Features { pooled, map: x })
     }
 
     /// ImageNet logits from pooled features, when the checkpoint carries `fc`.
