@@ -911,6 +911,67 @@ mod speed {
     use super::*;
     use candle_core::Device;
 
+    /// One tile kernel on operands that sit in L1 (16 input blocks, a 1x1 kernel), on one
+    /// thread: what the kernel reaches before memory has a say. A measurement, not a check:
+    /// `cargo test --release --lib tile_alone -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn tile_alone() {
+        if !available() {
+            return;
+        }
+        // 16 blocks: weights 64 KB (L1 and L2); 64: 256 KB; 256: 1 MB (L2).
+        for blocks in [16, 64, 256] {
+            let x = vec![Lanes([0.01; LANES]); blocks * 16];
+            let w = vec![Lanes([0.001; LANES]); blocks * LANES * GROUP];
+            let bias = [0f32; GROUP * LANES];
+            let mut out = vec![Lanes([0.0; LANES]); GROUP * 16];
+            let t = Tile {
+                blocks,
+                block_stride: 16 * LANES,
+                row_stride: 16 * LANES,
+                px_stride: LANES,
+                kernel: 1,
+                w_step: GROUP * LANES,
+                prefetch_per_tap: 0,
+                plane_out: 16 * LANES,
+                act: Act::Relu,
+            };
+            let (xp, wp, op) = (
+                x.as_ptr().cast::<f32>(),
+                w.as_ptr().cast::<f32>(),
+                out.as_mut_ptr().cast::<f32>(),
+            );
+            let b = bias.as_ptr();
+            let reps = 3_200_000 / blocks;
+            let mut line = format!("{blocks} input blocks:");
+            for (name, macs) in [
+                ("4x16 by 6", 4 * 6),
+                ("2x16 by 14", 2 * 14),
+                ("2x16 by 7", 14),
+            ] {
+                let mut best = f64::MAX;
+                for _ in 0..5 {
+                    let start = std::time::Instant::now();
+                    for _ in 0..reps {
+                        // SAFETY: AVX-512 checked above; the operands hold what the tile reads.
+                        unsafe {
+                            match macs {
+                                24 => tile::<6, LANES, 4>(&t, xp, wp, b, std::ptr::null(), op, xp),
+                                28 => tile::<14, LANES, 2>(&t, xp, wp, b, std::ptr::null(), op, xp),
+                                _ => tile::<7, LANES, 2>(&t, xp, wp, b, std::ptr::null(), op, xp),
+                            }
+                        };
+                    }
+                    best = best.min(start.elapsed().as_secs_f64());
+                }
+                let flops = (reps * blocks * LANES * macs * LANES * 2) as f64;
+                line += &format!(" {name} {:.0} GFLOP/s", flops / best / 1e9);
+            }
+            println!("{line}");
+        }
+    }
+
     /// ResNet50 layer shapes alone, on one thread and on the pool, in GFLOP/s. A measurement,
     /// not a check: `cargo test --release --lib direct_conv_alone -- --ignored --nocapture`.
     #[test]
