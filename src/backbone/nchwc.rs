@@ -428,7 +428,20 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
         *a = [unsafe { _mm512_loadu_ps(bias.add(f * LANES)) }; N];
     }
     let mut wp = w;
+    // The input lines two blocks ahead: each block is another plane, where the hardware's
+    // streams do not follow, and its lines often sit in the other core's cache (the thread
+    // that wrote those channels).
+    let span = (N - 1) * t.px_stride + t.kernel * L;
     for b in 0..t.blocks {
+        if L == LANES {
+            let ahead = x.wrapping_add((b + 2) * t.block_stride);
+            for ky in 0..t.kernel {
+                let row = ahead.wrapping_add(ky * t.row_stride);
+                for at in (0..span).step_by(LANES) {
+                    _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(at).cast());
+                }
+            }
+        }
         let xb = unsafe { x.add(b * t.block_stride) };
         for ky in 0..t.kernel {
             let xr = unsafe { xb.add(ky * t.row_stride) };
