@@ -183,6 +183,16 @@ impl DirectConv {
         if len == 0 {
             return Ok((Vec::new(), shape));
         }
+        // The bounds every raw access of the rows below relies on, checked once per layer:
+        // the last input value the last tile of the last row reads, and the weights' extent.
+        let last_read = (((n - 1) * blocks + blocks - 1) * hp + (oh - 1) * s + k - 1) * wp * lanes
+            + ((ow - 1) * s + k - 1) * lanes
+            + lanes
+            - 1;
+        assert!(
+            last_read < x.len() && self.weights.len() == blocks * k * k * lanes * out_blocks,
+            "nchwc conv: operands out of bounds"
+        );
         // Not zeroed first (the zeroing thread would own every line the other core then
         // writes, see `sgemm::conv_product`): every element is written by exactly one row below.
         let mut out: Vec<f32> = Vec::with_capacity(len);
