@@ -11,6 +11,10 @@
 //! written once). A 3x3 tap is only an offset into the input, because every convolution reads an
 //! input whose zero border is already its padding: the convolution before it wrote that border.
 //!
+//! Weights are packed per group of 4 output blocks (2 where a group would pass 640 KB, ResNet50's
+//! last stage): a thread sweeps a group's rows with its weights in L2 while those rows prefetch
+//! the next group's, since at batch 1 the 100 MB of weights come from memory on every pass.
+//!
 //! The 3-channel stem reads the planar (N, 3, H, W) image instead (one "block" per channel).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
