@@ -856,20 +856,9 @@ mod tests {
             // f32 rounding grows with the depth of the sum (~sqrt(K) ulps of its size).
             let tol = 2e-5 * ((c_in * k * k) as f32).sqrt();
             assert!(err < tol, "case {i} {g:?}: {err} (tolerance {tol})");
-            let total = got
-                .abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let inner = interior
-                .abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let abs_sum =
+                |t: &Tensor| -> f32 { t.abs().unwrap().sum_all().unwrap().to_scalar().unwrap() };
+            let (total, inner) = (abs_sum(&got), abs_sum(&interior));
             assert!(
                 (total - inner).abs() < 1e-3 * total.max(1.0),
                 "case {i}: border not zero"
