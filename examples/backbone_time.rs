@@ -4,8 +4,8 @@
 //! `cargo run --release --example backbone_time -- BACKBONE WEIGHTS BATCH [REPS]`
 //!
 //! Random normal input (the arithmetic does not depend on the values), three warm-up passes,
-//! then REPS (default 20) timed passes; the median is reported, and the fastest pass. `POSEGNN_KERNELS=stock` times
-//! candle's own matmul path instead of ours.
+//! then REPS (default 20) timed passes; the median is reported, and the fastest pass.
+//! `POSEGNN_KERNELS=stock` times candle's own matmul path instead of ours.
 
 use std::time::Instant;
 

@@ -21,6 +21,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::conv::Act;
+use super::sgemm::OutPtr;
 
 /// Channels per block: one 16-lane vector.
 pub const LANES: usize = 16;
@@ -62,6 +63,13 @@ pub struct Geometry {
     pub out_border: usize,
 }
 
+impl Geometry {
+    /// Channels per input block: 16, or 1 for a planar input.
+    fn lanes(&self) -> usize {
+        if self.planar { 1 } else { LANES }
+    }
+}
+
 /// A convolution with its batch norm folded in, weights packed for the blocked kernel.
 #[derive(Debug, Clone)]
 pub struct DirectConv {
@@ -90,8 +98,7 @@ impl DirectConv {
         weight: &[f32],
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
-        let lanes = if g.planar { 1 } else { LANES };
-        let k = g.kernel;
+        let (lanes, k) = (g.lanes(), g.kernel);
         if !available() {
             return Err(Unsupported("this CPU has no AVX-512".into()));
         }
@@ -163,7 +170,7 @@ impl DirectConv {
         residual: Option<&[f32]>,
     ) -> Result<(Vec<f32>, Shape)> {
         let g = self.g;
-        let lanes = if g.planar { 1 } else { LANES };
+        let lanes = g.lanes();
         let (n, blocks, hp, wp) = dims;
         let (k, s, ob) = (g.kernel, g.stride, g.out_border);
         if blocks * lanes != g.c_in || x.len() != n * blocks * hp * wp * lanes {
@@ -203,14 +210,16 @@ impl DirectConv {
         let spare = &mut out.spare_capacity_mut()[..len];
         #[cfg(test)]
         spare.fill(std::mem::MaybeUninit::new(f32::NAN));
-        let dst = OutPtr(spare.as_mut_ptr().cast::<f32>());
+        let dst = OutPtr {
+            ptr: spare.as_mut_ptr().cast::<f32>(),
+            len,
+        };
         let groups = g.c_out / (self.group * LANES);
         let rows = Rows {
             conv: self,
             x,
             residual,
             act,
-            lanes,
             hp,
             wp,
             oh,
@@ -235,21 +244,12 @@ impl DirectConv {
     }
 }
 
-/// The output buffer, written through a raw pointer by the rows, which write disjoint elements.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: shared only between the rows of one `DirectConv::run`, which write disjoint elements
-// while `run` holds the buffer.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
 /// Everything one output row needs, validated by `DirectConv::run`.
 struct Rows<'a> {
     conv: &'a DirectConv,
     x: &'a [f32],
     residual: Option<&'a [f32]>,
     act: Act,
-    lanes: usize,
     hp: usize,
     wp: usize,
     oh: usize,
@@ -267,13 +267,7 @@ impl Rows<'_> {
     /// thread writes this row.
     unsafe fn run(&self, image: usize, group: usize, oy: usize, out: OutPtr) {
         let g = &self.conv.g;
-        let (k, s, ob, l, gb) = (
-            g.kernel,
-            g.stride,
-            g.out_border,
-            self.lanes,
-            self.conv.group,
-        );
+        let (k, s, ob, l, gb) = (g.kernel, g.stride, g.out_border, g.lanes(), self.conv.group);
         let plane_out = self.ohp * self.owp * LANES;
         let out_blocks = g.c_out / LANES;
         let groups = out_blocks / gb;
@@ -328,7 +322,7 @@ impl Rows<'_> {
                 let at = out_row + ox * LANES + part * tile_blocks * plane_out;
                 // SAFETY (pointer offsets): inside `out` / `residual`, which have the output's
                 // shape; the tile's stores reach `tile_blocks` blocks x px pixels of this row.
-                let o = unsafe { out.0.add(at) };
+                let o = unsafe { out.ptr.add(at) };
                 let r = self.residual.map_or(std::ptr::null(), |r| r[at..].as_ptr());
                 let w = w.wrapping_add(part * tile_blocks * LANES);
                 let bias = bias.wrapping_add(part * tile_blocks * LANES);
@@ -380,7 +374,7 @@ impl Rows<'_> {
             let zero = |row: usize, c0: usize, c1: usize| {
                 let at = plane + (row * self.owp + c0) * LANES;
                 // SAFETY: inside block `first_block + f` of the output, row < ohp, c1 <= owp.
-                unsafe { std::ptr::write_bytes(out.0.add(at), 0, (c1 - c0) * LANES) };
+                unsafe { std::ptr::write_bytes(out.ptr.add(at), 0, (c1 - c0) * LANES) };
             };
             zero(oy + ob, 0, ob);
             zero(oy + ob, ob + self.ow, self.owp);

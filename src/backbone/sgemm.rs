@@ -263,15 +263,17 @@ pub fn conv_product(
     Ok(out)
 }
 
-/// One image's output buffer, written by the pieces of that image through raw pointers: two
-/// `&mut` slices of the same buffer may not coexist even when their writes are disjoint.
+/// An output buffer written by several threads through raw pointers (the pieces of one image
+/// here, the rows of a layer in `nchwc`): two `&mut` slices of the same buffer may not coexist
+/// even when their writes are disjoint.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct OutPtr {
-    ptr: *mut f32,
-    len: usize,
+    pub(crate) ptr: *mut f32,
+    pub(crate) len: usize,
 }
-// SAFETY: an `OutPtr` is only shared between the pieces of one image, which write disjoint
-// elements, while the buffer it points into is borrowed by `conv_product` for the whole loop.
+// SAFETY: an `OutPtr` is only shared between workers that write disjoint elements (the pieces
+// of one image, the rows of one layer), while the buffer it points into is borrowed by the
+// function that made it (`conv_product`, `DirectConv::run`) for the whole loop.
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
