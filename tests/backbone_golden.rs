@@ -106,6 +106,30 @@ fn resnet50_matches_torchvision() {
         .unwrap()
         .expect("golden weights carry fc");
     check("resnet50 logits", &logits, &reference["logits"]);
+
+    // The blocked path keeps its buffers from pass to pass: a larger batch led by another
+    // image, then the reference alone again, must not see an earlier pass's values.
+    let input = reference_input(&reference);
+    let n = input.dim(0).unwrap();
+    let other = input.affine(-1.0, 0.5).unwrap();
+    let both = Tensor::cat(&[&other, &input], 0).unwrap();
+    let pooled = net.forward(&both).unwrap().pooled;
+    check(
+        "resnet50 pooled, second in a batch",
+        &pooled.narrow(0, n, n).unwrap(),
+        &reference["pooled"],
+    );
+    let again = net.forward(&input).unwrap();
+    check(
+        "resnet50 pooled, again",
+        &again.pooled,
+        &reference["pooled"],
+    );
+    check(
+        "resnet50 feature_map, again",
+        &again.map,
+        &reference_map(&reference),
+    );
 }
 
 #[test]

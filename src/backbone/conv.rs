@@ -591,6 +591,14 @@ impl ConvBn {
         self.forward_act(x, Act::Identity)
     }
 
+    /// The blocked-layout kernel, when this layer was built by [`ConvBn::nchwc`].
+    pub fn direct(&self) -> Option<&nchwc::DirectConv> {
+        match &self.weight {
+            Weight::Direct(direct) => Some(direct),
+            _ => None,
+        }
+    }
+
     /// relu(conv(x) + shortcut): the last convolution of a residual block with its add and
     /// ReLU applied as the product is stored.
     pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {

@@ -83,8 +83,48 @@ pub struct DirectConv {
     bias: Vec<f32>,
 }
 
-/// (N, blocks, Hp, Wp) of an input.
-type Dims = (usize, usize, usize, usize);
+/// (N, blocks, Hp, Wp) of a batch (blocks are channels for a planar one).
+pub type Dims = (usize, usize, usize, usize);
+
+/// Activation buffers kept from one pass to the next, for a network that runs its blocked
+/// layers on plain vectors ([`DirectConv::run`]) rather than one candle tensor per layer.
+///
+/// A fresh buffer per layer is fresh memory: glibc returns large freed blocks to the kernel
+/// (a worker thread's arena is deleted once empty) and every page of the next pass's outputs
+/// faults again, ~22k faults per batch-8 ResNet50 pass (BENCHMARKS.md, issue 5). The pool
+/// holds the few buffers one pass has live at once, sized for the largest batch seen.
+#[derive(Debug, Default)]
+pub struct Buffers(std::sync::Mutex<Vec<Vec<f32>>>);
+
+/// More than a bottleneck block has live at once (input, two inner maps, shortcut, output).
+const KEPT_BUFFERS: usize = 8;
+
+impl Buffers {
+    /// An empty buffer: the largest kept one (each layer's output fits in a buffer of the
+    /// first stage, the largest maps), or a new one.
+    pub fn take(&self) -> Vec<f32> {
+        let mut kept = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let largest = (0..kept.len()).max_by_key(|&i| kept[i].capacity());
+        largest.map_or_else(Vec::new, |i| kept.swap_remove(i))
+    }
+
+    /// Keeps `buffer` for a later [`Buffers::take`] (dropping the smallest beyond a few).
+    pub fn give(&self, mut buffer: Vec<f32>) {
+        buffer.clear();
+        let mut kept = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        kept.push(buffer);
+        if kept.len() > KEPT_BUFFERS {
+            kept.sort_unstable_by_key(|b| std::cmp::Reverse(b.capacity()));
+            kept.truncate(KEPT_BUFFERS);
+        }
+    }
+}
 
 /// Why a convolution cannot run on the blocked kernel.
 #[derive(Debug, thiserror::Error)]
@@ -161,14 +201,16 @@ impl DirectConv {
         }
     }
 
-    /// Runs the layer on contiguous input values of shape `dims` (N, blocks, Hp, Wp).
-    fn run(
+    /// Runs the layer on contiguous input values of shape `dims` (N, blocks, Hp, Wp), into
+    /// `out` (its values are replaced, its allocation reused): the output and its dims.
+    pub fn run(
         &self,
         x: &[f32],
         dims: Dims,
         act: Act,
         residual: Option<&[f32]>,
-    ) -> Result<(Vec<f32>, Shape)> {
+        mut out: Vec<f32>,
+    ) -> Result<(Vec<f32>, Dims)> {
         let g = self.g;
         let lanes = g.lanes();
         let (n, blocks, hp, wp) = dims;
@@ -190,9 +232,10 @@ impl DirectConv {
         if residual.is_some_and(|r| r.len() != len) {
             candle_core::bail!("nchwc conv: residual is not the output's shape");
         }
-        let shape = Shape::from((n, out_blocks, ohp, owp, LANES));
+        let out_dims = (n, out_blocks, ohp, owp);
+        out.clear();
         if len == 0 {
-            return Ok((Vec::new(), shape));
+            return Ok((out, out_dims));
         }
         // The bounds every raw access of the rows below relies on, checked once per layer:
         // the last input value the last tile of the last row reads, and the weights' extent.
@@ -206,7 +249,7 @@ impl DirectConv {
         );
         // Not zeroed first (the zeroing thread would own every line the other core then
         // writes, see `sgemm::conv_product`): every element is written by exactly one row below.
-        let mut out: Vec<f32> = Vec::with_capacity(len);
+        out.reserve(len);
         let spare = &mut out.spare_capacity_mut()[..len];
         #[cfg(test)]
         spare.fill(std::mem::MaybeUninit::new(f32::NAN));
@@ -240,7 +283,7 @@ impl DirectConv {
         // interior and left / right border in all blocks of the group, and the units of
         // the first and last rows also the top and bottom border rows: all `len` elements.
         unsafe { out.set_len(len) };
-        Ok((out, shape))
+        Ok((out, out_dims))
     }
 }
 
@@ -537,8 +580,8 @@ impl CustomOp1 for ConvOp<'_> {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, dims) = self.input(s, l)?;
-        let (y, shape) = self.conv.run(x, dims, self.act, None)?;
-        Ok((CpuStorage::F32(y), shape))
+        let (y, dims) = self.conv.run(x, dims, self.act, None, Vec::new())?;
+        Ok((CpuStorage::F32(y), blocked_shape(dims)))
     }
 }
 
@@ -558,7 +601,10 @@ impl CustomOp2 for ConvOp<'_> {
         let (CpuStorage::F32(r), Some((a, b))) = (s2, l2.contiguous_offsets()) else {
             candle_core::bail!("nchwc: the residual must be contiguous f32");
         };
-        let (y, shape) = self.conv.run(x, dims, self.act, Some(&r[a..b]))?;
+        let (y, dims) = self
+            .conv
+            .run(x, dims, self.act, Some(&r[a..b]), Vec::new())?;
+        let shape = blocked_shape(dims);
         if l2.shape() != &shape {
             candle_core::bail!("nchwc: residual {:?} for output {shape:?}", l2.shape());
         }
@@ -584,13 +630,25 @@ impl CustomOp1 for MaxPool {
         let (CpuStorage::F32(x), Some((a, b))) = (s, l.contiguous_offsets()) else {
             candle_core::bail!("nchwc max pool: the input must be contiguous f32");
         };
-        let (k, st) = (self.k, self.stride);
-        if lanes != LANES || hp < k || wp < k || st == 0 {
-            candle_core::bail!("nchwc max pool: window {k} stride {st} on {:?}", l.shape());
+        if lanes != LANES {
+            candle_core::bail!("nchwc max pool: blocks of {lanes} channels");
         }
-        let x = &x[a..b];
+        let (out, dims) = self.run(&x[a..b], (n, blocks, hp, wp), Vec::new())?;
+        Ok((CpuStorage::F32(out), blocked_shape(dims)))
+    }
+}
+
+impl MaxPool {
+    /// The pool of a blocked batch of `dims` into `out` (values replaced, allocation reused).
+    fn run(&self, x: &[f32], dims: Dims, mut out: Vec<f32>) -> Result<(Vec<f32>, Dims)> {
+        let (n, blocks, hp, wp) = dims;
+        let (k, st) = (self.k, self.stride);
+        if hp < k || wp < k || st == 0 || x.len() != n * blocks * hp * wp * LANES {
+            candle_core::bail!("nchwc max pool: window {k} stride {st} on {dims:?}");
+        }
         let (oh, ow) = ((hp - k) / st + 1, (wp - k) / st + 1);
-        let mut out = vec![0f32; n * blocks * oh * ow * LANES];
+        out.clear();
+        out.resize(n * blocks * oh * ow * LANES, 0.0);
         let plane = Plane { ow, wp, k, st };
         out.par_chunks_mut(oh * ow * LANES)
             .zip(x.par_chunks(hp * wp * LANES))
@@ -602,10 +660,7 @@ impl CustomOp1 for MaxPool {
                 }
                 max_pool_plane(&plane, src, dst);
             });
-        Ok((
-            CpuStorage::F32(out),
-            Shape::from((n, blocks, oh, ow, LANES)),
-        ))
+        Ok((out, (n, blocks, oh, ow)))
     }
 }
 
@@ -674,10 +729,72 @@ pub fn max_pool(x: &Tensor, k: usize, stride: usize) -> Result<Tensor> {
     x.contiguous()?.apply_op1_no_bwd(&MaxPool { k, stride })
 }
 
+/// [`max_pool`] on a blocked batch of `dims` outside candle, into `out` (allocation reused).
+pub fn max_pool_run(
+    x: &[f32],
+    dims: Dims,
+    k: usize,
+    stride: usize,
+    out: Vec<f32>,
+) -> Result<(Vec<f32>, Dims)> {
+    MaxPool { k, stride }.run(x, dims, out)
+}
+
+/// The (N, blocks, Hp, Wp, 16) shape of blocked `dims`.
+fn blocked_shape((n, blocks, h, w): Dims) -> Shape {
+    Shape::from((n, blocks, h, w, LANES))
+}
+
+/// `f` on the values and dims of a contiguous f32 (N, C, H, W) tensor on the CPU, its
+/// blocked output `(values, dims)` as a tensor: several blocked layers run as one step.
+pub fn map_planar(
+    x: &Tensor,
+    f: impl FnOnce(&[f32], Dims) -> Result<(Vec<f32>, Dims)>,
+) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let dims = x.dims4()?;
+    let (storage, layout) = x.storage_and_layout();
+    let (candle_core::Storage::Cpu(CpuStorage::F32(values)), Some((a, b))) =
+        (&*storage, layout.contiguous_offsets())
+    else {
+        candle_core::bail!("nchwc: the input must be contiguous f32 on the CPU");
+    };
+    let (y, dims) = f(&values[a..b], dims)?;
+    drop(storage);
+    Tensor::from_vec(y, blocked_shape(dims), &candle_core::Device::Cpu)
+}
+
 /// Zero padding of `p` around each plane of a planar (N, C, H, W) batch, in one pass (candle's
 /// `pad_with_zeros` copies the whole batch once per axis): the stem's input.
 pub fn pad_planar(x: &Tensor, p: usize) -> Result<Tensor> {
     x.contiguous()?.apply_op1_no_bwd(&PadPlanar(p))
+}
+
+/// [`pad_planar`] on values of `dims` outside candle, into `out` (allocation reused).
+pub fn pad_planar_run(
+    x: &[f32],
+    dims: Dims,
+    p: usize,
+    mut out: Vec<f32>,
+) -> Result<(Vec<f32>, Dims)> {
+    let (n, c, h, w) = dims;
+    if x.len() != n * c * h * w {
+        candle_core::bail!("pad: {} values for {dims:?}", x.len());
+    }
+    let (hp, wp) = (h + 2 * p, w + 2 * p);
+    out.clear();
+    out.resize(n * c * hp * wp, 0.0);
+    if w > 0 {
+        out.par_chunks_mut(hp * wp)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(dst, src)| {
+                for (y, row) in src.chunks_exact(w).enumerate() {
+                    let at = (y + p) * wp + p;
+                    dst[at..at + w].copy_from_slice(row);
+                }
+            });
+    }
+    Ok((out, (n, c, hp, wp)))
 }
 
 struct PadPlanar(usize);
@@ -688,24 +805,11 @@ impl CustomOp1 for PadPlanar {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = l.shape().dims4()?;
         let (CpuStorage::F32(x), Some((a, b))) = (s, l.contiguous_offsets()) else {
             candle_core::bail!("pad: the input must be contiguous f32");
         };
-        let p = self.0;
-        let (hp, wp) = (h + 2 * p, w + 2 * p);
-        let mut out = vec![0f32; n * c * hp * wp];
-        if w > 0 {
-            out.par_chunks_mut(hp * wp)
-                .zip(x[a..b].par_chunks(h * w))
-                .for_each(|(dst, src)| {
-                    for (y, row) in src.chunks_exact(w).enumerate() {
-                        let at = (y + p) * wp + p;
-                        dst[at..at + w].copy_from_slice(row);
-                    }
-                });
-        }
-        Ok((CpuStorage::F32(out), Shape::from((n, c, hp, wp))))
+        let (out, dims) = pad_planar_run(&x[a..b], l.shape().dims4()?, self.0, Vec::new())?;
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
     }
 }
 
@@ -858,6 +962,41 @@ mod tests {
                 "case {i}: border not zero"
             );
         }
+    }
+
+    #[test]
+    fn buffers_hand_out_the_largest_and_keep_a_few() {
+        let buffers = Buffers::default();
+        assert_eq!(
+            buffers.take().capacity(),
+            0,
+            "an empty pool hands out a new buffer"
+        );
+        for size in 1..=10 {
+            let mut b = Vec::with_capacity(size * 100);
+            b.push(1.0);
+            buffers.give(b);
+        }
+        let largest = buffers.take();
+        assert!(largest.capacity() >= 1000 && largest.is_empty());
+        let mut kept = Vec::new();
+        loop {
+            let b = buffers.take();
+            if b.capacity() == 0 {
+                break;
+            }
+            assert!(b.is_empty());
+            kept.push(b.capacity());
+        }
+        assert_eq!(kept.len(), KEPT_BUFFERS - 1);
+        assert!(
+            kept.windows(2).all(|w| w[0] >= w[1]),
+            "largest first: {kept:?}"
+        );
+        assert!(
+            kept.iter().all(|&c| c >= 300),
+            "the smallest were dropped: {kept:?}"
+        );
     }
 
     #[test]

@@ -6,7 +6,8 @@ use candle_nn::VarBuilder;
 
 use super::Features;
 use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
-use super::nchwc;
+use super::nchwc::{self, Buffers, Dims};
+use std::sync::Arc;
 
 const BN_EPS: f64 = 1e-5;
 const EXPANSION: usize = 4;
@@ -68,6 +69,40 @@ impl Bottleneck {
         };
         self.conv3.forward_add_relu(&y, &shortcut)
     }
+
+    /// [`Bottleneck::forward`] on blocked values outside candle: `x`'s buffer and the inner
+    /// maps' go back to `buffers`, the output is written into `out`.
+    fn forward_blocked(
+        &self,
+        (x, dims): (Vec<f32>, Dims),
+        buffers: &Buffers,
+        out: Vec<f32>,
+    ) -> Result<(Vec<f32>, Dims)> {
+        let (y, d) = blocked(&self.conv1)?.run(&x, dims, Act::Relu, None, buffers.take())?;
+        let (z, d) = blocked(&self.conv2)?.run(&y, d, Act::Relu, None, buffers.take())?;
+        buffers.give(y);
+        let shortcut = match &self.downsample {
+            Some(down) => {
+                Some(blocked(down)?.run(&x, dims, Act::Identity, None, buffers.take())?)
+            }
+            None => None,
+        };
+        let residual = shortcut.as_ref().map_or(&x, |(s, _)| s);
+        let y = blocked(&self.conv3)?.run(&z, d, Act::Relu, Some(residual), out)?;
+        buffers.give(z);
+        buffers.give(x);
+        if let Some((s, _)) = shortcut {
+            buffers.give(s);
+        }
+        Ok(y)
+    }
+}
+
+/// The blocked kernel of a layer that [`unit`] built with `blocked`.
+fn blocked(conv: &ConvBn) -> Result<&nchwc::DirectConv> {
+    conv.direct().ok_or_else(|| {
+        candle_core::Error::Msg("resnet50: a layer is not on the blocked layout".into())
+    })
 }
 
 /// A convolution + batch norm, on the blocked layout when `blocked` (writing `border` zeros
@@ -92,9 +127,11 @@ pub struct ResNet50 {
     conv1: ConvBn,
     layers: Vec<Vec<Bottleneck>>,
     fc: Option<candle_nn::Linear>,
-    /// Every convolution runs on NCHWc tensors ([`nchwc`]), the input and the last map are
+    /// Every convolution runs on NCHWc values ([`nchwc`]), the input and the last map are
     /// converted at the ends.
     blocked: bool,
+    /// The blocked path's activations, reused from pass to pass (shared by clones).
+    buffers: Arc<Buffers>,
 }
 
 impl ResNet50 {
@@ -139,35 +176,54 @@ impl ResNet50 {
             layers,
             fc,
             blocked,
+            buffers: Arc::default(),
         })
     }
 
     /// Runs the trunk on a normalised (N, 3, H, W) batch.
     pub fn forward(&self, x: &Tensor) -> Result<Features> {
         conv::check_input(x)?;
-        let mut x = if self.blocked {
-            // The stem reads the planar image with its padding of 3 as a zero border.
-            let x = nchwc::pad_planar(x, 3)?;
-            // Its output is non-negative (ReLU), as the blocked max pool requires.
-            nchwc::max_pool(&self.conv1.forward_act(&x, Act::Relu)?, 3, 2)?
-        } else {
-            let x = self.conv1.forward_act(x, Act::Relu)?;
-            conv::max_pool2d(&x, 3, 2, 1)?
-        };
-        for layer in &self.layers {
-            for block in layer {
-                x = block.forward(&x)?;
-            }
-        }
         if self.blocked {
+            let x = nchwc::map_planar(x, |x, dims| self.trunk_blocked(x, dims))?;
             let pooled = nchwc::global_avg_pool(&x)?;
             return Ok(Features {
                 pooled,
                 map: nchwc::to_nchw(&x)?,
             });
         }
+        let x = self.conv1.forward_act(x, Act::Relu)?;
+        let mut x = conv::max_pool2d(&x, 3, 2, 1)?;
+        for layer in &self.layers {
+            for block in layer {
+                x = block.forward(&x)?;
+            }
+        }
         let pooled = conv::global_avg_pool(&x)?;
         Ok(Features { pooled, map: x })
+    }
+
+    /// The trunk on planar (N, 3, H, W) values, every layer on the blocked layout in buffers
+    /// kept between passes: the last map, blocked, in a buffer of its own.
+    fn trunk_blocked(&self, x: &[f32], dims: Dims) -> Result<(Vec<f32>, Dims)> {
+        let buffers = &*self.buffers;
+        // The stem reads the planar image with its padding of 3 as a zero border.
+        let (padded, d) = nchwc::pad_planar_run(x, dims, 3, buffers.take())?;
+        let (y, d) = blocked(&self.conv1)?.run(&padded, d, Act::Relu, None, buffers.take())?;
+        buffers.give(padded);
+        // The stem's output is non-negative (ReLU), as the blocked max pool requires.
+        let mut x = nchwc::max_pool_run(&y, d, 3, 2, buffers.take())?;
+        buffers.give(y);
+        let blocks: Vec<&Bottleneck> = self.layers.iter().flatten().collect();
+        for (i, block) in blocks.iter().enumerate() {
+            // The last map leaves as a tensor: a buffer of its own size, not a kept one.
+            let out = if i + 1 == blocks.len() {
+                Vec::new()
+            } else {
+                buffers.take()
+            };
+            x = block.forward_blocked(x, buffers, out)?;
+        }
+        Ok(x)
     }
 
     /// ImageNet logits from pooled features, when the checkpoint carries `fc`.
