@@ -202,13 +202,14 @@ impl DirectConv {
     }
 
     /// Runs the layer on contiguous input values of shape `dims` (N, blocks, Hp, Wp), into
-    /// `out` (its values are replaced, its allocation reused): the output and its dims.
+    /// `out` (its values are replaced, its allocation reused, unless the residual is in
+    /// place): the output and its dims.
     pub fn run(
         &self,
         x: &[f32],
         dims: Dims,
         act: Act,
-        residual: Option<&[f32]>,
+        residual: Residual<'_>,
         mut out: Vec<f32>,
     ) -> Result<(Vec<f32>, Dims)> {
         let g = self.g;
@@ -229,11 +230,19 @@ impl DirectConv {
         let (ohp, owp) = (oh + 2 * ob, ow + 2 * ob);
         let out_blocks = g.c_out / LANES;
         let len = n * out_blocks * ohp * owp * LANES;
-        if residual.is_some_and(|r| r.len() != len) {
+        let in_place = matches!(residual, Residual::InPlace);
+        let held = match residual {
+            Residual::None => None,
+            Residual::From(r) => Some(r.len()),
+            Residual::InPlace => Some(out.len()),
+        };
+        if held.is_some_and(|held| held != len) {
             candle_core::bail!("nchwc conv: residual is not the output's shape");
         }
         let out_dims = (n, out_blocks, ohp, owp);
-        out.clear();
+        if !in_place {
+            out.clear();
+        }
         if len == 0 {
             return Ok((out, out_dims));
         }
@@ -247,15 +256,36 @@ impl DirectConv {
             last_read < x.len() && self.weights.len() == blocks * k * k * lanes * out_blocks,
             "nchwc conv: operands out of bounds"
         );
-        // Not zeroed first (the zeroing thread would own every line the other core then
-        // writes, see `sgemm::conv_product`): every element is written by exactly one row below.
-        out.reserve(len);
-        let spare = &mut out.spare_capacity_mut()[..len];
-        #[cfg(test)]
-        spare.fill(std::mem::MaybeUninit::new(f32::NAN));
-        let dst = OutPtr {
-            ptr: spare.as_mut_ptr().cast::<f32>(),
-            len,
+        let (dst, residual) = if in_place {
+            // Each tile reads its residual values just before it overwrites them, and no other
+            // tile reads them: the shortcut's buffer becomes the output without a second
+            // buffer's memory traffic.
+            let dst = OutPtr {
+                ptr: out.as_mut_ptr(),
+                len,
+            };
+            (dst, Some(dst))
+        } else {
+            // Not zeroed first (the zeroing thread would own every line the other core then
+            // writes, see `sgemm::conv_product`): every element is written by exactly one row
+            // below.
+            out.reserve(len);
+            let spare = &mut out.spare_capacity_mut()[..len];
+            #[cfg(test)]
+            spare.fill(std::mem::MaybeUninit::new(f32::NAN));
+            let dst = OutPtr {
+                ptr: spare.as_mut_ptr().cast::<f32>(),
+                len,
+            };
+            // Only ever read through (the `OutPtr` is the rows' shared pointer type).
+            let from = match residual {
+                Residual::From(r) => Some(OutPtr {
+                    ptr: r.as_ptr().cast_mut(),
+                    len,
+                }),
+                _ => None,
+            };
+            (dst, from)
         };
         let groups = g.c_out / (self.group * LANES);
         let rows = Rows {
@@ -282,16 +312,29 @@ impl DirectConv {
         // SAFETY: the units cover every (image, group, output row); each writes its row's
         // interior and left / right border in all blocks of the group, and the units of
         // the first and last rows also the top and bottom border rows: all `len` elements.
+        // (In place, the buffer held `len` values already.)
         unsafe { out.set_len(len) };
         Ok((out, out_dims))
     }
+}
+
+/// What a [`DirectConv`] adds before its activation.
+#[derive(Debug, Clone, Copy)]
+pub enum Residual<'a> {
+    /// Nothing.
+    None,
+    /// Values of the output's shape from another buffer.
+    From(&'a [f32]),
+    /// The values the output buffer holds: the output replaces them.
+    InPlace,
 }
 
 /// Everything one output row needs, validated by `DirectConv::run`.
 struct Rows<'a> {
     conv: &'a DirectConv,
     x: &'a [f32],
-    residual: Option<&'a [f32]>,
+    /// The residual's values, `len` of them like the output's (possibly the output itself).
+    residual: Option<OutPtr>,
     act: Act,
     hp: usize,
     wp: usize,
@@ -366,7 +409,10 @@ impl Rows<'_> {
                 // SAFETY (pointer offsets): inside `out` / `residual`, which have the output's
                 // shape; the tile's stores reach `tile_blocks` blocks x px pixels of this row.
                 let o = unsafe { out.ptr.add(at) };
-                let r = self.residual.map_or(std::ptr::null(), |r| r[at..].as_ptr());
+                // SAFETY (offset): the residual has the output's length.
+                let r = self
+                    .residual
+                    .map_or(std::ptr::null(), |r| unsafe { r.ptr.add(at) }.cast_const());
                 let w = w.wrapping_add(part * tile_blocks * LANES);
                 let bias = bias.wrapping_add(part * tile_blocks * LANES);
                 // Prefetching never faults: past the weights' end it is only wasted.
@@ -580,7 +626,9 @@ impl CustomOp1 for ConvOp<'_> {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, dims) = self.input(s, l)?;
-        let (y, dims) = self.conv.run(x, dims, self.act, None, Vec::new())?;
+        let (y, dims) = self
+            .conv
+            .run(x, dims, self.act, Residual::None, Vec::new())?;
         Ok((CpuStorage::F32(y), blocked_shape(dims)))
     }
 }
@@ -603,7 +651,7 @@ impl CustomOp2 for ConvOp<'_> {
         };
         let (y, dims) = self
             .conv
-            .run(x, dims, self.act, Some(&r[a..b]), Vec::new())?;
+            .run(x, dims, self.act, Residual::From(&r[a..b]), Vec::new())?;
         let shape = blocked_shape(dims);
         if l2.shape() != &shape {
             candle_core::bail!("nchwc: residual {:?} for output {shape:?}", l2.shape());
@@ -945,6 +993,22 @@ mod tests {
             };
             let res = residual.map(|r| from_nchw(&r, ob).unwrap());
             let got = conv.forward(&input, Act::Relu, res.as_ref()).unwrap();
+            if let Some(r) = &res {
+                // The same sum written over the residual's own buffer.
+                let (gd, rd) = (got.dims5().unwrap(), input.dims5().unwrap());
+                let (in_place, dims) = conv
+                    .run(
+                        &input.flatten_all().unwrap().to_vec1().unwrap(),
+                        (rd.0, rd.1, rd.2, rd.3),
+                        Act::Relu,
+                        Residual::InPlace,
+                        r.flatten_all().unwrap().to_vec1().unwrap(),
+                    )
+                    .unwrap();
+                assert_eq!(dims, (gd.0, gd.1, gd.2, gd.3), "case {i}");
+                let separate: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+                assert!(in_place == separate, "case {i}: in place differs");
+            }
             let (_, _, gh, gw, _) = got.dims5().unwrap();
             let (_, _, oh, ow) = want.dims4().unwrap();
             assert_eq!((gh, gw), (oh + 2 * ob, ow + 2 * ob), "case {i}");

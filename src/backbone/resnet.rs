@@ -6,7 +6,7 @@ use candle_nn::VarBuilder;
 
 use super::Features;
 use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
-use super::nchwc::{self, Buffers, Dims};
+use super::nchwc::{self, Buffers, Dims, Residual};
 use std::sync::Arc;
 
 const BN_EPS: f64 = 1e-5;
@@ -71,29 +71,38 @@ impl Bottleneck {
     }
 
     /// [`Bottleneck::forward`] on blocked values outside candle: `x`'s buffer and the inner
-    /// maps' go back to `buffers`, the output is written into `out`.
+    /// maps' go back to `buffers`; the output replaces the shortcut in its buffer, or, with
+    /// `out`, is written there.
     fn forward_blocked(
         &self,
         (x, dims): (Vec<f32>, Dims),
         buffers: &Buffers,
-        out: Vec<f32>,
+        out: Option<Vec<f32>>,
     ) -> Result<(Vec<f32>, Dims)> {
-        let (y, d) = blocked(&self.conv1)?.run(&x, dims, Act::Relu, None, buffers.take())?;
-        let (z, d) = blocked(&self.conv2)?.run(&y, d, Act::Relu, None, buffers.take())?;
+        let none = Residual::None;
+        let (y, d) = blocked(&self.conv1)?.run(&x, dims, Act::Relu, none, buffers.take())?;
+        let (z, d) = blocked(&self.conv2)?.run(&y, d, Act::Relu, none, buffers.take())?;
         buffers.give(y);
         let shortcut = match &self.downsample {
             Some(down) => {
-                Some(blocked(down)?.run(&x, dims, Act::Identity, None, buffers.take())?)
+                let (s, _) = blocked(down)?.run(&x, dims, Act::Identity, none, buffers.take())?;
+                buffers.give(x);
+                s
             }
-            None => None,
+            None => x,
         };
-        let residual = shortcut.as_ref().map_or(&x, |(s, _)| s);
-        let y = blocked(&self.conv3)?.run(&z, d, Act::Relu, Some(residual), out)?;
+        let conv3 = blocked(&self.conv3)?;
+        let y = match out {
+            Some(out) => {
+                let y = conv3.run(&z, d, Act::Relu, Residual::From(&shortcut), out)?;
+                buffers.give(shortcut);
+                y
+            }
+            // The shortcut is not needed after: writing over it spares the memory traffic
+            // of a third map (its cache lines are read for the sum anyway).
+            None => conv3.run(&z, d, Act::Relu, Residual::InPlace, shortcut)?,
+        };
         buffers.give(z);
-        buffers.give(x);
-        if let Some((s, _)) = shortcut {
-            buffers.give(s);
-        }
         Ok(y)
     }
 }
@@ -208,7 +217,8 @@ impl ResNet50 {
         let buffers = &*self.buffers;
         // The stem reads the planar image with its padding of 3 as a zero border.
         let (padded, d) = nchwc::pad_planar_run(x, dims, 3, buffers.take())?;
-        let (y, d) = blocked(&self.conv1)?.run(&padded, d, Act::Relu, None, buffers.take())?;
+        let (y, d) =
+            blocked(&self.conv1)?.run(&padded, d, Act::Relu, Residual::None, buffers.take())?;
         buffers.give(padded);
         // The stem's output is non-negative (ReLU), as the blocked max pool requires.
         let mut x = nchwc::max_pool_run(&y, d, 3, 2, buffers.take())?;
@@ -216,11 +226,7 @@ impl ResNet50 {
         let blocks: Vec<&Bottleneck> = self.layers.iter().flatten().collect();
         for (i, block) in blocks.iter().enumerate() {
             // The last map leaves as a tensor: a buffer of its own size, not a kept one.
-            let out = if i + 1 == blocks.len() {
-                Vec::new()
-            } else {
-                buffers.take()
-            };
+            let out = (i + 1 == blocks.len()).then(Vec::new);
             x = block.forward_blocked(x, buffers, out)?;
         }
         Ok(x)
