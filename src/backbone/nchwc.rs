@@ -302,13 +302,19 @@ impl DirectConv {
             in_blocks: blocks,
         };
         // Rows in (image, group, row) order: a thread's contiguous share keeps one group's
-        // weights hot in its L2 while it sweeps the rows.
-        (0..n * groups * oh).into_par_iter().for_each(|unit| {
-            let (oy, group, image) = (unit % oh, unit / oh % groups, unit / (oh * groups));
-            // SAFETY: `Rows::run` writes only the output rows of (image, group, oy), disjoint
-            // between units, inside the `len` elements bounded above.
-            unsafe { rows.run(image, group, oy, dst) };
-        });
+        // weights hot in its L2 while it sweeps the rows. Split down to single rows: rayon's
+        // default stops at a quarter of the rows, and a thread done early (the other vCPU
+        // slowed by its host) then idled up to 28 rows of a layer; a thief still takes the
+        // far end of the other's share, so the order stays.
+        (0..n * groups * oh)
+            .into_par_iter()
+            .with_max_len(1)
+            .for_each(|unit| {
+                let (oy, group, image) = (unit % oh, unit / oh % groups, unit / (oh * groups));
+                // SAFETY: `Rows::run` writes only the output rows of (image, group, oy), disjoint
+                // between units, inside the `len` elements bounded above.
+                unsafe { rows.run(image, group, oy, dst) };
+            });
         // SAFETY: the units cover every (image, group, output row); each writes its row's
         // interior and left / right border in all blocks of the group, and the units of
         // the first and last rows also the top and bottom border rows: all `len` elements.
