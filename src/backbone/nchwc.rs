@@ -100,15 +100,17 @@ pub struct Buffers(std::sync::Mutex<Vec<Vec<f32>>>);
 const KEPT_BUFFERS: usize = 8;
 
 impl Buffers {
-    /// An empty buffer: the largest kept one (each layer's output fits in a buffer of the
-    /// first stage, the largest maps), or a new one.
-    pub fn take(&self) -> Vec<f32> {
+    /// An empty buffer for `len` values: the one given back last among those that hold them
+    /// (its lines are likeliest still in cache: layer3's maps 10.9-11.3 -> 10.9-11.0 ms at
+    /// batch 1), else the largest kept one (it grows), else a new one.
+    pub fn take(&self, len: usize) -> Vec<f32> {
         let mut kept = self
             .0
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let largest = (0..kept.len()).max_by_key(|&i| kept[i].capacity());
-        largest.map_or_else(Vec::new, |i| kept.swap_remove(i))
+        let recent = (0..kept.len()).rev().find(|&i| kept[i].capacity() >= len);
+        let pick = recent.or_else(|| (0..kept.len()).max_by_key(|&i| kept[i].capacity()));
+        pick.map_or_else(Vec::new, |i| kept.remove(i))
     }
 
     /// Keeps `buffer` for a later [`Buffers::take`] (dropping the smallest beyond a few).
@@ -120,8 +122,10 @@ impl Buffers {
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         kept.push(buffer);
         if kept.len() > KEPT_BUFFERS {
-            kept.sort_unstable_by_key(|b| std::cmp::Reverse(b.capacity()));
-            kept.truncate(KEPT_BUFFERS);
+            // Oldest first, as given back: drop the smallest, keep the order.
+            if let Some(i) = (0..kept.len()).min_by_key(|&i| kept[i].capacity()) {
+                kept.remove(i);
+            }
         }
     }
 }
@@ -186,6 +190,19 @@ impl DirectConv {
         })
     }
 
+    /// Output height and width (without border) for a padded input of `hp` x `wp`.
+    fn out_size(&self, hp: usize, wp: usize) -> (usize, usize) {
+        let (k, s) = (self.g.kernel, self.g.stride);
+        (hp.saturating_sub(k) / s + 1, wp.saturating_sub(k) / s + 1)
+    }
+
+    /// Values of the output, border included, for an input of `dims`.
+    pub fn out_len(&self, (n, _, hp, wp): Dims) -> usize {
+        let (oh, ow) = self.out_size(hp, wp);
+        let ob = self.g.out_border;
+        n * self.g.c_out * (oh + 2 * ob) * (ow + 2 * ob)
+    }
+
     /// The layer's geometry.
     pub fn geometry(&self) -> Geometry {
         self.g
@@ -226,7 +243,7 @@ impl DirectConv {
                 g.pad
             );
         }
-        let (oh, ow) = ((hp - k) / s + 1, (wp - k) / s + 1);
+        let (oh, ow) = self.out_size(hp, wp);
         let (ohp, owp) = (oh + 2 * ob, ow + 2 * ob);
         let out_blocks = g.c_out / LANES;
         let len = n * out_blocks * ohp * owp * LANES;
@@ -1035,10 +1052,10 @@ mod tests {
     }
 
     #[test]
-    fn buffers_hand_out_the_largest_and_keep_a_few() {
+    fn buffers_hand_out_the_last_that_fits_and_keep_a_few() {
         let buffers = Buffers::default();
         assert_eq!(
-            buffers.take().capacity(),
+            buffers.take(10).capacity(),
             0,
             "an empty pool hands out a new buffer"
         );
@@ -1047,22 +1064,31 @@ mod tests {
             b.push(1.0);
             buffers.give(b);
         }
-        let largest = buffers.take();
-        assert!(largest.capacity() >= 1000 && largest.is_empty());
+        // Ten given, eight kept: the two smallest (100 and 200) were dropped.
+        let fits = buffers.take(250);
+        assert!(
+            fits.capacity() >= 1000 && fits.is_empty(),
+            "the last one given fits"
+        );
+        buffers.give(Vec::with_capacity(300));
+        assert!(
+            buffers.take(250).capacity() < 400,
+            "the one given back last, once it fits"
+        );
+        assert!(
+            buffers.take(5000).capacity() >= 900,
+            "none fits: the largest"
+        );
         let mut kept = Vec::new();
         loop {
-            let b = buffers.take();
+            let b = buffers.take(0);
             if b.capacity() == 0 {
                 break;
             }
             assert!(b.is_empty());
             kept.push(b.capacity());
         }
-        assert_eq!(kept.len(), KEPT_BUFFERS - 1);
-        assert!(
-            kept.windows(2).all(|w| w[0] >= w[1]),
-            "largest first: {kept:?}"
-        );
+        assert_eq!(kept.len(), KEPT_BUFFERS - 2);
         assert!(
             kept.iter().all(|&c| c >= 300),
             "the smallest were dropped: {kept:?}"

@@ -79,13 +79,12 @@ impl Bottleneck {
         buffers: &Buffers,
         out: Option<Vec<f32>>,
     ) -> Result<(Vec<f32>, Dims)> {
-        let none = Residual::None;
-        let (y, d) = blocked(&self.conv1)?.run(&x, dims, Act::Relu, none, buffers.take())?;
-        let (z, d) = blocked(&self.conv2)?.run(&y, d, Act::Relu, none, buffers.take())?;
+        let (y, d) = step(&self.conv1, &x, dims, Act::Relu, buffers)?;
+        let (z, d) = step(&self.conv2, &y, d, Act::Relu, buffers)?;
         buffers.give(y);
         let shortcut = match &self.downsample {
             Some(down) => {
-                let (s, _) = blocked(down)?.run(&x, dims, Act::Identity, none, buffers.take())?;
+                let (s, _) = step(down, &x, dims, Act::Identity, buffers)?;
                 buffers.give(x);
                 s
             }
@@ -105,6 +104,24 @@ impl Bottleneck {
         buffers.give(z);
         Ok(y)
     }
+}
+
+/// `act(conv(x))` of a blocked layer into a buffer from `buffers`.
+fn step(
+    conv: &ConvBn,
+    x: &[f32],
+    dims: Dims,
+    act: Act,
+    buffers: &Buffers,
+) -> Result<(Vec<f32>, Dims)> {
+    let conv = blocked(conv)?;
+    conv.run(
+        x,
+        dims,
+        act,
+        Residual::None,
+        buffers.take(conv.out_len(dims)),
+    )
 }
 
 /// The blocked kernel of a layer that [`unit`] built with `blocked`.
@@ -216,12 +233,16 @@ impl ResNet50 {
     fn trunk_blocked(&self, x: &[f32], dims: Dims) -> Result<(Vec<f32>, Dims)> {
         let buffers = &*self.buffers;
         // The stem reads the planar image with its padding of 3 as a zero border.
-        let (padded, d) = nchwc::pad_planar_run(x, dims, 3, buffers.take())?;
-        let (y, d) =
-            blocked(&self.conv1)?.run(&padded, d, Act::Relu, Residual::None, buffers.take())?;
+        let (n, c, h, w) = dims;
+        let padded = buffers.take(n * c * (h + 6) * (w + 6));
+        let (padded, d) = nchwc::pad_planar_run(x, dims, 3, padded)?;
+        let (y, d) = step(&self.conv1, &padded, d, Act::Relu, buffers)?;
         buffers.give(padded);
         // The stem's output is non-negative (ReLU), as the blocked max pool requires.
-        let mut x = nchwc::max_pool_run(&y, d, 3, 2, buffers.take())?;
+        let pooled = |(n, b, h, w): Dims| {
+            n * b * (h.saturating_sub(3) / 2 + 1) * (w.saturating_sub(3) / 2 + 1) * nchwc::LANES
+        };
+        let mut x = nchwc::max_pool_run(&y, d, 3, 2, buffers.take(pooled(d)))?;
         buffers.give(y);
         let blocks: Vec<&Bottleneck> = self.layers.iter().flatten().collect();
         for (i, block) in blocks.iter().enumerate() {
