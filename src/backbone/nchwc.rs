@@ -710,6 +710,12 @@ impl CustomOp1 for MaxPool {
 }
 
 impl MaxPool {
+    /// Output height and width for a padded input of `hp` x `wp`.
+    fn out_size(&self, hp: usize, wp: usize) -> (usize, usize) {
+        let (k, st) = (self.k, self.stride.max(1));
+        (hp.saturating_sub(k) / st + 1, wp.saturating_sub(k) / st + 1)
+    }
+
     /// The pool of a blocked batch of `dims` into `out` (values replaced, allocation reused).
     fn run(&self, x: &[f32], dims: Dims, mut out: Vec<f32>) -> Result<(Vec<f32>, Dims)> {
         let (n, blocks, hp, wp) = dims;
@@ -717,7 +723,7 @@ impl MaxPool {
         if hp < k || wp < k || st == 0 || x.len() != n * blocks * hp * wp * LANES {
             candle_core::bail!("nchwc max pool: window {k} stride {st} on {dims:?}");
         }
-        let (oh, ow) = ((hp - k) / st + 1, (wp - k) / st + 1);
+        let (oh, ow) = self.out_size(hp, wp);
         out.clear();
         out.resize(n * blocks * oh * ow * LANES, 0.0);
         let plane = Plane { ow, wp, k, st };
@@ -811,6 +817,17 @@ pub fn max_pool_run(
     MaxPool { k, stride }.run(x, dims, out)
 }
 
+/// Values of [`max_pool_run`]'s output for an input of `dims`.
+pub fn max_pool_len((n, blocks, hp, wp): Dims, k: usize, stride: usize) -> usize {
+    let (oh, ow) = MaxPool { k, stride }.out_size(hp, wp);
+    n * blocks * oh * ow * LANES
+}
+
+/// Values of [`pad_planar_run`]'s output for an input of `dims`.
+pub fn pad_planar_len((n, c, h, w): Dims, p: usize) -> usize {
+    n * c * (h + 2 * p) * (w + 2 * p)
+}
+
 /// The (N, blocks, Hp, Wp, 16) shape of blocked `dims`.
 fn blocked_shape((n, blocks, h, w): Dims) -> Shape {
     Shape::from((n, blocks, h, w, LANES))
@@ -854,7 +871,7 @@ pub fn pad_planar_run(
     }
     let (hp, wp) = (h + 2 * p, w + 2 * p);
     out.clear();
-    out.resize(n * c * hp * wp, 0.0);
+    out.resize(pad_planar_len(dims, p), 0.0);
     if w > 0 {
         out.par_chunks_mut(hp * wp)
             .zip(x.par_chunks(h * w))

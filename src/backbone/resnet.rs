@@ -233,21 +233,18 @@ impl ResNet50 {
     fn trunk_blocked(&self, x: &[f32], dims: Dims) -> Result<(Vec<f32>, Dims)> {
         let buffers = &*self.buffers;
         // The stem reads the planar image with its padding of 3 as a zero border.
-        let (n, c, h, w) = dims;
-        let padded = buffers.take(n * c * (h + 6) * (w + 6));
+        let padded = buffers.take(nchwc::pad_planar_len(dims, 3));
         let (padded, d) = nchwc::pad_planar_run(x, dims, 3, padded)?;
         let (y, d) = step(&self.conv1, &padded, d, Act::Relu, buffers)?;
         buffers.give(padded);
         // The stem's output is non-negative (ReLU), as the blocked max pool requires.
-        let pooled = |(n, b, h, w): Dims| {
-            n * b * (h.saturating_sub(3) / 2 + 1) * (w.saturating_sub(3) / 2 + 1) * nchwc::LANES
-        };
-        let mut x = nchwc::max_pool_run(&y, d, 3, 2, buffers.take(pooled(d)))?;
+        let pooled = buffers.take(nchwc::max_pool_len(d, 3, 2));
+        let mut x = nchwc::max_pool_run(&y, d, 3, 2, pooled)?;
         buffers.give(y);
-        let blocks: Vec<&Bottleneck> = self.layers.iter().flatten().collect();
-        for (i, block) in blocks.iter().enumerate() {
+        let mut blocks = self.layers.iter().flatten().peekable();
+        while let Some(block) = blocks.next() {
             // The last map leaves as a tensor: a buffer of its own size, not a kept one.
-            let out = (i + 1 == blocks.len()).then(Vec::new);
+            let out = blocks.peek().is_none().then(Vec::new);
             x = block.forward_blocked(x, buffers, out)?;
         }
         Ok(x)
