@@ -408,8 +408,8 @@ enum Weight {
     /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with the bias as a
     /// plain vector.
     Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
-    /// Packed for the blocked-layout kernel: this layer reads and writes NCHWc tensors.
-    Direct(Arc<nchwc::DirectConv>),
+    /// Packed for the blocked-layout kernels: this layer reads and writes NCHWc tensors.
+    Blocked(Arc<nchwc::Conv>),
 }
 
 /// Which kernels the dense convolutions use, from `POSEGNN_KERNELS`.
@@ -419,6 +419,9 @@ enum Kernels {
     Stock,
     /// [`sgemm`] in f32 where the CPU has AVX-512 (`fast`, the default).
     Fast,
+    /// `fast` with ResNet50's 3x3 layers on the direct kernel rather than Winograd (`direct`):
+    /// for comparisons.
+    Direct,
     /// [`sgemm::amx`] in bf16 where the CPU has AMX (`bf16-amx`): faster, the features change
     /// slightly (BENCHMARKS.md measures by how much), never on unless asked.
     Bf16Amx,
@@ -436,8 +439,11 @@ fn kernels() -> Kernels {
             Kernels::Fast
         }
         Ok("fast") | Err(_) => Kernels::Fast,
+        Ok("direct") => Kernels::Direct,
         Ok(other) => {
-            tracing::warn!("POSEGNN_KERNELS={other}: expected fast, bf16-amx or stock; using fast");
+            tracing::warn!(
+                "POSEGNN_KERNELS={other}: expected fast, direct, bf16-amx or stock; using fast"
+            );
             Kernels::Fast
         }
     })
@@ -446,7 +452,7 @@ fn kernels() -> Kernels {
 /// Whether the dense convolutions of ResNet50 run on the blocked layout ([`nchwc`]): the
 /// default `fast` kernels on a CPU with AVX-512.
 pub fn nchwc_enabled() -> bool {
-    kernels() == Kernels::Fast && nchwc::available()
+    matches!(kernels(), Kernels::Fast | Kernels::Direct) && nchwc::available()
 }
 
 /// The (C_out, C_in / groups, k, k) weight with the batch norm folded in, and the (1, C, 1, 1)
@@ -523,7 +529,9 @@ impl ConvBn {
         let packed = match kernels() {
             _ if spec.depthwise || weight.device().is_cuda() => None,
             Kernels::Stock => None,
-            Kernels::Fast => sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1()?, c, k),
+            Kernels::Fast | Kernels::Direct => {
+                sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1()?, c, k)
+            }
             Kernels::Bf16Amx => {
                 sgemm::PackedWeights::bf16_amx(&weight.flatten_all()?.to_vec1()?, c, k)
             }
@@ -562,15 +570,16 @@ impl ConvBn {
             planar: !spec.c_in.is_multiple_of(nchwc::LANES),
             out_border,
         };
-        let direct = nchwc::DirectConv::new(
+        let blocked = nchwc::Conv::new(
             g,
             &weight.flatten_all()?.to_vec1()?,
             bias.flatten_all()?.to_vec1()?,
+            kernels() == Kernels::Fast,
         )
         .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         Ok(Self::with_weight(
             spec,
-            Weight::Direct(Arc::new(direct)),
+            Weight::Blocked(Arc::new(blocked)),
             bias,
         ))
     }
@@ -592,9 +601,9 @@ impl ConvBn {
     }
 
     /// The blocked-layout kernel, when this layer was built by [`ConvBn::nchwc`].
-    pub fn direct(&self) -> Option<&nchwc::DirectConv> {
+    pub fn blocked(&self) -> Option<&nchwc::Conv> {
         match &self.weight {
-            Weight::Direct(direct) => Some(direct),
+            Weight::Blocked(blocked) => Some(blocked),
             _ => None,
         }
     }
@@ -606,7 +615,7 @@ impl ConvBn {
             Weight::Packed(packed) => {
                 return self.packed_forward(packed, x, Act::Relu, Some(shortcut));
             }
-            Weight::Direct(direct) => return direct.forward(x, Act::Relu, Some(shortcut)),
+            Weight::Blocked(blocked) => return blocked.forward(x, Act::Relu, Some(shortcut)),
             Weight::Tensor(_) => {}
         }
         add_relu(self.forward(x)?, shortcut)
@@ -659,7 +668,7 @@ impl ConvBn {
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
         let weight = match &self.weight {
             Weight::Packed(packed) => return self.packed_forward(packed, x, act, None),
-            Weight::Direct(direct) => return direct.forward(x, act, None),
+            Weight::Blocked(blocked) => return blocked.forward(x, act, None),
             Weight::Tensor(w) => w,
         };
         let (_, _, kh, kw) = weight.dims4()?;

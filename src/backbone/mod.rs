@@ -11,6 +11,7 @@ pub mod resnet;
 pub mod sgemm;
 pub mod simd;
 pub mod weights;
+pub mod winograd;
 
 use std::fmt;
 use std::path::Path;

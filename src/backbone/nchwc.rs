@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use super::conv::Act;
 use super::sgemm::OutPtr;
+use super::winograd::Winograd;
 
 /// Channels per block: one 16-lane vector.
 pub const LANES: usize = 16;
@@ -79,6 +80,9 @@ pub struct DirectConv {
     weights: Vec<Lanes>,
     /// Output blocks per group: GROUP, or 2 for large weights (see [`GROUP_BYTES`]).
     group: usize,
+    /// Weight sets, one after the other in `weights`: a batch of `sets` equal runs of images,
+    /// each run convolved with its own set ([`Winograd`]'s 16 products in one layer).
+    sets: usize,
     /// One bias per output channel.
     bias: Vec<f32>,
 }
@@ -130,16 +134,97 @@ impl Buffers {
     }
 }
 
+/// A blocked convolution: the direct kernel, or [`Winograd`] for the 3x3 layers it suits.
+#[derive(Debug, Clone)]
+pub enum Conv {
+    /// [`DirectConv`].
+    Direct(DirectConv),
+    /// [`Winograd`] F(2x2, 3x3).
+    Winograd(Winograd),
+}
+
+/// Above this many weights (c_out x c_in) a 3x3 layer stays direct: its Winograd weights, 16/9
+/// the size, are read from memory on every batch-1 pass (ResNet50's last stage, 512 x 512).
+const WINOGRAD_MAX_WEIGHTS: usize = 256 * 256;
+
+impl Conv {
+    /// Packs a folded (c_out, c_in, k, k) weight and its bias: as [`Winograd`] when `winograd`
+    /// and the layer suits it, else direct.
+    pub fn new(
+        g: Geometry,
+        weight: &[f32],
+        bias: Vec<f32>,
+        winograd: bool,
+    ) -> std::result::Result<Self, Unsupported> {
+        if winograd && Winograd::suits(&g) && g.c_in * g.c_out <= WINOGRAD_MAX_WEIGHTS {
+            return Winograd::new(g, weight, bias).map(Self::Winograd);
+        }
+        DirectConv::new(g, weight, bias).map(Self::Direct)
+    }
+
+    /// The layer's geometry.
+    pub fn geometry(&self) -> Geometry {
+        match self {
+            Self::Direct(c) => c.geometry(),
+            Self::Winograd(c) => c.geometry(),
+        }
+    }
+
+    /// Values of the output, border included, for an input of `dims`.
+    pub fn out_len(&self, dims: Dims) -> usize {
+        match self {
+            Self::Direct(c) => c.out_len(dims),
+            Self::Winograd(c) => c.out_len(dims),
+        }
+    }
+
+    /// [`DirectConv::run`] or [`Winograd::run`] (whose scratch maps come from `buffers`).
+    pub fn run(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        act: Act,
+        residual: Residual<'_>,
+        out: Vec<f32>,
+        buffers: &Buffers,
+    ) -> Result<(Vec<f32>, Dims)> {
+        match self {
+            Self::Direct(c) => c.run(x, dims, act, residual, out),
+            Self::Winograd(c) => c.run(x, dims, act, residual, out, buffers),
+        }
+    }
+
+    /// `act(conv(x) + bias (+ residual))` on a blocked (or, for the stem, planar) batch.
+    pub fn forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
+        let op = ConvOp { conv: self, act };
+        let x = x.contiguous()?;
+        match residual {
+            Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &op),
+            None => x.apply_op1_no_bwd(&op),
+        }
+    }
+}
+
 /// Why a convolution cannot run on the blocked kernel.
 #[derive(Debug, thiserror::Error)]
 #[error("nchwc: {0}")]
-pub struct Unsupported(String);
+pub struct Unsupported(pub(super) String);
 
 impl DirectConv {
     /// Packs a folded (c_out, c_in, k, k) weight and its bias.
     pub fn new(
         g: Geometry,
         weight: &[f32],
+        bias: Vec<f32>,
+    ) -> std::result::Result<Self, Unsupported> {
+        Self::with_sets(g, &[weight], bias)
+    }
+
+    /// Packs several (c_out, c_in, k, k) weights sharing one bias: the batch given to
+    /// [`DirectConv::run`] is then `weights.len()` runs of images, one per weight set.
+    pub fn with_sets(
+        g: Geometry,
+        sets: &[&[f32]],
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
         let (lanes, k) = (g.lanes(), g.kernel);
@@ -159,17 +244,36 @@ impl DirectConv {
                 g.stride, g.pad
             )));
         }
-        if weight.len() != g.c_out * g.c_in * k * k || bias.len() != g.c_out {
+        let per_set = g.c_out * g.c_in * k * k;
+        if sets.is_empty() || sets.iter().any(|w| w.len() != per_set) || bias.len() != g.c_out {
             return Err(Unsupported(format!(
-                "{} weights and {} biases for {g:?}",
-                weight.len(),
+                "{:?} weights and {} biases for {g:?}",
+                sets.iter().map(|w| w.len()).collect::<Vec<_>>(),
                 bias.len()
             )));
         }
         let blocks = g.c_in / lanes;
         let per_group = g.c_in * k * k * GROUP * LANES * std::mem::size_of::<f32>();
         let gb = if per_group > GROUP_BYTES { 2 } else { GROUP };
-        let mut weights = vec![Lanes([0.0; LANES]); g.c_out / LANES * blocks * k * k * lanes];
+        let vectors = g.c_out / LANES * blocks * k * k * lanes;
+        let mut weights = vec![Lanes([0.0; LANES]); sets.len() * vectors];
+        for (set, weight) in sets.iter().enumerate() {
+            let packed = &mut weights[set * vectors..(set + 1) * vectors];
+            Self::pack(g, gb, weight, packed);
+        }
+        Ok(Self {
+            g,
+            weights,
+            group: gb,
+            sets: sets.len(),
+            bias,
+        })
+    }
+
+    /// One weight set in the kernel's order, `gb` output blocks per group.
+    fn pack(g: Geometry, gb: usize, weight: &[f32], weights: &mut [Lanes]) {
+        let (lanes, k) = (g.lanes(), g.kernel);
+        let blocks = g.c_in / lanes;
         for co in 0..g.c_out {
             let (group, f, lane) = (co / (gb * LANES), co / LANES % gb, co % LANES);
             for ci in 0..g.c_in {
@@ -182,12 +286,6 @@ impl DirectConv {
                 }
             }
         }
-        Ok(Self {
-            g,
-            weights,
-            group: gb,
-            bias,
-        })
     }
 
     /// Output height and width (without border) for a padded input of `hp` x `wp`.
@@ -208,16 +306,6 @@ impl DirectConv {
         self.g
     }
 
-    /// `act(conv(x) + bias (+ residual))` on a blocked (or, for the stem, planar) batch.
-    pub fn forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
-        let op = ConvOp { conv: self, act };
-        let x = x.contiguous()?;
-        match residual {
-            Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &op),
-            None => x.apply_op1_no_bwd(&op),
-        }
-    }
-
     /// Runs the layer on contiguous input values of shape `dims` (N, blocks, Hp, Wp), into
     /// `out` (its values are replaced, its allocation reused, unless the residual is in
     /// place): the output and its dims.
@@ -233,8 +321,14 @@ impl DirectConv {
         let lanes = g.lanes();
         let (n, blocks, hp, wp) = dims;
         let (k, s, ob) = (g.kernel, g.stride, g.out_border);
-        if blocks * lanes != g.c_in || x.len() != n * blocks * hp * wp * lanes {
-            candle_core::bail!("nchwc conv: input {dims:?} x {lanes} for {g:?}");
+        if blocks * lanes != g.c_in
+            || x.len() != n * blocks * hp * wp * lanes
+            || !n.is_multiple_of(self.sets)
+        {
+            candle_core::bail!(
+                "nchwc conv: input {dims:?} x {lanes} for {g:?} ({} weight sets)",
+                self.sets
+            );
         }
         // The border is the padding: an input smaller than it, or than one window, is refused.
         if hp < k.max(2 * g.pad + 1) || wp < k.max(2 * g.pad + 1) {
@@ -270,7 +364,8 @@ impl DirectConv {
             + lanes
             - 1;
         assert!(
-            last_read < x.len() && self.weights.len() == blocks * k * k * lanes * out_blocks,
+            last_read < x.len()
+                && self.weights.len() == self.sets * blocks * k * k * lanes * out_blocks,
             "nchwc conv: operands out of bounds"
         );
         let (dst, residual) = if in_place {
@@ -317,6 +412,7 @@ impl DirectConv {
             ohp,
             owp,
             in_blocks: blocks,
+            images_per_set: n / self.sets,
         };
         // Rows in (image, group, row) order: a thread's contiguous share keeps one group's
         // weights hot in its L2 while it sweeps the rows. Split down to single rows: rayon's
@@ -338,6 +434,88 @@ impl DirectConv {
         // (In place, the buffer held `len` values already.)
         unsafe { out.set_len(len) };
         Ok((out, out_dims))
+    }
+}
+
+impl DirectConv {
+    /// Whether the weights are packed in groups of 4 blocks, as [`DirectConv::products`] needs.
+    pub(super) fn has_full_groups(&self) -> bool {
+        self.group == GROUP
+    }
+
+    /// The 1x1 products of every weight set for the output blocks of `groups` (groups of 4), on
+    /// one thread: `x` holds sets x input blocks x `px` pixels (16 lanes each), `out` receives
+    /// sets x those output blocks x `px` pixels, without bias or activation. [`Winograd`]'s middle step, on a chunk of tiles that stays in this
+    /// core's L2; while one group of weights runs, the next (of this set or the next) is
+    /// prefetched, since at batch 1 each group serves only a few tiles.
+    ///
+    /// # Safety
+    /// `x` is readable and `out` writable for those values; no other thread writes `out`.
+    pub(super) unsafe fn products(
+        &self,
+        x: *const f32,
+        px: usize,
+        out: *mut f32,
+        part: std::ops::Range<usize>,
+    ) {
+        let g = &self.g;
+        let (ib, gb) = (g.c_in / LANES, self.group);
+        let groups = g.c_out / LANES / gb;
+        assert!(
+            g.kernel == 1 && !g.planar && gb == GROUP && px > 0 && part.end <= groups,
+            "nchwc: products of {g:?}, groups {part:?} of {gb}"
+        );
+        let ob = part.len() * gb;
+        // Vectors of one group's weights (1x1, 16 lanes): 64-byte lines.
+        let per_group = ib * LANES * gb;
+        assert!(self.weights.len() == self.sets * groups * per_group);
+        let steps = self.sets * part.len();
+        // Step i's weights: set i / (groups in the part), the part's group i % that.
+        let at = |step: usize| step / part.len() * groups + part.start + step % part.len();
+        let weights = self.weights.as_ptr().cast::<f32>();
+        let tiles = px.div_ceil(PX);
+        let geo = Tile {
+            blocks: ib,
+            block_stride: px * LANES,
+            row_stride: px * LANES,
+            px_stride: LANES,
+            kernel: 1,
+            w_step: gb * LANES,
+            prefetch_per_tap: per_group.div_ceil(tiles * ib),
+            plane_out: px * LANES,
+            act: Act::Identity,
+        };
+        let bias = self.bias.as_ptr();
+        for step in 0..steps {
+            let (set, group) = (step / part.len(), step % part.len());
+            // SAFETY (offsets): inside the weights (asserted), `x` and `out` (the caller's).
+            let w = unsafe { weights.add(at(step) * per_group * LANES) };
+            let next = weights.wrapping_add(at((step + 1) % steps) * per_group * LANES);
+            let x = unsafe { x.add(set * ib * px * LANES) };
+            let o = unsafe { out.add((set * ob + group * gb) * px * LANES) };
+            let bias = bias.wrapping_add((part.start + group) * gb * LANES);
+            let mut p0 = 0;
+            for t in 0..tiles {
+                let n = px * (t + 1) / tiles - px * t / tiles;
+                let (x, o) = unsafe { (x.add(p0 * LANES), o.add(p0 * LANES)) };
+                // Prefetching never faults: past the weights' end it is only wasted.
+                let pf = next.wrapping_add(t * ib * geo.prefetch_per_tap * LANES);
+                let r = std::ptr::null();
+                // SAFETY: AVX-512 was checked when the weights were packed; a tile reads `ib`
+                // blocks of n pixels of this set and writes gb blocks of n pixels of `out`.
+                unsafe {
+                    match n {
+                        6 => tile::<6, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                        5 => tile::<5, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                        4 => tile::<4, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                        3 => tile::<3, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                        2 => tile::<2, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                        _ => tile::<1, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                    }
+                }
+                p0 += n;
+            }
+        }
     }
 }
 
@@ -366,6 +544,8 @@ struct Rows<'a> {
     ohp: usize,
     owp: usize,
     in_blocks: usize,
+    /// Consecutive images convolved with one weight set.
+    images_per_set: usize,
 }
 
 impl Rows<'_> {
@@ -384,8 +564,11 @@ impl Rows<'_> {
         let x_row = (image * self.in_blocks * self.hp + oy * s) * self.wp * l;
         let out_row = first_block * plane_out + ((oy + ob) * self.owp + ob) * LANES;
         let per_group = self.in_blocks * k * k * l * gb;
-        let weights = self.conv.weights.as_ptr().cast::<f32>();
-        let w = self.conv.weights[group * per_group..]
+        let set = image / self.images_per_set;
+        let weights = self.conv.weights[set * groups * per_group..]
+            .as_ptr()
+            .cast::<f32>();
+        let w = self.conv.weights[(set * groups + group) * per_group..]
             .as_ptr()
             .cast::<f32>();
         let bias = self.conv.bias[group * gb * LANES..].as_ptr();
@@ -617,16 +800,16 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     unreachable!("DirectConv cannot be built without AVX-512")
 }
 
-/// A [`DirectConv`] as a candle op: one input, or two with the residual.
+/// A [`Conv`] as a candle op: one input, or two with the residual.
 struct ConvOp<'a> {
-    conv: &'a DirectConv,
+    conv: &'a Conv,
     act: Act,
 }
 
 impl ConvOp<'_> {
     /// The input's values and (N, blocks, Hp, Wp).
     fn input<'s>(&self, s: &'s CpuStorage, l: &Layout) -> Result<(&'s [f32], Dims)> {
-        let dims = if self.conv.g.planar {
+        let dims = if self.conv.geometry().planar {
             l.shape().dims4()?
         } else {
             let (n, b, h, w, lanes) = l.shape().dims5()?;
@@ -649,9 +832,10 @@ impl CustomOp1 for ConvOp<'_> {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, dims) = self.input(s, l)?;
+        let buffers = Buffers::default();
         let (y, dims) = self
             .conv
-            .run(x, dims, self.act, Residual::None, Vec::new())?;
+            .run(x, dims, self.act, Residual::None, Vec::new(), &buffers)?;
         Ok((CpuStorage::F32(y), blocked_shape(dims)))
     }
 }
@@ -672,9 +856,15 @@ impl CustomOp2 for ConvOp<'_> {
         let (CpuStorage::F32(r), Some((a, b))) = (s2, l2.contiguous_offsets()) else {
             candle_core::bail!("nchwc: the residual must be contiguous f32");
         };
-        let (y, dims) = self
-            .conv
-            .run(x, dims, self.act, Residual::From(&r[a..b]), Vec::new())?;
+        let buffers = Buffers::default();
+        let (y, dims) = self.conv.run(
+            x,
+            dims,
+            self.act,
+            Residual::From(&r[a..b]),
+            Vec::new(),
+            &buffers,
+        )?;
         let shape = blocked_shape(dims);
         if l2.shape() != &shape {
             candle_core::bail!("nchwc: residual {:?} for output {shape:?}", l2.shape());
@@ -1006,12 +1196,14 @@ mod tests {
             };
             let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, k, k), &dev).unwrap();
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
-            let conv = DirectConv::new(
-                g,
-                &weight.flatten_all().unwrap().to_vec1().unwrap(),
-                bias.to_vec1().unwrap(),
-            )
-            .unwrap();
+            let conv = Conv::Direct(
+                DirectConv::new(
+                    g,
+                    &weight.flatten_all().unwrap().to_vec1().unwrap(),
+                    bias.to_vec1().unwrap(),
+                )
+                .unwrap(),
+            );
             let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
             let mut want = x
                 .conv2d(&weight, pad, s, 1, 1)
@@ -1043,6 +1235,7 @@ mod tests {
                         Act::Relu,
                         Residual::InPlace,
                         r.flatten_all().unwrap().to_vec1().unwrap(),
+                        &Buffers::default(),
                     )
                     .unwrap();
                 assert_eq!(dims, (gd.0, gd.1, gd.2, gd.3), "case {i}");
@@ -1157,7 +1350,7 @@ mod tests {
         };
         assert!(DirectConv::new(g, &[0.0; 16 * 48], vec![0.0; 48]).is_err());
         let g = Geometry { c_out: 64, ..g };
-        let conv = DirectConv::new(g, &[0.0; 16 * 64], vec![0.0; 64]).unwrap();
+        let conv = Conv::Direct(DirectConv::new(g, &[0.0; 16 * 64], vec![0.0; 64]).unwrap());
         let dev = Device::Cpu;
         let wrong = Tensor::zeros((1, 2, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
         assert!(conv.forward(&wrong, Act::Relu, None).is_err());
@@ -1249,6 +1442,7 @@ mod speed {
             (256, 64, 1, 1, 0, 56),
             (64, 256, 1, 1, 0, 56),
             (64, 64, 3, 1, 1, 56),
+            (128, 128, 3, 1, 1, 28),
             (256, 256, 3, 1, 1, 14),
             (1024, 256, 1, 1, 0, 14),
             (512, 512, 3, 1, 1, 7),
@@ -1269,33 +1463,50 @@ mod speed {
                 out_border: 0,
             };
             let w = vec![0.01f32; c_out * c_in * k * k];
-            let conv = DirectConv::new(g, &w, vec![0.0; c_out]).unwrap();
             let x = from_nchw(
                 &Tensor::ones((1, c_in, h, h), candle_core::DType::F32, &dev).unwrap(),
                 pad,
             )
             .unwrap();
+            let (d, x) = (
+                x.dims5().unwrap(),
+                x.flatten_all().unwrap().to_vec1().unwrap(),
+            );
+            let dims = (d.0, d.1, d.2, d.3);
             let flops = 2.0 * (c_out * c_in * k * k * h * h / (s * s)) as f64;
-            let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{h}:");
-            for threads in [1, 2] {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap();
-                // The fastest of many single passes: this machine's noise only ever adds time.
-                let mut best = f64::MAX;
-                for _ in 0..(4e9 / flops) as usize + 20 {
-                    let t = std::time::Instant::now();
-                    pool.install(|| conv.forward(&x, Act::Relu, None).unwrap());
-                    best = best.min(t.elapsed().as_secs_f64());
+            for winograd in [false, true] {
+                let conv = Conv::new(g, &w, vec![0.0; c_out], winograd).unwrap();
+                if winograd && matches!(conv, Conv::Direct(_)) {
+                    continue;
                 }
-                line += &format!(
-                    " {threads}T {:.0} GF/s ({:.0} us)",
-                    flops / best / 1e9,
-                    best * 1e6
-                );
+                let kind = if winograd { "winograd" } else { "direct" };
+                let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{h} {kind}:");
+                let buffers = Buffers::default();
+                for threads in [1, 2] {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    // The fastest of many single passes: this machine's noise only ever adds time.
+                    let mut best = f64::MAX;
+                    for _ in 0..(4e9 / flops) as usize + 20 {
+                        let t = std::time::Instant::now();
+                        let out = buffers.take(conv.out_len(dims));
+                        let (out, _) = pool.install(|| {
+                            conv.run(&x, dims, Act::Relu, Residual::None, out, &buffers)
+                                .unwrap()
+                        });
+                        best = best.min(t.elapsed().as_secs_f64());
+                        buffers.give(out);
+                    }
+                    line += &format!(
+                        " {threads}T {:.0} GF/s ({:.0} us)",
+                        flops / best / 1e9,
+                        best * 1e6
+                    );
+                }
+                println!("{line}");
             }
-            println!("{line}");
         }
     }
 }

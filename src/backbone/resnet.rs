@@ -93,13 +93,13 @@ impl Bottleneck {
         let conv3 = blocked(&self.conv3)?;
         let y = match out {
             Some(out) => {
-                let y = conv3.run(&z, d, Act::Relu, Residual::From(&shortcut), out)?;
+                let y = conv3.run(&z, d, Act::Relu, Residual::From(&shortcut), out, buffers)?;
                 buffers.give(shortcut);
                 y
             }
             // The shortcut is not needed after: writing over it spares the memory traffic
             // of a third map (its cache lines are read for the sum anyway).
-            None => conv3.run(&z, d, Act::Relu, Residual::InPlace, shortcut)?,
+            None => conv3.run(&z, d, Act::Relu, Residual::InPlace, shortcut, buffers)?,
         };
         buffers.give(z);
         Ok(y)
@@ -121,12 +121,13 @@ fn step(
         act,
         Residual::None,
         buffers.take(conv.out_len(dims)),
+        buffers,
     )
 }
 
 /// The blocked kernel of a layer that [`unit`] built with `blocked`.
-fn blocked(conv: &ConvBn) -> Result<&nchwc::DirectConv> {
-    conv.direct().ok_or_else(|| {
+fn blocked(conv: &ConvBn) -> Result<&nchwc::Conv> {
+    conv.blocked().ok_or_else(|| {
         candle_core::Error::Msg("resnet50: a layer is not on the blocked layout".into())
     })
 }

@@ -1,0 +1,732 @@
+//! Winograd F(2x2, 3x3) on the NCHWc layout: ResNet50's stride-1 3x3 convolutions with 2.25x
+//! fewer multiplications than the direct kernel.
+//!
+//! Every 4x4 input tile d (tiles overlap by 2) becomes V = Bt d B and every 3x3 filter g, once at
+//! load, U = G g Gt; a 2x2 output tile is At (sum over input channels of U * V) A. The sum over
+//! channels of each of the 16 element-wise products is a 1x1 convolution over the tiles, so the
+//! 16 of them run as one [`DirectConv`] with a weight set per transform point: the same blocked
+//! kernel, on (16 N, C/16, 1, tiles) maps. Only the two transforms are new code.
+//!
+//! The direct kernel already runs these layers near the core's peak (BENCHMARKS.md, issue 5), so
+//! fewer multiplications is what is left to gain; the price is the transformed maps' memory
+//! traffic (4x the input's size) and weights 16/9 the size, which is why ResNet50's last stage
+//! (7x7 maps, 9.4 MB per layer read at batch 1) stays direct.
+
+use rayon::prelude::*;
+
+use super::conv::Act;
+use super::nchwc::{Buffers, Dims, DirectConv, Geometry, LANES, Residual, Unsupported};
+use super::sgemm::OutPtr;
+
+/// Points of a transformed tile (4 x 4).
+const POINTS: usize = 16;
+
+/// A stride-1, padding-1 3x3 convolution with its batch norm folded in, as Winograd F(2x2, 3x3).
+#[derive(Debug, Clone)]
+pub struct Winograd {
+    g: Geometry,
+    /// U = G g Gt of every (c_out, c_in) filter: point p's matrix is weight set p of a 1x1
+    /// convolution without bias.
+    products: DirectConv,
+    /// One bias per output channel, added after the output transform.
+    bias: Vec<f32>,
+}
+
+/// Each unit's transformed input and output together stay below this, to sit in its core's L2
+/// (2 MB per core here) beside the weights streaming through: ResNet50's 14x14 layer at batch 1
+/// is then one chunk per half of its output channels (1.2 MB), each thread reading half of its
+/// weights (at 1 MB it was two chunks of each half, and layer3 took 9.7 rather than 9.2 ms).
+const CHUNK_BYTES: usize = 5 << 18;
+/// Transformed weights above this are split between threads by output channels rather than by
+/// tiles (each thread then reads its share of them, not all): ResNet50's 14x14 layers, 4 MB.
+const PART_BYTES: usize = 2 << 20;
+/// Output blocks per group of the products' weights.
+const GROUP: usize = 4;
+
+impl Winograd {
+    /// Whether `g` has a Winograd form here: a blocked 3x3 convolution of stride 1, padding 1.
+    pub fn suits(g: &Geometry) -> bool {
+        g.kernel == 3 && g.stride == 1 && g.pad == 1 && !g.planar
+    }
+
+    /// Transforms a folded (c_out, c_in, 3, 3) weight and keeps its bias.
+    pub fn new(g: Geometry, weight: &[f32], bias: Vec<f32>) -> Result<Self, Unsupported> {
+        if !Self::suits(&g) {
+            return Err(Unsupported(format!(
+                "winograd: no F(2x2, 3x3) form for {g:?}"
+            )));
+        }
+        if weight.len() != g.c_out * g.c_in * 9 || bias.len() != g.c_out {
+            return Err(Unsupported(format!(
+                "winograd: {} weights and {} biases for {g:?}",
+                weight.len(),
+                bias.len()
+            )));
+        }
+        let mut sets = vec![vec![0f32; g.c_out * g.c_in]; POINTS];
+        for (at, filter) in weight.chunks_exact(9).enumerate() {
+            let u = transform_filter(filter);
+            for (set, &v) in sets.iter_mut().zip(&u) {
+                set[at] = v;
+            }
+        }
+        let sets: Vec<&[f32]> = sets.iter().map(Vec::as_slice).collect();
+        let product = Geometry {
+            kernel: 1,
+            pad: 0,
+            out_border: 0,
+            ..g
+        };
+        let products = DirectConv::with_sets(product, &sets, vec![0.0; g.c_out])?;
+        if !products.has_full_groups() {
+            return Err(Unsupported(format!(
+                "winograd: {g:?} has too many channels"
+            )));
+        }
+        Ok(Self { g, products, bias })
+    }
+
+    /// The layer's geometry.
+    pub fn geometry(&self) -> Geometry {
+        self.g
+    }
+
+    /// Values of the output, border included, for an input of `dims`.
+    pub fn out_len(&self, (n, _, hp, wp): Dims) -> usize {
+        let ob = self.g.out_border;
+        n * self.g.c_out * (hp.saturating_sub(2) + 2 * ob) * (wp.saturating_sub(2) + 2 * ob)
+    }
+
+    /// Runs the layer on blocked input values of shape `dims` (N, C/16, H + 2, W + 2), into
+    /// `out` like [`DirectConv::run`]; the transformed tiles live in scratch from `buffers`.
+    ///
+    /// Each image's tiles are cut into chunks, and one thread takes a chunk through all three
+    /// steps: its transformed input and products never leave that core's L2 (three passes over
+    /// the layer, each split between the threads, cost more than the multiplications saved:
+    /// ResNet50's 56x56 layer took 1.2-1.5 ms that way against the direct kernel's 0.9).
+    pub fn run(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        act: Act,
+        residual: Residual<'_>,
+        mut out: Vec<f32>,
+        buffers: &Buffers,
+    ) -> candle_core::Result<(Vec<f32>, Dims)> {
+        let g = self.g;
+        let (n, blocks, hp, wp) = dims;
+        if blocks * LANES != g.c_in || x.len() != n * blocks * hp * wp * LANES || hp < 3 || wp < 3 {
+            candle_core::bail!("winograd: input {dims:?} for {g:?}");
+        }
+        let (h, w) = (hp - 2, wp - 2);
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let ob = g.out_border;
+        let out_blocks = g.c_out / LANES;
+        let len = self.out_len(dims);
+        let in_place = matches!(residual, Residual::InPlace);
+        let held = match residual {
+            Residual::None => None,
+            Residual::From(r) => Some(r.len()),
+            Residual::InPlace => Some(out.len()),
+        };
+        if held.is_some_and(|held| held != len) {
+            candle_core::bail!("winograd: residual is not the output's shape");
+        }
+        let out_dims = (n, out_blocks, h + 2 * ob, w + 2 * ob);
+        if !in_place {
+            out.clear();
+            out.reserve(len);
+        }
+        // Units of equal size, enough of them to keep every thread busy: an image's output
+        // blocks in `parts` (large weights), its tiles in `chunks`.
+        let t = th * tw;
+        let threads = rayon::current_num_threads().max(1);
+        let groups = out_blocks / GROUP;
+        let weight_bytes = POINTS * g.c_in * g.c_out * size_of::<f32>();
+        let parts = if weight_bytes > PART_BYTES {
+            let want = threads.div_ceil(n);
+            (1..=want.min(groups))
+                .rev()
+                .find(|p| groups.is_multiple_of(*p))
+                .unwrap_or(1)
+        } else {
+            1
+        };
+        let part_blocks = out_blocks / parts;
+        let per_tile = POINTS * (blocks + part_blocks) * LANES * size_of::<f32>();
+        let most = (CHUNK_BYTES / per_tile).max(1);
+        let mut chunks = t.div_ceil(most);
+        while !(n * chunks * parts).is_multiple_of(threads) && chunks < t {
+            chunks += 1;
+        }
+        let tc = t.div_ceil(chunks);
+        let (v_unit, m_unit) = (
+            POINTS * blocks * tc * LANES,
+            POINTS * part_blocks * tc * LANES,
+        );
+        let units = n * chunks * parts;
+        let mut v = buffers.take(units * v_unit);
+        let mut m = buffers.take(units * m_unit);
+        v.reserve(units * v_unit);
+        m.reserve(units * m_unit);
+        let scratch = (
+            OutPtr {
+                ptr: v.spare_capacity_mut().as_mut_ptr().cast::<f32>(),
+                len: units * v_unit,
+            },
+            OutPtr {
+                ptr: m.spare_capacity_mut().as_mut_ptr().cast::<f32>(),
+                len: units * m_unit,
+            },
+        );
+        let dst = OutPtr {
+            ptr: if in_place {
+                out.as_mut_ptr()
+            } else {
+                out.spare_capacity_mut().as_mut_ptr().cast::<f32>()
+            },
+            len,
+        };
+        let residual = match residual {
+            Residual::None => None,
+            Residual::From(r) => Some(r.as_ptr()),
+            Residual::InPlace => Some(dst.ptr.cast_const()),
+        };
+        let job = Job {
+            conv: self,
+            x,
+            blocks,
+            out_blocks,
+            hp,
+            wp,
+            h,
+            w,
+            th,
+            tw,
+            ob,
+            act,
+            residual: residual.map(|ptr| OutPtr {
+                ptr: ptr.cast_mut(),
+                len,
+            }),
+        };
+        // Unit u's part of a scratch buffer (a function of the whole `OutPtr`, which is `Sync`,
+        // where a closure would capture its bare pointer).
+        let region = |all: &OutPtr, u: usize, len: usize| OutPtr {
+            ptr: all.ptr.wrapping_add(u * len),
+            len,
+        };
+        (0..units).into_par_iter().with_max_len(1).for_each(|u| {
+            let (image, part, c) = (u / (chunks * parts), u / chunks % parts, u % chunks);
+            let (t0, t1) = (t * c / chunks, t * (c + 1) / chunks);
+            let groups = part * groups / parts..(part + 1) * groups / parts;
+            let (v, m) = (region(&scratch.0, u, v_unit), region(&scratch.1, u, m_unit));
+            // SAFETY: unit u alone uses its scratch regions (inside the buffers: u < units) and
+            // writes the output pixels of tiles t0..t1 of its image, plus the border beside
+            // them; the chunks of an image partition its tiles.
+            unsafe { job.chunk(image, t0..t1, groups, v, m, dst) };
+        });
+        // SAFETY: the units' tiles cover every output pixel of every block and image, and the
+        // border is written beside the first and last tile of each tile row and above / below
+        // the first / last tile. (In place, the buffer held `len` values already.)
+        unsafe { out.set_len(len) };
+        buffers.give(v);
+        buffers.give(m);
+        Ok((out, out_dims))
+    }
+}
+
+/// U = G g Gt for one 3x3 filter (row-major), in f64 before rounding: point (i, j) at 4 i + j.
+fn transform_filter(g: &[f32]) -> [f32; POINTS] {
+    // G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]].
+    let gm = |r: [f64; 3]| {
+        [
+            r[0],
+            (r[0] + r[1] + r[2]) / 2.0,
+            (r[0] - r[1] + r[2]) / 2.0,
+            r[2],
+        ]
+    };
+    let f = |i: usize| f64::from(g[i]);
+    // G g: the columns of g through G, as 4 rows of 3.
+    let cols: [[f64; 4]; 3] = std::array::from_fn(|c| gm([f(c), f(3 + c), f(6 + c)]));
+    let mut u = [0f32; POINTS];
+    for i in 0..4 {
+        let row = gm([cols[0][i], cols[1][i], cols[2][i]]);
+        for j in 0..4 {
+            u[4 * i + j] = row[j] as f32;
+        }
+    }
+    u
+}
+
+/// One layer's operands and shape, validated by [`Winograd::run`].
+struct Job<'a> {
+    conv: &'a Winograd,
+    x: &'a [f32],
+    blocks: usize,
+    out_blocks: usize,
+    /// The input's rows and columns, border included.
+    hp: usize,
+    wp: usize,
+    /// The output's, without border.
+    h: usize,
+    w: usize,
+    th: usize,
+    tw: usize,
+    ob: usize,
+    act: Act,
+    /// The residual's values (possibly the output buffer itself), the output's length.
+    residual: Option<OutPtr>,
+}
+
+impl Job<'_> {
+    /// Tiles `tiles` of `image` for the output blocks of `groups` (of 4): input transform into
+    /// `v`, products into `m`, output transform into `out`.
+    ///
+    /// # Safety
+    /// `v` and `m` hold this chunk's 16 x blocks x tiles x 16 values each (input and output
+    /// blocks), `out` the whole output; no other thread touches them there.
+    unsafe fn chunk(
+        &self,
+        image: usize,
+        tiles: std::ops::Range<usize>,
+        groups: std::ops::Range<usize>,
+        v: OutPtr,
+        m: OutPtr,
+        out: OutPtr,
+    ) {
+        let (t0, t1, tc) = (tiles.start, tiles.end, tiles.len());
+        let blocks_out = groups.start * GROUP..groups.end * GROUP;
+        let part_blocks = blocks_out.len();
+        let plane_in = self.hp * self.wp * LANES;
+        let (owp, ohp) = (self.w + 2 * self.ob, self.h + 2 * self.ob);
+        let plane_out = ohp * owp * LANES;
+        let x = &self.x[image * self.blocks * plane_in..][..self.blocks * plane_in];
+        assert!(
+            t1 <= self.th * self.tw
+                && blocks_out.end <= self.out_blocks
+                && POINTS * self.blocks * tc * LANES <= v.len
+                && POINTS * part_blocks * tc * LANES <= m.len
+                && (image + 1) * self.out_blocks * plane_out <= out.len,
+            "winograd: chunk out of bounds"
+        );
+        let tiles = Tiles {
+            t0,
+            tc,
+            tw: self.tw,
+            hp: self.hp,
+            wp: self.wp,
+            h: self.h,
+            w: self.w,
+        };
+        // SAFETY: AVX-512F was checked when the products were packed; each step reads and
+        // writes inside the regions asserted above (the transforms skip rows and columns past
+        // the maps).
+        unsafe {
+            for b in 0..self.blocks {
+                let point_stride = self.blocks * tc * LANES;
+                input_tiles(
+                    &tiles,
+                    x.as_ptr().add(b * plane_in),
+                    v.ptr.add(b * tc * LANES),
+                    point_stride,
+                );
+            }
+            self.conv.products.products(v.ptr, tc, m.ptr, groups);
+            let base = image * self.out_blocks * plane_out + (self.ob * owp + self.ob) * LANES;
+            for (local, b) in blocks_out.clone().enumerate() {
+                let at = base + b * plane_out;
+                output_tiles(
+                    &tiles,
+                    m.ptr.add(local * tc * LANES),
+                    part_blocks * tc * LANES,
+                    self.conv.bias.as_ptr().add(b * LANES),
+                    self.residual
+                        .map_or(std::ptr::null(), |r| r.ptr.add(at).cast_const()),
+                    self.act,
+                    out.ptr.add(at),
+                    owp,
+                );
+            }
+        }
+        if self.ob > 0 {
+            self.border(image, t0, t1, blocks_out, out);
+        }
+    }
+
+    /// The zero border beside tiles `t0..t1` of `image`: the margins of tile rows that start or
+    /// end in the chunk, the rows above the first tile and below the last.
+    fn border(
+        &self,
+        image: usize,
+        t0: usize,
+        t1: usize,
+        blocks: std::ops::Range<usize>,
+        out: OutPtr,
+    ) {
+        let (owp, ohp) = (self.w + 2 * self.ob, self.h + 2 * self.ob);
+        let plane_out = ohp * owp * LANES;
+        let zero = |b: usize, row: usize, c0: usize, c1: usize| {
+            let at = ((image * self.out_blocks + b) * plane_out) + (row * owp + c0) * LANES;
+            // SAFETY: inside block b of this image's output (row < ohp, c1 <= owp), which the
+            // chunk asserted is inside `out`; only this chunk writes these margins.
+            unsafe { std::ptr::write_bytes(out.ptr.add(at), 0, (c1 - c0) * LANES) };
+        };
+        for b in blocks {
+            for t in t0..t1 {
+                let (ty, tx) = (t / self.tw, t % self.tw);
+                let rows = (2 * ty..(2 * ty + 2).min(self.h)).map(|y| y + self.ob);
+                if tx == 0 {
+                    rows.clone().for_each(|y| zero(b, y, 0, self.ob));
+                }
+                if tx + 1 == self.tw {
+                    rows.for_each(|y| zero(b, y, self.ob + self.w, owp));
+                }
+            }
+            if t0 == 0 {
+                (0..self.ob).for_each(|row| zero(b, row, 0, owp));
+            }
+            if t1 == self.th * self.tw {
+                (self.ob + self.h..ohp).for_each(|row| zero(b, row, 0, owp));
+            }
+        }
+    }
+}
+
+/// A chunk of tiles `t0..t0 + tc` (row-major, `tw` per row) and the planes they lie in.
+struct Tiles {
+    t0: usize,
+    tc: usize,
+    tw: usize,
+    /// The input plane's rows and columns, border included.
+    hp: usize,
+    wp: usize,
+    /// The output's, without border.
+    h: usize,
+    w: usize,
+}
+
+/// V = Bt d B of the chunk's tiles of one input plane, 16 channels at once: point p of tile j
+/// stored at `out + p * point_stride + j * 16`. Rows and columns past the plane read as zeros
+/// (an odd height or width).
+///
+/// # Safety
+/// AVX-512F is present; `src` holds the plane (`hp` x `wp` x 16), `out` the points' values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+// Indexing the 4 x 4 tile by row and column keeps it a fixed grid of registers.
+#[allow(clippy::needless_range_loop)]
+unsafe fn input_tiles(g: &Tiles, src: *const f32, out: *mut f32, point_stride: usize) {
+    use std::arch::x86_64::*;
+    // Bt = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], on the rows then on
+    // the columns: adds and subtracts only.
+    let bt = |a: __m512, b: __m512, c: __m512, d: __m512| {
+        [
+            _mm512_sub_ps(a, c),
+            _mm512_add_ps(b, c),
+            _mm512_sub_ps(c, b),
+            _mm512_sub_ps(b, d),
+        ]
+    };
+    for j in 0..g.tc {
+        let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
+        let mut d = [[_mm512_setzero_ps(); 4]; 4];
+        for (i, row) in d.iter_mut().enumerate() {
+            let r = 2 * ty + i;
+            if r >= g.hp {
+                break;
+            }
+            for (k, v) in row.iter_mut().enumerate() {
+                let c = 2 * tx + k;
+                if c < g.wp {
+                    // SAFETY: r < hp, c < wp: inside the plane.
+                    *v = unsafe { _mm512_loadu_ps(src.add((r * g.wp + c) * LANES)) };
+                }
+            }
+        }
+        let cols: [[__m512; 4]; 4] =
+            std::array::from_fn(|k| bt(d[0][k], d[1][k], d[2][k], d[3][k]));
+        for i in 0..4 {
+            let v = bt(cols[0][i], cols[1][i], cols[2][i], cols[3][i]);
+            for (k, v) in v.into_iter().enumerate() {
+                let at = (4 * i + k) * point_stride + j * LANES;
+                // SAFETY: the caller's bound on every point of every tile of the chunk.
+                unsafe { _mm512_storeu_ps(out.add(at), v) };
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn input_tiles(_: &Tiles, _: *const f32, _: *mut f32, _: usize) {
+    unreachable!("Winograd cannot be built without AVX-512")
+}
+
+/// At M A + bias (+ residual), activated, of the chunk's tiles in one output block: point p of
+/// tile j read at `m + p * point_stride + j * 16`, output pixel (y, x) (of `h` x `w`, rows
+/// `row_stride` pixels apart) written at `out + (y * row_stride + x) * 16`.
+///
+/// # Safety
+/// AVX-512F is present; `m` holds the points' values, `bias` 16 values, `out` (and `res` unless
+/// null) the block's pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+unsafe fn output_tiles(
+    g: &Tiles,
+    m: *const f32,
+    point_stride: usize,
+    bias: *const f32,
+    res: *const f32,
+    act: Act,
+    out: *mut f32,
+    row_stride: usize,
+) {
+    use std::arch::x86_64::*;
+    // SAFETY (all raw accesses below): within the bounds the caller guarantees.
+    let bias = unsafe { _mm512_loadu_ps(bias) };
+    let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
+    // At = [[1, 1, 1, 0], [0, 1, -1, -1]].
+    let at = |a: __m512, b: __m512, c: __m512, d: __m512| {
+        [
+            _mm512_add_ps(_mm512_add_ps(a, b), c),
+            _mm512_sub_ps(_mm512_sub_ps(b, c), d),
+        ]
+    };
+    for j in 0..g.tc {
+        let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
+        let p: [__m512; POINTS] = std::array::from_fn(|p| unsafe {
+            _mm512_loadu_ps(m.add(p * point_stride + j * LANES))
+        });
+        // Rows first: s[k] holds column k of At M.
+        let s: [[__m512; 2]; 4] = std::array::from_fn(|k| at(p[k], p[4 + k], p[8 + k], p[12 + k]));
+        for i in 0..2 {
+            let y = 2 * ty + i;
+            if y >= g.h {
+                break;
+            }
+            let v = at(s[0][i], s[1][i], s[2][i], s[3][i]);
+            for (k, v) in v.into_iter().enumerate() {
+                let x = 2 * tx + k;
+                if x >= g.w {
+                    break;
+                }
+                let o = (y * row_stride + x) * LANES;
+                let mut v = _mm512_add_ps(v, bias);
+                if !res.is_null() {
+                    v = _mm512_add_ps(v, unsafe { _mm512_loadu_ps(res.add(o)) });
+                }
+                v = match act {
+                    Act::Identity => v,
+                    Act::Relu => _mm512_max_ps(v, zero),
+                    Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
+                };
+                unsafe { _mm512_storeu_ps(out.add(o), v) };
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn output_tiles(
+    _: &Tiles,
+    _: *const f32,
+    _: usize,
+    _: *const f32,
+    _: *const f32,
+    _: Act,
+    _: *mut f32,
+    _: usize,
+) {
+    unreachable!("Winograd cannot be built without AVX-512")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backbone::nchwc::{self, available, from_nchw, to_nchw};
+    use candle_core::{Device, Tensor};
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
+        d.to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(|v| if v.is_nan() { f32::INFINITY } else { v })
+            .fold(0.0, f32::max)
+    }
+
+    /// Winograd against candle's convolution and the direct kernel, on even and odd maps, with
+    /// and without border and residual (also in place), on pools of 1-3 threads: one chunk or
+    /// several per image, split by output channels or not.
+    #[test]
+    fn winograd_matches_candle_and_the_direct_kernel() {
+        if !available() {
+            return;
+        }
+        let dev = Device::Cpu;
+        // (batch, c_in, c_out, h, w, out_border, residual)
+        let cases = [
+            (2, 16, 64, 14, 14, 0, false),
+            (2, 32, 64, 7, 9, 1, true),
+            (2, 64, 128, 5, 6, 0, true),
+            // Weights above PART_BYTES: split by output channels at batch 1.
+            (1, 256, 256, 14, 14, 0, false),
+            (1, 256, 256, 7, 5, 1, true),
+            (2, 16, 64, 1, 2, 2, true),
+            // Several chunks per image, the last tile row and column half outside.
+            (1, 16, 64, 41, 39, 1, true),
+        ];
+        for (i, (batch, c_in, c_out, h, w, ob, with_res)) in cases.into_iter().enumerate() {
+            let g = Geometry {
+                c_in,
+                c_out,
+                kernel: 3,
+                stride: 1,
+                pad: 1,
+                planar: false,
+                out_border: ob,
+            };
+            let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, 3, 3), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
+            let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
+            let wino = nchwc::Conv::new(g, &values, bias.to_vec1().unwrap(), true).unwrap();
+            assert!(matches!(wino, nchwc::Conv::Winograd(_)), "case {i}");
+            let direct = nchwc::Conv::new(g, &values, bias.to_vec1().unwrap(), false).unwrap();
+            let x = Tensor::randn(0f32, 1., (batch, c_in, h, w), &dev).unwrap();
+            let mut want = x
+                .conv2d(&weight, 1, 1, 1, 1)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
+                .unwrap();
+            let residual = with_res.then(|| Tensor::randn(0f32, 1., want.dims(), &dev).unwrap());
+            if let Some(r) = &residual {
+                want = (want + r).unwrap();
+            }
+            let want = want.relu().unwrap();
+            let input = from_nchw(&x, 1).unwrap();
+            let res = residual.map(|r| from_nchw(&r, ob).unwrap());
+            let by_direct = direct.forward(&input, Act::Relu, res.as_ref()).unwrap();
+            let on = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| wino.forward(&input, Act::Relu, res.as_ref()).unwrap())
+            };
+            let got = on(2);
+            assert_eq!(got.dims(), by_direct.dims(), "case {i}");
+            for threads in [1, 3] {
+                // The split changes which thread computes a tile, not its sums.
+                assert_eq!(
+                    max_abs_diff(&on(threads), &got),
+                    0.0,
+                    "case {i}, {threads} threads"
+                );
+            }
+            if let Some(r) = &res {
+                let rd = input.dims5().unwrap();
+                let buffers = Buffers::default();
+                let (in_place, _) = wino
+                    .run(
+                        &input.flatten_all().unwrap().to_vec1().unwrap(),
+                        (rd.0, rd.1, rd.2, rd.3),
+                        Act::Relu,
+                        Residual::InPlace,
+                        r.flatten_all().unwrap().to_vec1().unwrap(),
+                        &buffers,
+                    )
+                    .unwrap();
+                let separate: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+                assert!(in_place == separate, "case {i}: in place differs");
+            }
+            let interior = got.narrow(2, ob, h).unwrap().narrow(3, ob, w).unwrap();
+            let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
+            // The direct kernel's tolerance (~sqrt(K) ulps of the sum's size): the transforms'
+            // extra sums stay well inside it (3e-5 at K = 2304 against 1e-3).
+            let tol = 2e-5 * ((c_in * 9) as f32).sqrt();
+            let direct_err = max_abs_diff(&got, &by_direct);
+            println!("case {i}: {err:e} from candle, {direct_err:e} from direct");
+            assert!(err < tol, "case {i} {g:?}: {err} (tolerance {tol})");
+            assert!(
+                direct_err < tol,
+                "case {i}: {direct_err} from the direct kernel"
+            );
+        }
+    }
+
+    #[test]
+    fn shapes_without_a_winograd_form_are_refused_or_direct() {
+        if !available() {
+            return;
+        }
+        let g = Geometry {
+            c_in: 16,
+            c_out: 64,
+            kernel: 3,
+            stride: 2,
+            pad: 1,
+            planar: false,
+            out_border: 0,
+        };
+        let w = vec![0.0; 16 * 64 * 9];
+        assert!(Winograd::new(g, &w, vec![0.0; 64]).is_err());
+        let conv = nchwc::Conv::new(g, &w, vec![0.0; 64], true).unwrap();
+        assert!(
+            matches!(conv, nchwc::Conv::Direct(_)),
+            "stride 2 stays direct"
+        );
+        let g = Geometry { stride: 1, ..g };
+        assert!(Winograd::new(g, &w[1..], vec![0.0; 64]).is_err());
+        let wide = Geometry {
+            c_in: 512,
+            c_out: 512,
+            ..g
+        };
+        let conv = nchwc::Conv::new(wide, &vec![0.0; 512 * 512 * 9], vec![0.0; 512], true);
+        assert!(
+            matches!(conv.unwrap(), nchwc::Conv::Direct(_)),
+            "512 x 512 stays direct"
+        );
+        let conv = Winograd::new(g, &w, vec![0.0; 64]).unwrap();
+        let x = vec![0.0; 2 * LANES * 16];
+        let buffers = Buffers::default();
+        assert!(
+            conv.run(
+                &x,
+                (1, 1, 4, 8),
+                Act::Relu,
+                Residual::None,
+                Vec::new(),
+                &buffers
+            )
+            .is_ok()
+        );
+        assert!(
+            conv.run(
+                &x,
+                (1, 1, 2, 16),
+                Act::Relu,
+                Residual::None,
+                Vec::new(),
+                &buffers
+            )
+            .is_err(),
+            "no room for the padding"
+        );
+        assert!(
+            conv.run(
+                &x,
+                (1, 2, 4, 4),
+                Act::Relu,
+                Residual::None,
+                Vec::new(),
+                &buffers
+            )
+            .is_err(),
+            "wrong channels"
+        );
+    }
+}
