@@ -1,7 +1,7 @@
-"""onnxruntime's own time per convolution of ResNet50 (batch 1), from its node profiler: the
-per-layer yardstick that BENCHMARKS.md sets ours against.
+"""onnxruntime's own time per convolution of ResNet50 (batch 1 unless told), from its node
+profiler: the per-layer yardstick that BENCHMARKS.md sets ours against.
 
-    python bench/ort_layers.py [--threads 2] [--runs 60]
+    python bench/ort_layers.py [--threads 2] [--runs 60] [--batch 1]
 
 Exports torchvision's ResNet50 (random weights: the arithmetic, not the values, is timed),
 runs it `--runs` times with profiling on, drops the first ten runs as warm-up and prints, per
@@ -49,9 +49,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--runs", type=int, default=60)
+    ap.add_argument("--batch", type=int, default=1)
     args = ap.parse_args()
     model = torchvision.models.resnet50().eval()
-    x = torch.randn(1, 3, 224, 224)
+    x = torch.randn(args.batch, 3, 224, 224)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "resnet50.onnx")
         torch.onnx.export(model, x, path, input_names=["x"], output_names=["y"],
@@ -82,11 +83,12 @@ def main():
         line = f"{us:7.0f} us  {op:18s} {name}  {shape}"
         f = flops.get(module_of(name) or "") if op == "Conv" else None
         if f:
-            line += f"  {f / us / 1e3:5.0f} GFLOP/s"
+            line += f"  {args.batch * f / us / 1e3:5.0f} GFLOP/s"
         stage = name.strip("/").split("/")[0]
         stages[stage if stage.startswith("layer") else "stem" if op == "Conv" else "other"] += us
         print(line)
-    print(f"total {total / 1e3:.2f} ms over {len(per_node)} nodes, {args.threads} threads")
+    print(f"total {total / 1e3:.2f} ms over {len(per_node)} nodes, {args.threads} threads, "
+          f"batch {args.batch}")
     print("per stage (ms):", {k: round(v / 1e3, 2) for k, v in stages.items()})
 
 

@@ -143,10 +143,6 @@ pub enum Conv {
     Winograd(Winograd),
 }
 
-/// Above this many weights (c_out x c_in) a 3x3 layer stays direct: its Winograd weights, 16/9
-/// the size, are read from memory on every batch-1 pass (ResNet50's last stage, 512 x 512).
-const WINOGRAD_MAX_WEIGHTS: usize = 256 * 256;
-
 impl Conv {
     /// Packs a folded (c_out, c_in, k, k) weight and its bias: as [`Winograd`] when `winograd`
     /// and the layer suits it, else direct.
@@ -156,7 +152,10 @@ impl Conv {
         bias: Vec<f32>,
         winograd: bool,
     ) -> std::result::Result<Self, Unsupported> {
-        if winograd && Winograd::suits(&g) && g.c_in * g.c_out <= WINOGRAD_MAX_WEIGHTS {
+        // ResNet50's last stage too: its weights, 16/9 the size, come from memory at batch 1,
+        // which then gains nothing (fastest 30.5 vs 30.1 ms) but loses nothing either, and
+        // batch 8 gains 0.2-0.4 ms per image.
+        if winograd && Winograd::suits(&g) {
             return Winograd::new(g, weight, bias).map(Self::Winograd);
         }
         DirectConv::new(g, weight, bias).map(Self::Direct)

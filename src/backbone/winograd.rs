@@ -8,9 +8,9 @@
 //! kernel, on (16 N, C/16, 1, tiles) maps. Only the two transforms are new code.
 //!
 //! The direct kernel already runs these layers near the core's peak (BENCHMARKS.md, issue 5), so
-//! fewer multiplications is what is left to gain; the price is the transformed maps' memory
-//! traffic (4x the input's size) and weights 16/9 the size, which is why ResNet50's last stage
-//! (7x7 maps, 9.4 MB per layer read at batch 1) stays direct.
+//! fewer multiplications is what is left to gain; the price is the transformed maps (4x the
+//! input's size, kept in L2 by doing one chunk of tiles at a time) and weights 16/9 the size
+//! (ResNet50's last stage reads 2 x 16.8 MB of them from memory on a batch-1 pass).
 
 use rayon::prelude::*;
 
@@ -680,16 +680,8 @@ mod tests {
         );
         let g = Geometry { stride: 1, ..g };
         assert!(Winograd::new(g, &w[1..], vec![0.0; 64]).is_err());
-        let wide = Geometry {
-            c_in: 512,
-            c_out: 512,
-            ..g
-        };
-        let conv = nchwc::Conv::new(wide, &vec![0.0; 512 * 512 * 9], vec![0.0; 512], true);
-        assert!(
-            matches!(conv.unwrap(), nchwc::Conv::Direct(_)),
-            "512 x 512 stays direct"
-        );
+        let conv = nchwc::Conv::new(g, &w, vec![0.0; 64], false).unwrap();
+        assert!(matches!(conv, nchwc::Conv::Direct(_)), "direct when asked");
         let conv = Winograd::new(g, &w, vec![0.0; 64]).unwrap();
         let x = vec![0.0; 2 * LANES * 16];
         let buffers = Buffers::default();
