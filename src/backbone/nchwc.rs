@@ -1022,12 +1022,9 @@ fn blocked_shape((n, blocks, h, w): Dims) -> Shape {
     Shape::from((n, blocks, h, w, LANES))
 }
 
-/// `f` on the values and dims of a contiguous f32 (N, C, H, W) tensor on the CPU, its
-/// blocked output `(values, dims)` as a tensor: several blocked layers run as one step.
-pub fn map_planar(
-    x: &Tensor,
-    f: impl FnOnce(&[f32], Dims) -> Result<(Vec<f32>, Dims)>,
-) -> Result<Tensor> {
+/// `f` on the values and dims of a contiguous f32 (N, C, H, W) tensor on the CPU: several
+/// blocked layers run as one step on plain values.
+pub fn on_planar<T>(x: &Tensor, f: impl FnOnce(&[f32], Dims) -> Result<T>) -> Result<T> {
     let x = x.contiguous()?;
     let dims = x.dims4()?;
     let (storage, layout) = x.storage_and_layout();
@@ -1036,9 +1033,7 @@ pub fn map_planar(
     else {
         candle_core::bail!("nchwc: the input must be contiguous f32 on the CPU");
     };
-    let (y, dims) = f(&values[a..b], dims)?;
-    drop(storage);
-    Tensor::from_vec(y, blocked_shape(dims), &candle_core::Device::Cpu)
+    f(&values[a..b], dims)
 }
 
 /// Zero padding of `p` around each plane of a planar (N, C, H, W) batch, in one pass (candle's
@@ -1090,24 +1085,33 @@ impl CustomOp1 for PadPlanar {
     }
 }
 
-/// The mean over H and W of a blocked (N, C/16, H, W, 16) batch without border, (N, C).
-pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
-    let (n, blocks, h, w, lanes) = x.dims5()?;
-    if lanes != LANES || h * w == 0 {
-        candle_core::bail!("nchwc average pool on {:?}", x.shape());
+/// The (N, C) means over H and W and the (N, C, H, W) map of blocked values of `dims` without
+/// border, in one pass over the planes split between the threads (a copy of the whole map
+/// first, then two passes on one thread, took 2.1-2.3 ms of a batch-8 ResNet50 pass).
+pub fn unblock(x: &[f32], (n, blocks, h, w): Dims) -> Result<(Tensor, Tensor)> {
+    let plane = LANES * h * w;
+    if plane == 0 || x.len() != n * blocks * plane {
+        candle_core::bail!("nchwc: {} values for {:?}", x.len(), (n, blocks, h, w));
     }
-    let x = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-    let mut out = vec![0f32; n * blocks * LANES];
-    for (mean, plane) in out
-        .chunks_exact_mut(LANES)
-        .zip(x.chunks_exact(h * w * LANES))
-    {
-        for px in plane.chunks_exact(LANES) {
-            mean.iter_mut().zip(px).for_each(|(m, v)| *m += v);
-        }
-        mean.iter_mut().for_each(|m| *m /= (h * w) as f32);
-    }
-    Tensor::from_vec(out, (n, blocks * LANES), &candle_core::Device::Cpu)
+    let mut map = vec![0f32; x.len()];
+    let mut means = vec![0f32; n * blocks * LANES];
+    map.par_chunks_mut(plane)
+        .zip(means.par_chunks_mut(LANES))
+        .zip(x.par_chunks(plane))
+        .for_each(|((dst, mean), src)| {
+            for (p, px) in src.chunks_exact(LANES).enumerate() {
+                for (l, &v) in px.iter().enumerate() {
+                    dst[l * h * w + p] = v;
+                    mean[l] += v;
+                }
+            }
+            mean.iter_mut().for_each(|m| *m /= (h * w) as f32);
+        });
+    let cpu = &candle_core::Device::Cpu;
+    Ok((
+        Tensor::from_vec(means, (n, blocks * LANES), cpu)?,
+        Tensor::from_vec(map, (n, blocks * LANES, h, w), cpu)?,
+    ))
 }
 
 /// (N, C, H, W) -> (N, C/16, H + 2 border, W + 2 border, 16) with a zero border.
@@ -1129,20 +1133,8 @@ pub fn to_nchw(x: &Tensor) -> Result<Tensor> {
     if lanes != LANES {
         candle_core::bail!("nchwc: blocks of {lanes} channels, expected {LANES}");
     }
-    // candle's strided copy of the permuted view took ~150 us for ResNet50's 7x7 map.
-    let x = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-    let mut out = vec![0f32; x.len()];
-    for (dst, src) in out
-        .chunks_exact_mut(LANES * h * w)
-        .zip(x.chunks_exact(LANES * h * w))
-    {
-        for (p, px) in src.chunks_exact(LANES).enumerate() {
-            for (l, &v) in px.iter().enumerate() {
-                dst[l * h * w + p] = v;
-            }
-        }
-    }
-    Tensor::from_vec(out, (n, blocks * LANES, h, w), &candle_core::Device::Cpu)
+    let values = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    Ok(unblock(&values, (n, blocks, h, w))?.1)
 }
 
 #[cfg(test)]
@@ -1330,7 +1322,11 @@ mod tests {
         let blocked = from_nchw(&x, 0).unwrap();
         assert_eq!(max_abs_diff(&to_nchw(&blocked).unwrap(), &x), 0.0);
         let mean = x.mean((2, 3)).unwrap();
-        assert!(max_abs_diff(&global_avg_pool(&blocked).unwrap(), &mean) < 1e-6);
+        let values = blocked.flatten_all().unwrap().to_vec1().unwrap();
+        let (means, map) = unblock(&values, (2, 2, 5, 7)).unwrap();
+        assert!(max_abs_diff(&means, &mean) < 1e-6);
+        assert_eq!(max_abs_diff(&map, &x), 0.0);
+        assert!(unblock(&values[1..], (2, 2, 5, 7)).is_err());
     }
 
     #[test]

@@ -71,13 +71,11 @@ impl Bottleneck {
     }
 
     /// [`Bottleneck::forward`] on blocked values outside candle: `x`'s buffer and the inner
-    /// maps' go back to `buffers`; the output replaces the shortcut in its buffer, or, with
-    /// `out`, is written there.
+    /// maps' go back to `buffers`; the output replaces the shortcut in its buffer.
     fn forward_blocked(
         &self,
         (x, dims): (Vec<f32>, Dims),
         buffers: &Buffers,
-        out: Option<Vec<f32>>,
     ) -> Result<(Vec<f32>, Dims)> {
         let (y, d) = step(&self.conv1, &x, dims, Act::Relu, buffers)?;
         let (z, d) = step(&self.conv2, &y, d, Act::Relu, buffers)?;
@@ -90,17 +88,10 @@ impl Bottleneck {
             }
             None => x,
         };
-        let conv3 = blocked(&self.conv3)?;
-        let y = match out {
-            Some(out) => {
-                let y = conv3.run(&z, d, Act::Relu, Residual::From(&shortcut), out, buffers)?;
-                buffers.give(shortcut);
-                y
-            }
-            // The shortcut is not needed after: writing over it spares the memory traffic
-            // of a third map (its cache lines are read for the sum anyway).
-            None => conv3.run(&z, d, Act::Relu, Residual::InPlace, shortcut, buffers)?,
-        };
+        // The shortcut is not needed after: writing over it spares the memory traffic of a
+        // third map (its cache lines are read for the sum anyway).
+        let y =
+            blocked(&self.conv3)?.run(&z, d, Act::Relu, Residual::InPlace, shortcut, buffers)?;
         buffers.give(z);
         Ok(y)
     }
@@ -211,12 +202,13 @@ impl ResNet50 {
     pub fn forward(&self, x: &Tensor) -> Result<Features> {
         conv::check_input(x)?;
         if self.blocked {
-            let x = nchwc::map_planar(x, |x, dims| self.trunk_blocked(x, dims))?;
-            let pooled = nchwc::global_avg_pool(&x)?;
-            return Ok(Features {
-                pooled,
-                map: nchwc::to_nchw(&x)?,
-            });
+            let (pooled, map) = nchwc::on_planar(x, |x, dims| {
+                let (y, dims) = self.trunk_blocked(x, dims)?;
+                let features = nchwc::unblock(&y, dims);
+                self.buffers.give(y);
+                features
+            })?;
+            return Ok(Features { pooled, map });
         }
         let x = self.conv1.forward_act(x, Act::Relu)?;
         let mut x = conv::max_pool2d(&x, 3, 2, 1)?;
@@ -230,7 +222,7 @@ impl ResNet50 {
     }
 
     /// The trunk on planar (N, 3, H, W) values, every layer on the blocked layout in buffers
-    /// kept between passes: the last map, blocked, in a buffer of its own.
+    /// kept between passes: the last map, blocked, in one of those buffers.
     fn trunk_blocked(&self, x: &[f32], dims: Dims) -> Result<(Vec<f32>, Dims)> {
         let buffers = &*self.buffers;
         // The stem reads the planar image with its padding of 3 as a zero border.
@@ -242,11 +234,8 @@ impl ResNet50 {
         let pooled = buffers.take(nchwc::max_pool_len(d, 3, 2));
         let mut x = nchwc::max_pool_run(&y, d, 3, 2, pooled)?;
         buffers.give(y);
-        let mut blocks = self.layers.iter().flatten().peekable();
-        while let Some(block) = blocks.next() {
-            // The last map leaves as a tensor: a buffer of its own size, not a kept one.
-            let out = blocks.peek().is_none().then(Vec::new);
-            x = block.forward_blocked(x, buffers, out)?;
+        for block in self.layers.iter().flatten() {
+            x = block.forward_blocked(x, buffers)?;
         }
         Ok(x)
     }
