@@ -165,18 +165,23 @@ impl Winograd {
             POINTS * part_blocks * tc * LANES,
         );
         let units = n * chunks * parts;
-        let mut v = buffers.take(units * v_unit);
-        let mut m = buffers.take(units * m_unit);
-        v.reserve(units * v_unit);
-        m.reserve(units * m_unit);
+        // Scratch per thread, not per unit: a unit never yields to another on its thread, so a
+        // thread's scratch serves its units in turn and stays in its L2 (per unit, batch 8's
+        // 56x56 layer took 51 MB of it: peak RSS of a batch-8 pass 254 -> 208 MB).
+        let slots = threads.min(units);
+        let busy: Vec<std::sync::atomic::AtomicBool> = (0..slots).map(|_| false.into()).collect();
+        let mut v = buffers.take(slots * v_unit);
+        let mut m = buffers.take(slots * m_unit);
+        v.reserve(slots * v_unit);
+        m.reserve(slots * m_unit);
         let scratch = (
             OutPtr {
                 ptr: v.spare_capacity_mut().as_mut_ptr().cast::<f32>(),
-                len: units * v_unit,
+                len: slots * v_unit,
             },
             OutPtr {
                 ptr: m.spare_capacity_mut().as_mut_ptr().cast::<f32>(),
-                len: units * m_unit,
+                len: slots * m_unit,
             },
         );
         let dst = OutPtr {
@@ -220,11 +225,36 @@ impl Winograd {
             let (image, part, c) = (u / (chunks * parts), u / chunks % parts, u % chunks);
             let (t0, t1) = (t * c / chunks, t * (c + 1) / chunks);
             let groups = part * groups / parts..(part + 1) * groups / parts;
-            let (v, m) = (region(&scratch.0, u, v_unit), region(&scratch.1, u, m_unit));
-            // SAFETY: unit u alone uses its scratch regions (inside the buffers: u < units) and
-            // writes the output pixels of tiles t0..t1 of its image, plus the border beside
-            // them; the chunks of an image partition its tiles.
+            use std::sync::atomic::Ordering;
+            // This thread's slot, taken for the unit; a thread without one (not of this pool's
+            // count, or, never by construction, finding its slot taken) uses scratch of its own.
+            let slot = rayon::current_thread_index()
+                .filter(|&i| i < slots && !busy[i].swap(true, Ordering::Acquire));
+            let mut own = (Vec::new(), Vec::new());
+            let (v, m) = match slot {
+                Some(i) => (region(&scratch.0, i, v_unit), region(&scratch.1, i, m_unit)),
+                None => {
+                    own.0.reserve(v_unit);
+                    own.1.reserve(m_unit);
+                    let v = OutPtr {
+                        ptr: own.0.as_mut_ptr(),
+                        len: v_unit,
+                    };
+                    let m = OutPtr {
+                        ptr: own.1.as_mut_ptr(),
+                        len: m_unit,
+                    };
+                    (v, m)
+                }
+            };
+            // SAFETY: the unit alone uses its scratch (a slot held through `busy` until it is
+            // done, inside the buffers as i < slots, or its own) and writes the output pixels of
+            // tiles t0..t1 of its image, plus the border beside them; the chunks of an image
+            // partition its tiles.
             unsafe { job.chunk(image, t0..t1, groups, v, m, dst) };
+            if let Some(i) = slot {
+                busy[i].store(false, Ordering::Release);
+            }
         });
         // SAFETY: the units' tiles cover every output pixel of every block and image, and the
         // border is written beside the first and last tile of each tile row and above / below
