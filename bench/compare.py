@@ -3,6 +3,7 @@ prints the ratios.
 
     cargo build --release --example backbone_time --example fma_peak
     python bench/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
+                            [--only-onnxruntime]
 
 Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own
 kernels), posegnn with candle's matmul for the dense convolutions (`POSEGNN_KERNELS=stock`,
@@ -10,7 +11,8 @@ the path before backbone/sgemm.rs) and posegnn's opt-in bf16 AMX path
 (`POSEGNN_KERNELS=bf16-amx`; f32 where the CPU has no AMX), one after the other,
 so slow and fast phases of a noisy machine fall on every implementation alike; the table shows
 the median over rounds. The floor is the model's FLOPs (counted by PyTorch) at this machine's
-fp32 peak (`examples/fma_peak`).
+fp32 peak (`examples/fma_peak`). `--only-onnxruntime` times posegnn and onnxruntime alone, in
+turn: rounds a fifth as long, so a noisy machine's phases split them less.
 
 ResNet50 uses the golden seeded weights (the arithmetic is what is timed; real ImageNet weights
 cost the same). EfficientNet-Lite0 uses the real weights through a PyTorch definition written
@@ -18,7 +20,7 @@ here (TF "same" padding, ReLU6, eps 1e-3), checked against the golden reference 
 Both are exported to ONNX for onnxruntime. Each figure is the median of repeated forward passes
 after warm-up, in milliseconds per batch and per image.
 """
-import argparse, json, os, platform, re, statistics, subprocess, tempfile, time
+import argparse, math, json, os, platform, re, statistics, subprocess, tempfile, time
 
 import numpy as np
 import onnxruntime as ort
@@ -163,6 +165,9 @@ def main():
                     help="posegnn's timing binary (cargo build --release --example backbone_time)")
     ap.add_argument("--peak", default="target/release/examples/fma_peak")
     ap.add_argument("--json")
+    ap.add_argument("--only-onnxruntime", action="store_true",
+                    help="time ours and onnxruntime only (shorter rounds, fewer processes "
+                         "between the two: the quieter side-by-side)")
     args = ap.parse_args()
     if not os.path.exists(args.ours):
         raise SystemExit(f"{args.ours} not found: run `cargo build --release --example "
@@ -193,19 +198,24 @@ def main():
                     reps = 20 if batch == 1 else 6
                     if name == "efficientnet_lite0":
                         reps *= 4
-                    with torch.inference_mode():
-                        pt = median_ms(lambda: model(x), 3, reps)
+                    pt = st = bf = float("nan")
+                    if not args.only_onnxruntime:
+                        with torch.inference_mode():
+                            pt = median_ms(lambda: model(x), 3, reps)
                     ox = median_ms(lambda: sess.run(None, {"x": xn}), 3, reps)
                     us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "fast")
-                    st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "stock")
-                    bf = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "bf16-amx")
+                    if not args.only_onnxruntime:
+                        st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
+                                     "stock")
+                        bf = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
+                                     "bf16-amx")
                     for impl, ms in (("pytorch", pt), ("onnxruntime", ox), ("posegnn", us),
                                      ("candle-matmul", st), ("posegnn-bf16-amx", bf)):
                         times.setdefault((name, batch, impl), []).append(ms)
                     print(f"round {r + 1} {name}/batch{batch}: posegnn {us / batch:.2f}, "
                           f"bf16 AMX {bf / batch:.2f}, candle matmul {st / batch:.2f}, "
-                          f"onnxruntime {ox / batch:.2f}, PyTorch {pt / batch:.2f} ms/image",
-                          flush=True)
+                          f"onnxruntime {ox / batch:.2f}, PyTorch {pt / batch:.2f} ms/image, "
+                          f"posegnn / onnxruntime {us / ox:.2f}x", flush=True)
     rows = []
     print()
     print("| model | batch | posegnn ms/image | posegnn, candle matmul | PyTorch | onnxruntime | floor | "
@@ -218,6 +228,8 @@ def main():
                                 "posegnn-bf16-amx")}
             floor = gflop[name] / peak * 1e3 if peak else None
             for impl, ms in med.items():
+                if math.isnan(ms):
+                    continue  # not timed (--only-onnxruntime)
                 rows.append({"model": name, "batch": batch, "impl": impl,
                              "ms_per_image": round(ms, 2),
                              "rounds": [round(t / batch, 2) for t in times[(name, batch, impl)]]})
