@@ -4,8 +4,9 @@
 //! Every 4x4 input tile d (tiles overlap by 2) becomes V = Bt d B and every 3x3 filter g, once at
 //! load, U = G g Gt; a 2x2 output tile is At (sum over input channels of U * V) A. The sum over
 //! channels of each of the 16 element-wise products is a 1x1 convolution over the tiles, so the
-//! 16 of them run as one [`DirectConv`] with a weight set per transform point: the same blocked
-//! kernel, on (16 N, C/16, 1, tiles) maps. Only the two transforms are new code.
+//! 16 of them run as one [`DirectConv`] with a weight set per transform point
+//! ([`DirectConv::products`]): the same blocked kernel, on each chunk's (16, C/16, tiles)
+//! transformed values. Only the two transforms are new code.
 //!
 //! The direct kernel already runs these layers near the core's peak (BENCHMARKS.md, issue 5), so
 //! fewer multiplications is what is left to gain; the price is the transformed maps (4x the
