@@ -1138,17 +1138,40 @@ pub fn to_nchw(x: &Tensor) -> Result<Tensor> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::Device;
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    /// The largest absolute difference, NaN counting as infinite.
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
         d.to_vec1::<f32>()
             .unwrap()
             .into_iter()
             .map(|v| if v.is_nan() { f32::INFINITY } else { v })
             .fold(0.0, f32::max)
+    }
+
+    /// relu(conv2d(x) + bias (+ a random residual)) by candle, and that residual.
+    pub(crate) fn reference(
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        (pad, stride): (usize, usize),
+        with_residual: bool,
+    ) -> (Tensor, Option<Tensor>) {
+        let c_out = bias.dim(0).unwrap();
+        let mut want = x
+            .conv2d(weight, pad, stride, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
+            .unwrap();
+        let residual =
+            with_residual.then(|| Tensor::randn(0f32, 1., want.dims(), x.device()).unwrap());
+        if let Some(r) = &residual {
+            want = (want + r).unwrap();
+        }
+        (want.relu().unwrap(), residual)
     }
 
     /// Every geometry ResNet50 uses, on ragged sizes: the blocked convolution against candle's.
@@ -1196,16 +1219,7 @@ mod tests {
                 .unwrap(),
             );
             let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
-            let mut want = x
-                .conv2d(&weight, pad, s, 1, 1)
-                .unwrap()
-                .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
-                .unwrap();
-            let residual = with_res.then(|| Tensor::randn(0f32, 1., want.dims(), &dev).unwrap());
-            if let Some(r) = &residual {
-                want = (want + r).unwrap();
-            }
-            let want = want.relu().unwrap();
+            let (want, residual) = reference(&x, &weight, &bias, (pad, s), with_res);
             let input = if planar {
                 x.pad_with_zeros(2, pad, pad)
                     .unwrap()

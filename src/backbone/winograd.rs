@@ -577,17 +577,9 @@ unsafe fn output_tiles(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::backbone::nchwc::tests::{max_abs_diff, reference};
     use crate::backbone::nchwc::{self, available, from_nchw, to_nchw};
     use candle_core::{Device, Tensor};
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
-        d.to_vec1::<f32>()
-            .unwrap()
-            .into_iter()
-            .map(|v| if v.is_nan() { f32::INFINITY } else { v })
-            .fold(0.0, f32::max)
-    }
 
     /// Winograd against candle's convolution and the direct kernel, on even and odd maps, with
     /// and without border and residual (also in place), on pools of 1-3 threads: one chunk or
@@ -627,16 +619,7 @@ mod tests {
             assert!(matches!(wino, nchwc::Conv::Winograd(_)), "case {i}");
             let direct = nchwc::Conv::new(g, &values, bias.to_vec1().unwrap(), false).unwrap();
             let x = Tensor::randn(0f32, 1., (batch, c_in, h, w), &dev).unwrap();
-            let mut want = x
-                .conv2d(&weight, 1, 1, 1, 1)
-                .unwrap()
-                .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
-                .unwrap();
-            let residual = with_res.then(|| Tensor::randn(0f32, 1., want.dims(), &dev).unwrap());
-            if let Some(r) = &residual {
-                want = (want + r).unwrap();
-            }
-            let want = want.relu().unwrap();
+            let (want, residual) = reference(&x, &weight, &bias, (1, 1), with_res);
             let input = from_nchw(&x, 1).unwrap();
             let res = residual.map(|r| from_nchw(&r, ob).unwrap());
             let by_direct = direct.forward(&input, Act::Relu, res.as_ref()).unwrap();
@@ -716,40 +699,9 @@ mod tests {
         let conv = Winograd::new(g, &w, vec![0.0; 64]).unwrap();
         let x = vec![0.0; 2 * LANES * 16];
         let buffers = Buffers::default();
-        assert!(
-            conv.run(
-                &x,
-                (1, 1, 4, 8),
-                Act::Relu,
-                Residual::None,
-                Vec::new(),
-                &buffers
-            )
-            .is_ok()
-        );
-        assert!(
-            conv.run(
-                &x,
-                (1, 1, 2, 16),
-                Act::Relu,
-                Residual::None,
-                Vec::new(),
-                &buffers
-            )
-            .is_err(),
-            "no room for the padding"
-        );
-        assert!(
-            conv.run(
-                &x,
-                (1, 2, 4, 4),
-                Act::Relu,
-                Residual::None,
-                Vec::new(),
-                &buffers
-            )
-            .is_err(),
-            "wrong channels"
-        );
+        let run = |dims| conv.run(&x, dims, Act::Relu, Residual::None, Vec::new(), &buffers);
+        assert!(run((1, 1, 4, 8)).is_ok());
+        assert!(run((1, 1, 2, 16)).is_err(), "no room for the padding");
+        assert!(run((1, 2, 4, 4)).is_err(), "wrong channels");
     }
 }
