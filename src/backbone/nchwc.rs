@@ -27,7 +27,7 @@ use super::winograd::Winograd;
 /// Channels per block: one 16-lane vector.
 pub const LANES: usize = 16;
 /// Output channel blocks per group (64 channels): the unit of work and of weight packing.
-const GROUP: usize = 4;
+pub(super) const GROUP: usize = 4;
 /// A group's weights above this are packed in groups of 2 blocks instead (ResNet50's last
 /// stage, 1.2 MB per 3x3 group): two groups must fit in L2 at once, the one in use and the
 /// next one being prefetched.
@@ -341,12 +341,7 @@ impl DirectConv {
         let out_blocks = g.c_out / LANES;
         let len = n * out_blocks * ohp * owp * LANES;
         let in_place = matches!(residual, Residual::InPlace);
-        let held = match residual {
-            Residual::None => None,
-            Residual::From(r) => Some(r.len()),
-            Residual::InPlace => Some(out.len()),
-        };
-        if held.is_some_and(|held| held != len) {
+        if residual.held(&out).is_some_and(|held| held != len) {
             candle_core::bail!("nchwc conv: residual is not the output's shape");
         }
         let out_dims = (n, out_blocks, ohp, owp);
@@ -444,9 +439,10 @@ impl DirectConv {
 
     /// The 1x1 products of every weight set for the output blocks of `groups` (groups of 4), on
     /// one thread: `x` holds sets x input blocks x `px` pixels (16 lanes each), `out` receives
-    /// sets x those output blocks x `px` pixels, without bias or activation. [`Winograd`]'s middle step, on a chunk of tiles that stays in this
-    /// core's L2; while one group of weights runs, the next (of this set or the next) is
-    /// prefetched, since at batch 1 each group serves only a few tiles.
+    /// sets x those output blocks x `px` pixels, without bias or activation. [`Winograd`]'s
+    /// middle step, on a chunk of tiles that stays in this core's L2; while one group of
+    /// weights runs, the next (of this set or the next) is prefetched, since at batch 1 each
+    /// group serves only a few tiles.
     ///
     /// # Safety
     /// `x` is readable and `out` writable for those values; no other thread writes `out`.
@@ -527,6 +523,18 @@ pub enum Residual<'a> {
     From(&'a [f32]),
     /// The values the output buffer holds: the output replaces them.
     InPlace,
+}
+
+impl Residual<'_> {
+    /// How many values the residual holds (`out`'s own for `InPlace`), to check against the
+    /// output's length.
+    pub(super) fn held(&self, out: &[f32]) -> Option<usize> {
+        match self {
+            Residual::None => None,
+            Residual::From(r) => Some(r.len()),
+            Residual::InPlace => Some(out.len()),
+        }
+    }
 }
 
 /// Everything one output row needs, validated by `DirectConv::run`.

@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use super::conv::Act;
-use super::nchwc::{Buffers, Dims, DirectConv, Geometry, LANES, Residual, Unsupported};
+use super::nchwc::{Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported};
 use super::sgemm::OutPtr;
 
 /// Points of a transformed tile (4 x 4).
@@ -41,8 +41,6 @@ const CHUNK_BYTES: usize = 5 << 18;
 /// Transformed weights above this are split between threads by output channels rather than by
 /// tiles (each thread then reads its share of them, not all): ResNet50's 14x14 layers, 4 MB.
 const PART_BYTES: usize = 2 << 20;
-/// Output blocks per group of the products' weights.
-const GROUP: usize = 4;
 
 impl Winograd {
     /// Whether `g` has a Winograd form here: a blocked 3x3 convolution of stride 1, padding 1.
@@ -125,12 +123,7 @@ impl Winograd {
         let out_blocks = g.c_out / LANES;
         let len = self.out_len(dims);
         let in_place = matches!(residual, Residual::InPlace);
-        let held = match residual {
-            Residual::None => None,
-            Residual::From(r) => Some(r.len()),
-            Residual::InPlace => Some(out.len()),
-        };
-        if held.is_some_and(|held| held != len) {
+        if residual.held(&out).is_some_and(|held| held != len) {
             candle_core::bail!("winograd: residual is not the output's shape");
         }
         let out_dims = (n, out_blocks, h + 2 * ob, w + 2 * ob);
@@ -355,8 +348,8 @@ impl Job<'_> {
         // writes inside the regions asserted above (the transforms skip rows and columns past
         // the maps).
         unsafe {
+            let point_stride = self.blocks * tc * LANES;
             for b in 0..self.blocks {
-                let point_stride = self.blocks * tc * LANES;
                 input_tiles(
                     &tiles,
                     x.as_ptr().add(b * plane_in),
