@@ -34,6 +34,19 @@ pub(super) const GROUP: usize = 4;
 const GROUP_BYTES: usize = 640 << 10;
 /// Output pixels per tile: 4 x 6 accumulators plus 4 weight vectors fit the 32 registers.
 const PX: usize = 6;
+/// A group's weights up to this size are read whole by every tile (they stay in the 48 KB
+/// L1); deeper layers walk their input blocks in chunks of at most [`CHUNK_BYTES`] instead,
+/// each chunk over every tile of a band, the partial sums kept in the output. Otherwise
+/// every 6-pixel tile streams the group's weights (up to 512 KB) from L2 again: ResNet50's
+/// deep 1x1 layers at batch 8 were 10-30% behind onnxruntime's (which chunks by 128
+/// channels), and chunking alone took ~5% off them.
+const WHOLE_BYTES: usize = 40 << 10;
+/// One chunk of a group's weights (see [`WHOLE_BYTES`]): 128 channels of a 1x1 layer,
+/// two thirds of L1, the rest for the tiles' inputs and partial sums.
+const CHUNK_BYTES: usize = 32 << 10;
+/// Output pixels per band when the depth is chunked or the map is flat: each chunk, loaded
+/// into L1 once, serves this many pixels.
+const BAND_PX: usize = 64;
 
 /// 16 channels, aligned to a cache line so that a weight vector never splits across two.
 #[repr(C, align(64))]
@@ -394,6 +407,24 @@ impl DirectConv {
             (dst, from)
         };
         let groups = g.c_out / (self.group * LANES);
+        let per_block = k * k * lanes * self.group * LANES * std::mem::size_of::<f32>();
+        let chunk = if per_block * blocks <= WHOLE_BYTES {
+            blocks
+        } else {
+            (CHUNK_BYTES / per_block).clamp(1, blocks)
+        };
+        // A stride-1 1x1 layer on a borderless input reads its pixels in the order it writes
+        // them: its map is one run of pixels, cut into tiles of 6 that cross row ends (the
+        // output's border skipped) rather than a 7- or 14-wide row's 7 + 7 or 4 + 5 + 5
+        // (ResNet50's 7x7 1x1 layers: -15-20% at batch 8).
+        let flat = k == 1 && s == 1 && g.pad == 0 && ow >= PX;
+        let bands = if flat {
+            (oh * ow).div_ceil(BAND_PX)
+        } else if chunk == blocks {
+            oh
+        } else {
+            oh.div_ceil(BAND_PX.div_ceil(ow).min(oh))
+        };
         let rows = Rows {
             conv: self,
             x,
@@ -407,24 +438,29 @@ impl DirectConv {
             owp,
             in_blocks: blocks,
             images_per_set: n / self.sets,
+            chunk,
+            bands,
+            flat,
         };
-        // Rows in (image, group, row) order: a thread's contiguous share keeps one group's
-        // weights hot in its L2 while it sweeps the rows. Split down to single rows: rayon's
-        // default stops at a quarter of the rows, and a thread done early (the other vCPU
-        // slowed by its host) then idled up to 28 rows of a layer; a thief still takes the
-        // far end of the other's share, so the order stays.
-        (0..n * groups * oh)
+        // Bands (of rows, or of pixels) in (image, group, band) order: a thread's contiguous
+        // share keeps one group's weights hot in its L2 while it sweeps the bands. Split down to single
+        // bands: rayon's default stops at a quarter of them, and a thread done early (the
+        // other vCPU slowed by its host) then idled up to 28 rows of a layer; a thief still
+        // takes the far end of the other's share, so the order stays.
+        (0..n * groups * bands)
             .into_par_iter()
             .with_max_len(1)
             .for_each(|unit| {
-                let (oy, group, image) = (unit % oh, unit / oh % groups, unit / (oh * groups));
-                // SAFETY: `Rows::run` writes only the output rows of (image, group, oy), disjoint
+                let (band, group, image) =
+                    (unit % bands, unit / bands % groups, unit / (bands * groups));
+                // SAFETY: `Rows::run` writes only the output of (image, group, band), disjoint
                 // between units, inside the `len` elements bounded above.
-                unsafe { rows.run(image, group, oy, dst) };
+                unsafe { rows.run(image, group, band, dst) };
             });
-        // SAFETY: the units cover every (image, group, output row); each writes its row's
-        // interior and left / right border in all blocks of the group, and the units of
-        // the first and last rows also the top and bottom border rows: all `len` elements.
+        // SAFETY: the units cover every (image, group, band); each writes its band's interior
+        // and the left / right border of the rows it holds (a flat band: of those whose
+        // first pixel it holds) in all blocks of the group, and the units of the first and
+        // last rows also the top and bottom border rows: all `len` elements.
         // (In place, the buffer held `len` values already.)
         unsafe { out.set_len(len) };
         Ok((out, out_dims))
@@ -479,6 +515,9 @@ impl DirectConv {
             prefetch_per_tap: per_group.div_ceil(tiles * ib),
             plane_out: px * LANES,
             act: Act::Identity,
+            accumulate: false,
+            wrap: usize::MAX,
+            skip: 0,
         };
         let bias = self.bias.as_ptr();
         for step in 0..steps {
@@ -553,23 +592,88 @@ struct Rows<'a> {
     in_blocks: usize,
     /// Consecutive images convolved with one weight set.
     images_per_set: usize,
+    /// Input blocks per pass over a band (all of them unless the weights are deep).
+    chunk: usize,
+    /// Bands the output is cut into: of rows, or of pixels when `flat`.
+    bands: usize,
+    /// The map is one run of pixels (a stride-1 1x1 layer without input border).
+    flat: bool,
+}
+
+/// Where one tile's pixels sit, in f32 offsets from its first block's plane.
+struct Span {
+    /// The first input pixel.
+    x: usize,
+    /// The first output pixel.
+    out: usize,
+    px: usize,
+    /// The tile's pixel from which the output continues on the next row.
+    wrap: usize,
 }
 
 impl Rows<'_> {
-    /// Output row `oy` of the blocks of `group` in `image`, with its border.
+    /// The extent of `band`: its output rows, or its pixels when flat.
+    fn band(&self, band: usize) -> (usize, usize) {
+        let total = if self.flat {
+            self.oh * self.ow
+        } else {
+            self.oh
+        };
+        (total * band / self.bands, total * (band + 1) / self.bands)
+    }
+
+    /// Tiles per output row (row bands) or per band (flat), and the widest tile.
+    fn tiles(&self, (a, b): (usize, usize), widest: usize) -> usize {
+        if self.flat {
+            (b - a).div_ceil(widest)
+        } else {
+            self.ow.div_ceil(widest)
+        }
+    }
+
+    /// Tile `i` of the band's `tiles` per row (or in all, when flat).
+    fn span(&self, (a, b): (usize, usize), tiles: usize, i: usize) -> Span {
+        let (s, l, ob) = (
+            self.conv.g.stride,
+            self.conv.g.lanes(),
+            self.conv.g.out_border,
+        );
+        if self.flat {
+            let (t, len) = (i, b - a);
+            let p = a + len * t / tiles;
+            let px = a + len * (t + 1) / tiles - p;
+            let (y, x) = (p / self.ow, p % self.ow);
+            return Span {
+                x: p * l,
+                out: ((y + ob) * self.owp + ob + x) * LANES,
+                px,
+                wrap: px.min(self.ow - x),
+            };
+        }
+        let (oy, t) = (a + i / tiles, i % tiles);
+        let ox = self.ow * t / tiles;
+        let px = self.ow * (t + 1) / tiles - ox;
+        Span {
+            x: (oy * s * self.wp + ox * s) * l,
+            out: ((oy + ob) * self.owp + ob + ox) * LANES,
+            px,
+            wrap: px,
+        }
+    }
+
+    /// Output `band` (rows or pixels) of the blocks of `group` in `image`, with its border.
     ///
     /// # Safety
     /// `out` holds the full output of the shape `DirectConv::run` computed, and no other
-    /// thread writes this row.
-    unsafe fn run(&self, image: usize, group: usize, oy: usize, out: OutPtr) {
+    /// thread writes this band.
+    unsafe fn run(&self, image: usize, group: usize, band: usize, out: OutPtr) {
         let g = &self.conv.g;
-        let (k, s, ob, l, gb) = (g.kernel, g.stride, g.out_border, g.lanes(), self.conv.group);
+        let (k, ob, l, gb) = (g.kernel, g.out_border, g.lanes(), self.conv.group);
         let plane_out = self.ohp * self.owp * LANES;
         let out_blocks = g.c_out / LANES;
         let groups = out_blocks / gb;
         let first_block = image * out_blocks + group * gb;
-        let x_row = (image * self.in_blocks * self.hp + oy * s) * self.wp * l;
-        let out_row = first_block * plane_out + ((oy + ob) * self.owp + ob) * LANES;
+        let extent = self.band(band);
         let per_group = self.in_blocks * k * k * l * gb;
         let set = image / self.images_per_set;
         let weights = self.conv.weights[set * groups * per_group..]
@@ -580,97 +684,136 @@ impl Rows<'_> {
             .cast::<f32>();
         let bias = self.conv.bias[group * gb * LANES..].as_ptr();
         // Tiles of near-equal width (56 = 6 x 6 + 4 x 5, not 9 x 6 + 2): a narrow tile does
-        // little arithmetic per weight vector it streams from L2. A group of 4 on a map of at
+        // little arithmetic per weight vector it streams from L2. A group of 4 on a row of at
         // most 8 columns runs as two tiles of 2 blocks x the whole row, for the same reason.
-        let (tile_blocks, parts, widest) = match (gb, self.ow <= 8) {
-            (GROUP, false) => (GROUP, 1, PX),
-            (GROUP, true) => (2, 2, 8),
+        let (tile_blocks, parts, widest) = match (gb, self.flat || self.ow > 8) {
+            (GROUP, true) => (GROUP, 1, PX),
+            (GROUP, false) => (2, 2, 8),
             _ => (2, 1, 8),
         };
-        let tiles = self.ow.div_ceil(widest);
-        // While rows 1.. of this group compute from L2, they prefetch the next group's
-        // weights from memory in equal shares: otherwise each group's first row waits on
-        // memory with the arithmetic idle (ResNet50 reads its 100 MB of weights once a pass).
-        let taps = self.in_blocks * k * k;
+        let tiles = self.tiles(extent, widest);
+        let spans = if self.flat {
+            tiles
+        } else {
+            (extent.1 - extent.0) * tiles
+        };
+        // While this group's bands 1.. compute from cache, they prefetch the next group's
+        // weights from memory in equal shares (a group in one band prefetches them whole):
+        // otherwise each group's first band waits on memory with the arithmetic idle
+        // (ResNet50 reads its 100 MB of weights once a pass).
         // One vector of `weights` is one 64-byte line.
         let lines = per_group;
-        let share = if groups > 1 && oy > 0 {
-            lines.div_ceil(self.oh - 1)
-        } else {
-            0
+        let share = match (groups > 1, self.bands) {
+            (false, _) => 0,
+            (true, 1) => lines,
+            (true, bands) if band > 0 => lines.div_ceil(bands - 1),
+            _ => 0,
         };
+        let taps = self.in_blocks * k * k;
         let geo = Tile {
-            blocks: self.in_blocks,
+            blocks: self.chunk,
             block_stride: self.hp * self.wp * l,
             row_stride: self.wp * l,
-            px_stride: s * l,
+            px_stride: g.stride * l,
             kernel: k,
             w_step: gb * LANES,
-            prefetch_per_tap: share.div_ceil(tiles * parts * taps),
+            prefetch_per_tap: share.div_ceil(spans * parts * taps),
             plane_out,
             act: self.act,
+            accumulate: false,
+            wrap: 0,
+            skip: 2 * ob * LANES,
         };
-        let next = weights.wrapping_add(
-            ((group + 1) % groups) * per_group * LANES + (oy.max(1) - 1) * share * LANES,
+        let mut pf = weights.wrapping_add(
+            ((group + 1) % groups) * per_group * LANES
+                + band.max(1).saturating_sub(1) * share * LANES,
         );
-        let mut ox = 0;
-        for t in 0..tiles {
-            let px = (self.ow * (t + 1)) / tiles - (self.ow * t) / tiles;
-            let x = self.x[x_row + ox * s * l..].as_ptr();
-            for part in 0..parts {
-                let at = out_row + ox * LANES + part * tile_blocks * plane_out;
-                // SAFETY (pointer offsets): inside `out` / `residual`, which have the output's
-                // shape; the tile's stores reach `tile_blocks` blocks x px pixels of this row.
-                let o = unsafe { out.ptr.add(at) };
-                // SAFETY (offset): the residual has the output's length.
-                let r = self
-                    .residual
-                    .map_or(std::ptr::null(), |r| unsafe { r.ptr.add(at) }.cast_const());
-                let w = w.wrapping_add(part * tile_blocks * LANES);
-                let bias = bias.wrapping_add(part * tile_blocks * LANES);
-                // Prefetching never faults: past the weights' end it is only wasted.
-                let pf =
-                    next.wrapping_add((t * parts + part) * taps * geo.prefetch_per_tap * LANES);
-                // SAFETY: AVX-512 was checked when the weights were packed; the input reads
-                // stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <= wp of
-                // each block (`run` derived oh and ow so), the weights hold `per_group`
-                // vectors for this group and the bias gb * LANES values.
-                unsafe {
-                    match (tile_blocks, px, l) {
-                        (GROUP, 6, LANES) => tile::<6, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, 5, LANES) => tile::<5, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, 4, LANES) => tile::<4, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, 3, LANES) => tile::<3, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, 6, _) => tile::<6, 1, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, 5, _) => tile::<5, 1, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, 4, _) => tile::<4, 1, 4>(&geo, x, w, bias, r, o, pf),
-                        (GROUP, _, _) => tile::<3, 1, 4>(&geo, x, w, bias, r, o, pf),
-                        (_, 8, LANES) => tile::<8, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 7, LANES) => tile::<7, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 6, LANES) => tile::<6, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 5, LANES) => tile::<5, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 4, LANES) => tile::<4, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 3, LANES) => tile::<3, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 2, LANES) => tile::<2, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, _, LANES) => tile::<1, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 8, _) => tile::<8, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 7, _) => tile::<7, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 6, _) => tile::<6, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 5, _) => tile::<5, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 4, _) => tile::<4, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 3, _) => tile::<3, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, 2, _) => tile::<2, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        (_, _, _) => tile::<1, 1, 2>(&geo, x, w, bias, r, o, pf),
+        // Chunk by chunk of input blocks, each over every tile of the band: the first starts
+        // from the bias and the residual, the others from the partial sums in `out`, the
+        // last applies the activation.
+        for b0 in (0..self.in_blocks).step_by(self.chunk) {
+            let cb = self.chunk.min(self.in_blocks - b0);
+            let last = b0 + cb == self.in_blocks;
+            let w = w.wrapping_add(b0 * k * k * l * gb * LANES);
+            let x_planes = (image * self.in_blocks + b0) * self.hp * self.wp * l;
+            for i in 0..spans {
+                let sp = self.span(extent, tiles, i);
+                let geo = Tile {
+                    blocks: cb,
+                    act: if last { self.act } else { Act::Identity },
+                    accumulate: b0 > 0,
+                    wrap: sp.wrap,
+                    ..geo
+                };
+                let x = self.x[x_planes + sp.x..].as_ptr();
+                for part in 0..parts {
+                    let at = first_block * plane_out + sp.out + part * tile_blocks * plane_out;
+                    // SAFETY (pointer offsets): inside `out` / `residual`, which have the
+                    // output's shape; the tile's stores reach `tile_blocks` blocks x px pixels
+                    // of one row, or of two with the border between them skipped.
+                    let o = unsafe { out.ptr.add(at) };
+                    // The residual joins the first chunk's sums (SAFETY, offset: the residual
+                    // has the output's length).
+                    let r = match self.residual {
+                        Some(r) if b0 == 0 => unsafe { r.ptr.add(at) }.cast_const(),
+                        _ => std::ptr::null(),
+                    };
+                    let w = w.wrapping_add(part * tile_blocks * LANES);
+                    let bias = bias.wrapping_add(part * tile_blocks * LANES);
+                    // SAFETY: AVX-512 was checked when the weights were packed; the input reads
+                    // stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <= wp
+                    // of blocks b0..b0 + cb (`run` derived oh and ow so; a flat map reads
+                    // pixels below oh * ow), the weights hold `per_group` vectors for this
+                    // group from block b0 on and the bias gb * LANES values. Prefetching never
+                    // faults: past the weights' end it is only wasted.
+                    unsafe {
+                        match (tile_blocks, sp.px, l) {
+                            (GROUP, 6, LANES) => tile::<6, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, 5, LANES) => tile::<5, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, 4, LANES) => tile::<4, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, 3, LANES) => tile::<3, LANES, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, 6, _) => tile::<6, 1, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, 5, _) => tile::<5, 1, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, 4, _) => tile::<4, 1, 4>(&geo, x, w, bias, r, o, pf),
+                            (GROUP, _, _) => tile::<3, 1, 4>(&geo, x, w, bias, r, o, pf),
+                            (_, 8, LANES) => tile::<8, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 7, LANES) => tile::<7, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 6, LANES) => tile::<6, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 5, LANES) => tile::<5, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 4, LANES) => tile::<4, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 3, LANES) => tile::<3, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 2, LANES) => tile::<2, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, _, LANES) => tile::<1, LANES, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 8, _) => tile::<8, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 7, _) => tile::<7, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 6, _) => tile::<6, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 5, _) => tile::<5, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 4, _) => tile::<4, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 3, _) => tile::<3, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, 2, _) => tile::<2, 1, 2>(&geo, x, w, bias, r, o, pf),
+                            (_, _, _) => tile::<1, 1, 2>(&geo, x, w, bias, r, o, pf),
+                        }
                     }
+                    pf = pf.wrapping_add(cb * k * k * geo.prefetch_per_tap * LANES);
                 }
             }
-            ox += px;
         }
         if ob == 0 {
             return;
         }
-        // The border: this row's left and right margins, and the top / bottom margin rows when
-        // this is the first / last row.
+        // The border: the left and right margins of the rows the band holds (a flat band:
+        // those whose first pixel it holds), and the top / bottom margin rows when it holds
+        // the first / last row.
+        let (rows, top, bottom) = if self.flat {
+            let (a, b) = extent;
+            (
+                a.div_ceil(self.ow)..b.div_ceil(self.ow),
+                a == 0,
+                b == self.oh * self.ow,
+            )
+        } else {
+            (extent.0..extent.1, extent.0 == 0, extent.1 == self.oh)
+        };
         for f in 0..gb {
             let plane = (first_block + f) * plane_out;
             let zero = |row: usize, c0: usize, c1: usize| {
@@ -678,12 +821,14 @@ impl Rows<'_> {
                 // SAFETY: inside block `first_block + f` of the output, row < ohp, c1 <= owp.
                 unsafe { std::ptr::write_bytes(out.ptr.add(at), 0, (c1 - c0) * LANES) };
             };
-            zero(oy + ob, 0, ob);
-            zero(oy + ob, ob + self.ow, self.owp);
-            if oy == 0 {
+            for oy in rows.clone() {
+                zero(oy + ob, 0, ob);
+                zero(oy + ob, ob + self.ow, self.owp);
+            }
+            if top {
                 (0..ob).for_each(|row| zero(row, 0, self.owp));
             }
-            if oy + 1 == self.oh {
+            if bottom {
                 (ob + self.oh..self.ohp).for_each(|row| zero(row, 0, self.owp));
             }
         }
@@ -706,10 +851,17 @@ struct Tile {
     /// Between output blocks.
     plane_out: usize,
     act: Act,
+    /// Start from the partial sums in the output (a later chunk of the depth) rather than
+    /// from the bias and the residual.
+    accumulate: bool,
+    /// The tile's pixel from which its output (and residual) continue on the next row...
+    wrap: usize,
+    /// ...`skip` values further on (the border between the rows).
+    skip: usize,
 }
 
-/// One tile: G x 16 output channels by `N` pixels, over the whole depth, prefetching lines
-/// from `pf` on.
+/// One tile: G x 16 output channels by `N` pixels, over `blocks` input blocks, prefetching
+/// lines from `pf` on; it starts from `bias` (+ `res`), or from `out` when accumulating.
 ///
 /// # Safety
 /// AVX-512F is present; `x` reads `blocks` blocks x `kernel` rows x (`(N - 1) * px_stride +
@@ -734,8 +886,24 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     let mut pf = pf;
     let mut acc = [[_mm512_setzero_ps(); N]; G];
     // SAFETY (all raw accesses below): within the bounds the caller guarantees.
+    let at =
+        |f: usize, p: usize| f * t.plane_out + p * LANES + if p >= t.wrap { t.skip } else { 0 };
     for (f, a) in acc.iter_mut().enumerate() {
-        *a = [unsafe { _mm512_loadu_ps(bias.add(f * LANES)) }; N];
+        for (p, v) in a.iter_mut().enumerate() {
+            let at = at(f, p);
+            *v = if t.accumulate {
+                unsafe { _mm512_loadu_ps(out.add(at)) }
+            } else if res.is_null() {
+                unsafe { _mm512_loadu_ps(bias.add(f * LANES)) }
+            } else {
+                unsafe {
+                    _mm512_add_ps(
+                        _mm512_loadu_ps(bias.add(f * LANES)),
+                        _mm512_loadu_ps(res.add(at)),
+                    )
+                }
+            };
+        }
     }
     let mut wp = w;
     // The input lines two blocks ahead: each block is another plane, where the hardware's
@@ -743,7 +911,7 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     // that wrote those channels).
     let span = (N - 1) * t.px_stride + t.kernel * L;
     for b in 0..t.blocks {
-        if L == LANES {
+        if L == LANES && b + 2 < t.blocks {
             let ahead = x.wrapping_add((b + 2) * t.block_stride);
             for ky in 0..t.kernel {
                 let row = ahead.wrapping_add(ky * t.row_stride);
@@ -761,16 +929,24 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
                     _mm_prefetch::<_MM_HINT_T1>(pf.cast());
                     pf = pf.wrapping_add(LANES);
                 }
-                for i in 0..L {
-                    let wv: [__m512; G] =
-                        std::array::from_fn(|f| unsafe { _mm512_load_ps(wp.add(f * LANES)) });
-                    wp = unsafe { wp.add(t.w_step) };
-                    for p in 0..N {
-                        let v = _mm512_set1_ps(unsafe { *xk.add(p * t.px_stride + i) });
-                        for f in 0..G {
-                            acc[f][p] = _mm512_fmadd_ps(wv[f], v, acc[f][p]);
+                // Two lanes per step: the loop's own instructions halve (the 4 x 6 tile with
+                // its operands in L1, one thread: 158 -> 173 GFLOP/s, 92% of the FMA peak;
+                // by 4 the weights in L2 lose it again). A wider grid would spill.
+                let unroll = if L >= 2 && N * G <= 24 { 2 } else { 1 };
+                for i0 in 0..L / unroll {
+                    for j in 0..unroll {
+                        let i = i0 * unroll + j;
+                        let wv: [__m512; G] = std::array::from_fn(|f| unsafe {
+                            _mm512_load_ps(wp.add(j * t.w_step + f * LANES))
+                        });
+                        for p in 0..N {
+                            let v = _mm512_set1_ps(unsafe { *xk.add(p * t.px_stride + i) });
+                            for f in 0..G {
+                                acc[f][p] = _mm512_fmadd_ps(wv[f], v, acc[f][p]);
+                            }
                         }
                     }
+                    wp = unsafe { wp.add(unroll * t.w_step) };
                 }
             }
         }
@@ -779,12 +955,8 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     let six = _mm512_set1_ps(6.0);
     for (f, a) in acc.iter().enumerate() {
         for (p, &v) in a.iter().enumerate() {
-            let at = f * t.plane_out + p * LANES;
-            let mut v = v;
-            if !res.is_null() {
-                v = _mm512_add_ps(v, unsafe { _mm512_loadu_ps(res.add(at)) });
-            }
-            v = match t.act {
+            let at = at(f, p);
+            let v = match t.act {
                 Act::Identity => v,
                 Act::Relu => _mm512_max_ps(v, zero),
                 Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
@@ -1203,6 +1375,11 @@ pub(crate) mod tests {
             // Weights packed in groups of 2 blocks, on a narrow and a wide map.
             (512, 64, 3, 1, 1, false, 1, 5, 6, true),
             (512, 128, 3, 2, 1, false, 0, 9, 20, false),
+            // Deep weights walked in chunks of blocks (ragged: 6 + 6 + 4), over a band of
+            // pixels crossing row ends with a border, and over bands of rows.
+            (256, 64, 1, 1, 0, false, 1, 7, 9, true),
+            (320, 64, 1, 2, 0, false, 0, 9, 11, true),
+            (64, 64, 1, 1, 0, false, 1, 20, 9, false),
         ];
         for (i, (c_in, c_out, k, s, pad, planar, ob, h, w, with_res)) in
             cases.into_iter().enumerate()
@@ -1408,6 +1585,9 @@ mod speed {
                 prefetch_per_tap: 0,
                 plane_out: 16 * LANES,
                 act: Act::Relu,
+                accumulate: false,
+                wrap: usize::MAX,
+                skip: 0,
             };
             let (xp, wp, op) = (
                 x.as_ptr().cast::<f32>(),
