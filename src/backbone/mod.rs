@@ -10,6 +10,7 @@ pub mod nchwc;
 pub mod resnet;
 pub mod sgemm;
 pub mod simd;
+pub mod units;
 pub mod weights;
 pub mod winograd;
 

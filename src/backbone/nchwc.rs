@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use super::conv::Act;
 use super::sgemm::OutPtr;
+use super::units;
 use super::winograd::Winograd;
 
 /// Channels per block: one 16-lane vector.
@@ -443,20 +444,16 @@ impl DirectConv {
             flat,
         };
         // Bands (of rows, or of pixels) in (image, group, band) order: a thread's contiguous
-        // share keeps one group's weights hot in its L2 while it sweeps the bands. Split down to single
-        // bands: rayon's default stops at a quarter of them, and a thread done early (the
-        // other vCPU slowed by its host) then idled up to 28 rows of a layer; a thief still
-        // takes the far end of the other's share, so the order stays.
-        (0..n * groups * bands)
-            .into_par_iter()
-            .with_max_len(1)
-            .for_each(|unit| {
-                let (band, group, image) =
-                    (unit % bands, unit / bands % groups, unit / (bands * groups));
-                // SAFETY: `Rows::run` writes only the output of (image, group, band), disjoint
-                // between units, inside the `len` elements bounded above.
-                unsafe { rows.run(image, group, band, dst) };
-            });
+        // share keeps one group's weights hot in its L2 while it sweeps the bands; a thread
+        // done early (the other vCPU slowed by its host) takes single bands from the far end
+        // of the other's share.
+        units::for_each(n * groups * bands, |unit| {
+            let (band, group, image) =
+                (unit % bands, unit / bands % groups, unit / (bands * groups));
+            // SAFETY: `Rows::run` writes only the output of (image, group, band), disjoint
+            // between units, inside the `len` elements bounded above.
+            unsafe { rows.run(image, group, band, dst) };
+        });
         // SAFETY: the units cover every (image, group, band); each writes its band's interior
         // and the left / right border of the rows it holds (a flat band: of those whose
         // first pixel it holds) in all blocks of the group, and the units of the first and

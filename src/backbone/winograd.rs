@@ -13,8 +13,6 @@
 //! input's size, kept in L2 by doing one chunk of tiles at a time) and weights 16/9 the size
 //! (ResNet50's last stage reads 2 x 16.8 MB of them from memory on a batch-1 pass).
 
-use rayon::prelude::*;
-
 use super::conv::Act;
 use super::nchwc::{Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported};
 use super::sgemm::OutPtr;
@@ -215,7 +213,7 @@ impl Winograd {
             ptr: all.ptr.wrapping_add(u * len),
             len,
         };
-        (0..units).into_par_iter().with_max_len(1).for_each(|u| {
+        super::units::for_each(units, |u| {
             let (image, part, c) = (u / (chunks * parts), u / chunks % parts, u % chunks);
             let (t0, t1) = (t * c / chunks, t * (c + 1) / chunks);
             let groups = part * groups / parts..(part + 1) * groups / parts;
