@@ -10,7 +10,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, T
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::{nchwc, sgemm, simd};
+use super::{nchwc, sgemm, simd, units};
 
 /// How a convolution pads its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -131,9 +131,11 @@ impl DepthwiseConv2d {
             ow,
         };
         let mut out = vec![0f32; n * c * oh * ow];
-        out.par_chunks_mut(oh * ow).enumerate().for_each_init(
+        units::for_chunks_mut(
+            &mut out,
+            oh * ow,
             DwScratch::default,
-            |scratch, (plane, dst)| {
+            |scratch, plane, dst| {
                 let src = &x[plane * h * w..(plane + 1) * h * w];
                 let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
                 let epi = DwEpilogue {

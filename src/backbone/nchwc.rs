@@ -1093,16 +1093,20 @@ impl MaxPool {
         out.clear();
         out.resize(n * blocks * oh * ow * LANES, 0.0);
         let plane = Plane { ow, wp, k, st };
-        out.par_chunks_mut(oh * ow * LANES)
-            .zip(x.par_chunks(hp * wp * LANES))
-            .for_each(|(dst, src)| {
+        units::for_chunks_mut(
+            &mut out,
+            oh * ow * LANES,
+            || (),
+            |_, i, dst| {
+                let src = &x[i * hp * wp * LANES..(i + 1) * hp * wp * LANES];
                 #[cfg(target_arch = "x86_64")]
                 if available() {
                     // SAFETY: the CPU has AVX-512F (checked just above).
                     return unsafe { max_pool_plane_avx512(&plane, src, dst) };
                 }
                 max_pool_plane(&plane, src, dst);
-            });
+            },
+        );
         Ok((out, (n, blocks, oh, ow)))
     }
 }
@@ -1234,14 +1238,18 @@ pub fn pad_planar_run(
     out.clear();
     out.resize(pad_planar_len(dims, p), 0.0);
     if w > 0 {
-        out.par_chunks_mut(hp * wp)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(dst, src)| {
+        units::for_chunks_mut(
+            &mut out,
+            hp * wp,
+            || (),
+            |_, i, dst| {
+                let src = &x[i * h * w..(i + 1) * h * w];
                 for (y, row) in src.chunks_exact(w).enumerate() {
                     let at = (y + p) * wp + p;
                     dst[at..at + w].copy_from_slice(row);
                 }
-            });
+            },
+        );
     }
     Ok((out, (n, c, hp, wp)))
 }

@@ -14,9 +14,8 @@
 //! CPUs without AVX-512 (and non-x86 builds) never reach the kernel: [`PackedWeights::new`]
 //! returns `None` there and the caller keeps candle's matmul.
 
-use rayon::prelude::*;
-
 use super::conv::Act;
+use super::units;
 
 /// Rows of the output per micro-tile (output channels; every channel count of the three
 /// backbones is a multiple of 8, so no row is wasted).
@@ -230,31 +229,27 @@ pub fn conv_product(
     // Under test an element no piece writes reads as NaN, which every product test catches.
     #[cfg(test)]
     spare.fill(std::mem::MaybeUninit::new(f32::NAN));
-    let mut by_image: Vec<Vec<Piece>> = vec![Vec::new(); images];
     let row_unit = if w.is_bf16() { amx::ROWS } else { MR };
-    for p in split(images, m, cols, rayon::current_num_threads(), row_unit) {
-        by_image[p.image].push(p);
-    }
-    spare
-        .par_chunks_exact_mut(m * cols)
-        .zip(by_image)
-        .enumerate()
-        .for_each(|(image, (dst, pieces))| {
-            let xi = &x[image * per_image..(image + 1) * per_image];
-            let ri = epi
-                .residual
-                .map(|r| &r[image * m * cols..(image + 1) * m * cols]);
-            let dst = OutPtr {
-                ptr: dst.as_mut_ptr().cast::<f32>(),
-                len: dst.len(),
-            };
-            // Pieces of one image cover disjoint rectangles of its output (see `split`), and
-            // each writes only inside its own, so they may run side by side on one buffer.
-            pieces.par_iter().for_each(|p| match &w.amx {
-                Some(a) => amx::run_piece(a, w.m, w.k, xi, input, epi, ri, *p, dst),
-                None => run_piece(w, xi, input, epi, ri, *p, dst),
-            });
-        });
+    let pieces = split(images, m, cols, rayon::current_num_threads(), row_unit);
+    let all = OutPtr {
+        ptr: spare.as_mut_ptr().cast::<f32>(),
+        len,
+    };
+    // Pieces cover disjoint rectangles of their image's output (see `split`), and each writes
+    // only inside its own, so they may run side by side on one buffer.
+    units::for_each(pieces.len(), |i| {
+        let p = pieces[i];
+        let image = p.image;
+        let xi = &x[image * per_image..(image + 1) * per_image];
+        let ri = epi
+            .residual
+            .map(|r| &r[image * m * cols..(image + 1) * m * cols]);
+        let dst = all.image(image, m * cols);
+        match &w.amx {
+            Some(a) => amx::run_piece(a, w.m, w.k, xi, input, epi, ri, p, dst),
+            None => run_piece(w, xi, input, epi, ri, p, dst),
+        }
+    });
     // SAFETY: every element is written by now. `split` covers each image's M x cols with
     // pieces; `run_piece` stores every element of its piece in the first K block (its tiles
     // of `rows` x `cols` tile the piece, stored whole when `first`), and `amx::run_piece`
@@ -276,6 +271,20 @@ pub(crate) struct OutPtr {
 // function that made it (`conv_product`, `DirectConv::run`) for the whole loop.
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The `per_image` values of image `image` (which must lie inside this buffer).
+    fn image(&self, image: usize, per_image: usize) -> OutPtr {
+        assert!(
+            (image + 1) * per_image <= self.len,
+            "sgemm: image {image} outside the output"
+        );
+        OutPtr {
+            ptr: self.ptr.wrapping_add(image * per_image),
+            len: per_image,
+        }
+    }
+}
 
 /// One thread's share: rows r0..r1 (multiples of MR but the end) and columns c0..c1 of one image.
 #[derive(Debug, Clone, Copy)]

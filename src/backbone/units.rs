@@ -14,9 +14,20 @@ const SPINS_BEFORE_YIELDING: u32 = 1 << 14;
 /// most the unit they are running: waiting inside rayon's join instead, it went to sleep 11
 /// times per ResNet50 batch-1 pass, each wake-up late on a busy host (onnxruntime: none).
 pub fn for_each(total: usize, f: impl Fn(usize) + Sync) {
+    for_each_init(total, || (), |_, u| f(u));
+}
+
+/// [`for_each`] with `state` made by `init` once per share and handed to each unit it runs
+/// (a thread's scratch).
+pub fn for_each_init<S>(
+    total: usize,
+    init: impl Fn() -> S + Sync,
+    f: impl Fn(&mut S, usize) + Sync,
+) {
     let threads = rayon::current_num_threads().clamp(1, total.max(1));
     if threads == 1 {
-        (0..total).for_each(f);
+        let mut state = init();
+        (0..total).for_each(|u| f(&mut state, u));
         return;
     }
     let shares: Vec<Share> = (0..threads)
@@ -25,11 +36,12 @@ pub fn for_each(total: usize, f: impl Fn(usize) + Sync) {
     let running = AtomicUsize::new(0);
     let work = |me: usize| {
         let _running = Running::enter(&running);
+        let mut state = init();
         while let Some(u) = shares[me].front() {
-            f(u);
+            f(&mut state, u);
         }
         while let Some(u) = (1..threads).find_map(|k| shares[(me + k) % threads].back()) {
-            f(u);
+            f(&mut state, u);
         }
     };
     rayon::scope(|s| {
@@ -51,6 +63,43 @@ pub fn for_each(total: usize, f: impl Fn(usize) + Sync) {
         }
     });
 }
+
+/// [`for_each_init`] over the `len`-long chunks of `out` (the last may be shorter), each
+/// given with its index.
+pub fn for_chunks_mut<T: Send, S>(
+    out: &mut [T],
+    len: usize,
+    init: impl Fn() -> S + Sync,
+    f: impl Fn(&mut S, usize, &mut [T]) + Sync,
+) {
+    if len == 0 {
+        return;
+    }
+    let (total, all) = (out.len().div_ceil(len), out.len());
+    let base = Base(out.as_mut_ptr());
+    for_each_init(total, init, |state, i| {
+        let n = len.min(all - i * len);
+        // SAFETY: chunk i lies inside `out` (i < total), chunks are disjoint, and each index is
+        // run exactly once, while `out` stays mutably borrowed by this call.
+        let chunk = unsafe { std::slice::from_raw_parts_mut(base.at(i * len), n) };
+        f(state, i, chunk);
+    });
+}
+
+/// `out`'s start, shared by the units that each take their own chunk of it.
+struct Base<T>(*mut T);
+
+impl<T> Base<T> {
+    /// The element `offset` on (a method, so that closures capture the `Sync` wrapper rather
+    /// than its bare pointer).
+    fn at(&self, offset: usize) -> *mut T {
+        self.0.wrapping_add(offset)
+    }
+}
+
+// SAFETY: only used by `for_chunks_mut`, whose units write disjoint chunks of a slice of
+// `Send` values that it borrows mutably for the whole loop.
+unsafe impl<T: Send> Sync for Base<T> {}
 
 /// The units `lo..hi` not yet taken from one share, packed in one word so that its owner (at
 /// the front) and a helper (at the back) take each unit exactly once.
@@ -140,6 +189,28 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Chunks cover the slice, the last one short, each handed over once with its index.
+    #[test]
+    fn chunks_cover_the_slice() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let mut v = vec![0usize; 1003];
+        pool.install(|| {
+            for_chunks_mut(
+                &mut v,
+                10,
+                || 0usize,
+                |seen, i, c| {
+                    *seen += 1;
+                    c.iter_mut().for_each(|x| *x += i + 1);
+                },
+            )
+        });
+        assert!(v.iter().enumerate().all(|(j, &x)| x == j / 10 + 1));
     }
 
     /// A panicking unit reaches the caller instead of leaving the others spinning.
