@@ -30,6 +30,11 @@ pub fn for_each_init<S>(
         (0..total).for_each(|u| f(&mut state, u));
         return;
     }
+    // A share packs its bounds into 32 bits each.
+    assert!(
+        total <= u32::MAX as usize,
+        "units: {total} units in one loop"
+    );
     let shares: Vec<Share> = (0..threads)
         .map(|t| Share::new(total * t / threads, total * (t + 1) / threads))
         .collect();
