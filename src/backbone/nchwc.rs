@@ -619,12 +619,15 @@ impl Rows<'_> {
         (total * band / self.bands, total * (band + 1) / self.bands)
     }
 
-    /// Tiles per output row (row bands) or per band (flat), and the widest tile.
-    fn tiles(&self, (a, b): (usize, usize), widest: usize) -> usize {
+    /// Tiles per output row (row bands) or per band (flat) at most `widest` wide, and the
+    /// band's tiles in all.
+    fn tiles(&self, (a, b): (usize, usize), widest: usize) -> (usize, usize) {
         if self.flat {
-            (b - a).div_ceil(widest)
+            let tiles = (b - a).div_ceil(widest);
+            (tiles, tiles)
         } else {
-            self.ow.div_ceil(widest)
+            let tiles = self.ow.div_ceil(widest);
+            (tiles, (b - a) * tiles)
         }
     }
 
@@ -688,12 +691,7 @@ impl Rows<'_> {
             (GROUP, false) => (2, 2, 8),
             _ => (2, 1, 8),
         };
-        let tiles = self.tiles(extent, widest);
-        let spans = if self.flat {
-            tiles
-        } else {
-            (extent.1 - extent.0) * tiles
-        };
+        let (tiles, spans) = self.tiles(extent, widest);
         // While this group's bands 1.. compute from cache, they prefetch the next group's
         // weights from memory in equal shares (a group in one band prefetches them whole):
         // otherwise each group's first band waits on memory with the arithmetic idle

@@ -157,11 +157,11 @@ impl Winograd {
             POINTS * part_blocks * tc * LANES,
         );
         let units = n * chunks * parts;
-        // Scratch per thread, not per unit: a unit never yields to another on its thread, so a
-        // thread's scratch serves its units in turn and stays in its L2 (per unit, batch 8's
+        // Scratch per share of the units (one per thread), not per unit: a share's units run
+        // in turn on one thread, so its scratch stays in that thread's L2 (per unit, batch 8's
         // 56x56 layer took 51 MB of it: peak RSS of a batch-8 pass 254 -> 208 MB).
         let slots = threads.min(units);
-        let busy: Vec<std::sync::atomic::AtomicBool> = (0..slots).map(|_| false.into()).collect();
+        let next_slot = std::sync::atomic::AtomicUsize::new(0);
         let mut v = buffers.take(slots * v_unit);
         let mut m = buffers.take(slots * m_unit);
         v.reserve(slots * v_unit);
@@ -207,46 +207,45 @@ impl Winograd {
                 len,
             }),
         };
-        // Unit u's part of a scratch buffer (a function of the whole `OutPtr`, which is `Sync`,
-        // where a closure would capture its bare pointer).
-        let region = |all: &OutPtr, u: usize, len: usize| OutPtr {
-            ptr: all.ptr.wrapping_add(u * len),
-            len,
+        // A share's scratch: slot i of the buffers (a function of the whole `OutPtr`s, which
+        // are `Sync`, where a closure would capture their bare pointers), or, for a share
+        // beyond the slots (never: `units` makes one share per thread, at most `slots`), its
+        // own.
+        let take_scratch = || {
+            let i = next_slot.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let region = |all: &OutPtr, len: usize| OutPtr {
+                ptr: all.ptr.wrapping_add(i * len),
+                len,
+            };
+            if i < slots {
+                return Scratch {
+                    v: region(&scratch.0, v_unit),
+                    m: region(&scratch.1, m_unit),
+                    _own: (Vec::new(), Vec::new()),
+                };
+            }
+            let mut own = (Vec::with_capacity(v_unit), Vec::with_capacity(m_unit));
+            Scratch {
+                v: OutPtr {
+                    ptr: own.0.as_mut_ptr(),
+                    len: v_unit,
+                },
+                m: OutPtr {
+                    ptr: own.1.as_mut_ptr(),
+                    len: m_unit,
+                },
+                _own: own,
+            }
         };
-        super::units::for_each(units, |u| {
+        super::units::for_each_init(units, take_scratch, |scratch, u| {
             let (image, part, c) = (u / (chunks * parts), u / chunks % parts, u % chunks);
             let (t0, t1) = (t * c / chunks, t * (c + 1) / chunks);
             let groups = part * groups / parts..(part + 1) * groups / parts;
-            use std::sync::atomic::Ordering;
-            // This thread's slot, taken for the unit; a thread without one (not of this pool's
-            // count, or, never by construction, finding its slot taken) uses scratch of its own.
-            let slot = rayon::current_thread_index()
-                .filter(|&i| i < slots && !busy[i].swap(true, Ordering::Acquire));
-            let mut own = (Vec::new(), Vec::new());
-            let (v, m) = match slot {
-                Some(i) => (region(&scratch.0, i, v_unit), region(&scratch.1, i, m_unit)),
-                None => {
-                    own.0.reserve(v_unit);
-                    own.1.reserve(m_unit);
-                    let v = OutPtr {
-                        ptr: own.0.as_mut_ptr(),
-                        len: v_unit,
-                    };
-                    let m = OutPtr {
-                        ptr: own.1.as_mut_ptr(),
-                        len: m_unit,
-                    };
-                    (v, m)
-                }
-            };
-            // SAFETY: the unit alone uses its scratch (a slot held through `busy` until it is
-            // done, inside the buffers as i < slots, or its own) and writes the output pixels of
-            // tiles t0..t1 of its image, plus the border beside them; the chunks of an image
-            // partition its tiles.
-            unsafe { job.chunk(image, t0..t1, groups, v, m, dst) };
-            if let Some(i) = slot {
-                busy[i].store(false, Ordering::Release);
-            }
+            // SAFETY: the unit alone uses its share's scratch (its share's units run one after
+            // another; a slot inside the buffers as i < slots, or its own) and writes the output
+            // pixels of tiles t0..t1 of its image, plus the border beside them; the chunks of an
+            // image partition its tiles.
+            unsafe { job.chunk(image, t0..t1, groups, scratch.v, scratch.m, dst) };
         });
         // SAFETY: the units' tiles cover every output pixel of every block and image, and the
         // border is written beside the first and last tile of each tile row and above / below
@@ -280,6 +279,14 @@ fn transform_filter(g: &[f32]) -> [f32; POINTS] {
         }
     }
     u
+}
+
+/// One share's transformed tiles (`v`) and products (`m`), and the buffers behind them when
+/// they are its own rather than a slot of the layer's.
+struct Scratch {
+    v: OutPtr,
+    m: OutPtr,
+    _own: (Vec<f32>, Vec<f32>),
 }
 
 /// One layer's operands and shape, validated by [`Winograd::run`].
