@@ -1,4 +1,4 @@
-//! Times one backbone's forward pass and prints one JSON line: what `bench/compare.py` runs,
+//! Times one backbone's forward pass and prints one JSON line: what `benches/peers/compare.py` runs,
 //! in turn with onnxruntime and PyTorch, to put ours beside theirs in one sitting.
 //!
 //! `cargo run --release --example backbone_time -- BACKBONE WEIGHTS BATCH [REPS]`

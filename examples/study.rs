@@ -20,9 +20,10 @@ use posegnn::backbone::{self, BackboneKind, weights};
 use posegnn::dataset::features::{FeatureCache, extract, extract_cells};
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::eval::{Line, plot_lines};
+use posegnn::map::TrainConfig;
 use posegnn::model::{LayerKind, Readout};
 use posegnn::pose::Pose;
-use posegnn::train::{Cells, Extracted, Family, MapOptions, TrainConfig, build_map_from_features};
+use posegnn::train::{Cells, Extracted, Family, MapOptions, build_map_from_features};
 use serde::Serialize;
 
 #[derive(Parser)]

@@ -13,8 +13,9 @@ use clap::Parser;
 use posegnn::backbone::{BackboneKind, weights};
 use posegnn::dataset::Frame;
 use posegnn::dataset::seven_scenes::SplitFiles;
+use posegnn::map::TrainConfig;
 use posegnn::pose::Pose;
-use posegnn::train::{Extracted, MapOptions, TrainConfig, build_map_from_features};
+use posegnn::train::{Extracted, MapOptions, build_map_from_features};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
 /// Write a synthetic map of a given size.

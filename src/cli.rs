@@ -31,20 +31,6 @@ pub fn init_logging_as(format: LogFormat) {
     }
 }
 
-/// A progress bar for `len` items in the tools' common style, labelled `message`.
-pub fn progress_bar(len: u64, message: impl Into<String>) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(len);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} frames, {per_sec}, eta {eta}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    bar.set_message(message.into());
-    bar
-}
-
 /// Where extracted features are cached.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CacheArgs {

@@ -12,13 +12,14 @@ use crate::backbone::BackboneKind;
 use crate::backbone::weights::{self, FetchOptions};
 use crate::dataset::seven_scenes::SplitFiles;
 use crate::dataset::synthetic::{self, SceneConfig};
-use crate::eval::Metrics;
 use crate::index::{HnswParams, Precision};
+use crate::map::TrainConfig;
+use crate::metrics::Metrics;
 use crate::pose::Pose;
 use crate::service::proto::relocalizer_client::RelocalizerClient;
 use crate::service::proto::{self, localize_request::Image};
 use crate::service::{BatchConfig, Limits, LoadOptions, ServerConfig};
-use crate::train::{MapOptions, TrainConfig};
+use crate::train::MapOptions;
 
 /// What the demo does, and where.
 #[derive(Debug, Clone)]
@@ -220,7 +221,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         test_images: truth.len(),
         served: Metrics::new(&served, &truth),
         nearest_neighbor: Metrics::new(&nearest, &truth),
-        median_rpc_ms: crate::eval::median(&mut rpc_ms),
+        median_rpc_ms: crate::metrics::median(&mut rpc_ms),
         seconds,
     };
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
@@ -244,7 +245,7 @@ fn ensure_scene(dir: &Path, config: &SceneConfig, progress: bool) -> Result<(), 
     }
     let total = (config.train_sequences + config.test_sequences) * config.frames;
     let bar = if progress {
-        crate::cli::progress_bar(total as u64, "rendering the demo scene")
+        crate::progress::bar(total as u64, "rendering the demo scene")
     } else {
         indicatif::ProgressBar::hidden()
     };

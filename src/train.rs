@@ -6,94 +6,23 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::{Deserialize, Serialize};
 
 use crate::backbone::BackboneKind;
 use crate::backbone::weights::sha256_file;
 use crate::dataset::features::{FeatureCache, extract};
 use crate::dataset::seven_scenes::SplitFiles;
-use crate::eval::Report;
 use crate::graph::{Exclusion, training_graph};
 use crate::index::ExactIndex;
-use crate::map::{Manifest, Map, TrainingSummary};
+use crate::map::{Manifest, Map, Parameters, TrainConfig, TrainingSummary};
+use crate::metrics::Report;
 use crate::model::layers::Adjacency;
 use crate::model::{
-    Aggregation, Dropout, GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig, Readout,
-    pose_loss, seed_parameters,
+    Dropout, GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig, Readout, pose_loss,
+    seed_parameters,
 };
 use crate::pose::Pose;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng, rngs::StdRng};
-
-/// Training hyper-parameters.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainConfig {
-    /// Layer kind.
-    pub kind: LayerKind,
-    /// Neighbour pooling of WL layers.
-    pub aggregation: Aggregation,
-    /// Hidden sizes.
-    pub hidden: Vec<usize>,
-    /// Weight of the quaternion term of the loss (10 indoors, 200 outdoors in the paper).
-    pub alpha: f64,
-    /// Full-graph epochs (one optimiser step each).
-    pub epochs: usize,
-    /// Adam learning rate.
-    pub lr: f64,
-    /// Decoupled weight decay (AdamW); 0 is plain Adam.
-    pub weight_decay: f64,
-    /// Dropout probability after each graph layer.
-    pub dropout: f32,
-    /// Seed of parameter initialisation and dropout.
-    pub seed: u64,
-    /// Standardise each feature dimension (training mean and deviation) before the model.
-    pub standardize: bool,
-    /// Networks trained with seeds `seed`, `seed + 1`, ...; the map averages their poses.
-    pub ensemble: usize,
-    /// Probability of dropping each training edge, drawn anew every epoch (node-pose); the
-    /// kept edges are scaled by 1 / (1 - p).
-    #[serde(default)]
-    pub edge_dropout: f32,
-    /// Graphs per optimiser step (graph-pose; node-pose trains on the whole graph at once).
-    #[serde(default = "default_graph_batch")]
-    pub graph_batch: usize,
-}
-
-fn default_graph_batch() -> usize {
-    32
-}
-
-impl Default for TrainConfig {
-    /// `posegnn-train`'s defaults: the settings chosen on validation (README).
-    fn default() -> Self {
-        Self {
-            kind: LayerKind::Wl,
-            aggregation: Aggregation::Mean,
-            hidden: crate::model::HIDDEN.to_vec(),
-            alpha: 10.0,
-            epochs: 500,
-            lr: 1e-3,
-            weight_decay: 0.0,
-            dropout: 0.0,
-            seed: 0,
-            standardize: true,
-            ensemble: 1,
-            edge_dropout: 0.0,
-            graph_batch: default_graph_batch(),
-        }
-    }
-}
-
-impl TrainConfig {
-    /// The model's view of raw backbone features: standardised when configured.
-    pub fn model_input(&self, training_features: &[f32], features: &[f32], dim: usize) -> Vec<f32> {
-        if self.standardize {
-            crate::model::Standardize::fit(training_features, dim).apply(features)
-        } else {
-            features.to_vec()
-        }
-    }
-}
 
 /// The training graph in tensors.
 #[derive(Debug, Clone)]
@@ -122,7 +51,7 @@ impl TrainGraph {
         let (positions, orientations) = pose_targets(poses)?;
         Ok(Self {
             features: Tensor::from_slice(features, (n, dim), &dev)?,
-            adjacency: training_adjacency(neighbors, k, n)?,
+            adjacency: Adjacency::for_training(neighbors, k, n)?,
             positions,
             orientations,
         })
@@ -146,18 +75,6 @@ fn pose_targets(poses: &[Pose]) -> candle_core::Result<(Tensor, Tensor)> {
     ))
 }
 
-/// The adjacency used for training: dense up to 8192 nodes (a 256 MiB matrix), lists beyond.
-pub fn training_adjacency(neighbors: &[u32], k: usize, n: usize) -> candle_core::Result<Adjacency> {
-    if n <= 8192 {
-        Adjacency::dense(neighbors, k, n)
-    } else {
-        Ok(Adjacency::Lists {
-            indices: Tensor::from_slice(neighbors, neighbors.len(), &Device::Cpu)?,
-            k,
-        })
-    }
-}
-
 /// A trained model with its parameters.
 pub struct Trained<M = NodePose> {
     /// The parameters (names as in the checkpoint).
@@ -170,6 +87,26 @@ pub struct Trained<M = NodePose> {
     pub losses: Vec<f32>,
     /// Wall-clock training time.
     pub seconds: f64,
+}
+
+impl<M> Trained<M> {
+    /// The trained parameters by checkpoint name, as a map stores them.
+    pub fn parameters(&self) -> candle_core::Result<Parameters> {
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("poisoned varmap".into()))?;
+        Ok(data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect())
+    }
+}
+
+/// The parameters of every member of an ensemble.
+pub fn parameters<M>(members: &[Trained<M>]) -> candle_core::Result<Vec<Parameters>> {
+    members.iter().map(Trained::parameters).collect()
 }
 
 /// What every training loop shares: the parameters, the optimiser, dropout, the progress bar
@@ -751,8 +688,8 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
     let mut map = match &gnn {
         Gnn::Node(nets) => Map::new(
             manifest,
-            nets,
-            &mlp,
+            parameters(nets)?,
+            parameters(&mlp)?,
             train_features.to_vec(),
             poses,
             ids,
@@ -760,8 +697,8 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         )?,
         Gnn::Graph(nets, standardize) => Map::new_graph_pose(
             manifest,
-            nets,
-            &mlp,
+            parameters(nets)?,
+            parameters(&mlp)?,
             train_features.to_vec(),
             poses,
             ids,

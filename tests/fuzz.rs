@@ -21,9 +21,10 @@ use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::dataset::synthetic::{Intrinsics, Scene, trajectory};
 use posegnn::image::DecodeLimits;
 use posegnn::map::Map;
+use posegnn::map::TrainConfig;
 use posegnn::pose::Pose;
 use posegnn::service::proto;
-use posegnn::train::{Extracted, MapOptions, TrainConfig, build_map_from_features};
+use posegnn::train::{Extracted, MapOptions, build_map_from_features};
 use prost::Message;
 use rand::{Rng, SeedableRng, rngs::StdRng};
 

@@ -9,10 +9,11 @@ use std::path::PathBuf;
 use posegnn::backbone::BackboneKind;
 use posegnn::dataset::Frame;
 use posegnn::dataset::seven_scenes::SplitFiles;
+use posegnn::map::TrainConfig;
 use posegnn::map::{Map, MapError};
 use posegnn::model::Readout;
 use posegnn::pose::Pose;
-use posegnn::train::{Cells, Extracted, Family, MapOptions, TrainConfig, build_map_from_features};
+use posegnn::train::{Cells, Extracted, Family, MapOptions, build_map_from_features};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
 const DIM: usize = 6;
@@ -126,14 +127,14 @@ fn graph_pose_learns_poses_between_its_training_images() {
     assert_eq!(map.manifest.model, "graph-pose");
     let spec = map.manifest.graph_pose.unwrap();
     assert_eq!((spec.cells, spec.k), (CELLS, 3));
-    let m = posegnn::eval::Metrics::new(&poses(&map, &pooled, &cells), &truth);
+    let m = posegnn::metrics::Metrics::new(&poses(&map, &pooled, &cells), &truth);
     // Against the answer that knows nothing of the image: the training images' mean position.
     let train = map.poses();
     let centre: [f64; 3] = std::array::from_fn(|a| {
         train.iter().map(|p| p.position[a]).sum::<f64>() / train.len() as f64
     });
     let constant = vec![Pose::new(centre, [1.0, 0.0, 0.0, 0.0]).unwrap(); truth.len()];
-    let blind = posegnn::eval::Metrics::new(&constant, &truth);
+    let blind = posegnn::metrics::Metrics::new(&constant, &truth);
     eprintln!("graph-pose {m:?}\nmean position {blind:?}");
     assert!(
         m.median_translation_m < 0.4 * blind.median_translation_m,

@@ -9,10 +9,11 @@ use std::process::Command;
 use posegnn::backbone::BackboneKind;
 use posegnn::graph::{Exclusion, training_graph};
 use posegnn::index::ExactIndex;
+use posegnn::map::TrainConfig;
 use posegnn::map::{FORMAT_VERSION, Manifest, Map, MapError, TrainingSummary};
 use posegnn::model::{Aggregation, HIDDEN, LayerKind};
 use posegnn::pose::Pose;
-use posegnn::train::{TrainConfig, TrainGraph, train, train_ensemble};
+use posegnn::train::{TrainGraph, parameters, train, train_ensemble};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
 const DIM: usize = 24;
@@ -120,7 +121,16 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
         tensors_sha256: None,
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
-    let map = Map::new(manifest, &gnn, &mlp, features, poses, ids, &graph).unwrap();
+    let map = Map::new(
+        manifest,
+        parameters(&gnn).unwrap(),
+        parameters(&mlp).unwrap(),
+        features,
+        poses,
+        ids,
+        &graph,
+    )
+    .unwrap();
     let (queries, _, _) = synthetic(13, 99);
     (map, queries)
 }
@@ -171,8 +181,8 @@ fn the_ensemble_answer_is_the_members_mean_and_spread() {
             let gnn = train(&cfg, &tg, None).unwrap();
             let one = Map::new(
                 single.clone(),
-                std::slice::from_ref(&gnn),
-                std::slice::from_ref(&mlp),
+                vec![gnn.parameters().unwrap()],
+                vec![mlp.parameters().unwrap()],
                 features.clone(),
                 poses.clone(),
                 frames.iter().map(|f| f.id.clone()).collect(),

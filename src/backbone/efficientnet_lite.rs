@@ -9,7 +9,8 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::Features;
-use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
+use crate::kernels::base::{Act, Padding};
+use crate::kernels::conv::{self, ConvBn, ConvSpec};
 
 const BN_EPS: f64 = 1e-3;
 

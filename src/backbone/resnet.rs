@@ -5,8 +5,10 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::Features;
-use super::conv::{self, Act, ConvBn, ConvSpec, Padding};
-use super::nchwc::{self, Buffers, Dims, Residual};
+use crate::kernels::base::{Act, Padding};
+use crate::kernels::conv::{self, ConvBn, ConvSpec};
+use crate::kernels::nchwc::{self, Buffers, Dims, Residual};
+use crate::kernels::{blocked, dispatch};
 use std::sync::Arc;
 
 const BN_EPS: f64 = 1e-5;
@@ -117,7 +119,7 @@ fn step(
 }
 
 /// The blocked kernel of a layer that [`unit`] built with `blocked`.
-fn blocked(conv: &ConvBn) -> Result<&nchwc::Conv> {
+fn blocked(conv: &ConvBn) -> Result<&blocked::Conv> {
     conv.blocked().ok_or_else(|| {
         candle_core::Error::Msg("resnet50: a layer is not on the blocked layout".into())
     })
@@ -158,7 +160,7 @@ impl ResNet50 {
 
     /// Loads the network; `fc` is optional.
     pub fn new(vb: VarBuilder) -> Result<Self> {
-        let blocked = conv::nchwc_enabled();
+        let blocked = dispatch::nchwc_enabled();
         // The stem writes the zero border the max pool reads as its padding.
         let conv1 = unit(
             ConvSpec::dense(3, 64, 7, 2, Padding::Symmetric(3)),

@@ -105,7 +105,7 @@ fn main() -> Result<()> {
         progress: !d.quiet,
         ..DemoOptions::default()
     })?;
-    let m = |x: &posegnn::eval::Metrics| {
+    let m = |x: &posegnn::metrics::Metrics| {
         format!(
             "median {:.3} m / {:.2} deg (mean {:.3} m / {:.2} deg)",
             x.median_translation_m,

@@ -203,7 +203,7 @@ fn extract_output(
         .collect();
     if !missing.is_empty() {
         let bar = if progress {
-            crate::cli::progress_bar(
+            crate::progress::bar(
                 missing.len() as u64,
                 format!("extracting {} features", backbone.kind()),
             )

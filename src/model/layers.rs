@@ -187,6 +187,19 @@ pub enum Adjacency {
 }
 
 impl Adjacency {
+    /// The training graph's adjacency: dense up to 8192 nodes (a 256 MiB matrix, one product
+    /// per layer), lists beyond.
+    pub fn for_training(neighbors: &[u32], k: usize, n: usize) -> Result<Self> {
+        if n <= 8192 {
+            Self::dense(neighbors, k, n)
+        } else {
+            Ok(Self::Lists {
+                indices: Tensor::from_slice(neighbors, neighbors.len(), &candle_core::Device::Cpu)?,
+                k,
+            })
+        }
+    }
+
     /// Dense form of k-neighbour lists over `n` source nodes.
     pub fn dense(indices: &[u32], k: usize, n: usize) -> Result<Self> {
         let rows = indices.len() / k.max(1);

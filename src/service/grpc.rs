@@ -380,7 +380,7 @@ fn response(
     }
 }
 
-fn metrics_of(m: &crate::eval::Metrics) -> proto::Metrics {
+fn metrics_of(m: &crate::metrics::Metrics) -> proto::Metrics {
     proto::Metrics {
         n: m.n as u32,
         median_translation_m: m.median_translation_m,

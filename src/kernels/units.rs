@@ -165,6 +165,44 @@ impl Drop for Running<'_> {
     }
 }
 
+/// Runs a forward pass on a thread of rayon's pool rather than the caller's: every layer's
+/// parallel loop then starts from inside the pool instead of waking a sleeping pool from
+/// outside and sleeping until it is done, twice per layer (measured: see BENCHMARKS.md, issue
+/// 5). The other workers poll for work until the pass ends rather than going to sleep between
+/// layers: a worker woken from sleep joined a layer 13-106 us late, on layers of 0.5-1.5 ms.
+pub fn on_pool<T: Send>(forward: impl FnOnce() -> T + Send) -> T {
+    let done = &std::sync::atomic::AtomicBool::new(false);
+    rayon::scope(|s| {
+        let home = rayon::current_thread_index();
+        for _ in 1..rayon::current_num_threads() {
+            s.spawn(move |_| {
+                // The forward pass's own thread may pick this job up while it waits inside a
+                // layer; polling there would never let the pass go on.
+                if rayon::current_thread_index() == home {
+                    return;
+                }
+                while !done.load(std::sync::atomic::Ordering::Acquire) {
+                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                        std::hint::spin_loop();
+                    }
+                }
+            });
+        }
+        // Set on the way out even if the pass panics, or the pollers would never stop.
+        let _done = SetOnDrop(done);
+        forward()
+    })
+}
+
+/// Sets its flag when dropped.
+struct SetOnDrop<'a>(&'a std::sync::atomic::AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, std::sync::atomic::Ordering::Release);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -235,5 +273,55 @@ mod tests {
             })
         }));
         assert!(caught.is_err());
+    }
+}
+
+#[cfg(test)]
+mod pool_tests {
+    use super::on_pool;
+    use rayon::prelude::*;
+
+    fn work(n: u64) -> u64 {
+        (0..n).into_par_iter().map(|i| i * i % 7).sum()
+    }
+
+    #[test]
+    fn passes_from_several_threads_at_once_all_finish() {
+        let expected = work(200_000);
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                std::thread::spawn(move || {
+                    (0..20)
+                        .map(|_| on_pool(|| work(200_000)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for h in handles {
+            let results = h.join().expect("a pass thread panicked");
+            assert!(results.iter().all(|&r| r == expected));
+        }
+        // Nested inside the pool's own parallel work, too.
+        let nested: Vec<u64> = (0..8)
+            .into_par_iter()
+            .map(|_| on_pool(|| work(50_000)))
+            .collect();
+        assert!(nested.iter().all(|&r| r == work(50_000)));
+    }
+
+    #[test]
+    fn a_panicking_pass_releases_the_polling_workers() {
+        // On its own thread, so that a pass that never ends fails the test instead of hanging it.
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let caught = std::panic::catch_unwind(|| on_pool(|| -> u64 { panic!("boom") }));
+            // The pool is free again: a later pass runs to the end.
+            let _ = tx.send((caught.is_err(), on_pool(|| work(10_000))));
+        });
+        let (panicked, later) = rx
+            .recv_timeout(std::time::Duration::from_secs(60))
+            .expect("the pass after a panic never finished: workers still polling");
+        assert!(panicked);
+        assert_eq!(later, work(10_000));
     }
 }

@@ -14,7 +14,8 @@
 //! CPUs without AVX-512 (and non-x86 builds) never reach the kernel: [`PackedWeights::new`]
 //! returns `None` there and the caller keeps candle's matmul.
 
-use super::conv::Act;
+use super::base::{Act, OutPtr, grown};
+use super::dispatch;
 use super::units;
 
 /// Rows of the output per micro-tile (output channels; every channel count of the three
@@ -42,7 +43,7 @@ pub struct PackedWeights {
 impl PackedWeights {
     /// Packs a row-major (m, k) matrix; `None` when this CPU has no AVX-512 kernel.
     pub fn new(w: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !available() || w.len() != m * k || m == 0 || k == 0 {
+        if !dispatch::avx512_products() || w.len() != m * k || m == 0 || k == 0 {
             return None;
         }
         let m_pad = m.div_ceil(MR) * MR;
@@ -70,7 +71,8 @@ impl PackedWeights {
     /// Packs a row-major (m, k) matrix for the AMX bf16 kernel; `None` where the CPU (or the
     /// kernel's permission) has no AMX.
     pub fn bf16_amx(w: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !amx::available() || !available() || w.len() != m * k || m == 0 || k == 0 {
+        if !amx::available() || !dispatch::avx512_products() || w.len() != m * k || m == 0 || k == 0
+        {
             return None;
         }
         Some(Self {
@@ -95,18 +97,6 @@ impl PackedWeights {
     /// Output rows (channels).
     pub fn rows(&self) -> usize {
         self.m
-    }
-}
-
-/// Whether the AVX-512 kernel can run on this CPU.
-pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
@@ -258,34 +248,6 @@ pub fn conv_product(
     Ok(out)
 }
 
-/// An output buffer written by several threads through raw pointers (the pieces of one image
-/// here, the rows of a layer in `nchwc`): two `&mut` slices of the same buffer may not coexist
-/// even when their writes are disjoint.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct OutPtr {
-    pub(crate) ptr: *mut f32,
-    pub(crate) len: usize,
-}
-// SAFETY: an `OutPtr` is only shared between workers that write disjoint elements (the pieces
-// of one image, the rows of one layer), while the buffer it points into is borrowed by the
-// function that made it (`conv_product`, `DirectConv::run`) for the whole loop.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The `per_image` values of image `image` (which must lie inside this buffer).
-    fn image(&self, image: usize, per_image: usize) -> OutPtr {
-        assert!(
-            (image + 1) * per_image <= self.len,
-            "sgemm: image {image} outside the output"
-        );
-        OutPtr {
-            ptr: self.ptr.wrapping_add(image * per_image),
-            len: per_image,
-        }
-    }
-}
-
 /// One thread's share: rows r0..r1 (multiples of MR but the end) and columns c0..c1 of one image.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Piece {
@@ -400,15 +362,6 @@ fn run_piece(
     });
 }
 
-/// The first `len` values of a reused buffer, growing it when it is shorter (the contents are
-/// whatever the last use left: callers overwrite what they read).
-pub(crate) fn grown<T: Copy + Default>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
-    if buf.len() < len {
-        buf.resize(len, T::default());
-    }
-    &mut buf[..len]
-}
-
 /// Packs rows pc..pc+kc, columns jc..jc+nc of the row-major (K, cols) `x` into panels of NR
 /// columns (k-major inside a panel), zero-padding the last panel.
 pub(crate) fn pack_x(
@@ -501,8 +454,8 @@ pub(crate) fn pack_unfold(
 /// 32 x 32 (four accumulator tiles) over the whole depth, stored once through a 4 KiB buffer
 /// where bias, residual and activation are applied.
 pub mod amx {
-    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, Unfold, grown, pack_unfold};
-    use crate::backbone::conv::Act;
+    use super::{Epilogue, Input, KC, NR, OutPtr, Piece, Unfold, dispatch, grown, pack_unfold};
+    use crate::kernels::base::Act;
 
     /// Rows (and columns) of a micro-tile.
     pub const ROWS: usize = 32;
@@ -511,36 +464,9 @@ pub mod amx {
     /// Columns packed per block of X.
     const NCA: usize = 256;
 
-    /// Whether AMX-BF16 is present and this process may use it (Linux asks for it once).
+    /// Whether AMX-BF16 can run here: [`dispatch::amx`].
     pub fn available() -> bool {
-        static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *OK.get_or_init(|| {
-            #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-            {
-                // CPUID leaf 7: EDX bit 22 AMX-BF16, bit 24 AMX-TILE (the std detection macro
-                // does not know AMX on stable Rust yet).
-                let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
-                if edx & (1 << 22) == 0 || edx & (1 << 24) == 0 {
-                    return false;
-                }
-                const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-                const XFEATURE_XTILEDATA: libc::c_long = 18;
-                // SAFETY: arch_prctl with these arguments only asks the kernel to allow the
-                // AMX state for this process; it touches no memory of ours.
-                let rc = unsafe {
-                    libc::syscall(
-                        libc::SYS_arch_prctl,
-                        ARCH_REQ_XCOMP_PERM,
-                        XFEATURE_XTILEDATA,
-                    )
-                };
-                rc == 0
-            }
-            #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
-            {
-                false
-            }
-        })
+        dispatch::amx()
     }
 
     /// bf16 bits of an f32, rounded to nearest even.
@@ -807,29 +733,13 @@ pub mod amx {
     /// 16 bf16 pairs: low halves from `lo`, high halves from `hi` (zero when absent).
     fn pair_row(lo: &[f32], hi: Option<&[f32]>, out: &mut [u32]) {
         #[cfg(target_arch = "x86_64")]
-        if wide_available() {
+        if dispatch::avx512_bf16() {
             // SAFETY: the CPU has AVX-512F/BW/BF16 (checked just above).
             return unsafe { pair_row_wide(lo, hi, out) };
         }
         for (j, o) in out.iter_mut().enumerate() {
             *o = bf16(lo[j]) | hi.map_or(0, |h| bf16(h[j])) << 16;
         }
-    }
-
-    /// Whether the vector conversion (AVX512-BF16) and store (AVX-512BW) can run.
-    fn wide_available() -> bool {
-        static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *OK.get_or_init(|| {
-            #[cfg(target_arch = "x86_64")]
-            {
-                std::arch::is_x86_feature_detected!("avx512bf16")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            {
-                false
-            }
-        })
     }
 
     /// [`pair_row`] with `vcvtne2ps2bf16` (the same rounding, nearest even) and one permute.
@@ -896,7 +806,7 @@ pub mod amx {
         }
     }
 
-    // Elsewhere `available()` is false, so none of these is ever reached; they exist so the
+    // Elsewhere `dispatch::avx512_products()` is false, so none of these is ever reached; they exist so the
     // crate builds for every target.
     #[cfg(not(target_arch = "x86_64"))]
     unsafe fn tile_config() {
@@ -935,7 +845,7 @@ pub mod amx {
         assert!(residual.is_none_or(|r| r.len() >= (row + rows - 1) * ld + col + ncols));
         assert!(epi.bias.len() >= row + rows && ncols <= ROWS);
         #[cfg(target_arch = "x86_64")]
-        if wide_available() {
+        if dispatch::avx512_bf16() {
             // SAFETY: AVX-512 is present (checked just above); the bounds were asserted.
             return unsafe { store_wide(c, row, rows, col, ncols, ld, epi, residual, out) };
         }
@@ -997,7 +907,7 @@ fn micro_kernel(
         "sgemm tile out of bounds"
     );
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: `PackedWeights::new` only exists where `available()` found AVX-512, and the
+    // SAFETY: `PackedWeights::new` only exists where `dispatch::avx512_products()` found AVX-512, and the
     // assertion above bounds every load and store the kernel makes.
     unsafe {
         avx512::kernel(kc, a, b, out, residual, epi, t)
@@ -1155,7 +1065,7 @@ mod tests {
 
     #[test]
     fn matches_a_plain_triple_loop_on_ragged_shapes() {
-        if !available() {
+        if !dispatch::avx512_products() {
             eprintln!("SKIPPED: this CPU has no AVX-512, the kernel is never used here");
             return;
         }
@@ -1232,7 +1142,7 @@ mod tests {
 
     #[test]
     fn packing_from_the_image_equals_packing_its_unfolded_matrix() {
-        if !available() {
+        if !dispatch::avx512_products() {
             return;
         }
         // 3 x 9 x 11 image, 3x3 kernel, stride 2, one zero row / column of padding.
@@ -1290,7 +1200,7 @@ mod tests {
 
     #[test]
     fn mismatched_operands_are_refused() {
-        if !available() {
+        if !dispatch::avx512_products() {
             return;
         }
         let packed = PackedWeights::new(&[1.0; 16 * 4], 16, 4).unwrap();
@@ -1321,7 +1231,7 @@ mod kernel_speed {
     #[test]
     #[ignore]
     fn kernel_alone() {
-        if !available() {
+        if !dispatch::avx512_products() {
             return;
         }
         let kc = 256;

@@ -20,10 +20,10 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::conv::Act;
-use super::sgemm::OutPtr;
+use super::base::Act;
+use super::base::OutPtr;
+use super::dispatch;
 use super::units;
-use super::winograd::Winograd;
 
 /// Channels per block: one 16-lane vector.
 pub const LANES: usize = 16;
@@ -53,11 +53,6 @@ const BAND_PX: usize = 64;
 #[repr(C, align(64))]
 #[derive(Debug, Clone, Copy)]
 struct Lanes([f32; LANES]);
-
-/// Whether this CPU runs the blocked kernels (AVX-512F).
-pub fn available() -> bool {
-    super::sgemm::available()
-}
 
 /// The geometry of a [`DirectConv`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -148,76 +143,6 @@ impl Buffers {
     }
 }
 
-/// A blocked convolution: the direct kernel, or [`Winograd`] for the 3x3 layers it suits.
-#[derive(Debug, Clone)]
-pub enum Conv {
-    /// [`DirectConv`].
-    Direct(DirectConv),
-    /// [`Winograd`] F(2x2, 3x3).
-    Winograd(Winograd),
-}
-
-impl Conv {
-    /// Packs a folded (c_out, c_in, k, k) weight and its bias: as [`Winograd`] when `winograd`
-    /// and the layer suits it, else direct.
-    pub fn new(
-        g: Geometry,
-        weight: &[f32],
-        bias: Vec<f32>,
-        winograd: bool,
-    ) -> std::result::Result<Self, Unsupported> {
-        // ResNet50's last stage too: its weights, 16/9 the size, come from memory at batch 1,
-        // which then gains nothing (fastest 30.5 vs 30.1 ms) but loses nothing either, and
-        // batch 8 gains 0.2-0.4 ms per image.
-        if winograd && Winograd::suits(&g) {
-            return Winograd::new(g, weight, bias).map(Self::Winograd);
-        }
-        DirectConv::new(g, weight, bias).map(Self::Direct)
-    }
-
-    /// The layer's geometry.
-    pub fn geometry(&self) -> Geometry {
-        match self {
-            Self::Direct(c) => c.geometry(),
-            Self::Winograd(c) => c.geometry(),
-        }
-    }
-
-    /// Values of the output, border included, for an input of `dims`.
-    pub fn out_len(&self, dims: Dims) -> usize {
-        match self {
-            Self::Direct(c) => c.out_len(dims),
-            Self::Winograd(c) => c.out_len(dims),
-        }
-    }
-
-    /// [`DirectConv::run`] or [`Winograd::run`] (whose scratch maps come from `buffers`).
-    pub fn run(
-        &self,
-        x: &[f32],
-        dims: Dims,
-        act: Act,
-        residual: Residual<'_>,
-        out: Vec<f32>,
-        buffers: &Buffers,
-    ) -> Result<(Vec<f32>, Dims)> {
-        match self {
-            Self::Direct(c) => c.run(x, dims, act, residual, out),
-            Self::Winograd(c) => c.run(x, dims, act, residual, out, buffers),
-        }
-    }
-
-    /// `act(conv(x) + bias (+ residual))` on a blocked (or, for the stem, planar) batch.
-    pub fn forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
-        let op = ConvOp { conv: self, act };
-        let x = x.contiguous()?;
-        match residual {
-            Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &op),
-            None => x.apply_op1_no_bwd(&op),
-        }
-    }
-}
-
 /// Why a convolution cannot run on the blocked kernel.
 #[derive(Debug, thiserror::Error)]
 #[error("nchwc: {0}")]
@@ -241,7 +166,7 @@ impl DirectConv {
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
         let (lanes, k) = (g.lanes(), g.kernel);
-        if !available() {
+        if !dispatch::avx512_products() {
             return Err(Unsupported("this CPU has no AVX-512".into()));
         }
         if g.c_out == 0
@@ -317,6 +242,14 @@ impl DirectConv {
     /// The layer's geometry.
     pub fn geometry(&self) -> Geometry {
         self.g
+    }
+
+    /// `act(conv(x) + bias (+ residual))` on a blocked (or, for the stem, planar) batch.
+    pub fn forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
+        let run = |x: &[f32], dims: Dims, residual: Residual<'_>| {
+            self.run(x, dims, act, residual, Vec::new())
+        };
+        forward_op(x, residual, self.g.planar, &run)
     }
 
     /// Runs the layer on contiguous input values of shape `dims` (N, blocks, Hp, Wp), into
@@ -974,16 +907,36 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
     unreachable!("DirectConv cannot be built without AVX-512")
 }
 
-/// A [`Conv`] as a candle op: one input, or two with the residual.
+/// How a blocked layer runs on an input's values and dims, with a residual or none.
+pub type RunLayer<'a> = dyn Fn(&[f32], Dims, Residual<'_>) -> Result<(Vec<f32>, Dims)> + Sync + 'a;
+
+/// Runs a blocked layer (`run`) as a candle op on `x` and an optional residual: the way the
+/// tests and the unfused paths call the kernels on tensors. `planar` inputs are (N, C, H, W)
+/// (the stem), the others (N, blocks, Hp, Wp, 16).
+pub fn forward_op(
+    x: &Tensor,
+    residual: Option<&Tensor>,
+    planar: bool,
+    run: &RunLayer<'_>,
+) -> Result<Tensor> {
+    let op = ConvOp { planar, run };
+    let x = x.contiguous()?;
+    match residual {
+        Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &op),
+        None => x.apply_op1_no_bwd(&op),
+    }
+}
+
+/// A blocked layer as a candle op: one input, or two with the residual.
 struct ConvOp<'a> {
-    conv: &'a Conv,
-    act: Act,
+    planar: bool,
+    run: &'a RunLayer<'a>,
 }
 
 impl ConvOp<'_> {
     /// The input's values and (N, blocks, Hp, Wp).
     fn input<'s>(&self, s: &'s CpuStorage, l: &Layout) -> Result<(&'s [f32], Dims)> {
-        let dims = if self.conv.geometry().planar {
+        let dims = if self.planar {
             l.shape().dims4()?
         } else {
             let (n, b, h, w, lanes) = l.shape().dims5()?;
@@ -1006,10 +959,7 @@ impl CustomOp1 for ConvOp<'_> {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, dims) = self.input(s, l)?;
-        let buffers = Buffers::default();
-        let (y, dims) = self
-            .conv
-            .run(x, dims, self.act, Residual::None, Vec::new(), &buffers)?;
+        let (y, dims) = (self.run)(x, dims, Residual::None)?;
         Ok((CpuStorage::F32(y), blocked_shape(dims)))
     }
 }
@@ -1030,15 +980,7 @@ impl CustomOp2 for ConvOp<'_> {
         let (CpuStorage::F32(r), Some((a, b))) = (s2, l2.contiguous_offsets()) else {
             candle_core::bail!("nchwc: the residual must be contiguous f32");
         };
-        let buffers = Buffers::default();
-        let (y, dims) = self.conv.run(
-            x,
-            dims,
-            self.act,
-            Residual::From(&r[a..b]),
-            Vec::new(),
-            &buffers,
-        )?;
+        let (y, dims) = (self.run)(x, dims, Residual::From(&r[a..b]))?;
         let shape = blocked_shape(dims);
         if l2.shape() != &shape {
             candle_core::bail!("nchwc: residual {:?} for output {shape:?}", l2.shape());
@@ -1098,7 +1040,7 @@ impl MaxPool {
             |_, i, dst| {
                 let src = &x[i * hp * wp * LANES..(i + 1) * hp * wp * LANES];
                 #[cfg(target_arch = "x86_64")]
-                if available() {
+                if dispatch::avx512_products() {
                     // SAFETY: the CPU has AVX-512F (checked just above).
                     return unsafe { max_pool_plane_avx512(&plane, src, dst) };
                 }
@@ -1197,7 +1139,7 @@ pub fn pad_planar_len((n, c, h, w): Dims, p: usize) -> usize {
 }
 
 /// The (N, blocks, Hp, Wp, 16) shape of blocked `dims`.
-fn blocked_shape((n, blocks, h, w): Dims) -> Shape {
+pub(super) fn blocked_shape((n, blocks, h, w): Dims) -> Shape {
     Shape::from((n, blocks, h, w, LANES))
 }
 
@@ -1360,7 +1302,7 @@ pub(crate) mod tests {
     /// Every geometry ResNet50 uses, on ragged sizes: the blocked convolution against candle's.
     #[test]
     fn direct_convolution_matches_candle_on_every_geometry() {
-        if !available() {
+        if !dispatch::avx512_products() {
             return;
         }
         let dev = Device::Cpu;
@@ -1398,14 +1340,12 @@ pub(crate) mod tests {
             };
             let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, k, k), &dev).unwrap();
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
-            let conv = Conv::Direct(
-                DirectConv::new(
-                    g,
-                    &weight.flatten_all().unwrap().to_vec1().unwrap(),
-                    bias.to_vec1().unwrap(),
-                )
-                .unwrap(),
-            );
+            let conv = DirectConv::new(
+                g,
+                &weight.flatten_all().unwrap().to_vec1().unwrap(),
+                bias.to_vec1().unwrap(),
+            )
+            .unwrap();
             let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
             let (want, residual) = reference(&x, &weight, &bias, (pad, s), with_res);
             let input = if planar {
@@ -1428,7 +1368,6 @@ pub(crate) mod tests {
                         Act::Relu,
                         Residual::InPlace,
                         r.flatten_all().unwrap().to_vec1().unwrap(),
-                        &Buffers::default(),
                     )
                     .unwrap();
                 assert_eq!(dims, (gd.0, gd.1, gd.2, gd.3), "case {i}");
@@ -1533,7 +1472,7 @@ pub(crate) mod tests {
 
     #[test]
     fn unsupported_shapes_and_mismatched_inputs_are_refused() {
-        if !available() {
+        if !dispatch::avx512_products() {
             return;
         }
         let g = Geometry {
@@ -1546,22 +1485,12 @@ pub(crate) mod tests {
             out_border: 0,
         };
         assert!(DirectConv::new(g, &[0.0; 16 * 48], vec![0.0; 48]).is_err());
-        let g = Geometry { c_out: 64, ..g };
-        let conv = Conv::Direct(DirectConv::new(g, &[0.0; 16 * 64], vec![0.0; 64]).unwrap());
-        let dev = Device::Cpu;
-        let wrong = Tensor::zeros((1, 2, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
-        assert!(conv.forward(&wrong, Act::Relu, None).is_err());
-        let right = Tensor::zeros((1, 1, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
-        let bad_res = Tensor::zeros((1, 4, 3, 4, LANES), candle_core::DType::F32, &dev).unwrap();
-        assert!(conv.forward(&right, Act::Relu, Some(&bad_res)).is_err());
-        assert!(conv.forward(&right, Act::Relu, None).is_ok());
     }
 }
 
 #[cfg(test)]
 mod speed {
     use super::*;
-    use candle_core::Device;
 
     /// One tile kernel on operands that sit in L1 (16 input blocks, a 1x1 kernel), on one
     /// thread: what the kernel reaches before memory has a say. A measurement, not a check:
@@ -1569,7 +1498,7 @@ mod speed {
     #[test]
     #[ignore]
     fn tile_alone() {
-        if !available() {
+        if !dispatch::avx512_products() {
             return;
         }
         // 16 blocks: weights 64 KB (L1 and L2); 64: 256 KB; 256: 1 MB (L2).
@@ -1624,89 +1553,6 @@ mod speed {
                 line += &format!(" {name} {:.0} GFLOP/s", flops / best / 1e9);
             }
             println!("{line}");
-        }
-    }
-
-    /// ResNet50 layer shapes alone, on one thread and on the pool, in GFLOP/s. A measurement,
-    /// not a check: `cargo test --release --lib direct_conv_alone -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn direct_conv_alone() {
-        if !available() {
-            return;
-        }
-        let dev = Device::Cpu;
-        // (c_in, c_out, kernel, stride, pad, h)
-        for (c_in, c_out, k, s, pad, h) in [
-            (64, 64, 1, 1, 0, 56),
-            (256, 64, 1, 1, 0, 56),
-            (64, 256, 1, 1, 0, 56),
-            (64, 64, 3, 1, 1, 56),
-            (128, 128, 3, 1, 1, 28),
-            (256, 256, 3, 1, 1, 14),
-            (1024, 256, 1, 1, 0, 14),
-            (512, 512, 3, 1, 1, 7),
-            (64, 64, 3, 1, 1, 7),
-            (128, 128, 3, 1, 1, 7),
-            (512, 512, 3, 1, 1, 14),
-            (512, 64, 3, 1, 1, 7),
-            (2048, 512, 1, 1, 0, 7),
-            (512, 2048, 1, 1, 0, 7),
-        ] {
-            let g = Geometry {
-                c_in,
-                c_out,
-                kernel: k,
-                stride: s,
-                pad,
-                planar: false,
-                out_border: 0,
-            };
-            let w = vec![0.01f32; c_out * c_in * k * k];
-            let x = from_nchw(
-                &Tensor::ones((1, c_in, h, h), candle_core::DType::F32, &dev).unwrap(),
-                pad,
-            )
-            .unwrap();
-            let (d, x) = (
-                x.dims5().unwrap(),
-                x.flatten_all().unwrap().to_vec1().unwrap(),
-            );
-            let dims = (d.0, d.1, d.2, d.3);
-            let flops = 2.0 * (c_out * c_in * k * k * h * h / (s * s)) as f64;
-            for winograd in [false, true] {
-                let conv = Conv::new(g, &w, vec![0.0; c_out], winograd).unwrap();
-                if winograd && matches!(conv, Conv::Direct(_)) {
-                    continue;
-                }
-                let kind = if winograd { "winograd" } else { "direct" };
-                let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{h} {kind}:");
-                let buffers = Buffers::default();
-                for threads in [1, 2] {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(threads)
-                        .build()
-                        .unwrap();
-                    // The fastest of many single passes: this machine's noise only ever adds time.
-                    let mut best = f64::MAX;
-                    for _ in 0..(4e9 / flops) as usize + 20 {
-                        let t = std::time::Instant::now();
-                        let out = buffers.take(conv.out_len(dims));
-                        let (out, _) = pool.install(|| {
-                            conv.run(&x, dims, Act::Relu, Residual::None, out, &buffers)
-                                .unwrap()
-                        });
-                        best = best.min(t.elapsed().as_secs_f64());
-                        buffers.give(out);
-                    }
-                    line += &format!(
-                        " {threads}T {:.0} GF/s ({:.0} us)",
-                        flops / best / 1e9,
-                        best * 1e6
-                    );
-                }
-                println!("{line}");
-            }
         }
     }
 }

@@ -1,8 +1,7 @@
-//! Convolution building blocks shared by the backbones: padding rules, conv + batch norm, and a
-//! depthwise-convolution kernel.
-//!
-//! candle's `conv2d` with `groups == channels` runs one tiny convolution per channel, which made
-//! EfficientNet-Lite0 take ~0.9 s per image; [`DepthwiseConv2d`] is a direct kernel instead.
+//! The layers every network here is made of: a convolution with its batch norm folded in
+//! ([`ConvBn`]), on whichever kernel suits its shape and the CPU (the packed product, the
+//! blocked layout, the depthwise kernel, or candle's matmul on an NCHW im2col), plus the
+//! pooling and the small helpers the backbones and XFeat share.
 
 use std::sync::Arc;
 
@@ -10,293 +9,11 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, T
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::{nchwc, sgemm, simd, units};
-
-/// How a convolution pads its input.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Padding {
-    /// The same number of zeros on every side (PyTorch style).
-    Symmetric(usize),
-    /// TensorFlow "SAME": output = ceil(input / stride), the odd zero goes bottom / right.
-    TfSame,
-}
-
-impl Padding {
-    /// Returns (pad_before, pad_after, output_len) along one spatial axis.
-    pub fn resolve(self, input: usize, kernel: usize, stride: usize) -> (usize, usize, usize) {
-        match self {
-            Padding::Symmetric(p) => (p, p, (input + 2 * p).saturating_sub(kernel) / stride + 1),
-            Padding::TfSame => {
-                let out = input.div_ceil(stride);
-                let total = ((out - 1) * stride + kernel).saturating_sub(input);
-                (total / 2, total - total / 2, out)
-            }
-        }
-    }
-}
-
-/// Depthwise 2-D convolution (one k x k filter per channel, no bias) as a candle custom op.
-///
-/// Inputs: x (N, C, H, W) and weight (C, 1, kh, kw), both f32; as a three-input op also a
-/// per-channel bias (C), added before `act` as each output is stored.
-#[derive(Debug, Clone, Copy)]
-pub struct DepthwiseConv2d {
-    /// Stride, the same along both axes.
-    pub stride: usize,
-    /// Padding rule.
-    pub padding: Padding,
-    /// Applied to each output as it is stored.
-    pub act: Act,
-}
-
-impl CustomOp2 for DepthwiseConv2d {
-    fn name(&self) -> &'static str {
-        "depthwise-conv2d"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.run(s1, l1, s2, l2, None)
-    }
-}
-
-impl candle_core::CustomOp3 for DepthwiseConv2d {
-    fn name(&self) -> &'static str {
-        "depthwise-conv2d-bias-act"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(b), Some((b0, b1))) = (s3, l3.contiguous_offsets()) else {
-            candle_core::bail!("depthwise-conv2d: the bias must be contiguous f32");
-        };
-        self.run(s1, l1, s2, l2, Some(&b[b0..b1]))
-    }
-}
-
-impl DepthwiseConv2d {
-    fn run(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        bias: Option<&[f32]>,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = l1.shape().dims4()?;
-        let (wc, one, kh, kw) = l2.shape().dims4()?;
-        if wc != c || one != 1 {
-            candle_core::bail!(
-                "depthwise-conv2d: weight {:?} does not match {c} input channels",
-                l2.shape()
-            );
-        }
-        let (CpuStorage::F32(x), CpuStorage::F32(k)) = (s1, s2) else {
-            candle_core::bail!("depthwise-conv2d: only f32 is implemented");
-        };
-        let (Some((x0, x1)), Some((k0, k1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
-        else {
-            candle_core::bail!("depthwise-conv2d: inputs must be contiguous");
-        };
-        let (x, k) = (&x[x0..x1], &k[k0..k1]);
-        if let Some(b) = bias
-            && b.len() != c
-        {
-            candle_core::bail!("depthwise-conv2d: {} biases for {c} channels", b.len());
-        }
-        let s = self.stride;
-        let (pt, _, oh) = self.padding.resolve(h, kh, s);
-        let (pl, _, ow) = self.padding.resolve(w, kw, s);
-        let g = DwGeometry {
-            h,
-            w,
-            kh,
-            kw,
-            s,
-            pt,
-            pl,
-            oh,
-            ow,
-        };
-        let mut out = vec![0f32; n * c * oh * ow];
-        units::for_chunks_mut(
-            &mut out,
-            oh * ow,
-            DwScratch::default,
-            |scratch, plane, dst| {
-                let src = &x[plane * h * w..(plane + 1) * h * w];
-                let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
-                let epi = DwEpilogue {
-                    bias: bias.map_or(0.0, |b| b[plane % c]),
-                    act: self.act,
-                };
-                simd::depthwise_plane_avx512(&g, src, filt, epi, dst, scratch);
-            },
-        );
-        Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
-    }
-}
-
-/// A depthwise convolution's geometry, resolved once per call.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct DwGeometry {
-    pub(crate) h: usize,
-    pub(crate) w: usize,
-    pub(crate) kh: usize,
-    pub(crate) kw: usize,
-    pub(crate) s: usize,
-    pub(crate) pt: usize,
-    pub(crate) pl: usize,
-    pub(crate) oh: usize,
-    pub(crate) ow: usize,
-}
-
-/// What a depthwise plane's outputs get as they are stored: the channel's bias, then `act`.
-#[derive(Debug, Clone, Copy)]
-pub struct DwEpilogue {
-    pub(crate) bias: f32,
-    pub(crate) act: Act,
-}
-
-impl DwEpilogue {
-    #[inline(always)]
-    fn apply(self, v: f32) -> f32 {
-        let v = v + self.bias;
-        match self.act {
-            Act::Identity => v,
-            Act::Relu => v.max(0.0),
-            Act::Relu6 => v.clamp(0.0, 6.0),
-        }
-    }
-}
-
-/// One thread's padded plane, kept between planes of one geometry: every plane writes the same
-/// positions, so the zeros around them need writing only when the geometry changes.
-#[derive(Debug, Default)]
-pub struct DwScratch {
-    geometry: Option<DwGeometry>,
-    pub(crate) data: Vec<f32>,
-}
-
-/// Copies one plane into `scratch` (see [`depthwise_plane`]); returns (phase length, row length).
-pub fn pad_plane(g: &DwGeometry, src: &[f32], scratch: &mut DwScratch) -> (usize, usize) {
-    let DwGeometry {
-        h,
-        w,
-        kh,
-        kw,
-        s,
-        pt,
-        pl,
-        oh,
-        ow,
-    } = *g;
-    // Phase r of a padded row holds padded columns r, r + s, ...; output ox reads phase kx % s
-    // at ox + kx / s. Whole groups of DW_LANES outputs are read, so phases are padded to them.
-    let phase_len = ow.div_ceil(DW_LANES) * DW_LANES + (kw - 1) / s + 1;
-    let row_len = s * phase_len;
-    let rows = (oh - 1) * s + kh;
-    if scratch.geometry != Some(*g) {
-        scratch.data.clear();
-        scratch.data.resize(rows * row_len, 0.0);
-        scratch.geometry = Some(*g);
-    }
-    for (py, row) in scratch.data.chunks_exact_mut(row_len).enumerate() {
-        let Some(iy) = py.checked_sub(pt).filter(|&iy| iy < h) else {
-            continue;
-        };
-        let src_row = &src[iy * w..(iy + 1) * w];
-        if s == 1 {
-            row[pl..pl + w].copy_from_slice(src_row);
-            continue;
-        }
-        for (r, phase) in row.chunks_exact_mut(phase_len).enumerate() {
-            // Padded column r + s * j is input column r + s * j - pl.
-            let j0 = pl.saturating_sub(r).div_ceil(s);
-            let first = r + s * j0 - pl;
-            for (d, &v) in phase[j0..]
-                .iter_mut()
-                .zip(src_row.iter().skip(first).step_by(s))
-            {
-                *d = v;
-            }
-        }
-    }
-    (phase_len, row_len)
-}
-
-/// Output columns computed together: one 16-lane register (four 4-lane ones on baseline x86-64).
-const DW_LANES: usize = 16;
-
-/// One channel plane of a depthwise convolution into `dst`.
-///
-/// The plane is first copied into `padded`: zero rows and columns around it, each row split
-/// into its `s` phases (input columns of one residue mod s), so that for every tap the inputs
-/// of DW_LANES neighbouring outputs are DW_LANES contiguous values and no bound is tested. Each
-/// group of outputs then sums all kh * kw taps in registers and is stored once; adding tap by
-/// tap into `dst` cost a load and a store of the output per tap.
-#[inline(always)]
-pub fn depthwise_plane(
-    g: &DwGeometry,
-    src: &[f32],
-    filt: &[f32],
-    epi: DwEpilogue,
-    dst: &mut [f32],
-    scratch: &mut DwScratch,
-) {
-    let DwGeometry {
-        kh, kw, s, oh, ow, ..
-    } = *g;
-    let (phase_len, row_len) = pad_plane(g, src, scratch);
-    let padded = &scratch.data;
-    let groups = ow.div_ceil(DW_LANES);
-    for oy in 0..oh {
-        let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
-        for group in 0..groups {
-            let ox0 = group * DW_LANES;
-            let mut acc = [0f32; DW_LANES];
-            for ky in 0..kh {
-                let row = &padded[(oy * s + ky) * row_len..(oy * s + ky + 1) * row_len];
-                for kx in 0..kw {
-                    let wgt = filt[ky * kw + kx];
-                    let at = (kx % s) * phase_len + kx / s + ox0;
-                    let x: &[f32; DW_LANES] =
-                        row[at..at + DW_LANES].try_into().expect("DW_LANES values");
-                    for (a, v) in acc.iter_mut().zip(x) {
-                        *a += wgt * v;
-                    }
-                }
-            }
-            let n = DW_LANES.min(ow - ox0);
-            for (d, &a) in dst_row[ox0..ox0 + n].iter_mut().zip(&acc) {
-                *d = epi.apply(a);
-            }
-        }
-    }
-}
-
-/// The activation fused into a [`ConvBn`]'s bias add.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Act {
-    /// None (a projection).
-    Identity,
-    /// max(x, 0).
-    Relu,
-    /// min(max(x, 0), 6).
-    Relu6,
-}
+use super::base::{Act, Padding};
+use super::blocked;
+use super::depthwise::DepthwiseConv2d;
+use super::dispatch::{self, Kernels, kernels};
+use super::{nchwc, sgemm};
 
 /// y = act(y + bias[channel]) in place on a fresh contiguous (N, C, H, W) convolution output:
 /// one pass where a broadcast add and a clamp would take three.
@@ -411,50 +128,7 @@ enum Weight {
     /// plain vector.
     Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
     /// Packed for the blocked-layout kernels: this layer reads and writes NCHWc tensors.
-    Blocked(Arc<nchwc::Conv>),
-}
-
-/// Which kernels the dense convolutions use, from `POSEGNN_KERNELS`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kernels {
-    /// Candle's matmul everywhere (`stock`): for comparisons and as a way out.
-    Stock,
-    /// [`sgemm`] in f32 where the CPU has AVX-512 (`fast`, the default).
-    Fast,
-    /// `fast` with ResNet50's 3x3 layers on the direct kernel rather than Winograd (`direct`):
-    /// for comparisons.
-    Direct,
-    /// [`sgemm::amx`] in bf16 where the CPU has AMX (`bf16-amx`): faster, the features change
-    /// slightly (BENCHMARKS.md measures by how much), never on unless asked.
-    Bf16Amx,
-}
-
-fn kernels() -> Kernels {
-    static CHOICE: std::sync::OnceLock<Kernels> = std::sync::OnceLock::new();
-    *CHOICE.get_or_init(|| match std::env::var("POSEGNN_KERNELS").as_deref() {
-        Ok("stock") => Kernels::Stock,
-        Ok("bf16-amx") if sgemm::amx::available() => Kernels::Bf16Amx,
-        Ok("bf16-amx") => {
-            tracing::warn!(
-                "POSEGNN_KERNELS=bf16-amx: no AMX on this CPU (or not permitted), using f32"
-            );
-            Kernels::Fast
-        }
-        Ok("fast") | Err(_) => Kernels::Fast,
-        Ok("direct") => Kernels::Direct,
-        Ok(other) => {
-            tracing::warn!(
-                "POSEGNN_KERNELS={other}: expected fast, direct, bf16-amx or stock; using fast"
-            );
-            Kernels::Fast
-        }
-    })
-}
-
-/// Whether the dense convolutions of ResNet50 run on the blocked layout ([`nchwc`]): the
-/// default `fast` kernels on a CPU with AVX-512.
-pub fn nchwc_enabled() -> bool {
-    matches!(kernels(), Kernels::Fast | Kernels::Direct) && nchwc::available()
+    Blocked(Arc<blocked::Conv>),
 }
 
 /// The (C_out, C_in / groups, k, k) weight with the batch norm folded in, and the (1, C, 1, 1)
@@ -547,7 +221,7 @@ impl ConvBn {
 
     /// Like [`ConvBn::new`], for the blocked layout ([`nchwc`]): the layer then reads NCHWc
     /// tensors whose zero border is its padding (planar ones for the stem) and writes
-    /// `out_border` zeros around its output. Fails where [`nchwc_enabled`] is false or the
+    /// `out_border` zeros around its output. Fails where [`dispatch::nchwc_enabled`] is false or the
     /// shape has no blocked kernel.
     pub fn nchwc(
         spec: ConvSpec,
@@ -559,7 +233,7 @@ impl ConvBn {
         let Padding::Symmetric(pad) = spec.padding else {
             candle_core::bail!("nchwc: only symmetric padding is implemented");
         };
-        if spec.depthwise || !nchwc_enabled() {
+        if spec.depthwise || !dispatch::nchwc_enabled() {
             candle_core::bail!("nchwc: no blocked kernel for {spec:?} here");
         }
         let (weight, bias) = fold(spec, eps, conv, bn)?;
@@ -572,7 +246,7 @@ impl ConvBn {
             planar: !spec.c_in.is_multiple_of(nchwc::LANES),
             out_border,
         };
-        let blocked = nchwc::Conv::new(
+        let blocked = blocked::Conv::new(
             g,
             &weight.flatten_all()?.to_vec1()?,
             bias.flatten_all()?.to_vec1()?,
@@ -603,7 +277,7 @@ impl ConvBn {
     }
 
     /// The blocked-layout kernel, when this layer was built by [`ConvBn::nchwc`].
-    pub fn blocked(&self) -> Option<&nchwc::Conv> {
+    pub fn blocked(&self) -> Option<&blocked::Conv> {
         match &self.weight {
             Weight::Blocked(blocked) => Some(blocked),
             _ => None,
@@ -1011,53 +685,6 @@ mod tests {
         d.max_all().unwrap().to_scalar::<f32>().unwrap()
     }
 
-    /// candle's own grouped convolution, with the padding applied explicitly.
-    fn stock_depthwise(x: &Tensor, k: &Tensor, stride: usize, padding: Padding) -> Tensor {
-        let (_, c, h, w) = x.dims4().unwrap();
-        let (_, _, kh, kw) = k.dims4().unwrap();
-        let (pt, pb, _) = padding.resolve(h, kh, stride);
-        let (pl, pr, _) = padding.resolve(w, kw, stride);
-        let x = x
-            .pad_with_zeros(2, pt, pb)
-            .unwrap()
-            .pad_with_zeros(3, pl, pr)
-            .unwrap();
-        x.conv2d(k, 0, stride, 1, c).unwrap()
-    }
-
-    #[test]
-    fn depthwise_kernel_matches_candle_grouped_conv() {
-        let dev = Device::Cpu;
-        for (n, c, h, w) in [(2, 8, 17, 12), (1, 3, 7, 7), (3, 5, 224 / 16, 224 / 16)] {
-            for kernel in [3, 5] {
-                for stride in [1, 2] {
-                    for padding in [
-                        Padding::TfSame,
-                        Padding::Symmetric(kernel / 2),
-                        Padding::Symmetric(0),
-                    ] {
-                        let x = Tensor::randn(0f32, 1., (n, c, h, w), &dev).unwrap();
-                        let k = Tensor::randn(0f32, 1., (c, 1, kernel, kernel), &dev).unwrap();
-                        let op = DepthwiseConv2d {
-                            stride,
-                            padding,
-                            act: Act::Identity,
-                        };
-                        let ours = x.apply_op2_no_bwd(&k, &op).unwrap();
-                        let reference = stock_depthwise(&x, &k, stride, padding);
-                        assert_eq!(
-                            ours.dims(),
-                            reference.dims(),
-                            "{padding:?} k{kernel} s{stride}"
-                        );
-                        let err = max_abs_diff(&ours, &reference);
-                        assert!(err < 1e-4, "{padding:?} k{kernel} s{stride}: {err}");
-                    }
-                }
-            }
-        }
-    }
-
     /// The folded unit against candle's stock convolution + `BatchNorm` on random weights.
     #[test]
     fn folded_conv_bn_matches_stock_conv_then_batch_norm() {
@@ -1106,7 +733,7 @@ mod tests {
             .unwrap();
             let x = Tensor::randn(0f32, 1., (2, spec.c_in, 13, 11), &dev).unwrap();
             let conv = if spec.depthwise {
-                stock_depthwise(&x, &w, spec.stride, spec.padding)
+                crate::kernels::depthwise::tests::stock_depthwise(&x, &w, spec.stride, spec.padding)
             } else {
                 conv2d(&x, &w, spec.stride, spec.padding).unwrap()
             };
@@ -1134,33 +761,5 @@ mod tests {
         assert_eq!(max_abs_diff(&got, &want), 0.0);
         let other = Tensor::zeros((2, 3, 70, 91), DType::F32, &dev).unwrap();
         assert!(add_relu(y, &other).is_err());
-    }
-
-    #[test]
-    fn tf_same_padding_puts_the_odd_zero_last() {
-        assert_eq!(Padding::TfSame.resolve(224, 3, 2), (0, 1, 112));
-        assert_eq!(Padding::TfSame.resolve(112, 3, 1), (1, 1, 112));
-        assert_eq!(Padding::TfSame.resolve(28, 5, 2), (1, 2, 14));
-        assert_eq!(Padding::Symmetric(1).resolve(56, 3, 2), (1, 1, 28));
-    }
-
-    #[test]
-    fn depthwise_refuses_mismatched_or_non_f32_inputs() {
-        let dev = Device::Cpu;
-        let x = Tensor::zeros((1, 4, 8, 8), DType::F32, &dev).unwrap();
-        let op = DepthwiseConv2d {
-            stride: 1,
-            padding: Padding::TfSame,
-            act: Act::Identity,
-        };
-        let wrong_channels = Tensor::zeros((3, 1, 3, 3), DType::F32, &dev).unwrap();
-        assert!(x.apply_op2_no_bwd(&wrong_channels, &op).is_err());
-        let f64_kernel = Tensor::zeros((4, 1, 3, 3), DType::F64, &dev).unwrap();
-        assert!(
-            x.to_dtype(DType::F64)
-                .unwrap()
-                .apply_op2_no_bwd(&f64_kernel, &op)
-                .is_err()
-        );
     }
 }

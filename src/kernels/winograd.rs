@@ -13,9 +13,11 @@
 //! input's size, kept in L2 by doing one chunk of tiles at a time) and weights 16/9 the size
 //! (ResNet50's last stage reads 2 x 16.8 MB of them from memory on a batch-1 pass).
 
-use super::conv::Act;
-use super::nchwc::{Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported};
-use super::sgemm::OutPtr;
+use super::base::Act;
+use super::base::OutPtr;
+use super::nchwc::{
+    Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported, forward_op,
+};
 
 /// Points of a transformed tile (4 x 4).
 const POINTS: usize = 16;
@@ -86,6 +88,20 @@ impl Winograd {
     /// The layer's geometry.
     pub fn geometry(&self) -> Geometry {
         self.g
+    }
+
+    /// `act(conv(x) + bias (+ residual))` on a blocked batch.
+    pub fn forward(
+        &self,
+        x: &candle_core::Tensor,
+        act: Act,
+        residual: Option<&candle_core::Tensor>,
+    ) -> candle_core::Result<candle_core::Tensor> {
+        let buffers = Buffers::default();
+        let run = |x: &[f32], dims: Dims, residual: Residual<'_>| {
+            self.run(x, dims, act, residual, Vec::new(), &buffers)
+        };
+        forward_op(x, residual, false, &run)
     }
 
     /// Values of the output, border included, for an input of `dims`.
@@ -575,8 +591,9 @@ unsafe fn output_tiles(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backbone::nchwc::tests::{max_abs_diff, reference};
-    use crate::backbone::nchwc::{self, available, from_nchw, to_nchw};
+    use crate::kernels::dispatch::avx512_products as available;
+    use crate::kernels::nchwc::tests::{max_abs_diff, reference};
+    use crate::kernels::nchwc::{from_nchw, to_nchw};
     use candle_core::{Device, Tensor};
 
     /// Winograd against candle's convolution and the direct kernel, on even and odd maps, with
@@ -613,9 +630,9 @@ mod tests {
             let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, 3, 3), &dev).unwrap();
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
             let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
-            let wino = nchwc::Conv::new(g, &values, bias.to_vec1().unwrap(), true).unwrap();
-            assert!(matches!(wino, nchwc::Conv::Winograd(_)), "case {i}");
-            let direct = nchwc::Conv::new(g, &values, bias.to_vec1().unwrap(), false).unwrap();
+            assert!(Winograd::suits(&g), "case {i}");
+            let wino = Winograd::new(g, &values, bias.to_vec1().unwrap()).unwrap();
+            let direct = DirectConv::new(g, &values, bias.to_vec1().unwrap()).unwrap();
             let x = Tensor::randn(0f32, 1., (batch, c_in, h, w), &dev).unwrap();
             let (want, residual) = reference(&x, &weight, &bias, (1, 1), with_res);
             let input = from_nchw(&x, 1).unwrap();
@@ -685,15 +702,9 @@ mod tests {
         };
         let w = vec![0.0; 16 * 64 * 9];
         assert!(Winograd::new(g, &w, vec![0.0; 64]).is_err());
-        let conv = nchwc::Conv::new(g, &w, vec![0.0; 64], true).unwrap();
-        assert!(
-            matches!(conv, nchwc::Conv::Direct(_)),
-            "stride 2 stays direct"
-        );
+        assert!(!Winograd::suits(&g), "stride 2 stays direct");
         let g = Geometry { stride: 1, ..g };
         assert!(Winograd::new(g, &w[1..], vec![0.0; 64]).is_err());
-        let conv = nchwc::Conv::new(g, &w, vec![0.0; 64], false).unwrap();
-        assert!(matches!(conv, nchwc::Conv::Direct(_)), "direct when asked");
         let conv = Winograd::new(g, &w, vec![0.0; 64]).unwrap();
         let x = vec![0.0; 2 * LANES * 16];
         let buffers = Buffers::default();

@@ -7,24 +7,25 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
-use serde::{Deserialize, Serialize};
+use candle_nn::VarBuilder;
+use serde::Deserialize;
 
 use crate::backbone::BackboneKind;
 use crate::graph::Neighborhoods;
-use crate::image::Preprocess;
 use crate::index::{ExactIndex, IndexError, Neighbor, Precision};
 use crate::model::layers::Adjacency;
-use crate::model::{GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig, Readout};
+use crate::model::{GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig};
 use crate::pose::{Pose, PoseError};
-use crate::train::{TrainConfig, Trained};
 
-/// Version of the on-disk layout; a map of another version is refused.
-pub const FORMAT_VERSION: u32 = 2;
-/// Manifest file name inside a map directory.
-pub const MANIFEST_FILE: &str = "manifest.json";
-/// Tensor file name inside a map directory.
-pub const TENSORS_FILE: &str = "map.safetensors";
+pub mod manifest;
+
+pub use manifest::{
+    FORMAT_VERSION, GraphPoseSpec, MANIFEST_FILE, Manifest, TENSORS_FILE, TrainConfig,
+    TrainingSummary,
+};
+
+/// One network's parameters by checkpoint name (`layers.0.lin_rel.weight` ...).
+pub type Parameters = HashMap<String, Tensor>;
 
 /// Why a map could not be saved, loaded or queried.
 #[derive(Debug, thiserror::Error)]
@@ -117,79 +118,6 @@ pub enum MapError {
     Model(#[from] candle_core::Error),
 }
 
-/// The graph-pose part of a manifest: each image is a graph of its feature map's cells.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct GraphPoseSpec {
-    /// Cells per image (49 for a 7x7 feature map).
-    pub cells: usize,
-    /// Neighbours of each cell among the image's other cells.
-    pub k: usize,
-    /// Graph-level readout.
-    pub readout: Readout,
-}
-
-/// Facts about the training data and the run, kept for reports and the server's confidence.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainingSummary {
-    /// The dataset directory as given.
-    pub dataset: String,
-    /// Training images.
-    pub n_images: usize,
-    /// Smallest training position, per axis.
-    pub position_min: [f64; 3],
-    /// Largest training position, per axis.
-    pub position_max: [f64; 3],
-    /// Training time of the GNN ensemble (all members), seconds.
-    pub seconds: f64,
-    /// Final training loss of the GNN, mean over the ensemble's members.
-    pub final_loss: f32,
-    /// Final training loss of the MLP baseline, mean over its members.
-    pub mlp_final_loss: f32,
-    /// Median distance from a training image to its nearest other training image in feature
-    /// space: the scale a query's nearest-neighbour distance is judged against.
-    pub median_nn_feature_distance: f32,
-    /// 95th percentile of the training images' distances to their nearest training neighbour
-    /// outside their own +-T frames: a query further than this from every training image is
-    /// answered with LOW_CONFIDENCE.
-    pub low_confidence_distance: f32,
-}
-
-/// The map's `manifest.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Manifest {
-    /// [`FORMAT_VERSION`] at writing.
-    pub format_version: u32,
-    /// posegnn version that wrote it.
-    pub library_version: String,
-    /// Model family: `node-pose`, or `graph-pose` (then [`Manifest::graph_pose`] says how).
-    pub model: String,
-    /// Backbone the features come from.
-    pub backbone: BackboneKind,
-    /// SHA-256 of the backbone weights file.
-    pub weights_sha256: String,
-    /// Image preprocessing (fixed by the backbone; recorded so serving can check it).
-    pub preprocess: Preprocess,
-    /// Neighbours per node.
-    pub k: usize,
-    /// Temporal exclusion used for training neighbourhoods (+-frames; 0 = none).
-    pub exclude_adjacent: usize,
-    /// Backbone feature dimension.
-    pub input_dim: usize,
-    /// Training hyper-parameters (layer kind and sizes included).
-    pub train: TrainConfig,
-    /// Training data and run summary.
-    pub training: TrainingSummary,
-    /// The GNN and both baselines on the frames held out of training, if any were.
-    pub validation: Option<crate::eval::Report>,
-    /// For a graph-pose map: the cell graph's shape.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub graph_pose: Option<GraphPoseSpec>,
-    /// SHA-256 of `map.safetensors`, written by [`Map::save`] and checked by [`Map::load`]
-    /// (absent in maps written before it existed, which load unchecked).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub tensors_sha256: Option<String>,
-}
-
 /// One localized query.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Localization {
@@ -241,23 +169,6 @@ fn sha256_hex(bytes: &[u8]) -> String {
     format!("{:x}", sha2::Sha256::digest(bytes))
 }
 
-fn varmap_tensors(varmap: &VarMap) -> candle_core::Result<HashMap<String, Tensor>> {
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| candle_core::Error::Msg("poisoned varmap".into()))?;
-    Ok(data
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect())
-}
-
-fn ensemble_tensors<M>(
-    members: &[Trained<M>],
-) -> candle_core::Result<Vec<HashMap<String, Tensor>>> {
-    members.iter().map(|m| varmap_tensors(&m.varmap)).collect()
-}
-
 fn model_from(
     tensors: &HashMap<String, Tensor>,
     config: NodePoseConfig,
@@ -269,12 +180,12 @@ fn model_from(
 }
 
 impl Map {
-    /// Assembles a map from the trained ensembles and the training data; computes the cached
-    /// training-node messages.
+    /// Assembles a map from the trained ensembles' parameters and the training data; computes
+    /// the cached training-node messages.
     pub fn new(
         manifest: Manifest,
-        gnn: &[Trained],
-        mlp: &[Trained],
+        gnn: Vec<Parameters>,
+        mlp: Vec<Parameters>,
         features: Vec<f32>,
         poses: Vec<Pose>,
         frame_ids: Vec<String>,
@@ -282,8 +193,8 @@ impl Map {
     ) -> Result<Self, MapError> {
         Self::assemble(
             manifest,
-            ensemble_tensors(gnn)?,
-            ensemble_tensors(mlp)?,
+            gnn,
+            mlp,
             features,
             poses,
             frame_ids,
@@ -299,8 +210,8 @@ impl Map {
     #[allow(clippy::too_many_arguments)]
     pub fn new_graph_pose(
         manifest: Manifest,
-        nets: &[Trained<GraphPose>],
-        mlp: &[Trained],
+        nets: Vec<Parameters>,
+        mlp: Vec<Parameters>,
         features: Vec<f32>,
         poses: Vec<Pose>,
         frame_ids: Vec<String>,
@@ -309,8 +220,8 @@ impl Map {
     ) -> Result<Self, MapError> {
         Self::assemble(
             manifest,
-            ensemble_tensors(nets)?,
-            ensemble_tensors(mlp)?,
+            nets,
+            mlp,
             features,
             poses,
             frame_ids,
@@ -395,7 +306,7 @@ impl Map {
                         None => index.data().to_vec(),
                     };
                     let x = Tensor::from_slice(&input, (n, manifest.input_dim), &Device::Cpu)?;
-                    let adjacency = crate::train::training_adjacency(&neighbors, manifest.k, n)?;
+                    let adjacency = Adjacency::for_training(&neighbors, manifest.k, n)?;
                     model.training_messages(&x, &adjacency)?
                 }
             };

@@ -1,0 +1,231 @@
+//! A layer on the blocked layout on either of its kernels: the direct convolution of
+//! [`nchwc`], or [`winograd`] for the stride-1 3x3 layers it suits. It sits above both, so
+//! neither kernel file knows the other's caller.
+
+use candle_core::{Result, Tensor};
+
+use super::base::Act;
+use super::nchwc::{Buffers, Dims, DirectConv, Geometry, Residual, Unsupported, forward_op};
+use super::winograd::Winograd;
+
+/// A blocked convolution: the direct kernel, or [`Winograd`] for the 3x3 layers it suits.
+#[derive(Debug, Clone)]
+pub enum Conv {
+    /// [`DirectConv`].
+    Direct(DirectConv),
+    /// [`Winograd`] F(2x2, 3x3).
+    Winograd(Winograd),
+}
+
+impl Conv {
+    /// Packs a folded (c_out, c_in, k, k) weight and its bias: as [`Winograd`] when `winograd`
+    /// and the layer suits it, else direct.
+    pub fn new(
+        g: Geometry,
+        weight: &[f32],
+        bias: Vec<f32>,
+        winograd: bool,
+    ) -> std::result::Result<Self, Unsupported> {
+        // ResNet50's last stage too: its weights, 16/9 the size, come from memory at batch 1,
+        // which then gains nothing (fastest 30.5 vs 30.1 ms) but loses nothing either, and
+        // batch 8 gains 0.2-0.4 ms per image.
+        if winograd && Winograd::suits(&g) {
+            return Winograd::new(g, weight, bias).map(Self::Winograd);
+        }
+        DirectConv::new(g, weight, bias).map(Self::Direct)
+    }
+
+    /// The layer's geometry.
+    pub fn geometry(&self) -> Geometry {
+        match self {
+            Self::Direct(c) => c.geometry(),
+            Self::Winograd(c) => c.geometry(),
+        }
+    }
+
+    /// Values of the output, border included, for an input of `dims`.
+    pub fn out_len(&self, dims: Dims) -> usize {
+        match self {
+            Self::Direct(c) => c.out_len(dims),
+            Self::Winograd(c) => c.out_len(dims),
+        }
+    }
+
+    /// [`DirectConv::run`] or [`Winograd::run`] (whose scratch maps come from `buffers`).
+    pub fn run(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        act: Act,
+        residual: Residual<'_>,
+        out: Vec<f32>,
+        buffers: &Buffers,
+    ) -> Result<(Vec<f32>, Dims)> {
+        match self {
+            Self::Direct(c) => c.run(x, dims, act, residual, out),
+            Self::Winograd(c) => c.run(x, dims, act, residual, out, buffers),
+        }
+    }
+
+    /// `act(conv(x) + bias (+ residual))` on a blocked (or, for the stem, planar) batch.
+    pub fn forward(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
+        let buffers = Buffers::default();
+        let run = |x: &[f32], dims: Dims, residual: Residual<'_>| {
+            self.run(x, dims, act, residual, Vec::new(), &buffers)
+        };
+        forward_op(x, residual, self.geometry().planar, &run)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::nchwc::LANES;
+    use candle_core::Device;
+
+    #[test]
+    fn the_candle_op_refuses_inputs_of_the_wrong_shape() {
+        if !crate::kernels::dispatch::avx512_products() {
+            return;
+        }
+        let g = Geometry {
+            c_in: 16,
+            c_out: 64,
+            kernel: 1,
+            stride: 1,
+            pad: 0,
+            planar: false,
+            out_border: 0,
+        };
+        let conv = Conv::Direct(DirectConv::new(g, &[0.0; 16 * 64], vec![0.0; 64]).unwrap());
+        let dev = Device::Cpu;
+        let wrong = Tensor::zeros((1, 2, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
+        assert!(conv.forward(&wrong, Act::Relu, None).is_err());
+        let right = Tensor::zeros((1, 1, 4, 4, LANES), candle_core::DType::F32, &dev).unwrap();
+        let bad_res = Tensor::zeros((1, 4, 3, 4, LANES), candle_core::DType::F32, &dev).unwrap();
+        assert!(conv.forward(&right, Act::Relu, Some(&bad_res)).is_err());
+        assert!(conv.forward(&right, Act::Relu, None).is_ok());
+    }
+}
+
+#[cfg(test)]
+mod choice {
+    use super::*;
+
+    #[test]
+    fn winograd_where_it_suits_and_asked_the_direct_kernel_elsewhere() {
+        if !crate::kernels::dispatch::avx512_products() {
+            return;
+        }
+        let g = Geometry {
+            c_in: 16,
+            c_out: 64,
+            kernel: 3,
+            stride: 2,
+            pad: 1,
+            planar: false,
+            out_border: 0,
+        };
+        let w = vec![0.0; 16 * 64 * 9];
+        let conv = Conv::new(g, &w, vec![0.0; 64], true).unwrap();
+        assert!(matches!(conv, Conv::Direct(_)), "stride 2 stays direct");
+        let g = Geometry { stride: 1, ..g };
+        let conv = Conv::new(g, &w, vec![0.0; 64], true).unwrap();
+        assert!(
+            matches!(conv, Conv::Winograd(_)),
+            "stride 1 3x3 takes Winograd"
+        );
+        let conv = Conv::new(g, &w, vec![0.0; 64], false).unwrap();
+        assert!(matches!(conv, Conv::Direct(_)), "direct when asked");
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    use crate::kernels::nchwc::from_nchw;
+    use candle_core::Device;
+
+    /// ResNet50 layer shapes alone, on one thread and on the pool, in GFLOP/s. A measurement,
+    /// not a check: `cargo test --release --lib direct_conv_alone -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn direct_conv_alone() {
+        if !crate::kernels::dispatch::avx512_products() {
+            return;
+        }
+        let dev = Device::Cpu;
+        // (c_in, c_out, kernel, stride, pad, h)
+        for (c_in, c_out, k, s, pad, h) in [
+            (64, 64, 1, 1, 0, 56),
+            (256, 64, 1, 1, 0, 56),
+            (64, 256, 1, 1, 0, 56),
+            (64, 64, 3, 1, 1, 56),
+            (128, 128, 3, 1, 1, 28),
+            (256, 256, 3, 1, 1, 14),
+            (1024, 256, 1, 1, 0, 14),
+            (512, 512, 3, 1, 1, 7),
+            (64, 64, 3, 1, 1, 7),
+            (128, 128, 3, 1, 1, 7),
+            (512, 512, 3, 1, 1, 14),
+            (512, 64, 3, 1, 1, 7),
+            (2048, 512, 1, 1, 0, 7),
+            (512, 2048, 1, 1, 0, 7),
+        ] {
+            let g = Geometry {
+                c_in,
+                c_out,
+                kernel: k,
+                stride: s,
+                pad,
+                planar: false,
+                out_border: 0,
+            };
+            let w = vec![0.01f32; c_out * c_in * k * k];
+            let x = from_nchw(
+                &Tensor::ones((1, c_in, h, h), candle_core::DType::F32, &dev).unwrap(),
+                pad,
+            )
+            .unwrap();
+            let (d, x) = (
+                x.dims5().unwrap(),
+                x.flatten_all().unwrap().to_vec1().unwrap(),
+            );
+            let dims = (d.0, d.1, d.2, d.3);
+            let flops = 2.0 * (c_out * c_in * k * k * h * h / (s * s)) as f64;
+            for winograd in [false, true] {
+                let conv = Conv::new(g, &w, vec![0.0; c_out], winograd).unwrap();
+                if winograd && matches!(conv, Conv::Direct(_)) {
+                    continue;
+                }
+                let kind = if winograd { "winograd" } else { "direct" };
+                let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{h} {kind}:");
+                let buffers = Buffers::default();
+                for threads in [1, 2] {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    // The fastest of many single passes: this machine's noise only ever adds time.
+                    let mut best = f64::MAX;
+                    for _ in 0..(4e9 / flops) as usize + 20 {
+                        let t = std::time::Instant::now();
+                        let out = buffers.take(conv.out_len(dims));
+                        let (out, _) = pool.install(|| {
+                            conv.run(&x, dims, Act::Relu, Residual::None, out, &buffers)
+                                .unwrap()
+                        });
+                        best = best.min(t.elapsed().as_secs_f64());
+                        buffers.give(out);
+                    }
+                    line += &format!(
+                        " {threads}T {:.0} GF/s ({:.0} us)",
+                        flops / best / 1e9,
+                        best * 1e6
+                    );
+                }
+                println!("{line}");
+            }
+        }
+    }
+}

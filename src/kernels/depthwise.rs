@@ -1,0 +1,426 @@
+//! Depthwise 2-D convolution (one k x k filter per channel) as a candle custom op: candle's
+//! `conv2d` with `groups == channels` runs one tiny convolution per channel, which made
+//! EfficientNet-Lite0 take ~0.9 s per image.
+//!
+//! One plane at a time: the plane is padded once into a per-thread scratch, then every group of
+//! outputs sums all taps in registers and is stored once. The plane loop is plain Rust that the
+//! compiler vectorises; on CPUs with AVX-512 ([`dispatch::isa`]) an intrinsics version keeps 16
+//! outputs per register.
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape};
+
+use super::base::{Act, Padding};
+use super::dispatch::{self, Isa};
+use super::units;
+
+/// Depthwise 2-D convolution (one k x k filter per channel, no bias) as a candle custom op.
+///
+/// Inputs: x (N, C, H, W) and weight (C, 1, kh, kw), both f32; as a three-input op also a
+/// per-channel bias (C), added before `act` as each output is stored.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthwiseConv2d {
+    /// Stride, the same along both axes.
+    pub stride: usize,
+    /// Padding rule.
+    pub padding: Padding,
+    /// Applied to each output as it is stored.
+    pub act: Act,
+}
+
+impl CustomOp2 for DepthwiseConv2d {
+    fn name(&self) -> &'static str {
+        "depthwise-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.run(s1, l1, s2, l2, None)
+    }
+}
+
+impl candle_core::CustomOp3 for DepthwiseConv2d {
+    fn name(&self) -> &'static str {
+        "depthwise-conv2d-bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(b), Some((b0, b1))) = (s3, l3.contiguous_offsets()) else {
+            candle_core::bail!("depthwise-conv2d: the bias must be contiguous f32");
+        };
+        self.run(s1, l1, s2, l2, Some(&b[b0..b1]))
+    }
+}
+
+impl DepthwiseConv2d {
+    fn run(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = l1.shape().dims4()?;
+        let (wc, one, kh, kw) = l2.shape().dims4()?;
+        if wc != c || one != 1 {
+            candle_core::bail!(
+                "depthwise-conv2d: weight {:?} does not match {c} input channels",
+                l2.shape()
+            );
+        }
+        let (CpuStorage::F32(x), CpuStorage::F32(k)) = (s1, s2) else {
+            candle_core::bail!("depthwise-conv2d: only f32 is implemented");
+        };
+        let (Some((x0, x1)), Some((k0, k1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("depthwise-conv2d: inputs must be contiguous");
+        };
+        let (x, k) = (&x[x0..x1], &k[k0..k1]);
+        if let Some(b) = bias
+            && b.len() != c
+        {
+            candle_core::bail!("depthwise-conv2d: {} biases for {c} channels", b.len());
+        }
+        let s = self.stride;
+        let (pt, _, oh) = self.padding.resolve(h, kh, s);
+        let (pl, _, ow) = self.padding.resolve(w, kw, s);
+        let g = DwGeometry {
+            h,
+            w,
+            kh,
+            kw,
+            s,
+            pt,
+            pl,
+            oh,
+            ow,
+        };
+        let mut out = vec![0f32; n * c * oh * ow];
+        units::for_chunks_mut(
+            &mut out,
+            oh * ow,
+            DwScratch::default,
+            |scratch, plane, dst| {
+                let src = &x[plane * h * w..(plane + 1) * h * w];
+                let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
+                let epi = DwEpilogue {
+                    bias: bias.map_or(0.0, |b| b[plane % c]),
+                    act: self.act,
+                };
+                plane_on_isa(&g, src, filt, epi, dst, scratch);
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+}
+
+/// A depthwise convolution's geometry, resolved once per call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DwGeometry {
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    s: usize,
+    pt: usize,
+    pl: usize,
+    oh: usize,
+    ow: usize,
+}
+
+/// What a depthwise plane's outputs get as they are stored: the channel's bias, then `act`.
+#[derive(Debug, Clone, Copy)]
+pub struct DwEpilogue {
+    bias: f32,
+    act: Act,
+}
+
+impl DwEpilogue {
+    #[inline(always)]
+    fn apply(self, v: f32) -> f32 {
+        self.act.apply(v + self.bias)
+    }
+}
+
+/// One thread's padded plane, kept between planes of one geometry: every plane writes the same
+/// positions, so the zeros around them need writing only when the geometry changes.
+#[derive(Debug, Default)]
+pub struct DwScratch {
+    geometry: Option<DwGeometry>,
+    data: Vec<f32>,
+}
+
+/// Copies one plane into `scratch` (see [`depthwise_plane`]); returns (phase length, row length).
+fn pad_plane(g: &DwGeometry, src: &[f32], scratch: &mut DwScratch) -> (usize, usize) {
+    let DwGeometry {
+        h,
+        w,
+        kh,
+        kw,
+        s,
+        pt,
+        pl,
+        oh,
+        ow,
+    } = *g;
+    // Phase r of a padded row holds padded columns r, r + s, ...; output ox reads phase kx % s
+    // at ox + kx / s. Whole groups of DW_LANES outputs are read, so phases are padded to them.
+    let phase_len = ow.div_ceil(DW_LANES) * DW_LANES + (kw - 1) / s + 1;
+    let row_len = s * phase_len;
+    let rows = (oh - 1) * s + kh;
+    if scratch.geometry != Some(*g) {
+        scratch.data.clear();
+        scratch.data.resize(rows * row_len, 0.0);
+        scratch.geometry = Some(*g);
+    }
+    for (py, row) in scratch.data.chunks_exact_mut(row_len).enumerate() {
+        let Some(iy) = py.checked_sub(pt).filter(|&iy| iy < h) else {
+            continue;
+        };
+        let src_row = &src[iy * w..(iy + 1) * w];
+        if s == 1 {
+            row[pl..pl + w].copy_from_slice(src_row);
+            continue;
+        }
+        for (r, phase) in row.chunks_exact_mut(phase_len).enumerate() {
+            // Padded column r + s * j is input column r + s * j - pl.
+            let j0 = pl.saturating_sub(r).div_ceil(s);
+            let first = r + s * j0 - pl;
+            for (d, &v) in phase[j0..]
+                .iter_mut()
+                .zip(src_row.iter().skip(first).step_by(s))
+            {
+                *d = v;
+            }
+        }
+    }
+    (phase_len, row_len)
+}
+
+/// Output columns computed together: one 16-lane register (four 4-lane ones on baseline x86-64).
+const DW_LANES: usize = 16;
+
+/// One channel plane of a depthwise convolution into `dst`.
+///
+/// The plane is first copied into `padded`: zero rows and columns around it, each row split
+/// into its `s` phases (input columns of one residue mod s), so that for every tap the inputs
+/// of DW_LANES neighbouring outputs are DW_LANES contiguous values and no bound is tested. Each
+/// group of outputs then sums all kh * kw taps in registers and is stored once; adding tap by
+/// tap into `dst` cost a load and a store of the output per tap.
+#[inline(always)]
+fn depthwise_plane(
+    g: &DwGeometry,
+    src: &[f32],
+    filt: &[f32],
+    epi: DwEpilogue,
+    dst: &mut [f32],
+    scratch: &mut DwScratch,
+) {
+    let DwGeometry {
+        kh, kw, s, oh, ow, ..
+    } = *g;
+    let (phase_len, row_len) = pad_plane(g, src, scratch);
+    let padded = &scratch.data;
+    let groups = ow.div_ceil(DW_LANES);
+    for oy in 0..oh {
+        let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
+        for group in 0..groups {
+            let ox0 = group * DW_LANES;
+            let mut acc = [0f32; DW_LANES];
+            for ky in 0..kh {
+                let row = &padded[(oy * s + ky) * row_len..(oy * s + ky + 1) * row_len];
+                for kx in 0..kw {
+                    let wgt = filt[ky * kw + kx];
+                    let at = (kx % s) * phase_len + kx / s + ox0;
+                    let x: &[f32; DW_LANES] =
+                        row[at..at + DW_LANES].try_into().expect("DW_LANES values");
+                    for (a, v) in acc.iter_mut().zip(x) {
+                        *a += wgt * v;
+                    }
+                }
+            }
+            let n = DW_LANES.min(ow - ox0);
+            for (d, &a) in dst_row[ox0..ox0 + n].iter_mut().zip(&acc) {
+                *d = epi.apply(a);
+            }
+        }
+    }
+}
+
+/// One plane on the best backend [`dispatch::isa`] allows.
+fn plane_on_isa(
+    g: &DwGeometry,
+    src: &[f32],
+    filt: &[f32],
+    epi: DwEpilogue,
+    dst: &mut [f32],
+    scratch: &mut DwScratch,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if dispatch::isa() >= Isa::Avx512 && g.kh * g.kw <= wide::MAX_TAPS {
+        // SAFETY: the CPU has every feature the function is compiled for (dispatch checked).
+        return unsafe { wide::depthwise_plane(g, src, filt, epi, dst, scratch) };
+    }
+    depthwise_plane(g, src, filt, epi, dst, scratch)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    use std::arch::x86_64::*;
+
+    use super::{Act, pad_plane};
+    use super::{DwEpilogue, DwGeometry, DwScratch};
+
+    /// Taps handled here (7x7 at most); larger kernels take the baseline path.
+    pub(super) const MAX_TAPS: usize = 49;
+
+    /// [`super::depthwise_plane`] with each group of 16 outputs in one register.
+    #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+    pub(super) fn depthwise_plane(
+        g: &DwGeometry,
+        src: &[f32],
+        filt: &[f32],
+        epi: DwEpilogue,
+        dst: &mut [f32],
+        scratch: &mut DwScratch,
+    ) {
+        let (bias, zero, six) = (
+            _mm512_set1_ps(epi.bias),
+            _mm512_setzero_ps(),
+            _mm512_set1_ps(6.0),
+        );
+        let DwGeometry {
+            kh, kw, s, oh, ow, ..
+        } = *g;
+        let (phase_len, row_len) = pad_plane(g, src, scratch);
+        let padded = &scratch.data;
+        // Where each tap's inputs start relative to its output row's first padded row: no
+        // division in the loop (the stride is only known at run time).
+        let mut taps = [(0usize, 0f32); MAX_TAPS];
+        let n_taps = kh * kw;
+        for (t, slot) in taps.iter_mut().enumerate().take(n_taps) {
+            let (ky, kx) = (t / kw, t % kw);
+            *slot = (ky * row_len + (kx % s) * phase_len + kx / s, filt[t]);
+        }
+        for oy in 0..oh {
+            let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
+            let base = oy * s * row_len;
+            for ox0 in (0..ow).step_by(16) {
+                let mut acc = _mm512_setzero_ps();
+                for &(off, wgt) in &taps[..n_taps] {
+                    let x = &padded[base + off + ox0..base + off + ox0 + 16];
+                    // SAFETY: `x` is a slice of exactly 16 values.
+                    let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+                    acc = _mm512_fmadd_ps(_mm512_set1_ps(wgt), v, acc);
+                }
+                acc = _mm512_add_ps(acc, bias);
+                acc = match epi.act {
+                    Act::Identity => acc,
+                    Act::Relu => _mm512_max_ps(acc, zero),
+                    Act::Relu6 => _mm512_min_ps(_mm512_max_ps(acc, zero), six),
+                };
+                let out = &mut dst_row[ox0..(ox0 + 16).min(ow)];
+                let mask = ((1u32 << out.len()) - 1) as __mmask16;
+                // SAFETY: the mask covers exactly `out.len()` lanes of `out`.
+                unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr(), mask, acc) };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Tensor};
+
+    /// Largest absolute elementwise difference.
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b).unwrap().abs().unwrap();
+        d.max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// candle's own grouped convolution, with the padding applied explicitly.
+    pub(crate) fn stock_depthwise(
+        x: &Tensor,
+        k: &Tensor,
+        stride: usize,
+        padding: Padding,
+    ) -> Tensor {
+        let (_, c, h, w) = x.dims4().unwrap();
+        let (_, _, kh, kw) = k.dims4().unwrap();
+        let (pt, pb, _) = padding.resolve(h, kh, stride);
+        let (pl, pr, _) = padding.resolve(w, kw, stride);
+        let x = x
+            .pad_with_zeros(2, pt, pb)
+            .unwrap()
+            .pad_with_zeros(3, pl, pr)
+            .unwrap();
+        x.conv2d(k, 0, stride, 1, c).unwrap()
+    }
+
+    #[test]
+    fn depthwise_kernel_matches_candle_grouped_conv() {
+        let dev = Device::Cpu;
+        for (n, c, h, w) in [(2, 8, 17, 12), (1, 3, 7, 7), (3, 5, 224 / 16, 224 / 16)] {
+            for kernel in [3, 5] {
+                for stride in [1, 2] {
+                    for padding in [
+                        Padding::TfSame,
+                        Padding::Symmetric(kernel / 2),
+                        Padding::Symmetric(0),
+                    ] {
+                        let x = Tensor::randn(0f32, 1., (n, c, h, w), &dev).unwrap();
+                        let k = Tensor::randn(0f32, 1., (c, 1, kernel, kernel), &dev).unwrap();
+                        let op = DepthwiseConv2d {
+                            stride,
+                            padding,
+                            act: Act::Identity,
+                        };
+                        let ours = x.apply_op2_no_bwd(&k, &op).unwrap();
+                        let reference = stock_depthwise(&x, &k, stride, padding);
+                        assert_eq!(
+                            ours.dims(),
+                            reference.dims(),
+                            "{padding:?} k{kernel} s{stride}"
+                        );
+                        let err = max_abs_diff(&ours, &reference);
+                        assert!(err < 1e-4, "{padding:?} k{kernel} s{stride}: {err}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn depthwise_refuses_mismatched_or_non_f32_inputs() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((1, 4, 8, 8), DType::F32, &dev).unwrap();
+        let op = DepthwiseConv2d {
+            stride: 1,
+            padding: Padding::TfSame,
+            act: Act::Identity,
+        };
+        let wrong_channels = Tensor::zeros((3, 1, 3, 3), DType::F32, &dev).unwrap();
+        assert!(x.apply_op2_no_bwd(&wrong_channels, &op).is_err());
+        let f64_kernel = Tensor::zeros((4, 1, 3, 3), DType::F64, &dev).unwrap();
+        assert!(
+            x.to_dtype(DType::F64)
+                .unwrap()
+                .apply_op2_no_bwd(&f64_kernel, &op)
+                .is_err()
+        );
+    }
+}

@@ -1,0 +1,161 @@
+//! What a map directory's `manifest.json` records: the format version, the backbone and its
+//! weights, the training hyper-parameters and summary, and the validation report. The rest of
+//! the crate writes (`train`) and reads (`map`, `service`, `eval`) these; this file depends on
+//! nothing above the model and the metrics.
+
+use serde::{Deserialize, Serialize};
+
+use crate::backbone::BackboneKind;
+use crate::image::Preprocess;
+use crate::metrics::Report;
+use crate::model::{Aggregation, LayerKind, Readout};
+
+/// Version of the on-disk layout; a map of another version is refused.
+pub const FORMAT_VERSION: u32 = 2;
+/// Manifest file name inside a map directory.
+pub const MANIFEST_FILE: &str = "manifest.json";
+/// Tensor file name inside a map directory.
+pub const TENSORS_FILE: &str = "map.safetensors";
+
+/// Training hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Layer kind.
+    pub kind: LayerKind,
+    /// Neighbour pooling of WL layers.
+    pub aggregation: Aggregation,
+    /// Hidden sizes.
+    pub hidden: Vec<usize>,
+    /// Weight of the quaternion term of the loss (10 indoors, 200 outdoors in the paper).
+    pub alpha: f64,
+    /// Full-graph epochs (one optimiser step each).
+    pub epochs: usize,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Decoupled weight decay (AdamW); 0 is plain Adam.
+    pub weight_decay: f64,
+    /// Dropout probability after each graph layer.
+    pub dropout: f32,
+    /// Seed of parameter initialisation and dropout.
+    pub seed: u64,
+    /// Standardise each feature dimension (training mean and deviation) before the model.
+    pub standardize: bool,
+    /// Networks trained with seeds `seed`, `seed + 1`, ...; the map averages their poses.
+    pub ensemble: usize,
+    /// Probability of dropping each training edge, drawn anew every epoch (node-pose); the
+    /// kept edges are scaled by 1 / (1 - p).
+    #[serde(default)]
+    pub edge_dropout: f32,
+    /// Graphs per optimiser step (graph-pose; node-pose trains on the whole graph at once).
+    #[serde(default = "default_graph_batch")]
+    pub graph_batch: usize,
+}
+
+fn default_graph_batch() -> usize {
+    32
+}
+
+impl Default for TrainConfig {
+    /// `posegnn-train`'s defaults: the settings chosen on validation (README).
+    fn default() -> Self {
+        Self {
+            kind: LayerKind::Wl,
+            aggregation: Aggregation::Mean,
+            hidden: crate::model::HIDDEN.to_vec(),
+            alpha: 10.0,
+            epochs: 500,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            dropout: 0.0,
+            seed: 0,
+            standardize: true,
+            ensemble: 1,
+            edge_dropout: 0.0,
+            graph_batch: default_graph_batch(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The model's view of raw backbone features: standardised when configured.
+    pub fn model_input(&self, training_features: &[f32], features: &[f32], dim: usize) -> Vec<f32> {
+        if self.standardize {
+            crate::model::Standardize::fit(training_features, dim).apply(features)
+        } else {
+            features.to_vec()
+        }
+    }
+}
+
+/// The graph-pose part of a manifest: each image is a graph of its feature map's cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GraphPoseSpec {
+    /// Cells per image (49 for a 7x7 feature map).
+    pub cells: usize,
+    /// Neighbours of each cell among the image's other cells.
+    pub k: usize,
+    /// Graph-level readout.
+    pub readout: Readout,
+}
+
+/// Facts about the training data and the run, kept for reports and the server's confidence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    /// The dataset directory as given.
+    pub dataset: String,
+    /// Training images.
+    pub n_images: usize,
+    /// Smallest training position, per axis.
+    pub position_min: [f64; 3],
+    /// Largest training position, per axis.
+    pub position_max: [f64; 3],
+    /// Training time of the GNN ensemble (all members), seconds.
+    pub seconds: f64,
+    /// Final training loss of the GNN, mean over the ensemble's members.
+    pub final_loss: f32,
+    /// Final training loss of the MLP baseline, mean over its members.
+    pub mlp_final_loss: f32,
+    /// Median distance from a training image to its nearest other training image in feature
+    /// space: the scale a query's nearest-neighbour distance is judged against.
+    pub median_nn_feature_distance: f32,
+    /// 95th percentile of the training images' distances to their nearest training neighbour
+    /// outside their own +-T frames: a query further than this from every training image is
+    /// answered with LOW_CONFIDENCE.
+    pub low_confidence_distance: f32,
+}
+
+/// The map's `manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// [`FORMAT_VERSION`] at writing.
+    pub format_version: u32,
+    /// posegnn version that wrote it.
+    pub library_version: String,
+    /// Model family: `node-pose`, or `graph-pose` (then [`Manifest::graph_pose`] says how).
+    pub model: String,
+    /// Backbone the features come from.
+    pub backbone: BackboneKind,
+    /// SHA-256 of the backbone weights file.
+    pub weights_sha256: String,
+    /// Image preprocessing (fixed by the backbone; recorded so serving can check it).
+    pub preprocess: Preprocess,
+    /// Neighbours per node.
+    pub k: usize,
+    /// Temporal exclusion used for training neighbourhoods (+-frames; 0 = none).
+    pub exclude_adjacent: usize,
+    /// Backbone feature dimension.
+    pub input_dim: usize,
+    /// Training hyper-parameters (layer kind and sizes included).
+    pub train: TrainConfig,
+    /// Training data and run summary.
+    pub training: TrainingSummary,
+    /// The GNN and both baselines on the frames held out of training, if any were.
+    pub validation: Option<Report>,
+    /// For a graph-pose map: the cell graph's shape.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub graph_pose: Option<GraphPoseSpec>,
+    /// SHA-256 of `map.safetensors`, written by [`Map::save`] and checked by [`Map::load`]
+    /// (absent in maps written before it existed, which load unchecked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tensors_sha256: Option<String>,
+}

@@ -1,0 +1,144 @@
+//! Pose-error statistics and the evaluation report (the model and its baselines), as
+//! `posegnn-eval` prints them and a map's manifest stores its validation run.
+
+use serde::{Deserialize, Serialize};
+
+use crate::pose::Pose;
+
+/// Error statistics of predicted poses against ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// Number of poses.
+    pub n: usize,
+    /// Median camera-centre error, metres.
+    pub median_translation_m: f64,
+    /// Median rotation error, degrees.
+    pub median_rotation_deg: f64,
+    /// Mean camera-centre error, metres.
+    pub mean_translation_m: f64,
+    /// Mean rotation error, degrees.
+    pub mean_rotation_deg: f64,
+    /// Fraction within 5 cm and 5 degrees.
+    pub within_5cm_5deg: f64,
+    /// Fraction within 10 cm and 10 degrees.
+    pub within_10cm_10deg: f64,
+}
+
+/// Median (mean of the middle two for an even count); NaN when empty.
+pub(crate) fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// Per-pose (translation m, rotation deg) errors.
+pub fn errors(predicted: &[Pose], truth: &[Pose]) -> Vec<(f64, f64)> {
+    predicted
+        .iter()
+        .zip(truth)
+        .map(|(p, t)| (p.translation_error(t), p.rotation_error_deg(t)))
+        .collect()
+}
+
+impl Metrics {
+    /// Statistics of `predicted` against `truth` (same order, same length).
+    pub fn new(predicted: &[Pose], truth: &[Pose]) -> Self {
+        let e = errors(predicted, truth);
+        let n = e.len();
+        let mut t: Vec<f64> = e.iter().map(|x| x.0).collect();
+        let mut r: Vec<f64> = e.iter().map(|x| x.1).collect();
+        let within = |m: f64, d: f64| {
+            e.iter().filter(|x| x.0 <= m && x.1 <= d).count() as f64 / n.max(1) as f64
+        };
+        Self {
+            n,
+            mean_translation_m: t.iter().sum::<f64>() / n.max(1) as f64,
+            mean_rotation_deg: r.iter().sum::<f64>() / n.max(1) as f64,
+            median_translation_m: median(&mut t),
+            median_rotation_deg: median(&mut r),
+            within_5cm_5deg: within(0.05, 5.0),
+            within_10cm_10deg: within(0.10, 10.0),
+        }
+    }
+}
+
+/// The baselines reported next to the model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Baselines {
+    /// The pose of the closest training image (retrieval).
+    pub nearest_neighbor: Metrics,
+    /// The same heads on the query's own features, no graph (PoseNet-style).
+    pub mlp: Metrics,
+}
+
+/// What `posegnn-eval --json` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// The model's metrics.
+    #[serde(flatten)]
+    pub model: Metrics,
+    /// Both baselines, from the same run.
+    pub baselines: Baselines,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_on_hand_computed_errors() {
+        let id = [1.0, 0.0, 0.0, 0.0];
+        let truth: Vec<Pose> = (0..4).map(|_| Pose::new([0.0; 3], id).unwrap()).collect();
+        let (s, c) = (3f64.to_radians().sin(), 3f64.to_radians().cos());
+        let predicted = vec![
+            Pose::new([0.03, 0.0, 0.0], [c, s, 0.0, 0.0]).unwrap(), // 3 cm, 6 deg
+            Pose::new([0.0, 0.04, 0.0], id).unwrap(),               // 4 cm, 0 deg
+            Pose::new([0.0, 0.0, 0.2], id).unwrap(),                // 20 cm
+            Pose::new([1.0, 0.0, 0.0], id).unwrap(),                // 1 m
+        ];
+        let m = Metrics::new(&predicted, &truth);
+        assert_eq!(m.n, 4);
+        assert!((m.median_translation_m - 0.12).abs() < 1e-12);
+        assert!((m.mean_translation_m - 1.27 / 4.0).abs() < 1e-12);
+        assert!((m.median_rotation_deg - 0.0).abs() < 1e-6);
+        assert!((m.mean_rotation_deg - 1.5).abs() < 1e-6);
+        assert_eq!(m.within_5cm_5deg, 0.25);
+        assert_eq!(m.within_10cm_10deg, 0.5);
+    }
+
+    #[test]
+    fn report_json_has_the_documented_fields() {
+        let m = Metrics::new(&[], &[]);
+        let r = Report {
+            model: m,
+            baselines: Baselines {
+                nearest_neighbor: m,
+                mlp: m,
+            },
+        };
+        let v: serde_json::Value = serde_json::to_value(r).unwrap();
+        for key in [
+            "n",
+            "median_translation_m",
+            "median_rotation_deg",
+            "mean_translation_m",
+            "mean_rotation_deg",
+            "within_5cm_5deg",
+            "within_10cm_10deg",
+        ] {
+            assert!(v.get(key).is_some(), "{key}");
+            assert!(
+                v["baselines"]["nearest_neighbor"].get(key).is_some(),
+                "{key}"
+            );
+            assert!(v["baselines"]["mlp"].get(key).is_some(), "{key}");
+        }
+    }
+}
