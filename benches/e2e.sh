@@ -7,8 +7,8 @@
 # The load generator runs on the same machine as the server. Synthetic maps stop at 2x10^4:
 # building one computes every training node's exact kNN (N^2, ~3 min at 2x10^4). Needs the
 # shared folder (fixture frames and Lite0 weights). Writes target/e2e/*.json, prints markdown.
-#   bash bench/e2e.sh            # everything (~15 min on 2 cores)
-#   STEPS="memory" bash bench/e2e.sh
+#   bash benches/e2e.sh            # everything (~15 min on 2 cores)
+#   STEPS="memory" bash benches/e2e.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 shared="${POSEGNN_SHARED_DIR:-../shared}"

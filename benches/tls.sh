@@ -3,7 +3,7 @@
 # (rustls, ECDSA P-256 certificate made here with openssl), posegnn-load at concurrency 1 and
 # 4 for 15 s each, two alternating rounds. Prints one line per run.
 #
-#   bash bench/tls.sh            (needs the shared fixture and Lite0 weights, openssl)
+#   bash benches/tls.sh            (needs the shared fixture and Lite0 weights, openssl)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SHARED="${POSEGNN_SHARED_DIR:-../shared}"

@@ -2,7 +2,7 @@
 prints the ratios.
 
     cargo build --release --example backbone_time --example fma_peak
-    python bench/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
+    python benches/peers/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
                             [--only-onnxruntime]
 
 Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own

@@ -1,7 +1,7 @@
 """onnxruntime's own time per convolution of ResNet50 (batch 1 unless told), from its node
 profiler: the per-layer yardstick that BENCHMARKS.md sets ours against.
 
-    python bench/ort_layers.py [--threads 2] [--runs 60] [--batch 1]
+    python benches/peers/ort_layers.py [--threads 2] [--runs 60] [--batch 1]
 
 Exports torchvision's ResNet50 (random weights: the arithmetic, not the values, is timed),
 runs it `--runs` times with profiling on, drops the first ten runs as warm-up and prints, per
