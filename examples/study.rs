@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use posegnn::backbone::{self, BackboneKind, weights};
+use posegnn::backbone::{self, BackboneKind};
 use posegnn::dataset::features::{FeatureCache, extract, extract_cells};
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::eval::{Line, plot_lines};
@@ -24,6 +24,7 @@ use posegnn::map::TrainConfig;
 use posegnn::model::{LayerKind, Readout};
 use posegnn::pose::Pose;
 use posegnn::train::{Cells, Extracted, Family, MapOptions, build_map_from_features};
+use posegnn::weights;
 use serde::Serialize;
 
 #[derive(Parser)]

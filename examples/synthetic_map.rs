@@ -10,12 +10,13 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Parser;
-use posegnn::backbone::{BackboneKind, weights};
+use posegnn::backbone::BackboneKind;
 use posegnn::dataset::Frame;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::map::TrainConfig;
 use posegnn::pose::Pose;
 use posegnn::train::{Extracted, MapOptions, build_map_from_features};
+use posegnn::weights;
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
 /// Write a synthetic map of a given size.

@@ -9,7 +9,6 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use crate::backbone::BackboneKind;
-use crate::backbone::weights::{self, FetchOptions};
 use crate::dataset::seven_scenes::SplitFiles;
 use crate::dataset::synthetic::{self, SceneConfig};
 use crate::index::{HnswParams, Precision};
@@ -20,6 +19,7 @@ use crate::service::proto::relocalizer_client::RelocalizerClient;
 use crate::service::proto::{self, localize_request::Image};
 use crate::service::{BatchConfig, Limits, LoadOptions, ServerConfig};
 use crate::train::MapOptions;
+use crate::weights::{self, FetchOptions};
 
 /// What the demo does, and where.
 #[derive(Debug, Clone)]

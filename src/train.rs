@@ -8,7 +8,6 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::backbone::BackboneKind;
-use crate::backbone::weights::sha256_file;
 use crate::dataset::features::{FeatureCache, extract};
 use crate::dataset::seven_scenes::SplitFiles;
 use crate::graph::{Exclusion, training_graph};
@@ -21,6 +20,7 @@ use crate::model::{
     seed_parameters,
 };
 use crate::pose::Pose;
+use crate::weights::sha256_file;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
@@ -428,7 +428,7 @@ pub enum BuildError {
     Backbone(#[from] crate::backbone::BackboneError),
     /// Hashing the weights failed.
     #[error(transparent)]
-    Weights(#[from] crate::backbone::weights::WeightsError),
+    Weights(#[from] crate::weights::WeightsError),
     /// Extracting features failed.
     #[error(transparent)]
     Features(#[from] Box<crate::dataset::features::FeatureError>),

@@ -138,7 +138,10 @@ fn modules_depend_on_each_other_one_way() {
     }
     assert!(top.len() > 10, "found only {:?}", top.keys());
     if let Some(cycle) = find_cycle(&top) {
-        panic!("modules import each other in a circle: {}", cycle.join(" -> "));
+        panic!(
+            "modules import each other in a circle: {}",
+            cycle.join(" -> ")
+        );
     }
     let kernel_files: BTreeSet<String> = kernels.keys().cloned().collect();
     for deps in kernels.values_mut() {
@@ -146,7 +149,10 @@ fn modules_depend_on_each_other_one_way() {
     }
     assert!(kernels.len() >= 8, "found only {:?}", kernels.keys());
     if let Some(cycle) = find_cycle(&kernels) {
-        panic!("kernel files import each other in a circle: {}", cycle.join(" -> "));
+        panic!(
+            "kernel files import each other in a circle: {}",
+            cycle.join(" -> ")
+        );
     }
     // The shared compute depends on nothing else of the crate.
     let outside: Vec<&String> = top["kernels"].iter().filter(|m| *m != "kernels").collect();
@@ -162,10 +168,16 @@ fn the_cycle_finder_finds_cycles() {
         }
         g
     };
-    assert_eq!(find_cycle(&graph(&[("a", "b"), ("b", "c"), ("a", "c")])), None);
+    assert_eq!(
+        find_cycle(&graph(&[("a", "b"), ("b", "c"), ("a", "c")])),
+        None
+    );
     let c = find_cycle(&graph(&[("a", "b"), ("b", "c"), ("c", "a")])).unwrap();
     assert_eq!(c.first(), c.last());
     assert_eq!(c.len(), 4);
-    let names = referenced("use crate::{a::x, b, c::{d, e}};\nuse crate::f::g;", "crate::");
+    let names = referenced(
+        "use crate::{a::x, b, c::{d, e}};\nuse crate::f::g;",
+        "crate::",
+    );
     assert_eq!(names.into_iter().collect::<Vec<_>>(), ["a", "b", "c", "f"]);
 }

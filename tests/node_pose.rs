@@ -427,7 +427,7 @@ fn train_and_eval_binaries_on_the_fixture() {
         std::fs::metadata(&plot).unwrap().len() > 10_000,
         "the plot is empty"
     );
-    let sha = posegnn::backbone::weights::sha256_file(&weights).unwrap();
+    let sha = posegnn::weights::sha256_file(&weights).unwrap();
     let loaded = Map::load(&map, Some(&sha)).unwrap();
     assert_eq!(loaded.len(), 30);
     // The second run finds every feature in the cache.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use posegnn::backbone::BackboneKind;
-use posegnn::backbone::weights::{self, FetchOptions, WeightsError};
+use posegnn::weights::{self, FetchOptions, WeightsError};
 
 fn quiet() -> FetchOptions {
     FetchOptions {

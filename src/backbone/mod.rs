@@ -6,7 +6,6 @@
 pub mod efficientnet_lite;
 pub mod mobilenet_v2;
 pub mod resnet;
-pub mod weights;
 
 use std::fmt;
 use std::path::Path;

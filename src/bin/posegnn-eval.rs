@@ -4,12 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use posegnn::backbone::{self, weights};
+use posegnn::backbone;
 use posegnn::dataset::features::{FeatureCache, extract, extract_cells};
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::eval::{evaluate, plot, table};
 use posegnn::map::Map;
 use posegnn::pose::Pose;
+use posegnn::weights;
 
 /// Evaluate a map on a test split and report median errors against the baselines.
 #[derive(Parser)]

@@ -6,11 +6,11 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use posegnn::backbone::weights;
 use posegnn::cli::LogFormat;
 use posegnn::index::{HnswParams, Precision};
 use posegnn::service::tls::ServerTls;
 use posegnn::service::{BatchConfig, Limits, LoadOptions, ServerConfig, serve};
+use posegnn::weights;
 use tokio::net::TcpListener;
 
 /// Serve camera relocalization over gRPC (posegnn.v1.Relocalizer, health, reflection).

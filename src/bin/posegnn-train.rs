@@ -4,11 +4,12 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use posegnn::backbone::{BackboneKind, weights};
+use posegnn::backbone::BackboneKind;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::map::TrainConfig;
 use posegnn::model::{HIDDEN, LayerKind};
 use posegnn::train::{Family, MapOptions, build_map};
+use posegnn::weights;
 
 /// Train a node-pose or graph-pose map on a 7-Scenes or Cambridge Landmarks scene.
 #[derive(Parser)]

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use posegnn::backbone::{self, BackboneKind, weights};
+use posegnn::backbone::{self, BackboneKind};
+use posegnn::weights;
 
 #[derive(Parser)]
 #[command(version, about = "Obtain and convert posegnn backbone weights")]

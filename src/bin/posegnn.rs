@@ -6,9 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use posegnn::backbone::weights;
 use posegnn::dataset::synthetic::{self, SceneConfig};
 use posegnn::demo::{DemoOptions, run};
+use posegnn::weights;
 
 /// Camera relocalization with graph neural networks: the end-to-end demo, or a demo scene alone.
 #[derive(Parser)]

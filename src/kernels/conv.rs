@@ -134,8 +134,7 @@ enum Weight {
 /// The (C_out, C_in / groups, k, k) weight with the batch norm folded in, and the (1, C, 1, 1)
 /// bias: w' = w * gamma / sqrt(var + eps), b' = beta - mean * gamma / sqrt(var + eps).
 fn fold(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<(Tensor, Tensor)> {
-    let per_group = if spec.depthwise { 1 } else { spec.c_in };
-    let weight = conv.get((spec.c_out, per_group, spec.kernel, spec.kernel), "weight")?;
+    let weight = conv.get(weight_shape(spec), "weight")?;
     let c = spec.c_out;
     let gamma = bn.get(c, "weight")?;
     let beta = bn.get(c, "bias")?;
@@ -145,6 +144,12 @@ fn fold(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<(T
     let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
     let bias = (beta - mean.mul(&scale)?)?.reshape((1, c, 1, 1))?;
     Ok((weight, bias))
+}
+
+/// The checkpoint shape of a layer's weight: (C_out, C_in / groups, k, k).
+fn weight_shape(spec: ConvSpec) -> (usize, usize, usize, usize) {
+    let per_group = if spec.depthwise { 1 } else { spec.c_in };
+    (spec.c_out, per_group, spec.kernel, spec.kernel)
 }
 
 /// Shape of a [`ConvBn`]: channels, kernel, stride, padding and whether it is depthwise.
@@ -201,6 +206,33 @@ impl ConvBn {
     /// them together.
     pub fn new(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
         let (weight, bias) = fold(spec, eps, conv, bn)?;
+        Self::from_folded(spec, weight, bias)
+    }
+
+    /// Like [`ConvBn::new`] for a batch norm without affine parameters (PyTorch's
+    /// `affine=False`: only `running_mean` and `running_var` under `bn`), as XFeat has.
+    pub fn with_stats(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
+        let c = spec.c_out;
+        let weight = conv.get(weight_shape(spec), "weight")?;
+        let mean = bn.get(c, "running_mean")?;
+        let scale = (bn.get(c, "running_var")? + eps)?.sqrt()?.recip()?;
+        let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
+        let bias = mean.mul(&scale)?.neg()?.reshape((1, c, 1, 1))?;
+        Self::from_folded(spec, weight, bias)
+    }
+
+    /// A plain convolution with its own bias (`{conv}.weight`, `{conv}.bias`), no norm.
+    pub fn with_bias(spec: ConvSpec, conv: VarBuilder) -> Result<Self> {
+        let weight = conv.get(weight_shape(spec), "weight")?;
+        let bias = conv
+            .get(spec.c_out, "bias")?
+            .reshape((1, spec.c_out, 1, 1))?;
+        Self::from_folded(spec, weight, bias)
+    }
+
+    /// The layer for a folded (C_out, C_in / groups, k, k) weight and its (1, C_out, 1, 1)
+    /// bias, packed for the product kernel where the CPU and `POSEGNN_KERNELS` allow.
+    fn from_folded(spec: ConvSpec, weight: Tensor, bias: Tensor) -> Result<Self> {
         let (c, k) = (spec.c_out, spec.c_in * spec.kernel * spec.kernel);
         let packed = match kernels() {
             _ if spec.depthwise || weight.device().is_cuda() => None,

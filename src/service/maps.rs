@@ -9,9 +9,10 @@ use std::sync::Arc;
 
 use sha2::{Digest, Sha256};
 
-use crate::backbone::{self, Backbone, BackboneKind, weights};
+use crate::backbone::{self, Backbone, BackboneKind};
 use crate::index::{HnswParams, Precision};
 use crate::map::{MANIFEST_FILE, Map, MapError};
+use crate::weights;
 
 /// A map ready to serve.
 pub struct LoadedMap {

@@ -1,0 +1,250 @@
+//! Local features: XFeat keypoints and descriptors of an image, and matching them between
+//! images. The geometric stage matches a query's keypoints to those of nearby map images whose
+//! 3-D points are known.
+//!
+//! - [`xfeat`]: the network, as a plain struct named like the original checkpoint;
+//! - [`keypoints`]: heatmap, non-maximum suppression, scores, top-k and descriptor sampling;
+//! - [`matching`]: mutual nearest neighbours by cosine similarity.
+//!
+//! [`Extractor`] is the one entry point from images to [`LocalFeatures`].
+
+pub mod keypoints;
+pub mod matching;
+pub mod xfeat;
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use image::RgbImage;
+
+pub use keypoints::DetectOptions;
+pub use matching::{Match, mutual_nearest};
+pub use xfeat::{XFeat, XFeatOutput};
+
+use crate::kernels::resize;
+use keypoints::Map2;
+
+/// Why local features could not be extracted.
+#[derive(Debug, thiserror::Error)]
+pub enum LocalError {
+    /// An image is too small for the network (both sides must be at least 32 pixels).
+    #[error(
+        "image of {width}x{height} is too small for XFeat: both sides must be at least {min} px"
+    )]
+    TooSmall {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+        /// The smallest side accepted.
+        min: u32,
+    },
+    /// The images of one batch differ in size.
+    #[error("one batch needs images of one size: {first} and {other}")]
+    MixedSizes {
+        /// The first image's size.
+        first: String,
+        /// Another's.
+        other: String,
+    },
+    /// The weights file is missing or does not hold the network.
+    #[error("cannot read XFeat weights {path}: {source}")]
+    Weights {
+        /// The file.
+        path: String,
+        /// Why.
+        source: candle_core::Error,
+    },
+    /// The network or the sampling failed.
+    #[error("xfeat: {0}")]
+    Model(#[from] candle_core::Error),
+}
+
+/// One image's keypoints: pixel coordinates in the image as given (not the resized one),
+/// scores, and one unit descriptor per keypoint, best score first.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LocalFeatures {
+    /// (x, y) in pixels of the image as given.
+    pub keypoints: Vec<[f32; 2]>,
+    /// Heatmap value times reliability, in (0, 1].
+    pub scores: Vec<f32>,
+    /// `keypoints.len()` x [`XFeat::DIM`] values, row-major, each row of unit length.
+    pub descriptors: Vec<f32>,
+    /// The image's size (width, height), as given.
+    pub image_size: (u32, u32),
+}
+
+impl LocalFeatures {
+    /// Number of keypoints.
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    /// True when no keypoint was found.
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+
+    /// The descriptor of keypoint `i`.
+    pub fn descriptor(&self, i: usize) -> &[f32] {
+        &self.descriptors[i * XFeat::DIM..(i + 1) * XFeat::DIM]
+    }
+}
+
+/// XFeat and its detection settings: images in, [`LocalFeatures`] out.
+#[derive(Debug, Clone)]
+pub struct Extractor {
+    net: XFeat,
+    /// Detection settings.
+    pub options: DetectOptions,
+}
+
+impl Extractor {
+    /// The network from a safetensors file (the original names; `posegnn-weights fetch xfeat`).
+    pub fn load(path: &Path, options: DetectOptions) -> Result<Self, LocalError> {
+        let weights_err = |source| LocalError::Weights {
+            path: path.display().to_string(),
+            source,
+        };
+        if !path.is_file() {
+            return Err(weights_err(candle_core::Error::Msg(
+                "no such file (run `posegnn-weights fetch xfeat` to obtain it)".into(),
+            )));
+        }
+        let bytes = std::fs::read(path).map_err(|e| weights_err(e.into()))?;
+        let vb = candle_nn::VarBuilder::from_buffered_safetensors(bytes, DType::F32, &Device::Cpu)
+            .map_err(weights_err)?;
+        Ok(Self {
+            net: XFeat::new(vb).map_err(weights_err)?,
+            options,
+        })
+    }
+
+    /// The network alone.
+    pub fn net(&self) -> &XFeat {
+        &self.net
+    }
+
+    /// Keypoints and descriptors of images of one size.
+    pub fn extract(&self, images: &[RgbImage]) -> Result<Vec<LocalFeatures>, LocalError> {
+        let Some(first) = images.first() else {
+            return Ok(Vec::new());
+        };
+        let (width, height) = first.dimensions();
+        if let Some(other) = images.iter().find(|i| i.dimensions() != (width, height)) {
+            return Err(LocalError::MixedSizes {
+                first: format!("{width}x{height}"),
+                other: format!("{}x{}", other.width(), other.height()),
+            });
+        }
+        let (w, h) = (width as usize, height as usize);
+        let mut data = Vec::with_capacity(images.len() * 3 * w * h);
+        for img in images {
+            let raw = img.as_raw();
+            for c in 0..3 {
+                data.extend(raw.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0));
+            }
+        }
+        let x = Tensor::from_vec(data, (images.len(), 3, h, w), &Device::Cpu)?;
+        self.extract_tensor(&x)
+    }
+
+    /// Keypoints and descriptors of an (N, C, H, W) f32 batch in [0, 1] (C = 3 or 1) of any
+    /// size of at least 32 x 32: sides that are not multiples of 32 are resized (bilinear) to
+    /// the multiples below, as the original does, and the keypoints scaled back.
+    pub fn extract_tensor(&self, x: &Tensor) -> Result<Vec<LocalFeatures>, LocalError> {
+        let (n, _, h, w) = x.dims4()?;
+        let align = XFeat::ALIGN;
+        if h < align || w < align {
+            return Err(LocalError::TooSmall {
+                width: w as u32,
+                height: h as u32,
+                min: align as u32,
+            });
+        }
+        let (h32, w32) = (h / align * align, w / align * align);
+        let x = if (h32, w32) == (h, w) {
+            x.clone()
+        } else {
+            resize::bilinear(x, h32, w32)?
+        };
+        let out = self.net.forward(&x)?;
+        let scale = (w as f32 / w32 as f32, h as f32 / h32 as f32);
+        (0..n)
+            .map(|i| {
+                let mut f = detect(&out, i, (w32, h32), self.options, scale)?;
+                f.image_size = (w as u32, h as u32);
+                Ok(f)
+            })
+            .collect()
+    }
+}
+
+/// Image `i` of the network's output: keypoints (scaled by `scale` into the given image's
+/// pixels) and descriptors, for an input of `size` (width, height) pixels.
+pub fn detect(
+    out: &XFeatOutput,
+    i: usize,
+    (w, h): (usize, usize),
+    options: DetectOptions,
+    scale: (f32, f32),
+) -> Result<LocalFeatures, LocalError> {
+    let (_, dim, h8, w8) = out.feats.dims4()?;
+    let logits: Vec<f32> = out.keypoint_logits.get(i)?.flatten_all()?.to_vec1()?;
+    let reliability: Vec<f32> = out.heatmap.get(i)?.flatten_all()?.to_vec1()?;
+    let mut feats: Vec<f32> = out.feats.get(i)?.flatten_all()?.to_vec1()?;
+    let heat = keypoints::keypoint_heatmap(&logits, h8, w8);
+    let heat = Map2 {
+        data: &heat,
+        h: 8 * h8,
+        w: 8 * w8,
+    };
+    let reliability = Map2 {
+        data: &reliability,
+        h: h8,
+        w: w8,
+    };
+    let candidates =
+        keypoints::non_maximum_suppression(heat, options.threshold, options.nms_window);
+    let scores: Vec<f32> = candidates
+        .iter()
+        .map(|&p| {
+            // The original marks its padding rows, (0, 0), with -1; a real keypoint there goes too.
+            if p == [0, 0] {
+                return -1.0;
+            }
+            keypoints::sample_nearest(heat, p, w, h)
+                * keypoints::sample_bilinear(reliability, p, w, h)
+        })
+        .collect();
+    let kept = keypoints::top_k(&scores, options.top_k);
+    // The dense map normalised per pixel, then sampled and normalised again.
+    let plane = h8 * w8;
+    let mut px = vec![0f32; dim];
+    for p in 0..plane {
+        for (c, v) in px.iter_mut().enumerate() {
+            *v = feats[c * plane + p];
+        }
+        keypoints::normalize(&mut px);
+        for (c, v) in px.iter().enumerate() {
+            feats[c * plane + p] = *v;
+        }
+    }
+    let mut features = LocalFeatures {
+        keypoints: Vec::with_capacity(kept.len()),
+        scores: Vec::with_capacity(kept.len()),
+        descriptors: vec![0f32; kept.len() * dim],
+        image_size: (w as u32, h as u32),
+    };
+    for (k, &c) in kept.iter().enumerate() {
+        let p = candidates[c];
+        let d = &mut features.descriptors[k * dim..(k + 1) * dim];
+        keypoints::sample_bicubic(&feats, (h8, w8), p, (w, h), d);
+        keypoints::normalize(d);
+        features
+            .keypoints
+            .push([p[0] as f32 * scale.0, p[1] as f32 * scale.1]);
+        features.scores.push(scores[c]);
+    }
+    Ok(features)
+}

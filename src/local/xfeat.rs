@@ -1,0 +1,276 @@
+//! XFeat ("Accelerated Features for Lightweight Image Matching", Potje et al., CVPR 2024): a
+//! small CNN made for CPUs that gives, at 1/8 of the input's resolution, a 64-d descriptor map,
+//! 65 keypoint logits per 8x8 cell and a reliability heatmap. Names follow the original
+//! checkpoint (`skip1`, `block1`..`block5`, `block_fusion`, `heatmap_head`, `keypoint_head`;
+//! each `BasicLayer` is `layer.0` convolution + `layer.1` batch norm without affine
+//! parameters + ReLU). The semi-dense matcher's MLP (`fine_matcher`) is not used for sparse
+//! matching and not loaded.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::kernels::base::{Act, Padding};
+use crate::kernels::conv::{ConvBn, ConvSpec};
+use crate::kernels::{resize, units};
+
+/// Batch-norm epsilon of the original layers (PyTorch's default).
+const BN_EPS: f64 = 1e-5;
+/// Instance-norm epsilon of the input normalisation (PyTorch's default).
+const IN_EPS: f32 = 1e-5;
+
+/// Conv2d -> BatchNorm2d(affine=False) -> ReLU, the original `BasicLayer`.
+#[derive(Debug, Clone)]
+pub struct BasicLayer {
+    conv: ConvBn,
+}
+
+impl BasicLayer {
+    /// `layer.0` (the convolution, no bias) and `layer.1` (the running statistics) under `vb`.
+    pub fn new(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+    ) -> Result<Self> {
+        let spec = ConvSpec::dense(c_in, c_out, kernel, stride, Padding::Symmetric(kernel / 2));
+        let vb = vb.pp("layer");
+        Ok(Self {
+            conv: ConvBn::with_stats(spec, BN_EPS, vb.pp("0"), vb.pp("1"))?,
+        })
+    }
+
+    /// relu(bn(conv(x))), the norm folded into the convolution.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv.forward_act(x, Act::Relu)
+    }
+}
+
+/// A run of [`BasicLayer`]s numbered 0.. under one prefix.
+fn layers(vb: &VarBuilder, specs: &[(usize, usize, usize, usize)]) -> Result<Vec<BasicLayer>> {
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, &(c_in, c_out, k, s))| BasicLayer::new(vb.pp(i.to_string()), c_in, c_out, k, s))
+        .collect()
+}
+
+fn forward_all(layers: &[BasicLayer], x: &Tensor) -> Result<Tensor> {
+    layers.iter().try_fold(x.clone(), |x, l| l.forward(&x))
+}
+
+/// A plain 1x1 convolution with bias at index `i` under `vb`.
+fn head(vb: &VarBuilder, i: usize, c_in: usize, c_out: usize) -> Result<ConvBn> {
+    ConvBn::with_bias(
+        ConvSpec::dense(c_in, c_out, 1, 1, Padding::Symmetric(0)),
+        vb.pp(i.to_string()),
+    )
+}
+
+/// The raw network outputs for a batch of N images of H x W (multiples of 32).
+#[derive(Debug, Clone)]
+pub struct XFeatOutput {
+    /// Dense descriptors, (N, 64, H/8, W/8), not yet normalised.
+    pub feats: Tensor,
+    /// Keypoint logits, (N, 65, H/8, W/8): 64 positions of each 8x8 cell and "no keypoint".
+    pub keypoint_logits: Tensor,
+    /// Reliability, (N, 1, H/8, W/8), in (0, 1).
+    pub heatmap: Tensor,
+}
+
+/// The XFeat network.
+#[derive(Debug, Clone)]
+pub struct XFeat {
+    /// 4x4 average pool then this 1x1 convolution (1 -> 24), added to `block1`'s output.
+    skip1: ConvBn,
+    block1: Vec<BasicLayer>,
+    block2: Vec<BasicLayer>,
+    block3: Vec<BasicLayer>,
+    block4: Vec<BasicLayer>,
+    block5: Vec<BasicLayer>,
+    block_fusion: Vec<BasicLayer>,
+    /// `block_fusion.2`: the last 1x1 convolution, no activation.
+    fusion_out: ConvBn,
+    heatmap_head: Vec<BasicLayer>,
+    /// `heatmap_head.2`: 64 -> 1, then a sigmoid.
+    heatmap_out: ConvBn,
+    keypoint_head: Vec<BasicLayer>,
+    /// `keypoint_head.3`: 64 -> 65 logits.
+    keypoint_out: ConvBn,
+}
+
+impl XFeat {
+    /// Descriptor dimension.
+    pub const DIM: usize = 64;
+    /// The output maps' stride in pixels.
+    pub const STRIDE: usize = 8;
+    /// Input sides must be multiples of this (the deepest level is at 1/32).
+    pub const ALIGN: usize = 32;
+
+    /// Loads the network from the original checkpoint's names.
+    pub fn new(vb: VarBuilder) -> Result<Self> {
+        let block =
+            |name: &str, specs: &[(usize, usize, usize, usize)]| layers(&vb.pp(name), specs);
+        let fusion = vb.pp("block_fusion");
+        let heat = vb.pp("heatmap_head");
+        let kp = vb.pp("keypoint_head");
+        Ok(Self {
+            skip1: ConvBn::with_bias(
+                ConvSpec::dense(1, 24, 1, 1, Padding::Symmetric(0)),
+                vb.pp("skip1.1"),
+            )?,
+            block1: block(
+                "block1",
+                &[(1, 4, 3, 1), (4, 8, 3, 2), (8, 8, 3, 1), (8, 24, 3, 2)],
+            )?,
+            block2: block("block2", &[(24, 24, 3, 1), (24, 24, 3, 1)])?,
+            block3: block("block3", &[(24, 64, 3, 2), (64, 64, 3, 1), (64, 64, 1, 1)])?,
+            block4: block("block4", &[(64, 64, 3, 2), (64, 64, 3, 1), (64, 64, 3, 1)])?,
+            block5: block(
+                "block5",
+                &[
+                    (64, 128, 3, 2),
+                    (128, 128, 3, 1),
+                    (128, 128, 3, 1),
+                    (128, 64, 1, 1),
+                ],
+            )?,
+            block_fusion: layers(&fusion, &[(64, 64, 3, 1), (64, 64, 3, 1)])?,
+            fusion_out: head(&fusion, 2, 64, 64)?,
+            heatmap_head: layers(&heat, &[(64, 64, 1, 1), (64, 64, 1, 1)])?,
+            heatmap_out: head(&heat, 2, 64, 1)?,
+            keypoint_head: layers(&kp, &[(64, 64, 1, 1), (64, 64, 1, 1), (64, 64, 1, 1)])?,
+            keypoint_out: head(&kp, 3, 64, 65)?,
+        })
+    }
+
+    /// The network on an (N, C, H, W) f32 batch (C = 3 for RGB in [0, 1], or 1 for grayscale;
+    /// H and W multiples of [`XFeat::ALIGN`]). Runs on the kernels' thread pool.
+    pub fn forward(&self, x: &Tensor) -> Result<XFeatOutput> {
+        units::on_pool(|| self.forward_here(x))
+    }
+
+    fn forward_here(&self, x: &Tensor) -> Result<XFeatOutput> {
+        let (_, _, h, w) = x.dims4()?;
+        if x.dtype() != DType::F32 || h % Self::ALIGN != 0 || w % Self::ALIGN != 0 {
+            candle_core::bail!(
+                "xfeat: input must be f32 (N, C, H, W) with H and W multiples of {}, got {:?} {:?}",
+                Self::ALIGN,
+                x.dtype(),
+                x.shape()
+            );
+        }
+        let x = x.contiguous()?.apply_op1_no_bwd(&GrayInstanceNorm)?;
+        let x1 = forward_all(&self.block1, &x)?;
+        let skip = self.skip1.forward(&x.avg_pool2d(4)?)?;
+        let x2 = forward_all(&self.block2, &(x1 + skip)?)?;
+        let x3 = forward_all(&self.block3, &x2)?;
+        let x4 = forward_all(&self.block4, &x3)?;
+        let x5 = forward_all(&self.block5, &x4)?;
+        let (_, _, h3, w3) = x3.dims4()?;
+        let x4 = resize::bilinear(&x4, h3, w3)?;
+        let x5 = resize::bilinear(&x5, h3, w3)?;
+        let fused = ((x3 + x4)? + x5)?;
+        let feats = self
+            .fusion_out
+            .forward(&forward_all(&self.block_fusion, &fused)?)?;
+        let heatmap = candle_nn::ops::sigmoid(
+            &self
+                .heatmap_out
+                .forward(&forward_all(&self.heatmap_head, &feats)?)?,
+        )?;
+        let cells = x.apply_op1_no_bwd(&Unfold8)?;
+        let keypoint_logits = self
+            .keypoint_out
+            .forward(&forward_all(&self.keypoint_head, &cells)?)?;
+        Ok(XFeatOutput {
+            feats,
+            keypoint_logits,
+            heatmap,
+        })
+    }
+}
+
+/// (N, C, H, W) -> (N, 1, H, W): the channels' mean, then each image standardised by its own
+/// mean and (biased) variance, as the original's `x.mean(dim=1)` and `InstanceNorm2d(1)`.
+struct GrayInstanceNorm;
+
+impl CustomOp1 for GrayInstanceNorm {
+    fn name(&self) -> &'static str {
+        "gray-instance-norm"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        let (CpuStorage::F32(x), Some((x0, x1))) = (storage, layout.contiguous_offsets()) else {
+            candle_core::bail!("xfeat: the input must be contiguous f32");
+        };
+        if c == 0 || h * w == 0 {
+            candle_core::bail!("xfeat: empty input {n}x{c}x{h}x{w}");
+        }
+        let x = &x[x0..x1];
+        let plane = h * w;
+        let mut out = vec![0f32; n * plane];
+        units::for_chunks_mut(
+            &mut out,
+            plane,
+            || (),
+            |_, image, gray| {
+                let src = &x[image * c * plane..(image + 1) * c * plane];
+                for (i, g) in gray.iter_mut().enumerate() {
+                    let sum: f32 = (0..c).map(|ch| src[ch * plane + i]).sum();
+                    *g = sum / c as f32;
+                }
+                // Sums in f64: 307k values of similar size lose digits in f32.
+                let mean = gray.iter().map(|&v| v as f64).sum::<f64>() / plane as f64;
+                let var =
+                    gray.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / plane as f64;
+                let inv = 1.0 / (var as f32 + IN_EPS).sqrt();
+                let mean = mean as f32;
+                for g in gray.iter_mut() {
+                    *g = (*g - mean) * inv;
+                }
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from((n, 1, h, w))))
+    }
+}
+
+/// (N, 1, H, W) -> (N, 64, H/8, W/8): each 8x8 cell's pixels as channels, channel ky*8+kx.
+struct Unfold8;
+
+impl CustomOp1 for Unfold8 {
+    fn name(&self) -> &'static str {
+        "unfold-8x8"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = layout.shape().dims4()?;
+        let (CpuStorage::F32(x), Some((x0, x1))) = (storage, layout.contiguous_offsets()) else {
+            candle_core::bail!("xfeat: the unfold input must be contiguous f32");
+        };
+        if c != 1 || h % 8 != 0 || w % 8 != 0 {
+            candle_core::bail!("xfeat: unfold needs (N, 1, 8k, 8m), got {n}x{c}x{h}x{w}");
+        }
+        let x = &x[x0..x1];
+        let (ch, cw) = (h / 8, w / 8);
+        let mut out = vec![0f32; n * 64 * ch * cw];
+        units::for_chunks_mut(
+            &mut out,
+            ch * cw,
+            || (),
+            |_, plane, dst| {
+                let (image, k) = (plane / 64, plane % 64);
+                let (ky, kx) = (k / 8, k % 8);
+                let src = &x[image * h * w..(image + 1) * h * w];
+                for (cy, row) in dst.chunks_exact_mut(cw).enumerate() {
+                    let line = &src[(cy * 8 + ky) * w..(cy * 8 + ky + 1) * w];
+                    for (cx, d) in row.iter_mut().enumerate() {
+                        *d = line[cx * 8 + kx];
+                    }
+                }
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from((n, 64, ch, cw))))
+    }
+}
