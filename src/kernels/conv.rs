@@ -12,8 +12,8 @@ use rayon::prelude::*;
 use super::base::{Act, Padding};
 use super::blocked;
 use super::depthwise::DepthwiseConv2d;
-use super::dispatch::{self, Kernels, kernels};
-use super::{nchwc, sgemm};
+use super::dispatch::{self, Isa, Kernels, kernels};
+use super::{nchwc, planar, sgemm};
 
 /// y = act(y + bias[channel]) in place on a fresh contiguous (N, C, H, W) convolution output:
 /// one pass where a broadcast add and a clamp would take three.
@@ -124,12 +124,24 @@ pub struct ConvBn {
 enum Weight {
     /// (C_out, C_in / groups, k, k) for candle's matmul and the depthwise kernel.
     Tensor(Tensor),
+    /// The same, and packed for the [`planar`] direct kernel, which the layer runs on maps
+    /// at least [`PLANAR_MIN_WIDTH`] outputs wide (the product on narrower ones). Kept only
+    /// for layers of at most [`PLANAR_MAX_DEPTH`] values per output, whose weights are small.
+    Planar(Tensor, Arc<planar::PlanarConv>),
     /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with the bias as a
     /// plain vector.
     Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
     /// Packed for the blocked-layout kernels: this layer reads and writes NCHWc tensors.
     Blocked(Arc<blocked::Conv>),
 }
+
+/// Narrowest output (in pixels) on which the [`planar`] kernel runs: its strips of 16 waste
+/// too much of a narrower row. Measured on 2 Zen 3 cores (AVX2, XFeat's layers at 640x480,
+/// `planar::speed`): planar 1.5-6x faster than im2col + candle's matmul from 40 outputs wide,
+/// level at 20 (where strips waste 38 %).
+pub const PLANAR_MIN_WIDTH: usize = 40;
+/// Largest input depth (C_in x k x k) packed for the [`planar`] kernel.
+pub const PLANAR_MAX_DEPTH: usize = 576;
 
 /// The (C_out, C_in / groups, k, k) weight with the batch norm folded in, and the (1, C, 1, 1)
 /// bias: w' = w * gamma / sqrt(var + eps), b' = beta - mean * gamma / sqrt(var + eps).
@@ -246,9 +258,50 @@ impl ConvBn {
         };
         let weight = match packed {
             Some(p) => Weight::Packed(Arc::new((p, bias.flatten_all()?.to_vec1()?))),
-            None => Weight::Tensor(weight),
+            None => match Self::planar(spec, &weight, &bias)? {
+                Some(p) => Weight::Planar(weight, Arc::new(p)),
+                None => Weight::Tensor(weight),
+            },
         };
         Ok(Self::with_weight(spec, weight, bias))
+    }
+
+    /// The [`planar`] form of a dense k x k layer with symmetric padding, where the default
+    /// kernels run on an AVX2 CPU, the one it was measured on (with AVX-512, `sgemm` unfolds
+    /// the input as it packs it; without AVX2, candle's product was faster on deep layers).
+    fn planar(
+        spec: ConvSpec,
+        weight: &Tensor,
+        bias: &Tensor,
+    ) -> Result<Option<planar::PlanarConv>> {
+        let Padding::Symmetric(pad) = spec.padding else {
+            return Ok(None);
+        };
+        let depth = spec.c_in * spec.kernel * spec.kernel;
+        if spec.depthwise
+            || spec.kernel < 2
+            || depth > PLANAR_MAX_DEPTH
+            || pad >= spec.kernel
+            || !matches!(kernels(), Kernels::Fast | Kernels::Direct)
+            || dispatch::isa() != Isa::Avx2
+            || weight.device().is_cuda()
+        {
+            return Ok(None);
+        }
+        let g = planar::Geometry {
+            c_in: spec.c_in,
+            c_out: spec.c_out,
+            kernel: spec.kernel,
+            stride: spec.stride,
+            pad,
+        };
+        planar::PlanarConv::new(
+            g,
+            &weight.flatten_all()?.to_vec1()?,
+            bias.flatten_all()?.to_vec1()?,
+        )
+        .map(Some)
+        .map_err(|e| candle_core::Error::Msg(e.to_string()))
     }
 
     /// Like [`ConvBn::new`], for the blocked layout ([`nchwc`]): the layer then reads NCHWc
@@ -324,7 +377,7 @@ impl ConvBn {
                 return self.packed_forward(packed, x, Act::Relu, Some(shortcut));
             }
             Weight::Blocked(blocked) => return blocked.forward(x, Act::Relu, Some(shortcut)),
-            Weight::Tensor(_) => {}
+            Weight::Tensor(_) | Weight::Planar(..) => {}
         }
         add_relu(self.forward(x)?, shortcut)
     }
@@ -377,6 +430,14 @@ impl ConvBn {
         let weight = match &self.weight {
             Weight::Packed(packed) => return self.packed_forward(packed, x, act, None),
             Weight::Blocked(blocked) => return blocked.forward(x, act, None),
+            Weight::Planar(w, planar) => {
+                let (_, _, _, width) = x.dims4()?;
+                let (_, _, ow) = self.padding.resolve(width, self.kernel, self.stride);
+                if ow >= PLANAR_MIN_WIDTH {
+                    return planar.forward(x, act);
+                }
+                w
+            }
             Weight::Tensor(w) => w,
         };
         let (_, _, kh, kw) = weight.dims4()?;
@@ -609,7 +670,12 @@ pub fn max_pool2d(x: &Tensor, k: usize, stride: usize, pad: usize) -> Result<Ten
 }
 
 /// A dense k x k convolution as im2col ([`Im2Col`]) and one matrix product per batch.
-fn im2col_conv(x: &Tensor, weight: &Tensor, stride: usize, padding: Padding) -> Result<Tensor> {
+pub(crate) fn im2col_conv(
+    x: &Tensor,
+    weight: &Tensor,
+    stride: usize,
+    padding: Padding,
+) -> Result<Tensor> {
     let (n, _, h, w) = x.dims4()?;
     let (c_out, c_in, kh, kw) = weight.dims4()?;
     let (_, _, oh) = padding.resolve(h, kh, stride);

@@ -16,6 +16,7 @@ pub mod conv;
 pub mod depthwise;
 pub mod dispatch;
 pub mod nchwc;
+pub mod planar;
 pub mod resize;
 pub mod sgemm;
 pub mod units;
