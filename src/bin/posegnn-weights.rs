@@ -1,15 +1,17 @@
-//! `posegnn-weights`: obtain backbone weights, or convert a legacy PyTorch checkpoint.
+//! `posegnn-weights`: obtain network weights (the backbones and XFeat), or convert a legacy
+//! PyTorch checkpoint.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use posegnn::backbone::{self, BackboneKind};
-use posegnn::weights;
+use posegnn::backbone;
+use posegnn::local::{DetectOptions, Extractor};
+use posegnn::weights::{self, Network};
 
 #[derive(Parser)]
-#[command(version, about = "Obtain and convert posegnn backbone weights")]
+#[command(version, about = "Obtain and convert posegnn network weights")]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,
@@ -17,12 +19,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Download (and convert) a backbone's ImageNet weights into the weights directory, then
+    /// Download (and convert) a network's pretrained weights into the weights directory, then
     /// load them and run one forward pass to prove they work.
     Fetch {
-        /// resnet50, efficientnet-lite0 or mobilenetv2 (or `all`).
+        /// resnet50, efficientnet-lite0, mobilenetv2 or xfeat (or `all`).
         #[arg(default_value = "efficientnet-lite0")]
-        backbone: String,
+        network: String,
         /// Weights directory.
         #[arg(long, env = weights::WEIGHTS_DIR_ENV, default_value = "models/weights")]
         dir: PathBuf,
@@ -40,10 +42,10 @@ enum Cmd {
         #[arg(long)]
         prefix: Option<String>,
     },
-    /// Load a weights file into a backbone and report its tensors and output dimension.
+    /// Load a weights file into its network and run it once on a blank image.
     Check {
-        /// The backbone the file is for.
-        backbone: String,
+        /// The network the file is for (a backbone or xfeat).
+        network: String,
         /// The .safetensors file.
         path: PathBuf,
     },
@@ -53,14 +55,14 @@ fn main() -> Result<()> {
     posegnn::cli::init_logging();
     match Cli::parse().command {
         Cmd::Fetch {
-            backbone,
+            network,
             dir,
             quiet,
         } => {
-            let kinds: Vec<BackboneKind> = if backbone == "all" {
-                BackboneKind::ALL.to_vec()
+            let kinds: Vec<Network> = if network == "all" {
+                Network::ALL.to_vec()
             } else {
-                vec![backbone.parse()?]
+                vec![network.parse()?]
             };
             let opts = weights::FetchOptions {
                 progress: !quiet,
@@ -86,27 +88,47 @@ fn main() -> Result<()> {
             weights::save_safetensors(&tensors, &output)?;
             println!("wrote {} tensors to {}", tensors.len(), output.display());
         }
-        Cmd::Check { backbone, path } => check(backbone.parse()?, &path)?,
+        Cmd::Check { network, path } => check(network.parse()?, &path)?,
     }
     Ok(())
 }
 
-/// Loads the weights into their backbone and runs one forward pass on a blank image.
-fn check(kind: BackboneKind, path: &std::path::Path) -> Result<()> {
-    let net = backbone::load(kind, path)?;
-    let pre = net.preprocess();
-    let x = candle_core::Tensor::zeros(
-        (1, 3, pre.height as usize, pre.width as usize),
-        candle_core::DType::F32,
-        &candle_core::Device::Cpu,
-    )?;
-    let start = std::time::Instant::now();
-    let f = net.forward(&x)?;
+/// Loads the weights into their network and runs one forward pass on a blank image.
+fn check(network: Network, path: &std::path::Path) -> Result<()> {
+    let start;
+    let what = match network {
+        Network::Backbone(kind) => {
+            let net = backbone::load(kind, path)?;
+            let pre = net.preprocess();
+            let x = candle_core::Tensor::zeros(
+                (1, 3, pre.height as usize, pre.width as usize),
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            )?;
+            start = std::time::Instant::now();
+            let f = net.forward(&x)?;
+            format!("pooled {:?}, feature map {:?}", f.pooled.dims(), f.map.dims())
+        }
+        Network::XFeat => {
+            let xfeat = Extractor::load(path, DetectOptions::default())?;
+            let x = candle_core::Tensor::zeros(
+                (1, 3, 480, 640),
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            )?;
+            start = std::time::Instant::now();
+            let out = xfeat.net().forward(&x)?;
+            format!(
+                "descriptors {:?}, keypoint logits {:?}, heatmap {:?} at 640x480",
+                out.feats.dims(),
+                out.keypoint_logits.dims(),
+                out.heatmap.dims()
+            )
+        }
+    };
     println!(
-        "{kind}: {} works: pooled {:?}, feature map {:?}, forward {:.0} ms, sha256 {}",
+        "{network}: {} works: {what}, forward {:.0} ms, sha256 {}",
         path.display(),
-        f.pooled.dims(),
-        f.map.dims(),
         start.elapsed().as_secs_f64() * 1e3,
         weights::sha256_file(path)?
     );

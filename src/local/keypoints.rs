@@ -9,6 +9,8 @@
 //! network was trained and evaluated that way; doing it "right" would change which keypoints
 //! are kept.
 
+use crate::kernels::units;
+
 /// How keypoints are detected.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DetectOptions {
@@ -56,7 +58,8 @@ impl Map2<'_> {
 
 /// The keypoint heatmap at full resolution (8h x 8w) from (65, h, w) logits: a softmax over
 /// each cell's 65 logits, the 64 position scores laid back into the cell (channel ky*8+kx is
-/// pixel (8*cy + ky, 8*cx + kx)), the 65th ("no keypoint") dropped.
+/// pixel (8*cy + ky, 8*cx + kx)), the 65th ("no keypoint") dropped. Rows of cells run on the
+/// kernels' threads.
 pub fn keypoint_heatmap(logits: &[f32], h: usize, w: usize) -> Vec<f32> {
     let plane = h * w;
     assert_eq!(
@@ -64,25 +67,30 @@ pub fn keypoint_heatmap(logits: &[f32], h: usize, w: usize) -> Vec<f32> {
         65 * plane,
         "keypoint logits of (65, {h}, {w})"
     );
-    let (fw, mut out) = (8 * w, vec![0f32; 64 * plane]);
-    let mut cell = [0f32; 65];
-    for cy in 0..h {
-        for cx in 0..w {
-            let at = cy * w + cx;
-            for (c, v) in cell.iter_mut().enumerate() {
-                *v = logits[c * plane + at];
+    let fw = 8 * w;
+    let mut out = vec![0f32; 64 * plane];
+    units::for_chunks_mut(
+        &mut out,
+        8 * fw,
+        || [0f32; 65],
+        |cell, cy, rows| {
+            for cx in 0..w {
+                let at = cy * w + cx;
+                for (c, v) in cell.iter_mut().enumerate() {
+                    *v = logits[c * plane + at];
+                }
+                let max = cell.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0f32;
+                for v in cell.iter_mut() {
+                    *v = (*v - max).exp();
+                    sum += *v;
+                }
+                for (k, &v) in cell[..64].iter().enumerate() {
+                    rows[(k / 8) * fw + cx * 8 + k % 8] = v / sum;
+                }
             }
-            let max = cell.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for v in cell.iter_mut() {
-                *v = (*v - max).exp();
-                sum += *v;
-            }
-            for (k, &v) in cell[..64].iter().enumerate() {
-                out[(cy * 8 + k / 8) * fw + cx * 8 + k % 8] = v / sum;
-            }
-        }
-    }
+        },
+    );
     out
 }
 
@@ -91,32 +99,49 @@ pub fn keypoint_heatmap(logits: &[f32], h: usize, w: usize) -> Vec<f32> {
 pub fn non_maximum_suppression(map: Map2<'_>, threshold: f32, window: usize) -> Vec<[u32; 2]> {
     let Map2 { data, h, w } = map;
     let r = window / 2;
-    // Separable: the row maxima, then the maxima of those down the columns.
+    // Separable: each row's maxima over the window, then those rows' maxima down the columns,
+    // both as elementwise maxima of shifted runs, which the compiler vectorises; bands of rows
+    // on the kernels' threads.
     let mut rows = vec![f32::NEG_INFINITY; h * w];
-    for y in 0..h {
-        let line = &data[y * w..(y + 1) * w];
-        for x in 0..w {
-            let (a, b) = (x.saturating_sub(r), (x + r + 1).min(w));
-            rows[y * w + x] = line[a..b].iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        }
-    }
-    let mut out = Vec::new();
-    for y in 0..h {
-        let (a, b) = (y.saturating_sub(r), (y + r + 1).min(h));
-        for x in 0..w {
-            let v = data[y * w + x];
-            if v <= threshold {
-                continue;
+    units::for_chunks_mut(
+        &mut rows,
+        w,
+        || vec![f32::NEG_INFINITY; w + 2 * r],
+        |padded, y, out| {
+            padded[r..r + w].copy_from_slice(&data[y * w..(y + 1) * w]);
+            out.copy_from_slice(&padded[..w]);
+            for d in 1..=2 * r {
+                for (o, &v) in out.iter_mut().zip(&padded[d..d + w]) {
+                    *o = o.max(v);
+                }
             }
-            let local = (a..b)
-                .map(|yy| rows[yy * w + x])
-                .fold(f32::NEG_INFINITY, f32::max);
-            if v == local {
-                out.push([x as u32, y as u32]);
+        },
+    );
+    const BAND: usize = 16;
+    let mut bands: Vec<Vec<[u32; 2]>> = vec![Vec::new(); h.div_ceil(BAND)];
+    units::for_chunks_mut(
+        &mut bands,
+        1,
+        || vec![0f32; w],
+        |local, b, found| {
+            for y in b * BAND..((b + 1) * BAND).min(h) {
+                let (a, e) = (y.saturating_sub(r), (y + r + 1).min(h));
+                local.copy_from_slice(&rows[a * w..(a + 1) * w]);
+                for yy in a + 1..e {
+                    for (m, &v) in local.iter_mut().zip(&rows[yy * w..(yy + 1) * w]) {
+                        *m = m.max(v);
+                    }
+                }
+                let line = &data[y * w..(y + 1) * w];
+                for (x, (&v, &m)) in line.iter().zip(local.iter()).enumerate() {
+                    if v > threshold && v == m {
+                        found[0].push([x as u32, y as u32]);
+                    }
+                }
             }
-        }
-    }
-    out
+        },
+    );
+    bands.concat()
 }
 
 /// `grid_sample`'s source coordinate (align_corners=False) of pixel `p` of an image `full`
@@ -156,33 +181,43 @@ fn cubic_weights(t: f32) -> [f32; 4] {
     [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
 }
 
-/// `grid_sample(mode="bicubic")` of every channel of `maps` ((C, h, w) row-major) at pixel
-/// (x, y) of a `full_w` x `full_h` image, into `out` (C values).
+/// `grid_sample(mode="bicubic")` of a (h, w, C) channel-last map at pixel (x, y) of a
+/// `full_w` x `full_h` image, into `out` (C values). Per channel the same sums as PyTorch's:
+/// each row of four taps along x, then the four rows along y; here all channels at once.
 pub fn sample_bicubic(
-    maps: &[f32],
+    map: &[f32],
     (h, w): (usize, usize),
     p: [u32; 2],
     (full_w, full_h): (usize, usize),
     out: &mut [f32],
+    row: &mut [f32],
 ) {
+    let c = out.len();
     let ix = source(p[0], full_w, w);
     let iy = source(p[1], full_h, h);
     let (fx, fy) = (ix.floor(), iy.floor());
     let (wx, wy) = (cubic_weights(ix - fx), cubic_weights(iy - fy));
     let (x0, y0) = (fx as i64 - 1, fy as i64 - 1);
-    for (c, o) in out.iter_mut().enumerate() {
-        let map = Map2 {
-            data: &maps[c * h * w..(c + 1) * h * w],
-            h,
-            w,
-        };
-        let mut acc = 0f32;
-        for (j, &wyj) in wy.iter().enumerate() {
-            let y = y0 + j as i64;
-            let row = (0..4).fold(0f32, |s, i| s + map.at(x0 + i as i64, y) * wx[i]);
-            acc += row * wyj;
+    out.fill(0.0);
+    for (j, &wyj) in wy.iter().enumerate() {
+        let y = y0 + j as i64;
+        if y < 0 || y >= h as i64 {
+            continue;
         }
-        *o = acc;
+        row.fill(0.0);
+        for (i, &wxi) in wx.iter().enumerate() {
+            let x = x0 + i as i64;
+            if x < 0 || x >= w as i64 {
+                continue;
+            }
+            let at = (y as usize * w + x as usize) * c;
+            for (r, &v) in row.iter_mut().zip(&map[at..at + c]) {
+                *r += v * wxi;
+            }
+        }
+        for (o, &r) in out.iter_mut().zip(row.iter()) {
+            *o += r * wyj;
+        }
     }
 }
 
@@ -293,7 +328,7 @@ mod tests {
         // Bicubic of a constant plane is the constant where all taps are inside.
         let plane = vec![0.5f32; 8 * 8];
         let mut out = [0f32; 1];
-        sample_bicubic(&plane, (8, 8), [32, 32], (64, 64), &mut out);
+        sample_bicubic(&plane, (8, 8), [32, 32], (64, 64), &mut out, &mut [0f32; 1]);
         assert!((out[0] - 0.5).abs() < 1e-6, "{}", out[0]);
         // Its weights sum to one for any fraction.
         for t in [0.0, 0.25, 0.5, 0.9] {

@@ -21,7 +21,7 @@ pub use keypoints::DetectOptions;
 pub use matching::{Match, mutual_nearest};
 pub use xfeat::{XFeat, XFeatOutput};
 
-use crate::kernels::resize;
+use crate::kernels::{resize, units};
 use keypoints::Map2;
 
 /// Why local features could not be extracted.
@@ -192,7 +192,7 @@ pub fn detect(
     let (_, dim, h8, w8) = out.feats.dims4()?;
     let logits: Vec<f32> = out.keypoint_logits.get(i)?.flatten_all()?.to_vec1()?;
     let reliability: Vec<f32> = out.heatmap.get(i)?.flatten_all()?.to_vec1()?;
-    let mut feats: Vec<f32> = out.feats.get(i)?.flatten_all()?.to_vec1()?;
+    let feats: Vec<f32> = out.feats.get(i)?.flatten_all()?.to_vec1()?;
     let heat = keypoints::keypoint_heatmap(&logits, h8, w8);
     let heat = Map2 {
         data: &heat,
@@ -218,33 +218,43 @@ pub fn detect(
         })
         .collect();
     let kept = keypoints::top_k(&scores, options.top_k);
-    // The dense map normalised per pixel, then sampled and normalised again.
+    // The dense map channel-last, each pixel's descriptor normalised, then sampled and
+    // normalised again.
     let plane = h8 * w8;
-    let mut px = vec![0f32; dim];
-    for p in 0..plane {
-        for (c, v) in px.iter_mut().enumerate() {
-            *v = feats[c * plane + p];
-        }
-        keypoints::normalize(&mut px);
-        for (c, v) in px.iter().enumerate() {
-            feats[c * plane + p] = *v;
-        }
-    }
-    let mut features = LocalFeatures {
-        keypoints: Vec::with_capacity(kept.len()),
-        scores: Vec::with_capacity(kept.len()),
-        descriptors: vec![0f32; kept.len() * dim],
+    let mut hwc = vec![0f32; plane * dim];
+    units::for_chunks_mut(
+        &mut hwc,
+        w8 * dim,
+        || (),
+        |_, y, row| {
+            for (x, px) in row.chunks_exact_mut(dim).enumerate() {
+                for (c, v) in px.iter_mut().enumerate() {
+                    *v = feats[c * plane + y * w8 + x];
+                }
+                keypoints::normalize(px);
+            }
+        },
+    );
+    let mut descriptors = vec![0f32; kept.len() * dim];
+    units::for_chunks_mut(
+        &mut descriptors,
+        dim,
+        || vec![0f32; dim],
+        |row, k, d| {
+            keypoints::sample_bicubic(&hwc, (h8, w8), candidates[kept[k]], (w, h), d, row);
+            keypoints::normalize(d);
+        },
+    );
+    Ok(LocalFeatures {
+        keypoints: kept
+            .iter()
+            .map(|&c| {
+                let p = candidates[c];
+                [p[0] as f32 * scale.0, p[1] as f32 * scale.1]
+            })
+            .collect(),
+        scores: kept.iter().map(|&c| scores[c]).collect(),
+        descriptors,
         image_size: (w as u32, h as u32),
-    };
-    for (k, &c) in kept.iter().enumerate() {
-        let p = candidates[c];
-        let d = &mut features.descriptors[k * dim..(k + 1) * dim];
-        keypoints::sample_bicubic(&feats, (h8, w8), p, (w, h), d);
-        keypoints::normalize(d);
-        features
-            .keypoints
-            .push([p[0] as f32 * scale.0, p[1] as f32 * scale.1]);
-        features.scores.push(scores[c]);
-    }
-    Ok(features)
+    })
 }

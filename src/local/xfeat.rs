@@ -211,22 +211,54 @@ impl CustomOp1 for GrayInstanceNorm {
         let x = &x[x0..x1];
         let plane = h * w;
         let mut out = vec![0f32; n * plane];
+        // Bands of rows on the pool: the channels' mean with each band's sums, then every
+        // value standardised by its image's statistics.
+        let band = w * 16;
+        let bands = plane.div_ceil(band);
+        let mut sums = vec![(0f64, 0f64); n * bands];
+        {
+            let mut pieces: Vec<(&mut [f32], &mut (f64, f64))> = out
+                .chunks_mut(plane)
+                .flat_map(|img| img.chunks_mut(band))
+                .zip(sums.iter_mut())
+                .collect();
+            units::for_chunks_mut(
+                &mut pieces,
+                1,
+                || (),
+                |_, u, piece| {
+                    let (gray, sum) = &mut piece[0];
+                    let (image, start) = (u / bands, u % bands * band);
+                    let src = &x[image * c * plane..(image + 1) * c * plane];
+                    for (i, g) in gray.iter_mut().enumerate() {
+                        let v: f32 =
+                            (0..c).map(|ch| src[ch * plane + start + i]).sum::<f32>() / c as f32;
+                        *g = v;
+                        // In f64: 307k values of similar size lose digits in f32.
+                        sum.0 += v as f64;
+                        sum.1 += (v as f64) * (v as f64);
+                    }
+                },
+            );
+        }
+        let stats: Vec<(f32, f32)> = sums
+            .chunks(bands)
+            .map(|s| {
+                let (a, b) = s
+                    .iter()
+                    .fold((0f64, 0f64), |(a, b), &(x, y)| (a + x, b + y));
+                let mean = a / plane as f64;
+                // Biased variance, as InstanceNorm2d.
+                let var = (b / plane as f64 - mean * mean).max(0.0);
+                (mean as f32, 1.0 / (var as f32 + IN_EPS).sqrt())
+            })
+            .collect();
         units::for_chunks_mut(
             &mut out,
-            plane,
+            band,
             || (),
-            |_, image, gray| {
-                let src = &x[image * c * plane..(image + 1) * c * plane];
-                for (i, g) in gray.iter_mut().enumerate() {
-                    let sum: f32 = (0..c).map(|ch| src[ch * plane + i]).sum();
-                    *g = sum / c as f32;
-                }
-                // Sums in f64: 307k values of similar size lose digits in f32.
-                let mean = gray.iter().map(|&v| v as f64).sum::<f64>() / plane as f64;
-                let var =
-                    gray.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / plane as f64;
-                let inv = 1.0 / (var as f32 + IN_EPS).sqrt();
-                let mean = mean as f32;
+            |_, u, gray| {
+                let (mean, inv) = stats[u / bands];
                 for g in gray.iter_mut() {
                     *g = (*g - mean) * inv;
                 }
