@@ -31,10 +31,16 @@ fn a_size_that_is_not_a_multiple_of_32_is_resized_and_its_keypoints_scaled_back(
     assert!(f.len() > 1000, "{} keypoints", f.len());
     let (sx, sy) = (650.0 / 640.0, 490.0 / 480.0);
     for p in &f.keypoints {
-        assert!(p[0] >= 0.0 && p[0] < 650.0 && p[1] >= 0.0 && p[1] < 490.0, "{p:?}");
+        assert!(
+            p[0] >= 0.0 && p[0] < 650.0 && p[1] >= 0.0 && p[1] < 490.0,
+            "{p:?}"
+        );
         // A pixel of the 640x480 grid, scaled.
         let (gx, gy) = (p[0] / sx, p[1] / sy);
-        assert!((gx - gx.round()).abs() < 1e-3 && (gy - gy.round()).abs() < 1e-3, "{p:?}");
+        assert!(
+            (gx - gx.round()).abs() < 1e-3 && (gy - gy.round()).abs() < 1e-3,
+            "{p:?}"
+        );
     }
     // Some keypoints reach the right and bottom thirds: the scale is applied, not clipped.
     assert!(f.keypoints.iter().any(|p| p[0] > 600.0) && f.keypoints.iter().any(|p| p[1] > 450.0));
@@ -56,7 +62,12 @@ fn a_grayscale_png_gives_the_keypoints_of_its_rgb_copy() {
     let a = x.extract(std::slice::from_ref(&decoded)).unwrap().remove(0);
     // The same image as a one-channel tensor: the channel mean of three equal channels is it.
     let (w, h) = (as_rgb.width() as usize, as_rgb.height() as usize);
-    let one: Vec<f32> = as_rgb.as_raw().iter().step_by(3).map(|&v| v as f32 / 255.0).collect();
+    let one: Vec<f32> = as_rgb
+        .as_raw()
+        .iter()
+        .step_by(3)
+        .map(|&v| v as f32 / 255.0)
+        .collect();
     let t = candle_core::Tensor::from_vec(one, (1, 1, h, w), &candle_core::Device::Cpu).unwrap();
     let b = x.extract_tensor(&t).unwrap().remove(0);
     assert!(a.len() > 1000);
@@ -74,11 +85,20 @@ fn a_grayscale_png_gives_the_keypoints_of_its_rgb_copy() {
     for (i, p) in a.keypoints.iter().enumerate() {
         if let Some(&j) = at.get(&(p[0] as u32, p[1] as u32)) {
             shared += 1;
-            let cos: f32 = a.descriptor(i).iter().zip(b.descriptor(j)).map(|(p, q)| p * q).sum();
+            let cos: f32 = a
+                .descriptor(i)
+                .iter()
+                .zip(b.descriptor(j))
+                .map(|(p, q)| p * q)
+                .sum();
             worst = worst.min(cos);
         }
     }
-    assert!(shared as f64 >= 0.995 * a.len() as f64, "{shared} of {} shared", a.len());
+    assert!(
+        shared as f64 >= 0.995 * a.len() as f64,
+        "{shared} of {} shared",
+        a.len()
+    );
     assert!(worst > 0.9999, "descriptor cosine {worst}");
 }
 
@@ -100,10 +120,67 @@ fn images_below_32_pixels_are_refused_and_batches_keep_their_order() {
     let both = x.extract(&[img.clone(), other.clone()]).unwrap();
     let alone = x.extract(std::slice::from_ref(&other)).unwrap().remove(0);
     assert_eq!(both.len(), 2);
-    assert!(both[1].keypoints == alone.keypoints, "batched differs from alone");
+    assert!(
+        both[1].keypoints == alone.keypoints,
+        "batched differs from alone"
+    );
     let mixed = x.extract(&[img, RgbImage::new(320, 240)]);
-    assert!(matches!(mixed, Err(LocalError::MixedSizes { .. })), "{mixed:?}");
+    assert!(
+        matches!(mixed, Err(LocalError::MixedSizes { .. })),
+        "{mixed:?}"
+    );
     // A blank image has no keypoints, and that is an answer, not an error.
     let blank = x.extract(&[RgbImage::new(64, 64)]).unwrap().remove(0);
     assert!(blank.is_empty());
+}
+
+#[test]
+fn posegnn_match_prints_counts_and_draws_the_matches() {
+    let (Some(weights), Some(a), Some(b)) = (
+        common::file("weights/xfeat.safetensors"),
+        common::file("data/fixtures/redkitchen-40/seq-01/frame-000100.color.jpg"),
+        common::file("data/fixtures/redkitchen-40/seq-01/frame-000120.color.jpg"),
+    ) else {
+        return;
+    };
+    let out = common::scratch("posegnn-match").join("m.png");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_posegnn-match"))
+        .arg(&a)
+        .arg(&b)
+        .arg("--out")
+        .arg(&out)
+        .arg("--weights")
+        .arg(&weights)
+        .args(["--top-k", "1024"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(stdout.contains("1024 keypoints"), "{stdout}");
+    let matches: usize = stdout
+        .lines()
+        .find_map(|l| {
+            l.split(" mutual matches")
+                .next()
+                .filter(|_| l.contains("mutual"))
+        })
+        .and_then(|n| n.trim().parse().ok())
+        .expect("a match count");
+    assert!(matches > 100, "{stdout}");
+    let img = image::open(&out).unwrap();
+    assert_eq!((img.width(), img.height()), (1280, 480));
+    // A missing image is an error naming it, not a panic.
+    let missing = std::process::Command::new(env!("CARGO_BIN_EXE_posegnn-match"))
+        .arg("/nonexistent.jpg")
+        .arg(&b)
+        .arg("--weights")
+        .arg(&weights)
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent.jpg"));
 }

@@ -176,6 +176,8 @@ def main():
     db = torch_detect(imgs[1])["descriptors"]
 
     rounds = {"posegnn": [], "pytorch": [], "onnxruntime": []}
+    network_rounds = {"posegnn": [], "onnxruntime": []}
+    xn0 = (imgs[0].astype(np.float32) / 255).transpose(2, 0, 1)[None]
     match_rounds = {"posegnn": [], "pytorch": []}
     for r in range(args.rounds):
         o = ours(args.ours, weights, frames[0], frames[1], args.reps, args.threads)
@@ -183,13 +185,17 @@ def main():
         match_rounds["posegnn"].append(o["match_ms"])
         rounds["pytorch"].append(median_ms(lambda: torch_detect(imgs[0]), 3, args.reps))
         rounds["onnxruntime"].append(median_ms(lambda: ort_detect(imgs[0]), 3, args.reps))
+        network_rounds["posegnn"].append(o["network_ms"])
+        network_rounds["onnxruntime"].append(median_ms(lambda: sess.run(None, {"x": xn0}), 3, args.reps))
         match_rounds["pytorch"].append(median_ms(lambda: xf.match(da, db, min_cossim=-1), 2, args.reps))
         print(f"round {r}: posegnn {o['detect_and_compute_ms']:.1f} ms (network {o['network_ms']:.1f}, "
               f"detection {o['detection_ms']:.1f}), pytorch {rounds['pytorch'][-1]:.1f}, "
-              f"onnxruntime {rounds['onnxruntime'][-1]:.1f}; match posegnn {o['match_ms']:.1f}, "
+              f"onnxruntime {rounds['onnxruntime'][-1]:.1f} (network {network_rounds['onnxruntime'][-1]:.1f}); "
+              f"match posegnn {o['match_ms']:.1f}, "
               f"pytorch {match_rounds['pytorch'][-1]:.1f}", flush=True)
     med = {k: statistics.median(v) for k, v in rounds.items()}
     mmed = {k: statistics.median(v) for k, v in match_rounds.items()}
+    nmed = {k: statistics.median(v) for k, v in network_rounds.items()}
     cpu = platform.processor() or "?"
     try:
         cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
@@ -202,12 +208,14 @@ def main():
     print(f"| detect-and-compute 640x480 | {med['posegnn']:.1f} | {med['pytorch']:.1f} | "
           f"{med['onnxruntime']:.1f} | {med['posegnn'] / med['pytorch']:.2f}x | "
           f"{med['posegnn'] / med['onnxruntime']:.2f}x |")
+    print(f"| the network alone | {nmed['posegnn']:.1f} | - | {nmed['onnxruntime']:.1f} | - | "
+          f"{nmed['posegnn'] / nmed['onnxruntime']:.2f}x |")
     print(f"| match 4096 x 4096 | {mmed['posegnn']:.1f} | {mmed['pytorch']:.1f} | - | "
           f"{mmed['posegnn'] / mmed['pytorch']:.2f}x | - |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cpu": cpu, "threads": args.threads, "rounds": rounds, "match_rounds": match_rounds,
-                       "median": med, "match_median": mmed, "ours_kernels": o["kernels"]}, f, indent=1)
+                       "network_rounds": network_rounds, "median": med, "match_median": mmed, "network_median": nmed, "ours_kernels": o["kernels"]}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -107,7 +107,11 @@ fn check(network: Network, path: &std::path::Path) -> Result<()> {
             )?;
             start = std::time::Instant::now();
             let f = net.forward(&x)?;
-            format!("pooled {:?}, feature map {:?}", f.pooled.dims(), f.map.dims())
+            format!(
+                "pooled {:?}, feature map {:?}",
+                f.pooled.dims(),
+                f.map.dims()
+            )
         }
         Network::XFeat => {
             let xfeat = Extractor::load(path, DetectOptions::default())?;

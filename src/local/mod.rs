@@ -8,6 +8,7 @@
 //!
 //! [`Extractor`] is the one entry point from images to [`LocalFeatures`].
 
+pub mod draw;
 pub mod keypoints;
 pub mod matching;
 pub mod xfeat;

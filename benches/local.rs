@@ -1,0 +1,63 @@
+//! `cargo bench --bench local`: XFeat detect-and-compute on a real 640x480 frame (NMS, scores,
+//! top-k and descriptor sampling included), and the mutual match of two frames' 4096
+//! descriptors. Needs the shared folder (`POSEGNN_SHARED_DIR`, default `../shared`).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use posegnn::image::{DecodeLimits, decode};
+use posegnn::local::{DetectOptions, Extractor, mutual_nearest};
+
+fn shared(relative: &str) -> Option<PathBuf> {
+    let dir = std::env::var_os("POSEGNN_SHARED_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let path = dir.join(relative);
+    if path.exists() {
+        Some(path)
+    } else {
+        eprintln!("skipping: {} not found", path.display());
+        None
+    }
+}
+
+fn frame(i: usize) -> Option<image::RgbImage> {
+    let path = shared(&format!(
+        "data/7scenes/redkitchen/seq-01/frame-{i:06}.color.jpg"
+    ))?;
+    Some(decode(&std::fs::read(path).ok()?, DecodeLimits::default()).expect("a JPEG"))
+}
+
+fn local(c: &mut Criterion) {
+    let (Some(weights), Some(a), Some(b)) =
+        (shared("weights/xfeat.safetensors"), frame(100), frame(110))
+    else {
+        return;
+    };
+    let x = Extractor::load(&weights, DetectOptions::default()).expect("weights load");
+    let mut group = c.benchmark_group("xfeat");
+    group
+        .sample_size(20)
+        .warm_up_time(Duration::from_secs(2))
+        .measurement_time(Duration::from_secs(8));
+    group.bench_function("640x480", |bench| {
+        bench.iter(|| x.extract(std::slice::from_ref(&a)).expect("extract"))
+    });
+    group.finish();
+    let fa = x.extract(std::slice::from_ref(&a)).unwrap().remove(0);
+    let fb = x.extract(std::slice::from_ref(&b)).unwrap().remove(0);
+    assert_eq!((fa.len(), fb.len()), (4096, 4096));
+    let mut group = c.benchmark_group("match");
+    group
+        .sample_size(20)
+        .warm_up_time(Duration::from_secs(2))
+        .measurement_time(Duration::from_secs(8));
+    group.bench_function("4096x4096", |bench| {
+        bench.iter(|| mutual_nearest(&fa.descriptors, &fb.descriptors, 64, None).expect("match"))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, local);
+criterion_main!(benches);
