@@ -10,6 +10,7 @@ pub mod cli;
 pub mod dataset;
 pub mod demo;
 pub mod eval;
+pub mod geometry;
 pub mod graph;
 pub mod image;
 pub mod index;
