@@ -231,6 +231,7 @@ fn run(
             cache_dir: None,
             batch_size: 8,
             progress: false,
+            geometry: None,
         };
         let built = build_map_from_features(
             &opts,
@@ -249,12 +250,11 @@ fn run(
                 preprocess: d.preprocess,
             },
         )?;
-        let ev = posegnn::eval::evaluate(
-            &built.map,
+        let queries = posegnn::eval::EvalQueries::coarse(
             &eval.pooled,
             graph.then_some(eval.cells.as_slice()),
-            &eval.truth(),
-        )?;
+        );
+        let ev = posegnn::eval::evaluate(&built.map, &queries, &eval.truth())?;
         t.push(ev.report.model.median_translation_m);
         r.push(ev.report.model.median_rotation_deg);
         mt.push(ev.report.model.mean_translation_m);

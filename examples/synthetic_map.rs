@@ -54,6 +54,7 @@ fn main() -> Result<()> {
         frames.push(Frame {
             id: format!("seq-{:02}/frame-{:06}", i / 1000 + 1, i % 1000),
             image: PathBuf::new(),
+            depth: None,
             pose: Pose::new([t.cos(), t.sin(), 0.001 * t], [1.0, 0.0, 0.0, 0.0])?,
             sequence: format!("seq-{:02}", i / 1000 + 1),
             index: i % 1000,
@@ -75,6 +76,7 @@ fn main() -> Result<()> {
         cache_dir: None,
         batch_size: 8,
         progress: false,
+        geometry: None,
     };
     let built = build_map_from_features(
         &opts,

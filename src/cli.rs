@@ -82,3 +82,40 @@ impl ClientTlsArgs {
         }
     }
 }
+
+/// Overrides of a map's refinement settings (`posegnn-eval`, the studies).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RefineArgs {
+    /// Candidate training images by global-feature distance.
+    #[arg(long)]
+    pub candidates: Option<usize>,
+    /// Candidate training images nearest the coarse pose.
+    #[arg(long)]
+    pub pose_candidates: Option<usize>,
+    /// RANSAC inlier threshold, pixels.
+    #[arg(long)]
+    pub threshold_px: Option<f64>,
+    /// Inliers an answer needs to be REFINED.
+    #[arg(long)]
+    pub min_inliers: Option<usize>,
+    /// Mutual matches below this cosine similarity are dropped (-1: none).
+    #[arg(long)]
+    pub min_similarity: Option<f32>,
+    /// XFeat keypoints per query.
+    #[arg(long)]
+    pub query_keypoints: Option<usize>,
+}
+
+impl RefineArgs {
+    /// `base` with the given overrides.
+    pub fn apply(&self, base: crate::map::RefineSettings) -> crate::map::RefineSettings {
+        crate::map::RefineSettings {
+            candidates: self.candidates.unwrap_or(base.candidates),
+            pose_candidates: self.pose_candidates.unwrap_or(base.pose_candidates),
+            threshold_px: self.threshold_px.unwrap_or(base.threshold_px),
+            min_inliers: self.min_inliers.unwrap_or(base.min_inliers),
+            min_similarity: self.min_similarity.unwrap_or(base.min_similarity),
+            query_keypoints: self.query_keypoints.unwrap_or(base.query_keypoints),
+        }
+    }
+}

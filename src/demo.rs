@@ -165,6 +165,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         cache_dir: Some(opts.dir.join("cache")),
         batch_size: 8,
         progress: opts.progress,
+        geometry: None,
     })
     .map_err(Box::new)?;
     built.map.save(&map_dir)?;

@@ -2,29 +2,61 @@
 
 use std::path::Path;
 
-use crate::metrics::{Baselines, Metrics, Report, errors};
+use crate::geometry::Camera;
+use crate::local::LocalFeatures;
+use crate::map::{Answer, Map, MapError, Query, QueryOptions, RefineSettings};
+use crate::metrics::{Baselines, Metrics, RefinedReport, Report, errors, quantile};
 use crate::pose::Pose;
 
-/// A fixed-width table of the report for the terminal.
+/// A fixed-width table of the report for the terminal: the served answer and the REFINED ones
+/// alone (where the geometric stage ran), the GNN and both baselines.
 pub fn table(report: &Report, model_name: &str) -> String {
     let mut s = format!(
-        "{:<18} {:>8} {:>10} {:>8} {:>10} {:>9} {:>11}\n",
-        "method", "median m", "median deg", "mean m", "mean deg", "5cm/5deg", "10cm/10deg"
+        "{:<22} {:>9} {:>10} {:>8} {:>10} {:>9} {:>9} {:>11}\n",
+        "method",
+        "median m",
+        "median deg",
+        "mean m",
+        "mean deg",
+        "2cm/2deg",
+        "5cm/5deg",
+        "10cm/10deg"
     );
-    for (name, m) in [
-        (model_name, &report.model),
-        ("nearest neighbour", &report.baselines.nearest_neighbor),
-        ("mlp (no graph)", &report.baselines.mlp),
-    ] {
+    let mut rows: Vec<(String, &Metrics)> = Vec::new();
+    if let Some(r) = &report.refined {
+        rows.push(("answer (refined+coarse)".into(), &r.answer));
+        rows.push((
+            format!("refined only ({:.0} %)", 100.0 * r.share_refined),
+            &r.refined_only,
+        ));
+    }
+    rows.push((model_name.to_string(), &report.model));
+    rows.push((
+        "nearest neighbour".into(),
+        &report.baselines.nearest_neighbor,
+    ));
+    rows.push(("mlp (no graph)".into(), &report.baselines.mlp));
+    for (name, m) in rows {
         s += &format!(
-            "{:<18} {:>8.3} {:>10.2} {:>8.3} {:>10.2} {:>8.1}% {:>10.1}%\n",
+            "{:<22} {:>9.3} {:>10.2} {:>8.3} {:>10.2} {:>8.1}% {:>8.1}% {:>10.1}%\n",
             name,
             m.median_translation_m,
             m.median_rotation_deg,
             m.mean_translation_m,
             m.mean_rotation_deg,
+            100.0 * m.within_2cm_2deg,
             100.0 * m.within_5cm_5deg,
             100.0 * m.within_10cm_10deg
+        );
+    }
+    if let Some(r) = &report.refined {
+        s += &format!(
+            "refined: p95 {:.3} m / {:.2} deg; median {:.0} matches, {:.0} inliers; statuses {:?}\n",
+            r.refined_p95_translation_m,
+            r.refined_p95_rotation_deg,
+            r.median_matches,
+            r.median_inliers,
+            r.statuses
         );
     }
     s
@@ -333,50 +365,137 @@ pub fn plot_lines(
     Ok(())
 }
 
-/// Predictions of the model and both baselines for a set of query features.
+/// The queries of an evaluation.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalQueries<'a> {
+    /// Pooled features, row-major (queries x the map's dimension).
+    pub features: &'a [f32],
+    /// Feature-map cells, for a graph-pose map.
+    pub cells: Option<&'a [f32]>,
+    /// Each query's keypoints, for the geometric stage (refinement runs when given and the
+    /// map has geometry).
+    pub local: Option<&'a [LocalFeatures]>,
+    /// The queries' camera (default: the map's, scaled to each image).
+    pub camera: Option<Camera>,
+    /// Overrides of the map's refinement settings.
+    pub settings: Option<RefineSettings>,
+}
+
+impl<'a> EvalQueries<'a> {
+    /// Coarse-only queries.
+    pub fn coarse(features: &'a [f32], cells: Option<&'a [f32]>) -> Self {
+        Self {
+            features,
+            cells,
+            local: None,
+            camera: None,
+            settings: None,
+        }
+    }
+}
+
+/// Predictions of the model, both baselines and (where it ran) the geometric stage for a set
+/// of queries.
 pub struct Evaluation {
-    /// Metrics of all three.
+    /// Metrics of all of them.
     pub report: Report,
-    /// The GNN's poses.
+    /// The GNN's (coarse) poses.
     pub model: Vec<Pose>,
     /// The nearest-neighbour baseline's poses.
     pub nearest_neighbor: Vec<Pose>,
     /// The MLP baseline's poses.
     pub mlp: Vec<Pose>,
+    /// Every query's whole answer (status, evidence, timings), through [`Map::localize`].
+    pub answers: Vec<Answer>,
 }
 
-/// Localizes every query (features row-major; for a graph-pose map also its feature-map
-/// cells) with the map's GNN and both baselines.
-pub fn evaluate(
-    map: &crate::map::Map,
-    features: &[f32],
-    cells: Option<&[f32]>,
-    truth: &[Pose],
-) -> Result<Evaluation, crate::map::MapError> {
+/// Localizes every query through [`Map::localize`] (the served path) and both baselines.
+pub fn evaluate(map: &Map, q: &EvalQueries<'_>, truth: &[Pose]) -> Result<Evaluation, MapError> {
     let dim = map.index().dim();
-    let model: Vec<Pose> = map
-        .localize_cells(features, cells, None)?
-        .into_iter()
-        .map(|l| l.pose)
-        .collect();
-    let nearest_neighbor = features
-        .chunks_exact(dim)
-        .map(|q| map.nearest_neighbor(q).map(|l| l.pose))
+    let n = q.features.len() / dim.max(1);
+    let cells_per = map.cells_per_image().map(|c| c * dim);
+    let refine = q.local.is_some() && map.points().is_some();
+    let answers = (0..n)
+        .map(|i| {
+            let query = Query {
+                features: &q.features[i * dim..(i + 1) * dim],
+                cells: q
+                    .cells
+                    .zip(cells_per)
+                    .map(|(c, per)| &c[i * per..(i + 1) * per]),
+                local: q.local.map(|l| &l[i]),
+                camera: q.camera,
+                options: QueryOptions {
+                    k: None,
+                    refine,
+                    settings: q.settings,
+                },
+            };
+            map.localize(&query)
+        })
         .collect::<Result<Vec<_>, _>>()?;
-    let mlp = map.mlp(features)?;
+    let model: Vec<Pose> = answers.iter().map(|a| a.coarse.pose).collect();
+    let nearest_neighbor = q
+        .features
+        .chunks_exact(dim)
+        .map(|f| map.nearest_neighbor(f).map(|l| l.pose))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mlp = map.mlp(q.features)?;
+    let refined = refine.then(|| refined_report(&answers, truth));
     let report = Report {
         model: Metrics::new(&model, truth),
         baselines: Baselines {
             nearest_neighbor: Metrics::new(&nearest_neighbor, truth),
             mlp: Metrics::new(&mlp, truth),
         },
+        refined,
     };
     Ok(Evaluation {
         report,
         model,
         nearest_neighbor,
         mlp,
+        answers,
     })
+}
+
+/// The geometric stage's report over answers and their ground truth.
+pub fn refined_report(answers: &[Answer], truth: &[Pose]) -> RefinedReport {
+    let served: Vec<Pose> = answers.iter().map(|a| a.pose).collect();
+    let (refined, refined_truth): (Vec<Pose>, Vec<Pose>) = answers
+        .iter()
+        .zip(truth)
+        .filter(|(a, _)| a.status.is_refined())
+        .map(|(a, t)| (a.pose, *t))
+        .unzip();
+    let e = errors(&refined, &refined_truth);
+    let mut statuses = std::collections::BTreeMap::new();
+    for a in answers {
+        *statuses.entry(a.status.name().to_string()).or_insert(0) += 1;
+    }
+    let mut inliers: Vec<f64> = answers
+        .iter()
+        .filter_map(|a| {
+            a.evidence
+                .as_ref()
+                .filter(|e| e.pose.is_some())
+                .map(|e| e.inliers as f64)
+        })
+        .collect();
+    let mut matches: Vec<f64> = answers
+        .iter()
+        .filter_map(|a| a.evidence.as_ref().map(|e| e.matches as f64))
+        .collect();
+    RefinedReport {
+        answer: Metrics::new(&served, truth),
+        refined_only: Metrics::new(&refined, &refined_truth),
+        refined_p95_translation_m: quantile(&mut e.iter().map(|x| x.0).collect::<Vec<_>>(), 0.95),
+        refined_p95_rotation_deg: quantile(&mut e.iter().map(|x| x.1).collect::<Vec<_>>(), 0.95),
+        share_refined: refined.len() as f64 / answers.len().max(1) as f64,
+        statuses,
+        median_inliers: crate::metrics::median(&mut inliers),
+        median_matches: crate::metrics::median(&mut matches),
+    }
 }
 
 #[cfg(test)]

@@ -18,6 +18,9 @@ pub struct Metrics {
     pub mean_translation_m: f64,
     /// Mean rotation error, degrees.
     pub mean_rotation_deg: f64,
+    /// Fraction within 2 cm and 2 degrees (0 in reports written before it existed).
+    #[serde(default)]
+    pub within_2cm_2deg: f64,
     /// Fraction within 5 cm and 5 degrees.
     pub within_5cm_5deg: f64,
     /// Fraction within 10 cm and 10 degrees.
@@ -63,6 +66,7 @@ impl Metrics {
             mean_rotation_deg: r.iter().sum::<f64>() / n.max(1) as f64,
             median_translation_m: median(&mut t),
             median_rotation_deg: median(&mut r),
+            within_2cm_2deg: within(0.02, 2.0),
             within_5cm_5deg: within(0.05, 5.0),
             within_10cm_10deg: within(0.10, 10.0),
         }
@@ -79,13 +83,48 @@ pub struct Baselines {
 }
 
 /// What `posegnn-eval --json` writes.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
-    /// The model's metrics.
+    /// The model's metrics (the GNN's coarse pose).
     #[serde(flatten)]
     pub model: Metrics,
     /// Both baselines, from the same run.
     pub baselines: Baselines,
+    /// The answers of the geometric stage, when the map has one and refinement ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refined: Option<RefinedReport>,
+}
+
+/// The geometric stage's answers: what a client gets (the verified pose where REFINED, the
+/// coarse one elsewhere) and the REFINED ones alone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RefinedReport {
+    /// Every answer as served.
+    pub answer: Metrics,
+    /// The REFINED answers alone.
+    pub refined_only: Metrics,
+    /// 95th percentile translation error of the REFINED answers, metres.
+    pub refined_p95_translation_m: f64,
+    /// 95th percentile rotation error of the REFINED answers, degrees.
+    pub refined_p95_rotation_deg: f64,
+    /// Share of answers that are REFINED.
+    pub share_refined: f64,
+    /// Answers by status name (`refined`, `too-few-inliers`, ...).
+    pub statuses: std::collections::BTreeMap<String, usize>,
+    /// Median inliers over the queries a pose was found for.
+    pub median_inliers: f64,
+    /// Median matches (2-D/3-D correspondences) per query.
+    pub median_matches: f64,
+}
+
+/// The `q`-quantile (0..1, nearest rank) of `v`; NaN when empty.
+pub fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+    v[i]
 }
 
 #[cfg(test)]
@@ -122,6 +161,7 @@ mod tests {
                 nearest_neighbor: m,
                 mlp: m,
             },
+            refined: None,
         };
         let v: serde_json::Value = serde_json::to_value(r).unwrap();
         for key in [
@@ -130,6 +170,7 @@ mod tests {
             "median_rotation_deg",
             "mean_translation_m",
             "mean_rotation_deg",
+            "within_2cm_2deg",
             "within_5cm_5deg",
             "within_10cm_10deg",
         ] {

@@ -415,6 +415,57 @@ pub struct MapOptions {
     pub batch_size: usize,
     /// Show progress bars.
     pub progress: bool,
+    /// The geometric map to build beside the GNN (`None`: a map answered coarse only).
+    pub geometry: Option<GeometryOptions>,
+}
+
+/// Where a geometric map's 3-D points come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointsFrom {
+    /// Depth where every training frame has a depth image (calibrated when the dataset has a
+    /// `calibration.json`), triangulation otherwise.
+    Auto,
+    /// Depth images, through this model.
+    Depth(crate::dataset::depth::DepthModel),
+    /// Triangulated from the training poses.
+    Triangulation,
+}
+
+/// How the geometric map is built.
+#[derive(Debug, Clone)]
+pub struct GeometryOptions {
+    /// Where its points come from.
+    pub points: PointsFrom,
+    /// The XFeat weights.
+    pub xfeat_weights: PathBuf,
+    /// XFeat keypoints per training image.
+    pub keypoints: usize,
+    /// How descriptors are stored.
+    pub descriptors: crate::map::points::DescriptorPrecision,
+    /// How queries are refined (recorded in the map).
+    pub refine: crate::map::RefineSettings,
+    /// XFeat keypoints per query (validation and serving).
+    pub query_keypoints: usize,
+    /// Settings of triangulation, where points are triangulated.
+    pub triangulation: crate::map::points::TriangulationOptions,
+    /// The images' camera, where the dataset has no `calibration.json`.
+    pub camera: Option<crate::geometry::Camera>,
+}
+
+impl GeometryOptions {
+    /// The defaults chosen on validation (BENCHMARKS.md) with these XFeat weights.
+    pub fn new(xfeat_weights: PathBuf) -> Self {
+        Self {
+            points: PointsFrom::Auto,
+            xfeat_weights,
+            keypoints: 4096,
+            descriptors: crate::map::points::DescriptorPrecision::F16,
+            refine: crate::map::RefineSettings::default(),
+            query_keypoints: 4096,
+            triangulation: Default::default(),
+            camera: None,
+        }
+    }
 }
 
 /// Why a map could not be built.
@@ -441,6 +492,9 @@ pub enum BuildError {
     /// Assembling the map failed.
     #[error(transparent)]
     Map(#[from] crate::map::MapError),
+    /// Building the geometric map failed.
+    #[error("geometric map: {0}")]
+    Geometry(String),
     /// The options are inconsistent.
     #[error("{0}")]
     Options(String),
@@ -521,6 +575,7 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
     let split_cells = cells
         .as_ref()
         .map(|(c, n)| (c.split_at(train_frames.len() * n * dim), *n));
+    let val_cells = split_cells.as_ref().map(|((_, val), _)| *val);
     let from = Extracted {
         train_frames: &train_frames,
         train_features,
@@ -535,7 +590,148 @@ pub fn build_map(opts: &MapOptions) -> Result<Built, BuildError> {
         weights_sha256,
         preprocess: backbone.preprocess(),
     };
-    build_map_from_features(opts, from)
+    let mut built = build_map_from_features(opts, from)?;
+    if let Some(g) = &opts.geometry {
+        drop(backbone);
+        let val =
+            (!val_frames.is_empty()).then_some((val_frames.as_slice(), val_features, val_cells));
+        add_geometry(&mut built, opts, g, &train_frames, val)?;
+    }
+    Ok(built)
+}
+
+/// Frames held out of training, with their pooled features (and cells for a graph-pose map).
+pub type Validation<'a> = (&'a [crate::dataset::Frame], &'a [f32], Option<&'a [f32]>);
+
+/// Builds the geometric map of `built` from its training frames (XFeat keypoints, then 3-D
+/// points from depth or triangulation), attaches it, and with validation frames reports the
+/// refined answers on them beside the GNN's.
+pub fn add_geometry(
+    built: &mut Built,
+    opts: &MapOptions,
+    g: &GeometryOptions,
+    train_frames: &[crate::dataset::Frame],
+    validation: Option<Validation<'_>>,
+) -> Result<(), BuildError> {
+    use crate::dataset::depth::{Calibration, DepthModel};
+    use crate::map::points::{MapPoints, PointSource};
+    let geo_err = |e: &dyn std::fmt::Display| BuildError::Geometry(e.to_string());
+    let xfeat_sha256 = sha256_file(&g.xfeat_weights)?;
+    let detect = |top_k| crate::local::DetectOptions {
+        top_k,
+        ..Default::default()
+    };
+    let mut extractor = crate::local::Extractor::load(&g.xfeat_weights, detect(g.keypoints))
+        .map_err(|e| geo_err(&e))?;
+    let start = Instant::now();
+    let local = crate::dataset::features::extract_local(
+        &extractor,
+        train_frames,
+        opts.batch_size,
+        opts.progress,
+    )
+    .map_err(Box::new)?;
+    let calibration = crate::dataset::calibration(&opts.dataset)?;
+    let camera_of_images = || -> Result<crate::geometry::Camera, BuildError> {
+        if let Some(c) = g.camera {
+            return Ok(c);
+        }
+        if let Some(c) = &calibration {
+            return Ok(c.color);
+        }
+        Err(BuildError::Options(format!(
+            "{} has no calibration.json: give the images' camera",
+            opts.dataset.display()
+        )))
+    };
+    let all_depth = train_frames.iter().all(|f| f.depth.is_some());
+    let source = match g.points {
+        PointsFrom::Depth(m) => PointSource::Depth { model: m },
+        PointsFrom::Triangulation => PointSource::Triangulated,
+        PointsFrom::Auto if all_depth && calibration.is_some() => PointSource::Depth {
+            model: DepthModel::Calibrated,
+        },
+        PointsFrom::Auto => PointSource::Triangulated,
+    };
+    let poses: Vec<Pose> = train_frames.iter().map(|f| f.pose).collect();
+    let points = match source {
+        PointSource::Depth { model } => {
+            let calib = match &calibration {
+                Some(c) => *c,
+                None => Calibration::registered(camera_of_images()?),
+            };
+            let invalid = [0u16, 65535];
+            let mut depth = |i: usize| {
+                train_frames[i]
+                    .depth
+                    .as_ref()
+                    .map(|p| crate::dataset::depth::read_depth_png(p, &invalid))
+                    .transpose()
+            };
+            MapPoints::from_depth(&local, &poses, &mut depth, &calib, model, g.descriptors)
+                .map_err(|e| geo_err(&e))?
+        }
+        PointSource::Triangulated => {
+            let camera = camera_of_images()?;
+            let to_pose = calibration
+                .as_ref()
+                .map_or(crate::geometry::Rigid::identity(), |c| {
+                    c.color_to_pose_frame()
+                });
+            let (points, stats) = MapPoints::triangulated(
+                &local,
+                &poses,
+                camera,
+                to_pose,
+                &g.triangulation,
+                g.descriptors,
+            )
+            .map_err(|e| geo_err(&e))?;
+            tracing::info!(?stats, "triangulated");
+            points
+        }
+    };
+    drop(local);
+    let stats = points.stats();
+    tracing::info!(
+        points_per_image = stats.points_per_image,
+        bytes_per_image = stats.bytes_per_image,
+        seconds = start.elapsed().as_secs_f64(),
+        "geometric map built"
+    );
+    let spec = crate::map::GeometrySpec {
+        source,
+        keypoints_per_image: g.keypoints,
+        descriptors: g.descriptors,
+        xfeat_sha256,
+        camera: points.camera,
+        camera_to_pose: points.camera_to_pose.to_matrix(),
+        refine: crate::map::RefineSettings {
+            query_keypoints: g.query_keypoints,
+            ..g.refine
+        },
+        stats,
+    };
+    built.map.set_points(points, spec)?;
+    if let Some((frames, features, cells)) = validation {
+        extractor.options = detect(g.query_keypoints);
+        let local = crate::dataset::features::extract_local(
+            &extractor,
+            frames,
+            opts.batch_size,
+            opts.progress,
+        )
+        .map_err(Box::new)?;
+        let truth: Vec<Pose> = frames.iter().map(|f| f.pose).collect();
+        let queries = crate::eval::EvalQueries {
+            local: Some(&local),
+            ..crate::eval::EvalQueries::coarse(features, cells)
+        };
+        let report = crate::eval::evaluate(&built.map, &queries, &truth)?.report;
+        built.map.manifest.validation = Some(report.clone());
+        built.validation = Some(report);
+    }
+    Ok(())
 }
 
 /// Feature-map cells of the training and validation frames, for a graph-pose map.
@@ -683,6 +879,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         validation: None,
         graph_pose,
         tensors_sha256: None,
+        geometry: None,
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();
     let mut map = match &gnn {
@@ -711,11 +908,12 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
     } else {
         let truth: Vec<Pose> = val_frames.iter().map(|f| f.pose).collect();
         let val_cells = cells.as_ref().map(|c| c.val);
-        Some(crate::eval::evaluate(&map, val_features, val_cells, &truth)?.report)
+        let queries = crate::eval::EvalQueries::coarse(val_features, val_cells);
+        Some(crate::eval::evaluate(&map, &queries, &truth)?.report)
     };
     map.manifest.validation = validation;
     Ok(Built {
-        validation: map.manifest.validation,
+        validation: map.manifest.validation.clone(),
         map,
     })
 }

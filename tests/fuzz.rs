@@ -298,6 +298,7 @@ fn tiny_map(dir: &Path) {
         .map(|i| Frame {
             id: format!("seq-01/frame-{i:06}"),
             image: PathBuf::new(),
+            depth: None,
             pose: Pose::new([i as f64 * 0.1, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0]).unwrap(),
             sequence: "seq-01".into(),
             index: i,
@@ -321,6 +322,7 @@ fn tiny_map(dir: &Path) {
         cache_dir: None,
         batch_size: 1,
         progress: false,
+        geometry: None,
     };
     let built = build_map_from_features(
         &opts,
@@ -346,7 +348,7 @@ fn load_and_query(dir: &Path) -> &'static str {
         Ok(map) => {
             let dim = map.index().dim();
             let q: Vec<f32> = (0..dim).map(|i| (i as f32 * 0.37).sin()).collect();
-            match map.localize(&q, None) {
+            match common::localize_all(&map, &q, None, None) {
                 Ok(_) => "loaded and localized",
                 Err(_) => "loaded, query refused",
             }

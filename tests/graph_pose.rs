@@ -42,6 +42,7 @@ fn scene(n: usize, seed: u64) -> (Vec<Frame>, Vec<f32>, Vec<f32>) {
         frames.push(Frame {
             id: format!("seq-01/frame-{i:06}"),
             image: PathBuf::new(),
+            depth: None,
             pose,
             sequence: "seq-01".into(),
             index: i,
@@ -76,6 +77,7 @@ fn build(seed: u64, epochs: usize) -> (Map, Vec<f32>, Vec<f32>, Vec<Pose>) {
         cache_dir: None,
         batch_size: 1,
         progress: false,
+        geometry: None,
     };
     // Every fourth image is held out, so the test images lie between training images.
     let (mut tf, mut tp, mut tc) = (Vec::new(), Vec::new(), Vec::new());
@@ -114,7 +116,7 @@ fn build(seed: u64, epochs: usize) -> (Map, Vec<f32>, Vec<f32>, Vec<Pose>) {
 }
 
 fn poses(map: &Map, pooled: &[f32], cells: &[f32]) -> Vec<Pose> {
-    map.localize_cells(pooled, Some(cells), None)
+    common::localize_all(&map, pooled, Some(cells), None)
         .unwrap()
         .into_iter()
         .map(|l| l.pose)
@@ -156,19 +158,18 @@ fn a_graph_pose_map_round_trips_and_refuses_queries_without_cells() {
         poses(&map, &pooled, &cells)
     );
     assert!(matches!(
-        loaded.localize(&pooled, None),
+        common::localize_all(&loaded, &pooled, None, None),
         Err(MapError::NeedsCells {
             cells: CELLS,
             dim: DIM
         })
     ));
     assert!(matches!(
-        loaded.localize_cells(&pooled, Some(&cells[1..]), None),
+        common::localize_all(&loaded, &pooled, Some(&cells[1..]), None),
         Err(MapError::NeedsCells { .. })
     ));
     // Its nearest training images still come with the answer (the confidence needs them).
-    let one = loaded
-        .localize_cells(&pooled[..DIM], Some(&cells[..CELLS * DIM]), Some(2))
+    let one = common::localize_all(&loaded, &pooled[..DIM], Some(&cells[..CELLS * DIM]), Some(2))
         .unwrap();
     assert_eq!(one[0].neighbors.len(), 2);
 }

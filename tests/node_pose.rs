@@ -36,6 +36,7 @@ fn synthetic(n: usize, seed: u64) -> (Vec<f32>, Vec<Pose>, Vec<posegnn::dataset:
         frames.push(posegnn::dataset::Frame {
             id: format!("seq-01/frame-{i:06}"),
             image: PathBuf::new(),
+            depth: None,
             pose,
             sequence: "seq-01".into(),
             index: i,
@@ -77,7 +78,7 @@ fn train_graph(
 
 /// The GNN's poses for row-major query features.
 fn poses_of(map: &Map, queries: &[f32]) -> Vec<Pose> {
-    map.localize(queries, None)
+    common::localize_all(&map, queries, None, None)
         .unwrap()
         .into_iter()
         .map(|l| l.pose)
@@ -119,6 +120,7 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
         validation: None,
         graph_pose: None,
         tensors_sha256: None,
+        geometry: None,
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
     let map = Map::new(
@@ -156,7 +158,7 @@ fn cached_query_path_equals_the_explicit_test_graph() {
         assert_same_poses(&fast, &explicit, 1e-5);
         // One query at a time gives the same answer as a batch: queries never see each other.
         let dim = map.index().dim();
-        let single = map.localize(&queries[..dim], None).unwrap();
+        let single = common::localize_all(&map, &queries[..dim], None, None).unwrap();
         assert_same_poses(&[single[0].pose], &fast[..1], 1e-6);
         println!("{kind}: {} queries agree", fast.len());
     }
@@ -165,7 +167,7 @@ fn cached_query_path_equals_the_explicit_test_graph() {
 #[test]
 fn the_ensemble_answer_is_the_members_mean_and_spread() {
     let (map, queries) = synthetic_map(LayerKind::Wl);
-    let ensemble = map.localize(&queries, None).unwrap();
+    let ensemble = common::localize_all(&map, &queries, None, None).unwrap();
     // The same three networks, each alone in a map of its own.
     let (features, poses, frames) = synthetic(60, 1);
     let (graph, tg) = train_graph(&features, &poses, &frames, Exclusion { adjacent: 2 });
@@ -189,7 +191,7 @@ fn the_ensemble_answer_is_the_members_mean_and_spread() {
                 &graph,
             )
             .unwrap();
-            let locs = one.localize(&queries, None).unwrap();
+            let locs = common::localize_all(&one, &queries, None, None).unwrap();
             assert!(locs.iter().all(|l| l.spread_m == 0.0));
             locs.into_iter().map(|l| l.pose).collect()
         })
@@ -239,7 +241,7 @@ fn the_ensemble_answer_is_the_members_mean_and_spread() {
 #[test]
 fn neighbours_are_sorted_and_k_is_checked() {
     let (map, queries) = synthetic_map(LayerKind::Wl);
-    let loc = &map.localize(&queries[..DIM], Some(7)).unwrap()[0];
+    let loc = &common::localize_all(&map, &queries[..DIM], None, Some(7)).unwrap()[0];
     assert_eq!(loc.neighbors.len(), 7);
     assert!(
         loc.neighbors
@@ -247,14 +249,14 @@ fn neighbours_are_sorted_and_k_is_checked() {
             .all(|w| w[0].distance <= w[1].distance)
     );
     assert!(matches!(
-        map.localize(&queries[..DIM], Some(0)),
+        common::localize_all(&map, &queries[..DIM], None, Some(0)),
         Err(MapError::BadK { .. })
     ));
     assert!(matches!(
-        map.localize(&queries[..DIM], Some(61)),
+        common::localize_all(&map, &queries[..DIM], None, Some(61)),
         Err(MapError::BadK { .. })
     ));
-    assert!(map.localize(&queries[..DIM - 1], None).is_err());
+    assert!(common::localize_all(&map, &queries[..DIM - 1], None, None).is_err());
 }
 
 #[test]

@@ -214,7 +214,7 @@ async fn serving_and_offline_evaluation_agree_on_every_test_image() {
     let map = Map::load(&f.maps.join("kitchen"), None).unwrap();
     let net = backbone::load(map.manifest.backbone, &f.weights).unwrap();
     let features = extract(net.as_ref(), &frames, None, 8, false).unwrap();
-    let offline = map.localize(&features, None).unwrap();
+    let offline = common::localize_all(&map, &features, None, None).unwrap();
 
     for (i, (frame, want)) in frames.iter().zip(&offline).enumerate() {
         let mut req = encoded(&frame.image, &format!("frame-{i}"));
@@ -256,8 +256,7 @@ async fn serving_and_offline_evaluation_agree_on_every_test_image() {
         ..Default::default()
     };
     let r = client.localize(req).await.unwrap().into_inner();
-    let want = map
-        .localize(&features[..map.index().dim()], Some(3))
+    let want = common::localize_all(&map, &features[..map.index().dim()], None, Some(3))
         .unwrap();
     assert_close(pose_of(&r), &want[0].pose, 1e-5, "raw");
     assert!(r.neighbors.is_empty(), "neighbours only when asked for");
@@ -736,7 +735,7 @@ async fn hnsw_search_serves_the_same_poses_on_a_small_map() {
     let map = Map::load(&f.maps.join("kitchen"), None).unwrap();
     let net = backbone::load(map.manifest.backbone, &f.weights).unwrap();
     let features = extract(net.as_ref(), &frames, None, 8, false).unwrap();
-    let exact = map.localize(&features, None).unwrap();
+    let exact = common::localize_all(&map, &features, None, None).unwrap();
     for (frame, want) in frames.iter().zip(&exact) {
         let r = client
             .localize(encoded(&frame.image, &frame.id))
@@ -1398,7 +1397,7 @@ async fn a_graph_pose_map_is_served_through_the_same_protocol() {
     let features = extract(net.as_ref(), &frames, None, 4, false).unwrap();
     let (cells, _) =
         posegnn::dataset::features::extract_cells(net.as_ref(), &frames, None, 4, false).unwrap();
-    let offline = map.localize_cells(&features, Some(&cells), None).unwrap();
+    let offline = common::localize_all(&map, &features, Some(&cells), None).unwrap();
 
     let server = Server::start(&f.with_maps(&maps), &[]);
     let mut client = server.client().await;

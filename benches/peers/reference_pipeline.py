@@ -40,8 +40,9 @@ centre distance [m] + rotation [deg] / 100), to show how much retrieval costs.
 
 The default run does: registered K_r=1; calibrated K_r=1, 3, 5 (8 px); calibrated K_r=3 at
 4 and 12 px. Any of --depth / --kr / --threshold runs their cross product instead.
-EfficientNet features and XFeat features are cached under --cache (first run ~2-3 minutes
-of extraction on two cores, reruns read the cache). Before anything, the EfficientNet
+EfficientNet features, XFeat features and the matches are cached under --cache (the first
+run takes ~12 minutes on two busy cores, most of it the ~2,000 4096x4096 matches; reruns read
+the cache). Before anything, the EfficientNet
 definition is checked against the golden reference and XFeat against its golden keypoints.
 Torch runs on --threads (2) threads, CPU only. No 7-Scenes data is written anywhere but the
 cache folder.
@@ -319,20 +320,29 @@ def oracle_rankings(scene):
 # ---------------------------------------------------------------- one configuration
 
 class Matcher:
-    """Mutual nearest neighbours, XFeat.match(min_cossim=-1), memoised per (query, train)."""
+    """Mutual nearest neighbours, XFeat.match(min_cossim=-1), memoised per (query, train) in
+    memory and on disk (cache/matches/)."""
 
-    def __init__(self, xf, feats):
+    def __init__(self, xf, feats, cache):
         self.xf, self.feats, self.memo, self.ms = xf, feats, {}, []
+        self.folder = os.path.join(cache, "matches")
+        os.makedirs(self.folder, exist_ok=True)
 
     def __call__(self, q, t):
         if (q, t) not in self.memo:
-            a = torch.from_numpy(self.feats[q][1])
-            b = torch.from_numpy(self.feats[t][1])
-            t0 = time.perf_counter()
-            with torch.inference_mode():
-                i0, i1 = self.xf.match(a, b, min_cossim=-1)
-            self.ms.append((time.perf_counter() - t0) * 1e3)
-            self.memo[(q, t)] = (i0.numpy(), i1.numpy())
+            path = os.path.join(self.folder, f"{q}__{t}".replace("/", "_") + ".npy")
+            if os.path.exists(path):
+                pairs = np.load(path)
+            else:
+                a = torch.from_numpy(self.feats[q][1])
+                b = torch.from_numpy(self.feats[t][1])
+                t0 = time.perf_counter()
+                with torch.inference_mode():
+                    i0, i1 = self.xf.match(a, b, min_cossim=-1)
+                self.ms.append((time.perf_counter() - t0) * 1e3)
+                pairs = np.stack([i0.numpy(), i1.numpy()])
+                np.save(path, pairs)
+            self.memo[(q, t)] = (pairs[0], pairs[1])
         return self.memo[(q, t)]
 
 
@@ -438,7 +448,7 @@ def main():
         points[d] = {s: fn(scene, s, feats[s][0]) for s in scene.train}
     timings["points_s"] = time.perf_counter() - t0
 
-    match = Matcher(xf, feats)
+    match = Matcher(xf, feats, args.cache)
     results = []
     for depth, kr, thr, rank in configs:
         t0 = time.perf_counter()

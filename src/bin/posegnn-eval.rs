@@ -1,13 +1,15 @@
-//! `posegnn-eval`: a map against a dataset's test split, with both baselines.
+//! `posegnn-eval`: a map against a dataset's test split: the served answer (refined where the
+//! map has geometry), the GNN's coarse pose and both baselines.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use posegnn::backbone;
-use posegnn::dataset::features::{FeatureCache, extract, extract_cells};
+use posegnn::dataset::features::{FeatureCache, extract, extract_cells, extract_local};
 use posegnn::dataset::seven_scenes::SplitFiles;
-use posegnn::eval::{evaluate, plot, table};
+use posegnn::eval::{EvalQueries, evaluate, plot, table};
+use posegnn::local::{DetectOptions, Extractor};
 use posegnn::map::Map;
 use posegnn::pose::Pose;
 use posegnn::weights;
@@ -39,6 +41,15 @@ struct Args {
     /// Hide progress bars.
     #[arg(long)]
     quiet: bool,
+    /// Report the coarse answers only, even for a map with geometry.
+    #[arg(long)]
+    no_refine: bool,
+    /// XFeat weights (default: <weights dir>/xfeat.safetensors); their SHA-256 must be the
+    /// map's.
+    #[arg(long)]
+    xfeat_weights: Option<PathBuf>,
+    #[command(flatten)]
+    refine: posegnn::cli::RefineArgs,
 }
 
 fn main() -> Result<()> {
@@ -73,7 +84,36 @@ fn main() -> Result<()> {
         None => None,
     };
     let truth: Vec<Pose> = test.iter().map(|f| f.pose).collect();
-    let ev = evaluate(&map, &features, cells.as_deref(), &truth)?;
+    let geometry = map.manifest.geometry.clone().filter(|_| !a.no_refine);
+    let settings = geometry.as_ref().map(|g| a.refine.apply(g.refine));
+    let local = match (&geometry, settings) {
+        (Some(g), Some(s)) => {
+            let path = a
+                .xfeat_weights
+                .clone()
+                .unwrap_or_else(|| weights::default_path(weights::Network::XFeat));
+            let sha = weights::sha256_file(&path)?;
+            anyhow::ensure!(
+                sha == g.xfeat_sha256,
+                "{}: XFeat weights {sha}, the map was built with {}",
+                path.display(),
+                g.xfeat_sha256
+            );
+            let detect = DetectOptions {
+                top_k: s.query_keypoints,
+                ..DetectOptions::default()
+            };
+            let x = Extractor::load(&path, detect)?;
+            Some(extract_local(&x, &test, 8, !a.quiet)?)
+        }
+        _ => None,
+    };
+    let queries = EvalQueries {
+        local: local.as_deref(),
+        settings,
+        ..EvalQueries::coarse(&features, cells.as_deref())
+    };
+    let ev = evaluate(&map, &queries, &truth)?;
     let name = manifest.train.kind.name();
     println!(
         "{} test images, map {} ({} {name}, K={}):",
@@ -89,11 +129,15 @@ fn main() -> Result<()> {
         println!("report: {}", path.display());
     }
     if let Some(path) = &a.plot {
-        let series = [
+        let served: Vec<Pose> = ev.answers.iter().map(|x| x.pose).collect();
+        let mut series = vec![
             (name, ev.model.as_slice()),
             ("nearest neighbour", ev.nearest_neighbor.as_slice()),
             ("mlp", ev.mlp.as_slice()),
         ];
+        if ev.report.refined.is_some() {
+            series.insert(0, ("refined (served)", served.as_slice()));
+        }
         plot(path, &truth, &series)?;
         println!("plot: {}", path.display());
     }

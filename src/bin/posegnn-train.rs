@@ -8,7 +8,7 @@ use posegnn::backbone::BackboneKind;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::map::TrainConfig;
 use posegnn::model::{HIDDEN, LayerKind};
-use posegnn::train::{Family, MapOptions, build_map};
+use posegnn::train::{Family, GeometryOptions, MapOptions, PointsFrom, build_map};
 use posegnn::weights;
 
 /// Train a node-pose or graph-pose map on a 7-Scenes or Cambridge Landmarks scene.
@@ -99,11 +99,85 @@ struct Args {
     /// Hide progress bars.
     #[arg(long)]
     quiet: bool,
+    /// The geometric map beside the GNN: `auto` (depth through the scene's calibration.json
+    /// where every training frame has a depth image, else triangulation), `depth`
+    /// (calibrated), `depth-registered` (as if depth were registered with colour, the depth
+    /// camera's intrinsics for both), `triangulate`, or `none` (a map answered coarse only).
+    #[arg(long, default_value = "auto")]
+    geometry: String,
+    /// XFeat weights for the geometric map (default: <weights dir>/xfeat.safetensors, fetched
+    /// if absent).
+    #[arg(long)]
+    xfeat_weights: Option<PathBuf>,
+    /// XFeat keypoints per training image.
+    #[arg(long, default_value_t = 4096)]
+    keypoints: usize,
+    /// Descriptor storage: f32, f16 or i8.
+    #[arg(long, default_value = "f16")]
+    descriptors: String,
+    /// The images' camera as fx,fy,cx,cy (pixels), for a scene without calibration.json.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Refinement settings recorded in the map (defaults chosen on validation).
+    #[command(flatten)]
+    refine: posegnn::cli::RefineArgs,
+}
+
+/// The geometric map's options from the flags.
+fn geometry(a: &Args) -> Result<Option<GeometryOptions>> {
+    use posegnn::dataset::depth::DepthModel;
+    let points = match a.geometry.as_str() {
+        "none" => return Ok(None),
+        "auto" => PointsFrom::Auto,
+        "depth" => PointsFrom::Depth(DepthModel::Calibrated),
+        "depth-registered" => PointsFrom::Depth(DepthModel::Registered),
+        "triangulate" => PointsFrom::Triangulation,
+        other => anyhow::bail!(
+            "--geometry {other}: expected auto, depth, depth-registered, triangulate or none"
+        ),
+    };
+    let xfeat = match &a.xfeat_weights {
+        Some(p) => p.clone(),
+        None => weights::fetch(
+            weights::Network::XFeat,
+            &weights::default_dir(),
+            &weights::FetchOptions {
+                progress: !a.quiet,
+                ..Default::default()
+            },
+        )?,
+    };
+    let camera = a
+        .camera
+        .as_deref()
+        .map(|s| -> Result<posegnn::geometry::Camera> {
+            let v: Vec<f64> = s
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("--camera {s}: expected fx,fy,cx,cy"))?;
+            anyhow::ensure!(v.len() == 4, "--camera {s}: expected fx,fy,cx,cy");
+            // The image size is what the principal point implies; refined per query image.
+            let (w, h) = ((2.0 * v[2]).round() as u32, (2.0 * v[3]).round() as u32);
+            let c = posegnn::geometry::Camera::pinhole(w.max(1), h.max(1), v[0], v[1], v[2], v[3]);
+            c.validate()?;
+            Ok(c)
+        })
+        .transpose()?;
+    let mut g = GeometryOptions::new(xfeat);
+    g.points = points;
+    g.keypoints = a.keypoints;
+    g.descriptors = a.descriptors.parse().map_err(anyhow::Error::msg)?;
+    g.refine = a.refine.apply(g.refine);
+    g.query_keypoints = g.refine.query_keypoints;
+    g.camera = camera;
+    Ok(Some(g))
 }
 
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
     let a = Args::parse();
+    let geometry = geometry(&a)?;
     let backbone: BackboneKind = a.backbone.parse()?;
     let kind: LayerKind = a.gnn.parse().map_err(anyhow::Error::msg)?;
     let weights = a.weights.unwrap_or_else(|| weights::default_path(backbone));
@@ -149,6 +223,7 @@ fn main() -> Result<()> {
         cache_dir: a.cache.dir(),
         batch_size: a.batch_size,
         progress: !a.quiet,
+        geometry,
     };
     let built = build_map(&opts)?;
     built

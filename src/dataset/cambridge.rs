@@ -59,6 +59,7 @@ pub fn read_list(dir: &Path, file: &Path) -> Result<Vec<Frame>, DatasetError> {
         frames.push(Frame {
             id: name.trim_end_matches(".png").to_string(),
             image,
+            depth: None,
             pose,
             sequence: sequence.to_string(),
             index,

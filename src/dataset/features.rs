@@ -40,6 +40,9 @@ pub enum FeatureError {
     /// The backbone failed.
     #[error(transparent)]
     Backbone(#[from] BackboneError),
+    /// XFeat failed.
+    #[error(transparent)]
+    Local(#[from] crate::local::LocalError),
     /// The cache file is unreadable or inconsistent.
     #[error("feature cache {path}: {source}")]
     Cache {
@@ -258,5 +261,52 @@ fn extract_output(
             .map_err(BackboneError::from)?;
         out.extend_from_slice(&row);
     }
+    Ok(out)
+}
+
+/// XFeat keypoints and descriptors of `frames`, in frame order; frames of one size are run
+/// `batch_size` at a time. Not cached: 4096 keypoints of a frame take ~1 MB.
+pub fn extract_local(
+    extractor: &crate::local::Extractor,
+    frames: &[Frame],
+    batch_size: usize,
+    progress: bool,
+) -> Result<Vec<crate::local::LocalFeatures>, FeatureError> {
+    let bar = if progress {
+        crate::progress::bar(frames.len() as u64, "extracting XFeat keypoints")
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut out = Vec::with_capacity(frames.len());
+    for chunk in frames.chunks(batch_size.max(1)) {
+        let images = chunk
+            .iter()
+            .map(|f| {
+                let bytes = std::fs::read(&f.image).map_err(|source| FeatureError::Io {
+                    path: f.image.clone(),
+                    source,
+                })?;
+                crate::image::decode(&bytes, DecodeLimits::default()).map_err(|source| {
+                    FeatureError::Image {
+                        path: f.image.clone(),
+                        source,
+                    }
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        // A batch runs images of one size; a mixed chunk goes one image at a time.
+        let same = images
+            .windows(2)
+            .all(|w| w[0].dimensions() == w[1].dimensions());
+        if same {
+            out.extend(extractor.extract(&images)?);
+        } else {
+            for img in &images {
+                out.extend(extractor.extract(std::slice::from_ref(img))?);
+            }
+        }
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
     Ok(out)
 }

@@ -2,6 +2,7 @@
 //! into training and test sets.
 
 pub mod cambridge;
+pub mod depth;
 pub mod features;
 pub mod seven_scenes;
 pub mod synthetic;
@@ -17,6 +18,8 @@ pub struct Frame {
     pub id: String,
     /// The image file.
     pub image: PathBuf,
+    /// Its depth image (16-bit PNG, millimetres), where the dataset has one.
+    pub depth: Option<PathBuf>,
     /// Ground-truth camera-to-world pose.
     pub pose: Pose,
     /// The sequence the frame belongs to (`seq-01`), for temporal-neighbour exclusion.
@@ -96,6 +99,15 @@ pub(crate) fn parse_floats(path: &Path, line: usize, text: &str) -> Result<Vec<f
                 })
         })
         .collect()
+}
+
+/// The cameras of a scene directory: `calibration.json` where there is one, else `None` (the
+/// caller decides what a scene without one means).
+pub fn calibration(dir: &Path) -> Result<Option<depth::Calibration>, DatasetError> {
+    let path = dir.join("calibration.json");
+    path.is_file()
+        .then(|| depth::Calibration::read(&path))
+        .transpose()
 }
 
 /// Reads a scene in either layout: Cambridge Landmarks when `dataset_train.txt` is present,

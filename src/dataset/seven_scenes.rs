@@ -108,9 +108,11 @@ fn frame(dir: &Path, stem: &str, listed_in: &Path, line: usize) -> Result<Frame,
     if !pose_path.is_file() {
         return Err(bad(format!("no pose file {}", pose_path.display())));
     }
+    let depth = Some(base.with_extension("depth.png")).filter(|p| p.is_file());
     Ok(Frame {
         id: stem.to_string(),
         image,
+        depth,
         pose: read_pose(&pose_path)?,
         sequence: sequence.to_string(),
         index,

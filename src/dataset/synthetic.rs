@@ -612,32 +612,54 @@ impl Scene {
 
     /// Renders the view of a camera at `pose` (camera-to-world) with intrinsics `k`.
     pub fn render(&self, pose: &Pose, k: &Intrinsics, width: u32, height: u32) -> RgbImage {
+        self.render_with_depth(pose, k, width, height).0
+    }
+
+    /// [`Scene::render`] and the depth of every pixel: the distance along the camera's z axis
+    /// to the surface the pixel's ray hits first, metres (the exact depth a registered depth
+    /// camera would measure).
+    pub fn render_with_depth(
+        &self,
+        pose: &Pose,
+        k: &Intrinsics,
+        width: u32,
+        height: u32,
+    ) -> (RgbImage, Vec<f32>) {
         let r = matrix_from_quaternion(&pose.rotation);
         let origin = pose.position;
         let mut pixels = vec![0u8; width as usize * height as usize * 3];
+        let mut depth = vec![0f32; width as usize * height as usize];
         pixels
             .par_chunks_mut(width as usize * 3)
+            .zip(depth.par_chunks_mut(width as usize))
             .enumerate()
-            .for_each(|(y, row)| {
+            .for_each(|(y, (row, depth_row))| {
                 for x in 0..width as usize {
                     let c = [
                         (x as f64 + 0.5 - k.cx) / k.fx,
                         (y as f64 + 0.5 - k.cy) / k.fy,
                         1.0,
                     ];
+                    let len = (c[0] * c[0] + c[1] * c[1] + 1.0).sqrt();
                     let dir = normalize([
                         r[0][0] * c[0] + r[0][1] * c[1] + r[0][2] * c[2],
                         r[1][0] * c[0] + r[1][1] * c[1] + r[1][2] * c[2],
                         r[2][0] * c[0] + r[2][1] * c[1] + r[2][2] * c[2],
                     ]);
-                    let rgb = self.pixel(origin, dir);
+                    let (rgb, t) = self.pixel(origin, dir);
                     row[x * 3..x * 3 + 3].copy_from_slice(&rgb);
+                    // t along the unit ray; its z component in the camera is 1 / len of it.
+                    depth_row[x] = if t.is_finite() { (t / len) as f32 } else { 0.0 };
                 }
             });
-        RgbImage::from_raw(width, height, pixels).unwrap_or_else(|| RgbImage::new(width, height))
+        let image = RgbImage::from_raw(width, height, pixels)
+            .unwrap_or_else(|| RgbImage::new(width, height));
+        (image, depth)
     }
 
-    fn pixel(&self, origin: V3, dir: V3) -> [u8; 3] {
+    /// The colour of the ray's first surface and its distance along the ray (infinite when it
+    /// hits nothing).
+    fn pixel(&self, origin: V3, dir: V3) -> ([u8; 3], f64) {
         let hit = self.cast(origin, dir);
         let surface_t = hit.map_or(f64::INFINITY, |h| h.t);
         for m in &self.markers {
@@ -647,13 +669,14 @@ impl Scene {
             if disc >= 0.0 {
                 let t = -b - disc.sqrt();
                 if t > 0.0 && t < surface_t {
-                    return m.colour;
+                    return (m.colour, t);
                 }
             }
         }
         let linear = hit.map_or([0.0; 3], |h| self.shade(&h));
         // sRGB-like encoding, so mid-tones look like a camera's, not a linear render's.
-        linear.map(|c| (c.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8)
+        let rgb = linear.map(|c| (c.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8);
+        (rgb, surface_t)
     }
 }
 
@@ -766,7 +789,9 @@ pub fn write(
             .enumerate()
             .map(|(i, pose)| {
                 let base = seq_dir.join(format!("frame-{i:06}"));
-                let image = scene.render(pose, &k, config.width, config.height);
+                let (image, depth) = scene.render_with_depth(pose, &k, config.width, config.height);
+                let depth_png = base.with_extension("depth.png");
+                write_depth(&depth_png, &depth, config.width, config.height)?;
                 let png = base.with_extension("color.png");
                 let file = std::fs::File::create(&png).map_err(io(&png))?;
                 image::codecs::png::PngEncoder::new_with_quality(
@@ -802,6 +827,32 @@ pub fn write(
         let path = dir.join(name);
         std::fs::write(&path, text).map_err(io(&path))?;
     }
+    // The camera in the OpenCV convention the geometry uses (pixel centres at integers: the
+    // renderer's rays pass through x + 0.5, so the principal point moves half a pixel), and the
+    // depth registered with it: one camera for both.
+    let calibration = dir.join("calibration.json");
+    let cam = serde_json::json!({
+        "width": config.width, "height": config.height,
+        "fx": k.fx, "fy": k.fy, "cx": k.cx - 0.5, "cy": k.cy - 0.5,
+    });
+    let identity = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let text = serde_json::json!({
+        "comment": "posegnn synthetic scene: depth rendered exactly and registered with colour",
+        "color": cam,
+        "depth": cam,
+        "depth_to_color": identity,
+        "poses_are": "color",
+    });
+    std::fs::write(
+        &calibration,
+        serde_json::to_string_pretty(&text).unwrap_or_default(),
+    )
+    .map_err(io(&calibration))?;
     let readme = dir.join("README.txt");
     std::fs::write(
         &readme,
@@ -821,6 +872,35 @@ pub fn write(
     )
     .map_err(io(&readme))?;
     Ok(written)
+}
+
+/// A depth image as 7-Scenes writes it: a 16-bit PNG of millimetres, 0 where nothing was hit.
+fn write_depth(path: &Path, depth: &[f32], width: u32, height: u32) -> Result<(), SceneError> {
+    let mm: Vec<u16> = depth
+        .iter()
+        .map(|&z| {
+            if z > 0.0 {
+                (z * 1000.0).round().clamp(1.0, 65534.0) as u16
+            } else {
+                0
+            }
+        })
+        .collect();
+    let bytes: Vec<u8> = mm.iter().flat_map(|v| v.to_be_bytes()).collect();
+    let file = std::fs::File::create(path).map_err(|source| SceneError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    image::codecs::png::PngEncoder::new_with_quality(
+        std::io::BufWriter::new(file),
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    )
+    .write_image(&bytes, width, height, image::ExtendedColorType::L16)
+    .map_err(|source| SceneError::Encode {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// A 4x4 camera-to-world matrix as 7-Scenes writes it: four lines of four numbers.

@@ -206,7 +206,11 @@ mod tests {
                     .collect();
                 let got = triangulate(&views, &PointChecks::default()).unwrap();
                 // Depth uncertainty of a 0.4 m baseline: z^2 noise / (f b); three sigmas.
-                let tol = if noise == 0.0 { 1e-9 } else { 3.0 * p.z * p.z * noise / (cam.fx * 0.4) };
+                let tol = if noise == 0.0 {
+                    1e-9
+                } else {
+                    3.0 * p.z * p.z * noise / (cam.fx * 0.4)
+                };
                 assert!(
                     (got - p).norm() < tol,
                     "noise {noise}: {} off",

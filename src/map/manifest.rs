@@ -1,7 +1,8 @@
 //! What a map directory's `manifest.json` records: the format version, the backbone and its
-//! weights, the training hyper-parameters and summary, and the validation report. The rest of
-//! the crate writes (`train`) and reads (`map`, `service`, `eval`) these; this file depends on
-//! nothing above the model and the metrics.
+//! weights, the training hyper-parameters and summary, the validation report, and the
+//! geometric map's camera, point source and refinement settings. The rest of the crate writes
+//! (`train`) and reads (`map`, `service`, `eval`) these; this file depends on nothing above
+//! the model, the geometry and the metrics.
 
 use serde::{Deserialize, Serialize};
 
@@ -10,8 +11,10 @@ use crate::image::Preprocess;
 use crate::metrics::Report;
 use crate::model::{Aggregation, LayerKind, Readout};
 
-/// Version of the on-disk layout; a map of another version is refused.
-pub const FORMAT_VERSION: u32 = 2;
+/// Version of the on-disk layout this build writes: 3 adds the geometric map.
+pub const FORMAT_VERSION: u32 = 3;
+/// The oldest version this build still reads: format 2 maps load and are answered coarse only.
+pub const OLDEST_FORMAT_VERSION: u32 = 2;
 /// Manifest file name inside a map directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// Tensor file name inside a map directory.
@@ -158,4 +161,63 @@ pub struct Manifest {
     /// (absent in maps written before it existed, which load unchecked).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tensors_sha256: Option<String>,
+    /// The geometric map (format 3 and later; absent, the map answers coarse only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geometry: Option<GeometrySpec>,
+}
+
+/// The geometric map: where its points came from, its camera, how it is stored and how
+/// queries are refined against it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GeometrySpec {
+    /// Depth (and through which model) or triangulation.
+    pub source: super::points::PointSource,
+    /// XFeat keypoints detected per training image (before those without a point were
+    /// dropped).
+    pub keypoints_per_image: usize,
+    /// How descriptors are stored.
+    pub descriptors: super::points::DescriptorPrecision,
+    /// SHA-256 of the XFeat weights the keypoints came from; a query's must match.
+    pub xfeat_sha256: String,
+    /// The camera of the map's images: a query without its own camera is taken to have this
+    /// one, scaled to its image size.
+    pub camera: crate::geometry::Camera,
+    /// Row-major 4x4 transform from the image camera's coordinates to those of the frame the
+    /// poses describe (identity unless a calibration says otherwise, e.g. 7-Scenes' depth
+    /// camera): answers come back in the map's own pose convention.
+    pub camera_to_pose: [[f64; 4]; 4],
+    /// How queries are refined against the map.
+    pub refine: RefineSettings,
+    /// Sizes and counts.
+    pub stats: super::points::PointStats,
+}
+
+/// How a query is refined, recorded with the map (chosen on validation, BENCHMARKS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RefineSettings {
+    /// Candidate training images by global-feature distance (the query's nearest first).
+    pub candidates: usize,
+    /// Also the training images nearest the coarse pose (position and viewing direction).
+    pub pose_candidates: usize,
+    /// Mutual matches below this cosine similarity are not used (-1: all).
+    pub min_similarity: f32,
+    /// RANSAC inlier threshold, pixels of the query image.
+    pub threshold_px: f64,
+    /// An answer is REFINED when its pose has at least this many inliers.
+    pub min_inliers: usize,
+    /// XFeat keypoints per query.
+    pub query_keypoints: usize,
+}
+
+impl Default for RefineSettings {
+    fn default() -> Self {
+        Self {
+            candidates: 1,
+            pose_candidates: 0,
+            min_similarity: -1.0,
+            threshold_px: 8.0,
+            min_inliers: 30,
+            query_keypoints: 4096,
+        }
+    }
 }

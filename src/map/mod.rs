@@ -17,12 +17,16 @@ use crate::model::layers::Adjacency;
 use crate::model::{GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig};
 use crate::pose::{Pose, PoseError};
 
+pub mod localize;
 pub mod manifest;
+pub mod points;
 
+pub use localize::{Answer, Coarse, Evidence, Query, QueryOptions, Status, Timings};
 pub use manifest::{
-    FORMAT_VERSION, GraphPoseSpec, MANIFEST_FILE, Manifest, TENSORS_FILE, TrainConfig,
-    TrainingSummary,
+    FORMAT_VERSION, GeometrySpec, GraphPoseSpec, MANIFEST_FILE, Manifest, OLDEST_FORMAT_VERSION,
+    RefineSettings, TENSORS_FILE, TrainConfig, TrainingSummary,
 };
+pub use points::MapPoints;
 
 /// One network's parameters by checkpoint name (`layers.0.lin_rel.weight` ...).
 pub type Parameters = HashMap<String, Tensor>;
@@ -46,15 +50,25 @@ pub enum MapError {
         /// Why.
         source: serde_json::Error,
     },
-    /// The map was written in another format version.
-    #[error("{path}: map format version {found}, this build reads version {expected}")]
+    /// The map was written in a format version this build does not read.
+    #[error("{path}: map format version {found}, this build reads versions {oldest} to {expected}")]
     Version {
         /// The manifest.
         path: PathBuf,
         /// Version in the file.
         found: u32,
-        /// Version this build reads.
+        /// Newest version this build reads.
         expected: u32,
+        /// Oldest version this build reads.
+        oldest: u32,
+    },
+    /// The geometric map is missing, malformed or inconsistent with the manifest.
+    #[error("{path}: {source}")]
+    Points {
+        /// The tensor file.
+        path: PathBuf,
+        /// Why.
+        source: points::PointsError,
     },
     /// The backbone weights given differ from those the map was trained with.
     #[error(
@@ -162,6 +176,8 @@ pub struct Map {
     standardize: Option<crate::model::Standardize>,
     hnsw: Option<crate::index::HnswIndex>,
     version: String,
+    /// The geometric map, when the map has one.
+    points: Option<MapPoints>,
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
@@ -340,6 +356,7 @@ impl Map {
             standardize,
             hnsw: None,
             version: "unsaved".into(),
+            points: None,
         })
     }
 
@@ -349,6 +366,26 @@ impl Map {
             Some(s) => s.apply(features),
             None => features.to_vec(),
         }
+    }
+
+    /// Attaches a geometric map (one entry per training image) and records it in the
+    /// manifest.
+    pub fn set_points(&mut self, points: MapPoints, spec: GeometrySpec) -> Result<(), MapError> {
+        if points.images() != self.len() {
+            return Err(MapError::Model(candle_core::Error::Msg(format!(
+                "a geometric map of {} images for a map of {}",
+                points.images(),
+                self.len()
+            ))));
+        }
+        self.manifest.geometry = Some(spec);
+        self.points = Some(points);
+        Ok(())
+    }
+
+    /// The geometric map, when there is one.
+    pub fn points(&self) -> Option<&MapPoints> {
+        self.points.as_ref()
     }
 
     /// Number of training images.
@@ -462,6 +499,9 @@ impl Map {
             "train.neighbors".into(),
             Tensor::from_slice(&self.neighbors, self.neighbors.len(), &dev)?,
         );
+        if let Some(points) = &self.points {
+            points.to_tensors(&mut tensors)?;
+        }
         let ids = self.frame_ids.join("\n").into_bytes();
         let ids_len = ids.len();
         tensors.insert(
@@ -518,11 +558,12 @@ impl Map {
                 path: path.clone(),
                 source,
             })?;
-        if version.format_version != FORMAT_VERSION {
+        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&version.format_version) {
             return Err(MapError::Version {
                 path,
                 found: version.format_version,
                 expected: FORMAT_VERSION,
+                oldest: OLDEST_FORMAT_VERSION,
             });
         }
         serde_json::from_str(&text).map_err(|source| MapError::Manifest { path, source })
@@ -632,6 +673,23 @@ impl Map {
         };
         let model_tensors = members("model");
         let mlp_tensors = members("baseline_mlp");
+        let geometry = manifest.geometry.clone();
+        let n_images = features.len() / manifest.input_dim.max(1);
+        let points = geometry
+            .map(|g| {
+                MapPoints::from_tensors(
+                    &mut tensors,
+                    n_images,
+                    g.camera,
+                    crate::geometry::Rigid::from_matrix(&g.camera_to_pose),
+                    g.descriptors,
+                )
+                .map_err(|source| MapError::Points {
+                    path: path.clone(),
+                    source,
+                })
+            })
+            .transpose()?;
         let mut map = Self::assemble(
             manifest,
             model_tensors,
@@ -648,6 +706,7 @@ impl Map {
             other => other,
         })?;
         map.version = version;
+        map.points = points;
         Ok(map)
     }
 
@@ -721,37 +780,15 @@ impl Map {
             .collect())
     }
 
-    /// Localizes B queries (features row-major, B x D) with the map's GNN: each query joins the
-    /// graph through its `k` (default: the map's K) nearest training images. Node-pose maps
-    /// only; a graph-pose map needs [`Map::localize_cells`].
-    pub fn localize(
-        &self,
-        features: &[f32],
-        k: Option<usize>,
-    ) -> Result<Vec<Localization>, MapError> {
-        self.localize_cells(features, None, k)
-    }
-
-    /// Localizes B queries given their pooled features and, for a graph-pose map, their
-    /// feature-map cells (B x cells x D, row-major; ignored by a node-pose map).
-    pub fn localize_cells(
-        &self,
-        features: &[f32],
-        cells: Option<&[f32]>,
-        k: Option<usize>,
-    ) -> Result<Vec<Localization>, MapError> {
-        let neighbors = self.search(features, k)?;
-        self.localize_query(features, cells, neighbors)
-    }
-
     /// Whether queries need their feature-map cells (a graph-pose map): cells per image.
     pub fn cells_per_image(&self) -> Option<usize> {
         self.manifest.graph_pose.map(|g| g.cells)
     }
 
-    /// Localizes queries whose neighbours [`Map::search`] found, with their cells for a
-    /// graph-pose map. The neighbours are what the answer's confidence is judged by in both.
-    pub fn localize_query(
+    /// The coarse answers of queries whose neighbours [`Map::search`] found, with their cells
+    /// for a graph-pose map (the neighbours are what the answer's confidence is judged by in
+    /// both families): the first half of [`Map::localize`].
+    fn localize_query(
         &self,
         features: &[f32],
         cells: Option<&[f32]>,
@@ -819,8 +856,9 @@ impl Map {
             .collect::<Result<Vec<_>, _>>()?)
     }
 
-    /// Localizes queries whose neighbours [`Map::search`] found (every query with the same K).
-    pub fn localize_with(
+    /// Node-pose answers of queries whose neighbours [`Map::search`] found (every query with
+    /// the same K).
+    fn localize_with(
         &self,
         features: &[f32],
         neighbors: Vec<Vec<Neighbor>>,
@@ -893,7 +931,7 @@ impl Map {
 
     /// Runs the whole test graph explicitly — training nodes plus the queries, each query
     /// linked to its K nearest training images — and returns the queries' poses. Slow; it
-    /// exists to prove [`Map::localize`]'s cached path computes the same thing.
+    /// exists to prove that [`Map::localize`]'s cached path computes the same thing.
     pub fn localize_explicit(&self, features: &[f32]) -> Result<Vec<Pose>, MapError> {
         let dim = self.index.dim();
         let k = self.manifest.k;

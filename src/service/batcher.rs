@@ -14,7 +14,6 @@ use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
 use crate::backbone::Backbone;
-use crate::map::Localization;
 
 /// How batches form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,16 +55,13 @@ pub struct Job {
 /// A computed pose with the time each stage took.
 #[derive(Debug, Clone)]
 pub struct Answer {
-    /// The pose, its neighbours and the ensemble spread.
-    pub localization: Localization,
+    /// The map's answer: pose, status, coarse pose and neighbours, evidence, its own stages'
+    /// times.
+    pub answer: crate::map::Answer,
     /// Waiting in the queue.
     pub queue: Duration,
     /// The backbone pass of the whole batch.
     pub extract: Duration,
-    /// Nearest-neighbour search.
-    pub search: Duration,
-    /// The graph model.
-    pub graph: Duration,
     /// Images in the backbone pass.
     pub batch_size: usize,
 }
@@ -241,26 +237,22 @@ fn forward(
         .zip(cells)
         .map(|((job, feature), cells)| {
             let queue = start.saturating_duration_since(job.enqueued);
-            let t = Instant::now();
-            let neighbors = job.map.map.search(&feature, job.k)?;
-            let search = t.elapsed();
-            let t = Instant::now();
-            let mut found = job
-                .map
-                .map
-                .localize_query(&feature, cells.as_deref(), neighbors)?;
-            let graph = t.elapsed();
-            metrics.stage("search", search);
-            metrics.stage("graph", graph);
-            let localization = found
-                .pop()
-                .ok_or_else(|| ServeError::Internal("no pose for the query".into()))?;
+            let answer = job.map.map.localize(&crate::map::Query {
+                features: &feature,
+                cells: cells.as_deref(),
+                local: None,
+                camera: None,
+                options: crate::map::QueryOptions {
+                    k: job.k,
+                    ..Default::default()
+                },
+            })?;
+            metrics.stage("search", answer.timings.search);
+            metrics.stage("graph", answer.timings.graph);
             Ok(Answer {
-                localization,
+                answer,
                 queue,
                 extract,
-                search,
-                graph,
                 batch_size: jobs.len(),
             })
         })

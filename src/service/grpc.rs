@@ -320,7 +320,7 @@ fn response(
     request_id: String,
     capture_timestamp_ns: i64,
 ) -> proto::LocalizeResponse {
-    let loc = &answer.localization;
+    let loc = &answer.answer.coarse;
     let training = map.map.poses();
     let positions: Vec<[f64; 3]> = loc
         .neighbors
@@ -345,7 +345,7 @@ fn response(
     };
     let ids = map.map.frame_ids();
     proto::LocalizeResponse {
-        pose: Some(pose(&loc.pose)),
+        pose: Some(pose(&answer.answer.pose)),
         confidence: Some(proto::Confidence {
             status: status as i32,
             nearest_distance: nearest,
@@ -368,8 +368,8 @@ fn response(
             decode_us: micros(decode),
             queue_us: micros(answer.queue),
             extract_us: micros(answer.extract),
-            search_us: micros(answer.search),
-            graph_us: micros(answer.graph),
+            search_us: micros(answer.answer.timings.search),
+            graph_us: micros(answer.answer.timings.graph),
             total_us: micros(total),
         }),
         map_id: map.id.clone(),

@@ -370,6 +370,12 @@ fn warm_up_map(map: &Map) -> Result<(), MapError> {
     let cells = map
         .cells_per_image()
         .map(|n| vec![0.5f32; n * feature.len()]);
-    map.localize_cells(&feature, cells.as_deref(), None)?;
+    map.localize(&crate::map::Query {
+        features: &feature,
+        cells: cells.as_deref(),
+        local: None,
+        camera: None,
+        options: crate::map::QueryOptions::default(),
+    })?;
     Ok(())
 }

@@ -55,3 +55,45 @@ pub fn scratch(name: &str) -> PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+/// The coarse answers of queries (features row-major; cells too for a graph-pose map), each
+/// through `Map::localize`, the one query path.
+pub fn localize_all(
+    map: &posegnn::map::Map,
+    features: &[f32],
+    cells: Option<&[f32]>,
+    k: Option<usize>,
+) -> Result<Vec<posegnn::map::Localization>, posegnn::map::MapError> {
+    let dim = map.index().dim();
+    if dim == 0 || features.is_empty() || !features.len().is_multiple_of(dim) {
+        // One query of the wrong length, so the map reports the error itself.
+        return localize_one(map, features, cells, k).map(|l| vec![l]);
+    }
+    let n = features.len() / dim;
+    let per = cells.map(|c| c.len() / n.max(1));
+    (0..n)
+        .map(|i| {
+            let c = cells.zip(per).map(|(c, p)| &c[i * p..(i + 1) * p]);
+            localize_one(map, &features[i * dim..(i + 1) * dim], c, k)
+        })
+        .collect()
+}
+
+fn localize_one(
+    map: &posegnn::map::Map,
+    features: &[f32],
+    cells: Option<&[f32]>,
+    k: Option<usize>,
+) -> Result<posegnn::map::Localization, posegnn::map::MapError> {
+    map.localize(&posegnn::map::Query {
+        features,
+        cells,
+        local: None,
+        camera: None,
+        options: posegnn::map::QueryOptions {
+            k,
+            ..Default::default()
+        },
+    })
+    .map(|a| a.coarse)
+}

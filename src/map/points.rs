@@ -1,0 +1,657 @@
+//! The geometric part of a map: for every training image, its keypoints that have a 3-D point,
+//! their descriptors (f32, f16 or int8) and the points in world coordinates, with the camera
+//! the images were taken with. A query's keypoints are matched against these descriptors to
+//! get 2-D/3-D correspondences.
+//!
+//! Points come from depth (the depth camera's measurement carried into the colour camera, then
+//! to world by the training pose) or, for datasets without depth, by triangulation: every
+//! training image is matched with its nearest training images, the mutual matches that agree
+//! with the known poses are chained into tracks, and each track is triangulated and checked
+//! (two views at least, 2 degrees of triangulation angle, in front of every camera, within
+//! 4 px of every observation). Keypoints without a point are not stored.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use half::f16;
+use half::slice::HalfFloatSliceExt;
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::depth::{Calibration, DepthImage, DepthModel};
+use crate::geometry::triangulate::{self, PointChecks, View};
+use crate::geometry::{Camera, Rigid};
+use crate::local::{LocalFeatures, XFeat, mutual_nearest};
+use crate::pose::Pose;
+
+/// How descriptors are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DescriptorPrecision {
+    /// 4 bytes per value.
+    F32,
+    /// 2 bytes per value (IEEE half).
+    F16,
+    /// 1 byte per value: round(127 x), the components of a unit vector being in [-1, 1].
+    I8,
+}
+
+impl std::str::FromStr for DescriptorPrecision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "f16" => Ok(Self::F16),
+            "i8" | "int8" => Ok(Self::I8),
+            other => Err(format!(
+                "descriptor precision '{other}': expected f32, f16 or i8"
+            )),
+        }
+    }
+}
+
+/// Stored descriptors, row-major, [`XFeat::DIM`] values each.
+#[derive(Debug, Clone, PartialEq)]
+enum Descriptors {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+    I8(Vec<i8>),
+}
+
+impl Descriptors {
+    fn new(values: &[f32], precision: DescriptorPrecision) -> Self {
+        match precision {
+            DescriptorPrecision::F32 => Self::F32(values.to_vec()),
+            DescriptorPrecision::F16 => {
+                Self::F16(values.iter().map(|&v| f16::from_f32(v)).collect())
+            }
+            DescriptorPrecision::I8 => Self::I8(
+                values
+                    .iter()
+                    .map(|&v| (v * 127.0).round().clamp(-127.0, 127.0) as i8)
+                    .collect(),
+            ),
+        }
+    }
+
+    fn precision(&self) -> DescriptorPrecision {
+        match self {
+            Self::F32(_) => DescriptorPrecision::F32,
+            Self::F16(_) => DescriptorPrecision::F16,
+            Self::I8(_) => DescriptorPrecision::I8,
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        match self {
+            Self::F32(v) => 4 * v.len(),
+            Self::F16(v) => 2 * v.len(),
+            Self::I8(v) => v.len(),
+        }
+    }
+
+    /// Values `range` as f32 into `out` (replaced); int8 rows are normalised again, so the
+    /// cosine similarities stay cosines.
+    fn read(&self, range: std::ops::Range<usize>, out: &mut Vec<f32>) {
+        out.clear();
+        match self {
+            Self::F32(v) => out.extend_from_slice(&v[range]),
+            Self::F16(v) => {
+                out.resize(range.len(), 0.0);
+                v[range].convert_to_f32_slice(out);
+            }
+            Self::I8(v) => {
+                out.extend(v[range].iter().map(|&x| x as f32));
+                for row in out.chunks_exact_mut(XFeat::DIM) {
+                    crate::local::keypoints::normalize(row);
+                }
+            }
+        }
+    }
+
+    fn extend(&mut self, values: &[f32]) {
+        match self {
+            Self::F32(v) => v.extend_from_slice(values),
+            Self::F16(v) => v.extend(values.iter().map(|&x| f16::from_f32(x))),
+            Self::I8(v) => v.extend(
+                values
+                    .iter()
+                    .map(|&x| (x * 127.0).round().clamp(-127.0, 127.0) as i8),
+            ),
+        }
+    }
+}
+
+/// Where a map's points came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum PointSource {
+    /// Depth images, through `model`.
+    Depth {
+        /// How colour keypoints got their depth.
+        model: DepthModel,
+    },
+    /// Triangulated from the training poses.
+    Triangulated,
+}
+
+/// The geometric map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapPoints {
+    /// Image i's entries are `offsets[i]..offsets[i + 1]`.
+    offsets: Vec<u32>,
+    /// Keypoints, pixels of the image as taken.
+    keypoints: Vec<[f32; 2]>,
+    /// World points.
+    points: Vec<[f32; 3]>,
+    descriptors: Descriptors,
+    /// The camera of the map's images (the one keypoints were detected in).
+    pub camera: Camera,
+    /// Image-camera coordinates to the coordinates of the frame the poses describe
+    /// (identity unless a calibration says otherwise): the pose of an image is its camera's
+    /// camera-to-world followed by this.
+    pub camera_to_pose: Rigid,
+}
+
+/// One training image's entries, descriptors as f32.
+#[derive(Debug, Clone)]
+pub struct ImagePoints<'a> {
+    /// Keypoints, pixels.
+    pub keypoints: &'a [[f32; 2]],
+    /// World points.
+    pub points: &'a [[f32; 3]],
+    /// Unit descriptors, row-major.
+    pub descriptors: &'a [f32],
+}
+
+/// Sizes and counts, for `posegnn-map info`, the manifest and the memory table.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PointStats {
+    /// Training images.
+    pub images: usize,
+    /// Stored keypoints (with a point) over all images.
+    pub points: usize,
+    /// Mean points per image.
+    pub points_per_image: f64,
+    /// Bytes of keypoints, points and descriptors per image.
+    pub bytes_per_image: f64,
+    /// How descriptors are stored.
+    pub descriptors: DescriptorPrecision,
+}
+
+/// Why a geometric map could not be built or read.
+#[derive(Debug, thiserror::Error)]
+pub enum PointsError {
+    /// Inputs of different lengths, or a depth image of another size than its colour image.
+    #[error("{0}")]
+    Mismatch(String),
+    /// A tensor is missing or malformed.
+    #[error("geometric map: {0}")]
+    Tensors(#[from] candle_core::Error),
+}
+
+impl MapPoints {
+    /// An empty geometric map for `images` training images (every image without points).
+    pub fn empty(
+        images: usize,
+        camera: Camera,
+        camera_to_pose: Rigid,
+        precision: DescriptorPrecision,
+    ) -> Self {
+        Self {
+            offsets: vec![0; images + 1],
+            keypoints: Vec::new(),
+            points: Vec::new(),
+            descriptors: Descriptors::new(&[], precision),
+            camera,
+            camera_to_pose,
+        }
+    }
+
+    /// Training images.
+    pub fn images(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    /// Stored entries over all images.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when no image has a point.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Image `i`'s entries, its descriptors read into `scratch`.
+    pub fn image<'a>(&'a self, i: usize, scratch: &'a mut Vec<f32>) -> ImagePoints<'a> {
+        let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);
+        self.descriptors
+            .read(a * XFeat::DIM..b * XFeat::DIM, scratch);
+        ImagePoints {
+            keypoints: &self.keypoints[a..b],
+            points: &self.points[a..b],
+            descriptors: scratch,
+        }
+    }
+
+    /// Sizes and counts.
+    pub fn stats(&self) -> PointStats {
+        let images = self.images().max(1) as f64;
+        let bytes = self.keypoints.len() * 8
+            + self.points.len() * 12
+            + self.descriptors.bytes()
+            + self.offsets.len() * 4;
+        PointStats {
+            images: self.images(),
+            points: self.len(),
+            points_per_image: self.len() as f64 / images,
+            bytes_per_image: bytes as f64 / images,
+            descriptors: self.descriptors.precision(),
+        }
+    }
+
+    /// The world-to-camera pose of a training image's camera from its (pose-frame) pose.
+    pub fn image_camera(&self, pose: &Pose) -> Rigid {
+        // x_pose = camera_to_pose(x_cam) and x_pose = W_pose(x_world): x_cam = inv(camera_to_pose)(W_pose(x_world)).
+        self.camera_to_pose
+            .inverse()
+            .compose(&Rigid::from_pose(pose))
+    }
+
+    /// The pose (in the map's convention) of a camera whose world-to-camera motion is `camera`.
+    pub fn pose_of(&self, camera: &Rigid) -> Result<Pose, crate::pose::PoseError> {
+        self.camera_to_pose.compose(camera).to_pose()
+    }
+
+    /// Appends one image's entries (`keypoints`, `points`, descriptors row-major).
+    fn push_image(&mut self, keypoints: &[[f32; 2]], points: &[[f32; 3]], descriptors: &[f32]) {
+        self.keypoints.extend_from_slice(keypoints);
+        self.points.extend_from_slice(points);
+        self.descriptors.extend(descriptors);
+        let last = *self.offsets.last().unwrap_or(&0);
+        // The empty map starts with images + 1 zero offsets; building replaces them in order.
+        self.offsets.push(last + keypoints.len() as u32);
+    }
+
+    /// Points from depth: each training image's keypoints with a depth (colour-aligned
+    /// through `calib` for [`DepthModel::Calibrated`], the keypoint's own depth pixel for
+    /// [`DepthModel::Registered`]), carried to world by the image's pose.
+    pub fn from_depth(
+        features: &[LocalFeatures],
+        poses: &[Pose],
+        depth: &mut dyn FnMut(usize) -> Result<Option<DepthImage>, crate::dataset::DatasetError>,
+        calib: &Calibration,
+        model: DepthModel,
+        precision: DescriptorPrecision,
+    ) -> Result<Self, Box<dyn std::error::Error + Send + Sync>> {
+        if features.len() != poses.len() {
+            return Err(Box::new(PointsError::Mismatch(format!(
+                "{} images' features for {} poses",
+                features.len(),
+                poses.len()
+            ))));
+        }
+        let (camera, camera_to_pose) = match model {
+            DepthModel::Calibrated => (calib.color, calib.color_to_pose_frame()),
+            DepthModel::Registered => (calib.depth, Rigid::identity()),
+        };
+        let mut out = Self::empty(0, camera, camera_to_pose, precision);
+        out.offsets = vec![0];
+        for (i, (f, pose)) in features.iter().zip(poses).enumerate() {
+            let Some(raw) = depth(i)? else {
+                out.push_image(&[], &[], &[]);
+                continue;
+            };
+            let aligned = match model {
+                DepthModel::Calibrated => crate::dataset::depth::depth_in_color(&raw, calib),
+                DepthModel::Registered => raw,
+            };
+            if (aligned.width, aligned.height) != (camera.width, camera.height) {
+                return Err(Box::new(PointsError::Mismatch(format!(
+                    "image {i}: depth of {}x{} for a {}x{} camera",
+                    aligned.width, aligned.height, camera.width, camera.height
+                ))));
+            }
+            let to_world = out.image_camera(pose).inverse();
+            let (mut kps, mut pts, mut desc) = (Vec::new(), Vec::new(), Vec::new());
+            for (k, kp) in f.keypoints.iter().enumerate() {
+                let Some(z) = aligned.at(kp[0].round() as i64, kp[1].round() as i64) else {
+                    continue;
+                };
+                let n = camera.normalized([kp[0] as f64, kp[1] as f64]);
+                let xc = Vector3::new(n[0], n[1], 1.0) * z as f64;
+                let xw = to_world.apply(&xc);
+                kps.push(*kp);
+                pts.push([xw.x as f32, xw.y as f32, xw.z as f32]);
+                desc.extend_from_slice(f.descriptor(k));
+            }
+            out.push_image(&kps, &pts, &desc);
+        }
+        Ok(out)
+    }
+
+    /// Points triangulated from the training poses (see the module docs). `pairs(i)` names
+    /// the images image i is matched with.
+    pub fn triangulated(
+        features: &[LocalFeatures],
+        poses: &[Pose],
+        camera: Camera,
+        camera_to_pose: Rigid,
+        options: &TriangulationOptions,
+        precision: DescriptorPrecision,
+    ) -> Result<(Self, TriangulationStats), PointsError> {
+        let n = features.len();
+        if n != poses.len() {
+            return Err(PointsError::Mismatch(format!(
+                "{n} images' features for {} poses",
+                poses.len()
+            )));
+        }
+        let mut out = Self::empty(0, camera, camera_to_pose, precision);
+        out.offsets = vec![0];
+        let cams: Vec<Rigid> = poses.iter().map(|p| out.image_camera(p)).collect();
+        let bearings: Vec<Vec<Vector3<f64>>> = features
+            .iter()
+            .map(|f| {
+                f.keypoints
+                    .iter()
+                    .map(|k| camera.bearing([k[0] as f64, k[1] as f64]))
+                    .collect()
+            })
+            .collect();
+        let focal = [camera.fx, camera.fy];
+        // Nodes are (image, keypoint); union-find over verified mutual matches.
+        let base: Vec<usize> = features
+            .iter()
+            .scan(0, |acc, f| {
+                let b = *acc;
+                *acc += f.len();
+                Some(b)
+            })
+            .collect();
+        let total = base
+            .last()
+            .map_or(0, |&b| b + features.last().map_or(0, |f| f.len()));
+        let mut parent: Vec<usize> = (0..total).collect();
+        fn find(parent: &mut [usize], mut x: usize) -> usize {
+            while parent[x] != x {
+                parent[x] = parent[parent[x]];
+                x = parent[x];
+            }
+            x
+        }
+        let mut stats = TriangulationStats::default();
+        for i in 0..n {
+            for j in nearest_views(poses, i, options.neighbors) {
+                if j <= i && nearest_views(poses, j, options.neighbors).contains(&i) {
+                    continue; // this pair was matched from j's side
+                }
+                let m = mutual_nearest(
+                    &features[i].descriptors,
+                    &features[j].descriptors,
+                    XFeat::DIM,
+                    Some(options.min_similarity),
+                )
+                .map_err(|e| PointsError::Mismatch(e.to_string()))?;
+                stats.pairs += 1;
+                for mt in m {
+                    let (a, b) = (mt.a as usize, mt.b as usize);
+                    // Agreement with the known poses: the two rays must (nearly) meet.
+                    if epipolar_px(&cams[i], &bearings[i][a], &cams[j], &bearings[j][b], focal)
+                        > options.epipolar_px
+                    {
+                        stats.rejected_epipolar += 1;
+                        continue;
+                    }
+                    stats.matches += 1;
+                    let (ra, rb) = (
+                        find(&mut parent, base[i] + a),
+                        find(&mut parent, base[j] + b),
+                    );
+                    if ra != rb {
+                        parent[ra] = rb;
+                    }
+                }
+            }
+        }
+        // Tracks: nodes by root; a track that holds two keypoints of one image is ambiguous.
+        let mut tracks: HashMap<usize, Vec<(usize, usize)>> = HashMap::new();
+        for i in 0..n {
+            for k in 0..features[i].len() {
+                let r = find(&mut parent, base[i] + k);
+                tracks.entry(r).or_default().push((i, k));
+            }
+        }
+        let mut point_of: HashMap<(usize, usize), [f32; 3]> = HashMap::new();
+        for obs in tracks.values() {
+            if obs.len() < 2 {
+                continue;
+            }
+            stats.tracks += 1;
+            let mut images: Vec<usize> = obs.iter().map(|o| o.0).collect();
+            images.sort_unstable();
+            images.dedup();
+            if images.len() != obs.len() {
+                stats.rejected_ambiguous += 1;
+                continue;
+            }
+            let views: Vec<View> = obs
+                .iter()
+                .map(|&(i, k)| View {
+                    pose: cams[i],
+                    bearing: bearings[i][k],
+                    focal,
+                })
+                .collect();
+            match triangulate::triangulate(&views, &options.checks) {
+                Ok(p) => {
+                    stats.points += 1;
+                    for &o in obs {
+                        point_of.insert(o, [p.x as f32, p.y as f32, p.z as f32]);
+                    }
+                }
+                Err(_) => stats.rejected_checks += 1,
+            }
+        }
+        for (i, f) in features.iter().enumerate() {
+            let (mut kps, mut pts, mut desc) = (Vec::new(), Vec::new(), Vec::new());
+            for (k, kp) in f.keypoints.iter().enumerate() {
+                if let Some(p) = point_of.get(&(i, k)) {
+                    kps.push(*kp);
+                    pts.push(*p);
+                    desc.extend_from_slice(f.descriptor(k));
+                }
+            }
+            out.push_image(&kps, &pts, &desc);
+        }
+        Ok((out, stats))
+    }
+
+    /// Writes the tensors under `geo.` into `tensors`.
+    pub fn to_tensors(&self, tensors: &mut HashMap<String, Tensor>) -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let n = self.len();
+        tensors.insert(
+            "geo.offsets".into(),
+            Tensor::from_slice(&self.offsets, self.offsets.len(), &dev)?,
+        );
+        let kp: Vec<f32> = self.keypoints.iter().flatten().copied().collect();
+        tensors.insert("geo.keypoints".into(), Tensor::from_vec(kp, (n, 2), &dev)?);
+        let pts: Vec<f32> = self.points.iter().flatten().copied().collect();
+        tensors.insert("geo.points".into(), Tensor::from_vec(pts, (n, 3), &dev)?);
+        let desc = match &self.descriptors {
+            Descriptors::F32(v) => Tensor::from_slice(v, (n, XFeat::DIM), &dev)?,
+            Descriptors::F16(v) => Tensor::from_slice(v, (n, XFeat::DIM), &dev)?,
+            // Two's complement bytes (safetensors' U8).
+            Descriptors::I8(v) => Tensor::from_vec(
+                v.iter().map(|&x| x as u8).collect::<Vec<u8>>(),
+                (n, XFeat::DIM),
+                &dev,
+            )?,
+        };
+        tensors.insert("geo.descriptors".into(), desc);
+        Ok(())
+    }
+
+    /// Reads the `geo.` tensors written by [`MapPoints::to_tensors`].
+    pub fn from_tensors(
+        tensors: &mut HashMap<String, Tensor>,
+        images: usize,
+        camera: Camera,
+        camera_to_pose: Rigid,
+        precision: DescriptorPrecision,
+    ) -> Result<Self, PointsError> {
+        let mut take = |name: &str| {
+            tensors
+                .remove(name)
+                .ok_or_else(|| candle_core::Error::Msg(format!("missing tensor {name}")))
+        };
+        let offsets = take("geo.offsets")?.to_vec1::<u32>()?;
+        let keypoints = take("geo.keypoints")?.flatten_all()?.to_vec1::<f32>()?;
+        let points = take("geo.points")?.flatten_all()?.to_vec1::<f32>()?;
+        let desc = take("geo.descriptors")?;
+        let n = points.len() / 3;
+        let bad = |m: String| PointsError::Mismatch(m);
+        if offsets.len() != images + 1
+            || offsets.first() != Some(&0)
+            || offsets.windows(2).any(|w| w[0] > w[1])
+            || *offsets.last().unwrap_or(&0) as usize != n
+        {
+            return Err(bad(format!(
+                "offsets of {} entries for {images} images and {n} points",
+                offsets.len()
+            )));
+        }
+        if keypoints.len() != 2 * n || points.len() != 3 * n || desc.elem_count() != n * XFeat::DIM
+        {
+            return Err(bad(format!(
+                "{} keypoint, {} point and {} descriptor values for {n} entries",
+                keypoints.len(),
+                points.len(),
+                desc.elem_count()
+            )));
+        }
+        let descriptors = match (precision, desc.dtype()) {
+            (DescriptorPrecision::F32, DType::F32) => {
+                Descriptors::F32(desc.flatten_all()?.to_vec1()?)
+            }
+            (DescriptorPrecision::F16, DType::F16) => {
+                Descriptors::F16(desc.flatten_all()?.to_vec1()?)
+            }
+            (DescriptorPrecision::I8, DType::U8) => Descriptors::I8(
+                desc.flatten_all()?
+                    .to_vec1::<u8>()?
+                    .into_iter()
+                    .map(|x| x as i8)
+                    .collect(),
+            ),
+            (p, d) => {
+                return Err(bad(format!(
+                    "descriptors stored as {d:?}, the manifest says {p:?}"
+                )));
+            }
+        };
+        if points.iter().chain(&keypoints).any(|v| !v.is_finite()) {
+            return Err(bad("non-finite keypoint or point".into()));
+        }
+        Ok(Self {
+            offsets,
+            keypoints: keypoints.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
+            points: points.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            descriptors,
+            camera,
+            camera_to_pose,
+        })
+    }
+}
+
+/// How points are triangulated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TriangulationOptions {
+    /// Each image is matched with this many nearest training images (by pose).
+    pub neighbors: usize,
+    /// Mutual matches below this cosine similarity are not used.
+    pub min_similarity: f32,
+    /// A match whose rays pass further apart than this (pixels, measured in the first view) is
+    /// not used.
+    pub epipolar_px: f64,
+    /// The checks a point must pass.
+    pub checks: PointChecks,
+}
+
+impl Default for TriangulationOptions {
+    fn default() -> Self {
+        Self {
+            neighbors: 5,
+            min_similarity: 0.8,
+            epipolar_px: 4.0,
+            checks: PointChecks::default(),
+        }
+    }
+}
+
+/// What triangulation did, for the build log and the tests.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct TriangulationStats {
+    /// Image pairs matched.
+    pub pairs: usize,
+    /// Matches kept after the pose check.
+    pub matches: usize,
+    /// Matches whose rays do not meet.
+    pub rejected_epipolar: usize,
+    /// Tracks of two observations or more.
+    pub tracks: usize,
+    /// Tracks holding two keypoints of one image.
+    pub rejected_ambiguous: usize,
+    /// Tracks failing a point check.
+    pub rejected_checks: usize,
+    /// Points kept.
+    pub points: usize,
+}
+
+/// The `k` training images nearest image `i` by pose: camera-centre distance in metres plus
+/// the rotation between them in degrees / 100 (1 m counts as much as 100 degrees: images that
+/// look the same way from nearby), image `i` itself excluded.
+pub fn nearest_views(poses: &[Pose], i: usize, k: usize) -> Vec<usize> {
+    let mut d: Vec<(f64, usize)> = poses
+        .iter()
+        .enumerate()
+        .filter(|&(j, _)| j != i)
+        .map(|(j, p)| (pose_distance(&poses[i], p), j))
+        .collect();
+    d.sort_by(|a, b| a.0.total_cmp(&b.0));
+    d.into_iter().take(k).map(|(_, j)| j).collect()
+}
+
+/// Distance between two poses for choosing views: metres + degrees / 100.
+pub fn pose_distance(a: &Pose, b: &Pose) -> f64 {
+    a.translation_error(b) + a.rotation_error_deg(b) / 100.0
+}
+
+/// How far apart (pixels in view a) two rays pass: the distance between their closest points,
+/// seen at the first one's depth.
+fn epipolar_px(
+    ca: &Rigid,
+    ba: &Vector3<f64>,
+    cb: &Rigid,
+    bb: &Vector3<f64>,
+    focal: [f64; 2],
+) -> f64 {
+    let (oa, ob) = (ca.center(), cb.center());
+    let (da, db) = (ca.r.transpose() * ba, cb.r.transpose() * bb);
+    let n = da.cross(&db);
+    let nn = n.norm();
+    if nn < 1e-12 {
+        return f64::INFINITY; // parallel rays: no depth, no use
+    }
+    let w = ob - oa;
+    // Closest points oa + s da and ob + t db.
+    let s = w.cross(&db).dot(&n) / (nn * nn);
+    let t = w.cross(&da).dot(&n) / (nn * nn);
+    if s <= 0.0 || t <= 0.0 {
+        return f64::INFINITY; // they meet behind a camera
+    }
+    let gap = ((oa + da * s) - (ob + db * t)).norm();
+    gap / s * focal[0].max(focal[1])
+}
