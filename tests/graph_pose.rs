@@ -116,7 +116,7 @@ fn build(seed: u64, epochs: usize) -> (Map, Vec<f32>, Vec<f32>, Vec<Pose>) {
 }
 
 fn poses(map: &Map, pooled: &[f32], cells: &[f32]) -> Vec<Pose> {
-    common::localize_all(&map, pooled, Some(cells), None)
+    common::localize_all(map, pooled, Some(cells), None)
         .unwrap()
         .into_iter()
         .map(|l| l.pose)

@@ -78,7 +78,7 @@ fn train_graph(
 
 /// The GNN's poses for row-major query features.
 fn poses_of(map: &Map, queries: &[f32]) -> Vec<Pose> {
-    common::localize_all(&map, queries, None, None)
+    common::localize_all(map, queries, None, None)
         .unwrap()
         .into_iter()
         .map(|l| l.pose)
