@@ -169,8 +169,13 @@ fn a_graph_pose_map_round_trips_and_refuses_queries_without_cells() {
         Err(MapError::NeedsCells { .. })
     ));
     // Its nearest training images still come with the answer (the confidence needs them).
-    let one = common::localize_all(&loaded, &pooled[..DIM], Some(&cells[..CELLS * DIM]), Some(2))
-        .unwrap();
+    let one = common::localize_all(
+        &loaded,
+        &pooled[..DIM],
+        Some(&cells[..CELLS * DIM]),
+        Some(2),
+    )
+    .unwrap();
     assert_eq!(one[0].neighbors.len(), 2);
 }
 

@@ -256,8 +256,7 @@ async fn serving_and_offline_evaluation_agree_on_every_test_image() {
         ..Default::default()
     };
     let r = client.localize(req).await.unwrap().into_inner();
-    let want = common::localize_all(&map, &features[..map.index().dim()], None, Some(3))
-        .unwrap();
+    let want = common::localize_all(&map, &features[..map.index().dim()], None, Some(3)).unwrap();
     assert_close(pose_of(&r), &want[0].pose, 1e-5, "raw");
     assert!(r.neighbors.is_empty(), "neighbours only when asked for");
 }
