@@ -886,7 +886,8 @@ fn write_depth(path: &Path, depth: &[f32], width: u32, height: u32) -> Result<()
             }
         })
         .collect();
-    let bytes: Vec<u8> = mm.iter().flat_map(|v| v.to_be_bytes()).collect();
+    // The encoder takes 16-bit samples in native byte order (and writes PNG's big-endian itself).
+    let bytes: Vec<u8> = mm.iter().flat_map(|v| v.to_ne_bytes()).collect();
     let file = std::fs::File::create(path).map_err(|source| SceneError::Io {
         path: path.to_path_buf(),
         source,
