@@ -200,6 +200,15 @@ fn fuzz_localize_request_bytes() {
             request_id: "r1".into(),
             capture_timestamp_ns: 123,
             return_neighbors: true,
+            camera: Some(proto::CameraIntrinsics {
+                fx: 525.0,
+                fy: 525.0,
+                cx: 320.0,
+                cy: 240.0,
+                k1: 0.0,
+                k2: 0.0,
+            }),
+            skip_refinement: false,
         }
         .encode_to_vec(),
         proto::LocalizeRequest {
@@ -225,8 +234,14 @@ fn fuzz_localize_request_bytes() {
         let Some(image) = req.image else {
             return "no image";
         };
-        match posegnn::service::grpc::model_input(image, limits(), pre) {
-            Ok(_) => "model input",
+        match posegnn::service::grpc::model_input(image, limits(), pre, false) {
+            Ok((_, size, _)) => match req.camera {
+                Some(c) => match posegnn::service::grpc::camera_of(&c, size) {
+                    Ok(_) => "model input and camera",
+                    Err(_) => "camera refused",
+                },
+                None => "model input",
+            },
             Err(_) => "refused",
         }
     });

@@ -45,6 +45,8 @@ fn fixture() -> Option<&'static Fixture> {
                 ])
                 .args(["--out", maps.join("kitchen").to_str()?])
                 .args(["--k", "5", "--epochs", "150", "--ensemble", "2", "--quiet"])
+                // The coarse service; the geometric one is `geo_fixture`'s.
+                .args(["--geometry", "none"])
                 .env("POSEGNN_CACHE_DIR", dir.join("cache"))
                 .output()
                 .ok()?;
@@ -669,6 +671,9 @@ async fn a_python_grpcio_client_localizes_an_image() {
         .collect();
     let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
     assert!((norm - 1.0).abs() < 1e-6, "{q:?}");
+    // This map has no geometry: the answer says so and is the coarse pose.
+    assert_eq!(v["refinement"]["status"], "NO_GEOMETRY", "{v}");
+    assert_eq!(v["coarse_position"], v["position"]);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1380,7 +1385,7 @@ async fn a_graph_pose_map_is_served_through_the_same_protocol() {
         .arg("--out")
         .arg(maps.join("cells"))
         .args(["--model", "graph-pose", "--k", "5", "--epochs", "10"])
-        .args(["--graph-batch", "8", "--quiet"])
+        .args(["--graph-batch", "8", "--geometry", "none", "--quiet"])
         .env("POSEGNN_CACHE_DIR", dir.join("cache"))
         .output()
         .unwrap();
@@ -1433,4 +1438,327 @@ async fn a_graph_pose_map_is_served_through_the_same_protocol() {
         String::from_utf8_lossy(&eval.stderr)
     );
     assert!(String::from_utf8_lossy(&eval.stdout).contains("graph-pose"));
+}
+
+/// A map with geometry (the fixture's depth, XFeat) beside a copy of the coarse map marked
+/// format 2, in one maps directory; the server gets both weight files.
+struct GeoFixture {
+    base: &'static Fixture,
+    maps: PathBuf,
+    xfeat: PathBuf,
+}
+
+fn geo_fixture() -> Option<&'static GeoFixture> {
+    static GEO: OnceLock<Option<GeoFixture>> = OnceLock::new();
+    GEO.get_or_init(|| {
+        let base = fixture()?;
+        let xfeat = common::file("weights/xfeat.safetensors")?;
+        let dir = common::scratch("server-geo-fixture");
+        let maps = dir.join("maps");
+        let out = Command::new(env!("CARGO_BIN_EXE_posegnn-train"))
+            .arg("--dataset")
+            .arg(&base.dataset)
+            .arg("--weights")
+            .arg(&base.weights)
+            .arg("--xfeat-weights")
+            .arg(&xfeat)
+            .arg("--out")
+            .arg(maps.join("kitchen"))
+            .args(["--k", "5", "--epochs", "150", "--ensemble", "2", "--quiet"])
+            .env("POSEGNN_CACHE_DIR", dir.join("cache"))
+            .output()
+            .ok()?;
+        assert!(
+            out.status.success(),
+            "training the geometric fixture map failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        // A format-2 map: the coarse map's files under the older version number (format 3
+        // added only the geometry, which it has none of).
+        let old = maps.join("old");
+        copy_map(&base.maps.join("kitchen"), &old);
+        let manifest = old.join(posegnn::map::MANIFEST_FILE);
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+        m["format_version"] = 2.into();
+        std::fs::write(&manifest, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+        Some(GeoFixture { base, maps, xfeat })
+    })
+    .as_ref()
+}
+
+impl GeoFixture {
+    fn start(&self) -> Server {
+        let xfeat = self.xfeat.to_str().unwrap().to_string();
+        Server::start(&self.base.with_maps(&self.maps), &["--weights", &xfeat])
+    }
+}
+
+fn refinement_of(r: &proto::LocalizeResponse) -> &proto::Refinement {
+    r.refinement.as_ref().expect("a refinement block")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refined_answers_over_grpc_equal_the_offline_path() {
+    let Some(g) = geo_fixture() else { return };
+    let server = g.start();
+    let mut client = server.client().await;
+
+    // posegnn-eval's path: the map's own backbone and XFeat on the decoded image, then
+    // Map::localize with refinement.
+    let f = g.base;
+    let frames = test_frames(f);
+    let map = Map::load(&g.maps.join("kitchen"), None).unwrap();
+    let geometry = map.manifest.geometry.clone().expect("a geometric map");
+    let net = backbone::load(map.manifest.backbone, &f.weights).unwrap();
+    let features = extract(net.as_ref(), &frames, None, 8, false).unwrap();
+    let extractor = posegnn::local::Extractor::load(
+        &g.xfeat,
+        posegnn::local::DetectOptions {
+            top_k: geometry.refine.query_keypoints,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let dim = map.index().dim();
+    let mut refined = 0;
+    for (i, frame) in frames.iter().enumerate() {
+        let img = posegnn::image::decode(&std::fs::read(&frame.image).unwrap(), Default::default())
+            .unwrap();
+        let local = extractor.extract(std::slice::from_ref(&img)).unwrap();
+        let want = map
+            .localize(&posegnn::map::Query {
+                features: &features[i * dim..(i + 1) * dim],
+                cells: None,
+                local: Some(&local[0]),
+                camera: None,
+                options: posegnn::map::QueryOptions::refined(),
+            })
+            .unwrap();
+        let mut req = encoded(&frame.image, &format!("geo-{i}"));
+        req.map_id = "kitchen".into();
+        let r = client.localize(req).await.unwrap().into_inner();
+        let rf = refinement_of(&r);
+        assert_close(pose_of(&r), &want.pose, 1e-5, &frame.id);
+        let coarse = r.coarse_pose.as_ref().unwrap();
+        let cp = coarse.position.as_ref().unwrap();
+        let wc = &want.coarse.pose.position;
+        assert!(
+            (cp.x - wc[0]).abs() < 1e-5
+                && (cp.y - wc[1]).abs() < 1e-5
+                && (cp.z - wc[2]).abs() < 1e-5,
+            "coarse {cp:?} vs {wc:?}"
+        );
+        let ev = want.evidence.as_ref().expect("evidence");
+        assert_eq!(rf.matches as usize, ev.matches, "{}", frame.id);
+        assert_eq!(rf.inliers as usize, ev.inliers, "{}", frame.id);
+        assert_eq!(rf.min_inliers as usize, geometry.refine.min_inliers);
+        assert_eq!(rf.images_matched.len(), ev.images.len());
+        match want.status {
+            posegnn::map::Status::Refined => {
+                refined += 1;
+                assert_eq!(rf.status, proto::refinement::Status::Refined as i32);
+                assert!(rf.inliers as usize >= geometry.refine.min_inliers);
+                assert!(rf.reprojection_rms_px > 0.0 && rf.reprojection_rms_px < 8.0);
+                assert!((rf.inlier_ratio - ev.inlier_ratio).abs() < 1e-9);
+            }
+            posegnn::map::Status::Coarse(_) => {
+                assert_ne!(rf.status, proto::refinement::Status::Refined as i32);
+                assert!(!rf.message.is_empty());
+                assert_close(pose_of(&r), &want.coarse.pose, 1e-5, "a coarse answer");
+            }
+        }
+        let t = r.timing.unwrap();
+        assert!(t.keypoints_us > 0 && t.matching_us > 0, "{t:?}");
+        assert!(t.total_us >= t.keypoints_us + t.extract_us, "{t:?}");
+    }
+    // The fixture's test frames sit between its training frames: most verify.
+    assert!(
+        refined * 2 >= frames.len(),
+        "{refined} of {} REFINED",
+        frames.len()
+    );
+
+    // Refinement off: the coarse pose, said so.
+    let mut req = encoded(&frames[0].image, "coarse");
+    req.map_id = "kitchen".into();
+    req.skip_refinement = true;
+    let r = client.localize(req).await.unwrap().into_inner();
+    assert_eq!(
+        refinement_of(&r).status,
+        proto::refinement::Status::NotRequested as i32
+    );
+    assert_eq!(r.pose, r.coarse_pose);
+    let t = r.timing.unwrap();
+    assert_eq!(t.keypoints_us, 0, "no keypoints when refinement is off");
+
+    // GetMap tells the geometry.
+    let m = client
+        .get_map(proto::GetMapRequest {
+            map_id: "kitchen".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(m.has_geometry && m.format_version == 3, "{m:?}");
+    assert_eq!(m.keypoints_per_image as usize, geometry.keypoints_per_image);
+    assert!(
+        m.points_per_image > 100.0 && m.geometry_bytes_per_image > 1000.0,
+        "{m:?}"
+    );
+    assert_eq!(m.points_from, "depth (calibrated)");
+    assert_eq!(m.descriptors, "i8");
+
+    // The new stages are in the stage histogram.
+    let text = http_get(&server.metrics, "/metrics");
+    for stage in ["keypoints", "matching", "pose", "refine_queue"] {
+        assert!(
+            text.contains(&format!("posegnn_stage_seconds_count{{stage=\"{stage}\"}}")),
+            "no {stage} stage in\n{text}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nonsense_intrinsics_are_invalid_argument_and_good_ones_are_used() {
+    let Some(g) = geo_fixture() else { return };
+    let server = g.start();
+    let mut client = server.client().await;
+    let frames = test_frames(g.base);
+    let camera = |fx: f64, fy: f64, cx: f64, cy: f64| proto::CameraIntrinsics {
+        fx,
+        fy,
+        cx,
+        cy,
+        k1: 0.0,
+        k2: 0.0,
+    };
+    for (bad, what) in [
+        (camera(0.0, 525.0, 320.0, 240.0), "zero focal"),
+        (camera(-525.0, 525.0, 320.0, 240.0), "negative focal"),
+        (camera(f64::NAN, 525.0, 320.0, 240.0), "NaN focal"),
+        (
+            camera(525.0, 525.0, 700.0, 240.0),
+            "principal point right of the image",
+        ),
+        (
+            camera(525.0, 525.0, 320.0, -1.0),
+            "principal point above the image",
+        ),
+        (camera(525.0, f64::INFINITY, 320.0, 240.0), "infinite focal"),
+    ] {
+        let mut req = encoded(&frames[0].image, what);
+        req.map_id = "kitchen".into();
+        req.camera = Some(bad);
+        let err = client.localize(req).await.unwrap_err();
+        assert_eq!(
+            err.code(),
+            Code::InvalidArgument,
+            "{what}: {}",
+            err.message()
+        );
+    }
+    let mut req = encoded(&frames[0].image, "k1");
+    req.map_id = "kitchen".into();
+    req.camera = Some(proto::CameraIntrinsics {
+        k1: f64::NAN,
+        ..camera(525.0, 525.0, 320.0, 240.0)
+    });
+    let err = client.localize(req).await.unwrap_err();
+    assert_eq!(
+        err.code(),
+        Code::InvalidArgument,
+        "NaN k1: {}",
+        err.message()
+    );
+
+    // The map's own camera, given explicitly, answers as its default does.
+    let mut req = encoded(&frames[0].image, "default");
+    req.map_id = "kitchen".into();
+    let default = client.localize(req.clone()).await.unwrap().into_inner();
+    // (the fixture's calibration.json: fx = fy = 525, cx = 320, cy = 240)
+    req.camera = Some(camera(525.0, 525.0, 320.0, 240.0));
+    let given = client.localize(req.clone()).await.unwrap().into_inner();
+    assert_eq!(default.pose, given.pose);
+    // A much wrong focal length gives another (worse-supported) pose, so the camera is used.
+    req.camera = Some(camera(300.0, 300.0, 320.0, 240.0));
+    let wrong = client.localize(req).await.unwrap().into_inner();
+    assert_ne!(default.pose, wrong.pose);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_format_2_map_is_answered_coarse_with_its_status() {
+    let Some(g) = geo_fixture() else { return };
+    let server = g.start();
+    let mut client = server.client().await;
+    let frames = test_frames(g.base);
+    let mut req = encoded(&frames[0].image, "old");
+    req.map_id = "old".into();
+    let r = client.localize(req).await.unwrap().into_inner();
+    let rf = refinement_of(&r);
+    assert_eq!(
+        rf.status,
+        proto::refinement::Status::NoGeometry as i32,
+        "{rf:?}"
+    );
+    assert!(rf.message.contains("geometry"), "{}", rf.message);
+    assert_eq!(r.pose, r.coarse_pose);
+    // The same pose as the coarse map's own answer.
+    let map = Map::load(&g.base.maps.join("kitchen"), None).unwrap();
+    let net = backbone::load(map.manifest.backbone, &g.base.weights).unwrap();
+    let features = extract(net.as_ref(), &frames[..1], None, 1, false).unwrap();
+    let want = common::localize_all(&map, &features, None, None).unwrap();
+    assert_close(pose_of(&r), &want[0].pose, 1e-5, "format 2");
+    let m = client
+        .get_map(proto::GetMapRequest {
+            map_id: "old".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!m.has_geometry && m.format_version == 2, "{m:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_python_client_prints_the_refinement() {
+    let Some(g) = geo_fixture() else { return };
+    let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    let has_grpc = Command::new(&python)
+        .args(["-c", "import grpc, grpc_tools"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has_grpc {
+        assert!(
+            !common::in_ci(),
+            "CI=true but {python} lacks grpcio / grpcio-tools"
+        );
+        common::skipped("python grpcio / grpcio-tools not installed");
+        return;
+    }
+    let server = g.start();
+    server.client().await;
+    let frames = test_frames(g.base);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/python/localize.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .args(["--addr", &server.addr, "--map-id", "kitchen", "--image"])
+        .arg(&frames[0].image)
+        .args(["--camera", "525,525,320,240"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python client failed:\n{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let rf = &v["refinement"];
+    let status = rf["status"].as_str().unwrap();
+    assert!(
+        ["REFINED", "TOO_FEW_INLIERS", "TOO_FEW_MATCHES", "NO_POSE"].contains(&status),
+        "{v}"
+    );
+    assert!(rf["matches"].as_u64().unwrap() > 0, "{v}");
+    assert!(v["keypoints_us"].as_u64().unwrap() > 0, "{v}");
 }

@@ -51,6 +51,8 @@ def main():
     parser.add_argument("--map-id", default="")
     parser.add_argument("--request-id", default="python-client")
     parser.add_argument("--timeout", type=float, default=30.0, help="seconds")
+    parser.add_argument("--camera", help="the image's intrinsics as fx,fy,cx,cy (default: the map's)")
+    parser.add_argument("--coarse", action="store_true", help="skip refinement: the coarse pose only")
     args = parser.parse_args()
 
     pb, pb_grpc = load_stubs()
@@ -62,12 +64,18 @@ def main():
             encoded=args.image.read_bytes(),
             request_id=args.request_id,
             capture_timestamp_ns=time.time_ns(),
+            skip_refinement=args.coarse,
         )
+        if args.camera:
+            fx, fy, cx, cy = (float(v) for v in args.camera.split(","))
+            request.camera.CopyFrom(pb.CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy))
         try:
             r = stub.Localize(request, timeout=args.timeout)
         except grpc.RpcError as e:
             sys.exit(f"Localize failed: {e.code().name}: {e.details()}")
     p, q = r.pose.position, r.pose.orientation
+    c = r.coarse_pose.position
+    f = r.refinement
     print(json.dumps({
         "request_id": r.request_id,
         "map_id": r.map_id,
@@ -77,7 +85,20 @@ def main():
         "status": pb.Confidence.Status.Name(r.confidence.status),
         "nearest_distance": r.confidence.nearest_distance,
         "neighbor_spread_m": r.confidence.neighbor_spread_m,
+        "coarse_position": [c.x, c.y, c.z],
+        "refinement": {
+            "status": pb.Refinement.Status.Name(f.status),
+            "message": f.message,
+            "matches": f.matches,
+            "inliers": f.inliers,
+            "inlier_ratio": f.inlier_ratio,
+            "reprojection_rms_px": f.reprojection_rms_px,
+            "images_matched": list(f.images_matched),
+        },
         "total_us": r.timing.total_us,
+        "keypoints_us": r.timing.keypoints_us,
+        "matching_us": r.timing.matching_us,
+        "pose_us": r.timing.pose_us,
     }))
 
 

@@ -13,6 +13,7 @@ use tokio::sync::oneshot;
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
+use super::refiner::{RefineJob, Refiner};
 use crate::backbone::Backbone;
 
 /// How batches form.
@@ -40,6 +41,13 @@ impl Default for BatchConfig {
 pub struct Job {
     /// The backbone input, planar CHW f32.
     pub input: Vec<f32>,
+    /// The image as sent, with the stage that refines its pose: present when the map has
+    /// geometry and the request did not skip refinement.
+    pub refine: Option<(image::RgbImage, Arc<Refiner>)>,
+    /// The query's camera, when the request gave one.
+    pub camera: Option<crate::geometry::Camera>,
+    /// False when the request asked for the coarse pose only.
+    pub refine_requested: bool,
     /// The map to localize in (its backbone is this queue's).
     pub map: Arc<LoadedMap>,
     /// Neighbour count override.
@@ -64,6 +72,10 @@ pub struct Answer {
     pub extract: Duration,
     /// Images in the backbone pass.
     pub batch_size: usize,
+    /// The XFeat pass of the batch the request rode in (zero when not refined).
+    pub keypoints: Duration,
+    /// Waiting in the keypoint queue.
+    pub refine_queue: Duration,
 }
 
 /// The sending side of one backbone's queue.
@@ -159,7 +171,12 @@ fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics:
         match outcome {
             Ok(Ok(answers)) => {
                 for (job, answer) in live.into_iter().zip(answers) {
-                    let _ = job.reply.send(answer);
+                    match answer {
+                        Next::Done(a) => {
+                            let _ = job.reply.send(*a);
+                        }
+                        Next::Refine(handoff) => hand_off(job, handoff, metrics),
+                    }
                 }
             }
             Ok(Err(e)) => {
@@ -185,12 +202,57 @@ fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics:
     }
 }
 
-/// One backbone pass over the batch, then each job's search and graph step.
+/// What becomes of a job after the backbone pass.
+enum Next {
+    /// Answered here (coarse). Boxed: an answer is ~10x the size of a hand-off.
+    Done(Box<Result<Answer, ServeError>>),
+    /// On to the geometric stage with these features.
+    Refine(Handoff),
+}
+
+/// What the geometric stage takes over from the backbone stage.
+struct Handoff {
+    features: Vec<f32>,
+    cells: Option<Vec<f32>>,
+    queue: Duration,
+    extract: Duration,
+    batch_size: usize,
+}
+
+/// Passes a job on to its refiner; a full refiner queue answers RESOURCE_EXHAUSTED at once.
+fn hand_off(job: Job, h: Handoff, metrics: &Metrics) {
+    let Some((image, refiner)) = job.refine else {
+        let _ = job.reply.send(Err(ServeError::Internal(
+            "a refinement without its stage".into(),
+        )));
+        return;
+    };
+    let refine_job = RefineJob {
+        image,
+        features: h.features,
+        cells: h.cells,
+        map: job.map,
+        k: job.k,
+        camera: job.camera,
+        deadline: job.deadline,
+        enqueued: Instant::now(),
+        backbone: (h.queue, h.extract, h.batch_size),
+        reply: job.reply,
+    };
+    if let Err(refused) = refiner.submit(refine_job) {
+        let (e, back) = *refused;
+        metrics.stage("refine_refused", Duration::ZERO);
+        let _ = back.reply.send(Err(e));
+    }
+}
+
+/// One backbone pass over the batch, then each job's search and graph step, or its hand-off
+/// to the geometric stage.
 fn forward(
     backbone: &dyn Backbone,
     jobs: &[Job],
     metrics: &Metrics,
-) -> Result<Vec<Result<Answer, ServeError>>, ServeError> {
+) -> Result<Vec<Next>, ServeError> {
     let start = Instant::now();
     let pre = backbone.preprocess();
     let (h, w) = (pre.height as usize, pre.width as usize);
@@ -237,24 +299,59 @@ fn forward(
         .zip(cells)
         .map(|((job, feature), cells)| {
             let queue = start.saturating_duration_since(job.enqueued);
-            let answer = job.map.map.localize(&crate::map::Query {
-                features: &feature,
-                cells: cells.as_deref(),
-                local: None,
-                camera: None,
-                options: crate::map::QueryOptions {
-                    k: job.k,
-                    ..Default::default()
-                },
-            })?;
-            metrics.stage("search", answer.timings.search);
-            metrics.stage("graph", answer.timings.graph);
-            Ok(Answer {
-                answer,
+            if job.refine.is_some() {
+                return Next::Refine(Handoff {
+                    features: feature,
+                    cells,
+                    queue,
+                    extract,
+                    batch_size: jobs.len(),
+                });
+            }
+            Next::Done(Box::new(coarse(
+                job,
+                &feature,
+                cells.as_deref(),
                 queue,
                 extract,
-                batch_size: jobs.len(),
-            })
+                jobs.len(),
+                metrics,
+            )))
         })
         .collect())
+}
+
+/// The coarse answer of a job that is not refined.
+fn coarse(
+    job: &Job,
+    feature: &[f32],
+    cells: Option<&[f32]>,
+    queue: Duration,
+    extract: Duration,
+    batch_size: usize,
+    metrics: &Metrics,
+) -> Result<Answer, ServeError> {
+    let answer = job.map.map.localize(&crate::map::Query {
+        features: feature,
+        cells,
+        local: None,
+        camera: job.camera,
+        // Without local features this answers NO_GEOMETRY for a map without any, and
+        // NOT_REQUESTED where the request skipped refinement.
+        options: crate::map::QueryOptions {
+            k: job.k,
+            refine: job.refine_requested,
+            settings: None,
+        },
+    })?;
+    metrics.stage("search", answer.timings.search);
+    metrics.stage("graph", answer.timings.graph);
+    Ok(Answer {
+        answer,
+        queue,
+        extract,
+        batch_size,
+        keypoints: Duration::ZERO,
+        refine_queue: Duration::ZERO,
+    })
 }

@@ -19,6 +19,7 @@ use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
 use super::proto;
+use super::refiner::Refiner;
 use crate::image::DecodeLimits;
 use crate::pose::Pose;
 
@@ -55,6 +56,8 @@ pub struct Ready {
     pub failed: BTreeMap<String, String>,
     /// One queue per backbone instance, by [`LoadedMap::backbone`].
     pub batchers: BTreeMap<String, Arc<Batcher>>,
+    /// One keypoint stage per XFeat instance, by [`LoadedMap::local`].
+    pub refiners: BTreeMap<String, Arc<Refiner>>,
 }
 
 struct Inner {
@@ -177,15 +180,36 @@ impl Relocalizer {
             .get(&map.backbone)
             .ok_or_else(|| ServeError::Internal("map without a backbone queue".into()))?;
         let pre = map.map.manifest.preprocess;
-        let input = tokio::task::spawn_blocking(move || model_input(image, limits, pre))
-            .await
-            .map_err(|e| ServeError::Internal(format!("decode task: {e}")))??;
+        // The geometric stage, when the map has one and the request wants it; it needs the
+        // image as sent.
+        let refiner =
+            match (&map.local, req.skip_refinement) {
+                (Some(key), false) => Some(ready.refiners.get(key).cloned().ok_or_else(|| {
+                    ServeError::Internal("map without its keypoint stage".into())
+                })?),
+                _ => None,
+            };
+        let keep = refiner.is_some();
+        let camera_request = req.camera;
+        let (input, image, camera) = tokio::task::spawn_blocking(move || {
+            let (input, size, rgb) = model_input(image, limits, pre, keep)?;
+            let camera = match camera_request {
+                Some(c) => Some(camera_of(&c, size)?),
+                None => None,
+            };
+            Ok::<_, ServeError>((input, rgb, camera))
+        })
+        .await
+        .map_err(|e| ServeError::Internal(format!("decode task: {e}")))??;
         let decode = received.elapsed();
         self.inner.metrics.stage("decode", decode);
 
         let (tx, rx) = oneshot::channel();
         batcher.submit(Job {
             input,
+            refine: image.zip(refiner),
+            camera,
+            refine_requested: !req.skip_refinement,
             map: map.clone(),
             k,
             deadline,
@@ -273,13 +297,19 @@ fn find_map(ready: &Ready, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
         .ok_or_else(|| ServeError::NotFound(format!("no map {id:?} is loaded")))
 }
 
+/// The backbone's input (normalised, resized), the image's size, and the decoded image when kept
+/// for the keypoint stage.
+pub type ModelInput = (Vec<f32>, (u32, u32), Option<image::RgbImage>);
+
 /// A request's image as the backbone's input: decoded within `limits`, resized and normalised
-/// by `pre`. Everything a request's bytes can reach before the model runs.
+/// by `pre`; its size; and (with `keep`) the decoded image for the keypoints. Everything a
+/// request's bytes can reach before the model runs.
 pub fn model_input(
     image: proto::localize_request::Image,
     limits: DecodeLimits,
     pre: crate::image::Preprocess,
-) -> Result<Vec<f32>, ServeError> {
+    keep: bool,
+) -> Result<ModelInput, ServeError> {
     let rgb = match image {
         proto::localize_request::Image::Encoded(bytes) => crate::image::decode(&bytes, limits)?,
         proto::localize_request::Image::Raw(raw) => {
@@ -288,7 +318,30 @@ pub fn model_input(
     };
     let mut input = Vec::new();
     pre.to_chw(&rgb, &mut input)?;
-    Ok(input)
+    let size = rgb.dimensions();
+    Ok((input, size, keep.then_some(rgb)))
+}
+
+/// The request's camera for its image of `(width, height)`, refused where no camera could be
+/// it.
+pub fn camera_of(
+    c: &proto::CameraIntrinsics,
+    (width, height): (u32, u32),
+) -> Result<crate::geometry::Camera, ServeError> {
+    let camera = crate::geometry::Camera {
+        width,
+        height,
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        k1: c.k1,
+        k2: c.k2,
+    };
+    camera
+        .validate()
+        .map_err(|e| ServeError::InvalidArgument(format!("camera: {e}")))?;
+    Ok(camera)
 }
 
 fn vector(v: [f64; 3]) -> proto::Vector3 {
@@ -371,12 +424,72 @@ fn response(
             search_us: micros(answer.answer.timings.search),
             graph_us: micros(answer.answer.timings.graph),
             total_us: micros(total),
+            keypoints_us: micros(answer.keypoints),
+            matching_us: micros(answer.answer.timings.matching),
+            pose_us: micros(answer.answer.timings.pose),
+            refine_queue_us: micros(answer.refine_queue),
         }),
+        coarse_pose: Some(pose(&loc.pose)),
+        refinement: Some(refinement(map, &answer.answer)),
         map_id: map.id.clone(),
         map_version: map.map.version().to_string(),
         request_id,
         capture_timestamp_ns,
         batch_size: answer.batch_size as u32,
+    }
+}
+
+/// The refinement block of an answer.
+fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
+    use crate::map::{Coarse, Status as S};
+    use proto::refinement::Status as P;
+    let (status, message) = match &a.status {
+        S::Refined => (P::Refined, String::new()),
+        S::Coarse(c) => match c {
+            Coarse::NotRequested => (P::NotRequested, "refinement skipped by the request".into()),
+            Coarse::NoGeometry => (
+                P::NoGeometry,
+                "the map has no geometry: coarse pose only".into(),
+            ),
+            Coarse::NoKeypoints => (P::NoKeypoints, "the image gave no keypoints".into()),
+            Coarse::TooFewMatches { matches, need } => (
+                P::TooFewMatches,
+                format!("{matches} matches with the candidate map images, {need} needed"),
+            ),
+            Coarse::TooFewInliers { inliers, need } => (
+                P::TooFewInliers,
+                format!("the pose found has {inliers} inliers, {need} needed"),
+            ),
+            Coarse::NoPose(why) => (P::NoPose, why.clone()),
+        },
+    };
+    let ids = map.map.frame_ids();
+    let ev = a.evidence.as_ref();
+    proto::Refinement {
+        status: status as i32,
+        message,
+        matches: ev.map_or(0, |e| e.matches as u32),
+        inliers: ev.map_or(0, |e| e.inliers as u32),
+        inlier_ratio: ev.map_or(0.0, |e| e.inlier_ratio),
+        reprojection_rms_px: ev.map_or(0.0, |e| e.rms_px),
+        images_matched: ev
+            .map(|e| {
+                e.images
+                    .iter()
+                    .filter_map(|&i| ids.get(i).cloned())
+                    .collect()
+            })
+            .unwrap_or_default(),
+        min_inliers: map
+            .map
+            .manifest
+            .geometry
+            .as_ref()
+            .map_or(0, |g| g.refine.min_inliers as u32),
+        unverified_pose: match (&a.status, ev.and_then(|e| e.pose)) {
+            (S::Coarse(Coarse::TooFewInliers { .. }), Some(p)) => Some(pose(&p)),
+            _ => None,
+        },
     }
 }
 
@@ -387,6 +500,9 @@ fn metrics_of(m: &crate::metrics::Metrics) -> proto::Metrics {
         median_rotation_deg: m.median_rotation_deg,
         mean_translation_m: m.mean_translation_m,
         mean_rotation_deg: m.mean_rotation_deg,
+        within_5cm_5deg: m.within_5cm_5deg,
+        within_10cm_10deg: m.within_10cm_10deg,
+        within_2cm_2deg: m.within_2cm_2deg,
     }
 }
 
@@ -394,6 +510,7 @@ fn metrics_of(m: &crate::metrics::Metrics) -> proto::Metrics {
 pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
     let man = &m.map.manifest;
     let t = &man.training;
+    let geo = man.geometry.as_ref();
     proto::MapInfo {
         map_id: m.id.clone(),
         map_version: m.map.version().to_string(),
@@ -416,6 +533,30 @@ pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
             .map(|v| metrics_of(&v.baselines.nearest_neighbor)),
         search: m.map.search_kind().to_string(),
         library_version: man.library_version.clone(),
+        format_version: man.format_version,
+        has_geometry: m.map.points().is_some(),
+        keypoints_per_image: geo.map_or(0, |g| g.keypoints_per_image as u32),
+        points_per_image: geo.map_or(0.0, |g| g.stats.points_per_image),
+        geometry_bytes_per_image: geo.map_or(0.0, |g| g.stats.bytes_per_image),
+        points_from: geo
+            .map(|g| match g.source {
+                crate::map::points::PointSource::Depth { model } => match model {
+                    crate::dataset::depth::DepthModel::Calibrated => "depth (calibrated)",
+                    crate::dataset::depth::DepthModel::Registered => "depth (registered)",
+                },
+                crate::map::points::PointSource::Triangulated => "triangulated",
+            })
+            .unwrap_or_default()
+            .to_string(),
+        descriptors: geo
+            .map(|g| format!("{:?}", g.descriptors).to_lowercase())
+            .unwrap_or_default(),
+        min_inliers: geo.map_or(0, |g| g.refine.min_inliers as u32),
+        validation_refined: man
+            .validation
+            .as_ref()
+            .and_then(|v| v.refined.as_ref())
+            .map(|r| metrics_of(&r.answer)),
     }
 }
 

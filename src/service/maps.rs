@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use sha2::{Digest, Sha256};
 
-use crate::backbone::{self, Backbone, BackboneKind};
+use crate::backbone::{self, Backbone};
 use crate::index::{HnswParams, Precision};
 use crate::map::{MANIFEST_FILE, Map, MapError};
 use crate::weights;
@@ -22,6 +22,8 @@ pub struct LoadedMap {
     pub map: Map,
     /// Which backbone queue serves it: the key of its backbone and weights.
     pub backbone: String,
+    /// Which keypoint stage refines its answers (a map with geometry): `xfeat@<SHA-256>`.
+    pub local: Option<String>,
     /// SHA-256 of the manifest file it was loaded from: a reload keeps the map when it is
     /// unchanged (the manifest records the tensor file's checksum, so it changes with it).
     pub manifest_sha256: String,
@@ -52,6 +54,16 @@ pub struct BackboneInstance {
     pub network: Box<dyn Backbone>,
 }
 
+/// One distinct XFeat network, for the maps with geometry.
+pub struct LocalInstance {
+    /// The key maps refer to it by: `xfeat@<weights SHA-256>`.
+    pub key: String,
+    /// A short name for threads and metrics.
+    pub name: String,
+    /// The network and its detection settings.
+    pub extractor: crate::local::Extractor,
+}
+
 /// What happened to one map in a load or reload.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Outcome {
@@ -80,6 +92,8 @@ pub struct Loaded {
     pub failed: BTreeMap<String, String>,
     /// Backbones this load had to create (those of `previous` are not repeated).
     pub backbones: Vec<BackboneInstance>,
+    /// XFeat networks this load had to create.
+    pub locals: Vec<LocalInstance>,
     /// What happened to each map id, sorted by id.
     pub outcomes: Vec<(String, Outcome)>,
 }
@@ -90,6 +104,8 @@ pub struct Previous<'a> {
     pub maps: &'a BTreeMap<String, Arc<LoadedMap>>,
     /// Keys of the backbones already running.
     pub backbones: BTreeSet<String>,
+    /// Keys of the keypoint stages already running.
+    pub locals: BTreeSet<String>,
 }
 
 /// Why a map (or every map) could not be loaded. One bad map does not stop the others; the
@@ -122,8 +138,8 @@ pub enum LoadError {
     NoWeights {
         /// The map id.
         id: String,
-        /// Its backbone.
-        backbone: BackboneKind,
+        /// Its network (a backbone, or xfeat for a map with geometry).
+        backbone: weights::Network,
         /// The hash the map records.
         sha256: String,
         /// Where we looked.
@@ -132,9 +148,18 @@ pub enum LoadError {
     /// Loading a backbone failed.
     #[error(transparent)]
     Backbone(#[from] backbone::BackboneError),
+    /// Loading XFeat failed (boxed: the error is large and rare).
+    #[error(transparent)]
+    Local(Box<crate::local::LocalError>),
     /// Hashing a weights file failed.
     #[error(transparent)]
     Weights(#[from] weights::WeightsError),
+}
+
+impl From<crate::local::LocalError> for LoadError {
+    fn from(e: crate::local::LocalError) -> Self {
+        Self::Local(Box::new(e))
+    }
 }
 
 /// Map directories: `dir` itself when it holds a manifest, else its sub-directories that do.
@@ -192,7 +217,7 @@ impl<'a> WeightFinder<'a> {
 
     /// The file with these weights: the backbone's usual file name first, then the others.
     /// Hashing is lazy, so a directory of several backbones costs only what the maps need.
-    fn find(&mut self, kind: BackboneKind, sha256: &str) -> Result<Option<PathBuf>, LoadError> {
+    fn find(&mut self, kind: weights::Network, sha256: &str) -> Result<Option<PathBuf>, LoadError> {
         let preferred = self.opts.weights_dir.join(weights::file_name(kind));
         for c in std::iter::once(&preferred).chain(&self.candidates) {
             if !c.is_file() {
@@ -231,6 +256,7 @@ pub fn load(
 ) -> Result<Loaded, LoadError> {
     let mut finder = WeightFinder::new(opts);
     let mut backbones: Vec<BackboneInstance> = Vec::new();
+    let mut locals: Vec<LocalInstance> = Vec::new();
     let mut maps = BTreeMap::new();
     let mut failed = BTreeMap::new();
     let mut outcomes = Vec::new();
@@ -258,10 +284,11 @@ pub fn load(
             let running = previous.is_some_and(|p| p.backbones.contains(&key))
                 || backbones.iter().any(|b| b.key == key);
             if !running {
-                let Some(file) = finder.find(manifest.backbone, &manifest.weights_sha256)? else {
+                let Some(file) = finder.find(manifest.backbone.into(), &manifest.weights_sha256)?
+                else {
                     return Err(LoadError::NoWeights {
                         id: id.clone(),
-                        backbone: manifest.backbone,
+                        backbone: manifest.backbone.into(),
                         sha256: manifest.weights_sha256,
                         dir: opts.weights_dir.clone(),
                     });
@@ -279,6 +306,44 @@ pub fn load(
                     network,
                 });
             }
+            let local = match &manifest.geometry {
+                None => None,
+                Some(g) => {
+                    let key = format!("xfeat@{}", g.xfeat_sha256);
+                    let running = previous.is_some_and(|p| p.locals.contains(&key))
+                        || locals.iter().any(|l| l.key == key);
+                    if !running {
+                        let Some(file) = finder.find(weights::Network::XFeat, &g.xfeat_sha256)?
+                        else {
+                            return Err(LoadError::NoWeights {
+                                id: id.clone(),
+                                backbone: weights::Network::XFeat,
+                                sha256: g.xfeat_sha256.clone(),
+                                dir: opts.weights_dir.clone(),
+                            });
+                        };
+                        tracing::info!(weights = %file.display(), "loading xfeat");
+                        let extractor = crate::local::Extractor::load(&file, Default::default())?;
+                        // One pass at the map's image size, so the first client does not pay
+                        // for first-touch allocations.
+                        let grey = image::RgbImage::from_pixel(
+                            g.camera.width.max(32),
+                            g.camera.height.max(32),
+                            image::Rgb([128, 128, 128]),
+                        );
+                        extractor.extract(std::slice::from_ref(&grey))?;
+                        locals.push(LocalInstance {
+                            name: format!(
+                                "xfeat@{}",
+                                &g.xfeat_sha256[..8.min(g.xfeat_sha256.len())]
+                            ),
+                            key: key.clone(),
+                            extractor,
+                        });
+                    }
+                    Some(key)
+                }
+            };
             let mut map = Map::load(path, Some(&manifest.weights_sha256)).map_err(wrap)?;
             map.store_features(opts.precision);
             if map.len() > opts.hnsw_threshold {
@@ -297,6 +362,7 @@ pub fn load(
                 id: id.clone(),
                 map,
                 backbone: key,
+                local,
                 manifest_sha256,
             })
         };
@@ -342,12 +408,14 @@ pub fn load(
     {
         return Err(e);
     }
-    // Backbones loaded only for maps that then failed are not kept running.
+    // Networks loaded only for maps that then failed are not kept running.
     backbones.retain(|b| maps.values().any(|m| m.backbone == b.key));
+    locals.retain(|l| maps.values().any(|m| m.local.as_ref() == Some(&l.key)));
     Ok(Loaded {
         maps,
         failed,
         backbones,
+        locals,
         outcomes,
     })
 }

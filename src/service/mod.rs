@@ -8,6 +8,7 @@ pub mod error;
 pub mod grpc;
 pub mod maps;
 pub mod metrics;
+pub mod refiner;
 pub mod reload;
 pub mod tls;
 

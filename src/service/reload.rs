@@ -15,6 +15,7 @@ use super::grpc::{Ready, Relocalizer};
 use super::maps::{self, LoadError, LoadOptions, Loaded, Outcome, Previous};
 use super::metrics::Metrics;
 use super::proto;
+use super::refiner::Refiner;
 
 /// Loads the maps into a [`Relocalizer`]; reloads run one at a time.
 pub struct Reloader {
@@ -67,6 +68,7 @@ impl Reloader {
             let previous = Previous {
                 maps: &current.maps,
                 backbones: current.batchers.keys().cloned().collect::<BTreeSet<_>>(),
+                locals: current.refiners.keys().cloned().collect::<BTreeSet<_>>(),
             };
             let loaded = maps::load(&dir, &opts, Some(&previous)).map_err(|e| match e {
                 LoadError::Io { .. } | LoadError::NoMaps(_) => {
@@ -120,6 +122,11 @@ fn assemble(
         let queue = Batcher::spawn(&b.name, b.network, batch, metrics.clone())?;
         batchers.insert(b.key, Arc::new(queue));
     }
+    let mut refiners = BTreeMap::new();
+    for l in loaded.locals {
+        let queue = Refiner::spawn(&l.name, l.extractor, batch, metrics.clone())?;
+        refiners.insert(l.key, Arc::new(queue));
+    }
     if let Some(previous) = previous {
         for m in loaded.maps.values() {
             if !batchers.contains_key(&m.backbone)
@@ -127,12 +134,19 @@ fn assemble(
             {
                 batchers.insert(m.backbone.clone(), queue.clone());
             }
+            if let Some(key) = &m.local
+                && !refiners.contains_key(key)
+                && let Some(queue) = previous.refiners.get(key)
+            {
+                refiners.insert(key.clone(), queue.clone());
+            }
         }
     }
     Ok(Ready {
         maps: loaded.maps,
         failed: loaded.failed,
         batchers,
+        refiners,
     })
 }
 
