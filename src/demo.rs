@@ -1,6 +1,7 @@
-//! The main job on the built-in default: fetch the backbone weights, generate the synthetic demo
-//! scene, train a map on it, serve it with `posegnn-server`'s code on a local port, localize the
-//! scene's test sequence through gRPC like any client would, report the errors, and stop.
+//! The main job on the built-in default: fetch the backbone and XFeat weights, generate the
+//! synthetic demo scene (colour, exact depth, poses), train a geometric map on it, serve it with
+//! `posegnn-server`'s code on a local port, localize the scene's test sequence through gRPC like
+//! any client would, report the refined, coarse (GNN) and retrieval errors, and stop.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -30,6 +31,8 @@ pub struct DemoOptions {
     pub weights_dir: PathBuf,
     /// An EfficientNet-Lite0 weights file to use instead of looking in `weights_dir`.
     pub weights: Option<PathBuf>,
+    /// An XFeat weights file to use instead of looking in `weights_dir`.
+    pub xfeat: Option<PathBuf>,
     /// The synthetic scene.
     pub scene: SceneConfig,
     /// Neighbours per node.
@@ -48,6 +51,7 @@ impl Default for DemoOptions {
             dir: PathBuf::from("models/demo"),
             weights_dir: weights::default_dir(),
             weights: None,
+            xfeat: None,
             scene: SceneConfig::default(),
             k: 10,
             epochs: 400,
@@ -114,8 +118,14 @@ pub struct DemoReport {
     pub train_images: usize,
     /// Test images localized.
     pub test_images: usize,
-    /// The service's answers (the GNN) against ground truth.
+    /// The service's answers (refined where verified, else the GNN's) against ground truth.
     pub served: Metrics,
+    /// The coarse answers (the GNN) the service returned beside them.
+    pub coarse: Metrics,
+    /// The REFINED answers alone.
+    pub refined_only: Metrics,
+    /// Share of answers that are REFINED.
+    pub share_refined: f64,
     /// The nearest training image's pose (from the neighbours the service returned).
     pub nearest_neighbor: Metrics,
     /// Median Localize round trip at the client, milliseconds.
@@ -138,6 +148,10 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     let weights_file = match &opts.weights {
         Some(file) => file.clone(),
         None => weights::fetch(backbone, &opts.weights_dir, &opts.fetch)?,
+    };
+    let xfeat_file = match &opts.xfeat {
+        Some(file) => file.clone(),
+        None => weights::fetch(weights::Network::XFeat, &opts.weights_dir, &opts.fetch)?,
     };
     seconds.insert("weights", t.elapsed().as_secs_f64());
 
@@ -165,7 +179,8 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         cache_dir: Some(opts.dir.join("cache")),
         batch_size: 8,
         progress: opts.progress,
-        geometry: None,
+        // The renderer writes exact depth and its calibration: points from depth.
+        geometry: Some(crate::train::GeometryOptions::new(xfeat_file.clone())),
     })
     .map_err(Box::new)?;
     built.map.save(&map_dir)?;
@@ -183,7 +198,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     let config = ServerConfig {
         maps: maps_dir,
         load: LoadOptions {
-            weights: vec![weights_file],
+            weights: vec![weights_file, xfeat_file],
             weights_dir: opts.weights_dir.clone(),
             hnsw_threshold: 20_000,
             hnsw: HnswParams::default(),
@@ -200,8 +215,15 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         tls: None,
         reload_on_sighup: false,
     };
-    let (served, nearest, mut rpc_ms, startup_s, localize_s) =
-        runtime.block_on(serve_and_localize(config, &split.test, &train_poses))?;
+    let Served {
+        served,
+        coarse,
+        refined,
+        nearest,
+        mut rpc_ms,
+        startup_s,
+        localize_s,
+    } = runtime.block_on(serve_and_localize(config, &split.test, &train_poses))?;
     seconds.insert("serve", startup_s);
     seconds.insert("localize", localize_s);
 
@@ -210,8 +232,19 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     crate::eval::plot(
         &plot,
         &truth,
-        &[("posegnn (gRPC)", &served), ("nearest neighbour", &nearest)],
+        &[
+            ("posegnn (gRPC, refined)", &served),
+            ("coarse (GNN)", &coarse),
+            ("nearest neighbour", &nearest),
+        ],
     )?;
+    let (refined_poses, refined_truth): (Vec<Pose>, Vec<Pose>) = served
+        .iter()
+        .zip(&truth)
+        .zip(&refined)
+        .filter(|(_, r)| **r)
+        .map(|((p, t), _)| (*p, *t))
+        .unzip();
     let report_json = opts.dir.join("report.json");
     let report = DemoReport {
         scene_dir,
@@ -221,6 +254,9 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         train_images,
         test_images: truth.len(),
         served: Metrics::new(&served, &truth),
+        coarse: Metrics::new(&coarse, &truth),
+        refined_only: Metrics::new(&refined_poses, &refined_truth),
+        share_refined: refined.iter().filter(|r| **r).count() as f64 / truth.len().max(1) as f64,
         nearest_neighbor: Metrics::new(&nearest, &truth),
         median_rpc_ms: crate::metrics::median(&mut rpc_ms),
         seconds,
@@ -259,7 +295,16 @@ fn ensure_scene(dir: &Path, config: &SceneConfig, progress: bool) -> Result<(), 
     Ok(())
 }
 
-type Served = (Vec<Pose>, Vec<Pose>, Vec<f64>, f64, f64);
+/// What came back over gRPC, per test frame.
+struct Served {
+    served: Vec<Pose>,
+    coarse: Vec<Pose>,
+    refined: Vec<bool>,
+    nearest: Vec<Pose>,
+    rpc_ms: Vec<f64>,
+    startup_s: f64,
+    localize_s: f64,
+}
 
 /// Starts the server on a free local port, waits for SERVING, sends every test frame as an
 /// encoded PNG, and stops the server gracefully.
@@ -289,7 +334,8 @@ async fn serve_and_localize(
 
     let t = Instant::now();
     let mut client = RelocalizerClient::new(channel);
-    let (mut served, mut nearest, mut rpc_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut served, mut coarse, mut refined) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut nearest, mut rpc_ms) = (Vec::new(), Vec::new());
     for frame in test {
         let bytes = std::fs::read(&frame.image).map_err(|source| DemoError::Io {
             path: frame.image.clone(),
@@ -311,14 +357,21 @@ async fn serve_and_localize(
             .into_inner();
         rpc_ms.push(sent.elapsed().as_secs_f64() * 1e3);
         let bad = |what: &str| DemoError::Server(format!("{}: {what}", frame.id));
-        let pose = answer.pose.ok_or_else(|| bad("answer without a pose"))?;
-        let (p, q) = (
-            pose.position.ok_or_else(|| bad("no position"))?,
-            pose.orientation.ok_or_else(|| bad("no orientation"))?,
-        );
-        served.push(
+        let pose_of = |pose: Option<proto::Pose>| -> Result<Pose, DemoError> {
+            let pose = pose.ok_or_else(|| bad("answer without a pose"))?;
+            let (p, q) = (
+                pose.position.ok_or_else(|| bad("no position"))?,
+                pose.orientation.ok_or_else(|| bad("no orientation"))?,
+            );
             Pose::new([p.x, p.y, p.z], [q.w, q.x, q.y, q.z])
-                .map_err(|e| bad(&format!("invalid pose: {e}")))?,
+                .map_err(|e| bad(&format!("invalid pose: {e}")))
+        };
+        served.push(pose_of(answer.pose)?);
+        coarse.push(pose_of(answer.coarse_pose)?);
+        refined.push(
+            answer
+                .refinement
+                .is_some_and(|r| r.status == proto::refinement::Status::Refined as i32),
         );
         let first = answer
             .neighbors
@@ -333,7 +386,15 @@ async fn serve_and_localize(
         .await
         .map_err(|e| server_err(&e))?
         .map_err(|e| server_err(&e))?;
-    Ok((served, nearest, rpc_ms, startup_s, localize_s))
+    Ok(Served {
+        served,
+        coarse,
+        refined,
+        nearest,
+        rpc_ms,
+        startup_s,
+        localize_s,
+    })
 }
 
 /// Polls grpc.health.v1 until the relocalizer is SERVING (the maps load and warm up first).

@@ -458,8 +458,8 @@ impl GeometryOptions {
         Self {
             points: PointsFrom::Auto,
             xfeat_weights,
-            keypoints: 4096,
-            descriptors: crate::map::points::DescriptorPrecision::F16,
+            keypoints: 1536,
+            descriptors: crate::map::points::DescriptorPrecision::I8,
             refine: crate::map::RefineSettings::default(),
             query_keypoints: 4096,
             triangulation: Default::default(),

@@ -345,9 +345,10 @@ fn training_is_reproducible_for_a_seed() {
 
 #[test]
 fn train_and_eval_binaries_on_the_fixture() {
-    let (Some(dataset), Some(weights)) = (
+    let (Some(dataset), Some(weights), Some(xfeat)) = (
         common::file("data/fixtures/redkitchen-40"),
         common::file("weights/efficientnet_lite0.safetensors"),
+        common::file("weights/xfeat.safetensors"),
     ) else {
         return;
     };
@@ -386,6 +387,8 @@ fn train_and_eval_binaries_on_the_fixture() {
             "150",
             "--ensemble",
             "2",
+            "--xfeat-weights",
+            xfeat.to_str().unwrap(),
             "--quiet",
         ],
     );
@@ -403,6 +406,8 @@ fn train_and_eval_binaries_on_the_fixture() {
         json.to_str().unwrap(),
         "--plot",
         plot.to_str().unwrap(),
+        "--xfeat-weights",
+        xfeat.to_str().unwrap(),
         "--quiet",
     ];
     let out = run(env!("CARGO_BIN_EXE_posegnn-eval"), &args);
@@ -425,6 +430,23 @@ fn train_and_eval_binaries_on_the_fixture() {
             assert!(v.is_finite() && v >= 0.0, "{key} = {v}");
         }
     }
+    // The map has geometry (the fixture has depth): the served answers are refined where the
+    // evidence allows, reported beside the coarse GNN's.
+    let refined = &report["refined"];
+    assert!(refined.is_object(), "no refined block: {report}");
+    let share = refined["share_refined"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share), "{share}");
+    let statuses: u64 = refined["statuses"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(statuses, 10, "{refined}");
+    for key in ["median_translation_m", "within_5cm_5deg", "within_2cm_2deg"] {
+        let v = refined["answer"][key].as_f64().unwrap();
+        assert!(v.is_finite() && v >= 0.0, "{key} = {v}");
+    }
     assert!(
         std::fs::metadata(&plot).unwrap().len() > 10_000,
         "the plot is empty"
@@ -432,6 +454,13 @@ fn train_and_eval_binaries_on_the_fixture() {
     let sha = posegnn::weights::sha256_file(&weights).unwrap();
     let loaded = Map::load(&map, Some(&sha)).unwrap();
     assert_eq!(loaded.len(), 30);
+    let points = loaded.points().expect("a geometric map");
+    assert_eq!(points.images(), 30);
+    assert!(
+        points.stats().points_per_image > 100.0,
+        "{:?}",
+        points.stats()
+    );
     // The second run finds every feature in the cache.
     assert!(std::fs::read_dir(dir.join("cache")).unwrap().count() == 1);
 }

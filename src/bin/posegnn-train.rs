@@ -109,11 +109,13 @@ struct Args {
     /// if absent).
     #[arg(long)]
     xfeat_weights: Option<PathBuf>,
-    /// XFeat keypoints per training image.
-    #[arg(long, default_value_t = 4096)]
+    /// XFeat keypoints detected per training image (those with a 3-D point are stored: with
+    /// int8 descriptors 93 KB per image on redkitchen at 1536, 755 KB at 4096 and f32, within
+    /// 5 points of its accuracy; docs/refine-study.md).
+    #[arg(long, default_value_t = 1536)]
     keypoints: usize,
     /// Descriptor storage: f32, f16 or i8.
-    #[arg(long, default_value = "f16")]
+    #[arg(long, default_value = "i8")]
     descriptors: String,
     /// The images' camera as fx,fy,cx,cy (pixels), for a scene without calibration.json.
     #[arg(long)]

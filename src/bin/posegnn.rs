@@ -1,6 +1,7 @@
 //! `posegnn`: the main job on the built-in default (`cargo run --release`). Fetches the backbone
-//! weights, renders the synthetic demo scene, trains a map, serves it over gRPC on a local port,
-//! localizes the demo test sequence through the service, prints the errors and stops.
+//! and XFeat weights, renders the synthetic demo scene, trains a geometric map, serves it over
+//! gRPC on a local port, localizes the demo test sequence through the service, prints the
+//! refined, coarse and retrieval errors and stops.
 
 use std::path::PathBuf;
 
@@ -119,6 +120,12 @@ fn main() -> Result<()> {
         report.train_images, report.test_images
     );
     println!("  posegnn over gRPC:  {}", m(&report.served));
+    println!(
+        "    REFINED {:.0} % of answers, those: {}",
+        100.0 * report.share_refined,
+        m(&report.refined_only)
+    );
+    println!("  coarse (the GNN):   {}", m(&report.coarse));
     println!("  nearest neighbour:  {}", m(&report.nearest_neighbor));
     println!(
         "  median Localize round trip: {:.1} ms",

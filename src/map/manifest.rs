@@ -210,13 +210,17 @@ pub struct RefineSettings {
 }
 
 impl Default for RefineSettings {
+    /// The settings chosen on the redkitchen validation block (docs/refine-study.md): the
+    /// nearest training image by global features alone (the images nearest the coarse pose
+    /// added nothing for 4x the time), every mutual match, a 4 px threshold, 4096 query
+    /// keypoints, and the REFINED rule of the study's threshold table.
     fn default() -> Self {
         Self {
             candidates: 1,
             pose_candidates: 0,
             min_similarity: -1.0,
-            threshold_px: 8.0,
-            min_inliers: 30,
+            threshold_px: 4.0,
+            min_inliers: 120,
             query_keypoints: 4096,
         }
     }
