@@ -1,0 +1,678 @@
+//! The geometric stage's study on the 7-Scenes development split: what to store in the map
+//! (keypoints per image, descriptor precision, the depth model) and how to refine a query
+//! (candidates by global features and by the coarse pose, minimum similarity, RANSAC
+//! threshold, query keypoints, the REFINED threshold), every choice made on the validation
+//! block (training frames 480-599, map from 0-479); then the chosen settings once on the test
+//! split with a map of all 600 training frames.
+//!
+//! ```text
+//! cargo run --release --example refine_study -- --dataset ../shared/data/7scenes/redkitchen \
+//!     --out docs/refine-study
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use posegnn::backbone::BackboneKind;
+use posegnn::dataset::depth::{Calibration, DepthModel, read_depth_png};
+use posegnn::dataset::features::extract_local;
+use posegnn::dataset::seven_scenes::SplitFiles;
+use posegnn::eval::{EvalQueries, evaluate};
+use posegnn::local::{DetectOptions, Extractor, LocalFeatures};
+use posegnn::map::points::{DescriptorPrecision, MapPoints, PointSource};
+use posegnn::map::{GeometrySpec, Map, RefineSettings, TrainConfig};
+use posegnn::metrics::{Metrics, RefinedReport, quantile};
+use posegnn::pose::Pose;
+use posegnn::train::{Family, MapOptions, build_map};
+use serde::Serialize;
+
+#[derive(Parser)]
+struct Args {
+    /// The scene (7-Scenes layout) with split-train.txt / split-test.txt and calibration.json.
+    #[arg(long, default_value = "../shared/data/7scenes/redkitchen")]
+    dataset: PathBuf,
+    /// Directory with efficientnet_lite0.safetensors and xfeat.safetensors.
+    #[arg(long, default_value = "../shared/weights")]
+    weights_dir: PathBuf,
+    /// Where results.json and tables.md go.
+    #[arg(long, default_value = "docs/refine-study")]
+    out: PathBuf,
+    /// Only these parts (comma-separated: store, candidates, threshold, final); all by default.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// The chosen settings, as `key=value,...` over the defaults, for the threshold and final
+    /// parts (otherwise the candidates part's best by 5 cm / 5 deg).
+    #[arg(long)]
+    settings: Option<String>,
+    /// Keypoints per training image of the map the candidates, threshold and final parts use.
+    #[arg(long, default_value_t = 4096)]
+    keypoints: usize,
+    /// Descriptor storage of that map: f32, f16 or i8.
+    #[arg(long, default_value = "i8")]
+    descriptors: String,
+    /// The candidates part's settings instead of its grid: `key=value,...` per setting,
+    /// settings separated by `;`.
+    #[arg(long)]
+    grid: Option<String>,
+    /// A harder validation: leave out of the validation map every training frame whose
+    /// camera is within this many metres of a validation frame's (0.3 m brings the
+    /// validation queries' median distance to the nearest map camera, 0.24 m with all
+    /// frames, to 0.33 m; the test split's is 0.35 m).
+    #[arg(long, default_value_t = 0.0)]
+    hard_validation: f64,
+}
+
+/// One evaluated configuration.
+#[derive(Debug, Clone, Serialize)]
+struct Row {
+    part: String,
+    setting: String,
+    on: String,
+    answer: Metrics,
+    refined_only: Metrics,
+    share_refined: f64,
+    refined_p95_translation_m: f64,
+    median_inliers: f64,
+    median_matches: f64,
+    bytes_per_image: f64,
+    /// Mean matching + pose time per query, milliseconds.
+    ms_per_query: f64,
+}
+
+fn row(part: &str, setting: &str, on: &str, r: &RefinedReport, bytes: f64, ms: f64) -> Row {
+    Row {
+        part: part.into(),
+        setting: setting.into(),
+        on: on.into(),
+        answer: r.answer,
+        refined_only: r.refined_only,
+        share_refined: r.share_refined,
+        refined_p95_translation_m: r.refined_p95_translation_m,
+        median_inliers: r.median_inliers,
+        median_matches: r.median_matches,
+        bytes_per_image: bytes,
+        ms_per_query: ms,
+    }
+}
+
+fn print_row(r: &Row) {
+    let m = &r.answer;
+    println!(
+        "| {} | {} | {:.1} | {:.2} | {:.1} | {:.1} | {:.1} | {:.0} | {:.0} | {:.0} | {:.1} |",
+        r.part,
+        r.setting,
+        100.0 * m.median_translation_m,
+        m.median_rotation_deg,
+        100.0 * m.within_2cm_2deg,
+        100.0 * m.within_5cm_5deg,
+        100.0 * m.within_10cm_10deg,
+        100.0 * r.share_refined,
+        r.median_inliers,
+        r.bytes_per_image / 1024.0,
+        r.ms_per_query
+    );
+}
+
+/// A block of frames: a map built from `train`, queries from `queries`.
+struct Block {
+    map: Map,
+    train: Vec<posegnn::dataset::Frame>,
+    queries: Vec<posegnn::dataset::Frame>,
+    query_features: Vec<f32>,
+    train_local: Vec<LocalFeatures>,
+    query_local: Vec<LocalFeatures>,
+}
+
+fn truncated(f: &[LocalFeatures], n: usize) -> Vec<LocalFeatures> {
+    f.iter()
+        .map(|x| {
+            let k = x.len().min(n);
+            LocalFeatures {
+                keypoints: x.keypoints[..k].to_vec(),
+                scores: x.scores[..k].to_vec(),
+                descriptors: x.descriptors[..k * 64].to_vec(),
+                image_size: x.image_size,
+            }
+        })
+        .collect()
+}
+
+fn points(
+    b: &Block,
+    n: usize,
+    precision: DescriptorPrecision,
+    model: DepthModel,
+    calib: &Calibration,
+) -> Result<MapPoints> {
+    let local = truncated(&b.train_local, n);
+    let poses: Vec<Pose> = b.train.iter().map(|f| f.pose).collect();
+    let mut depth = |i: usize| {
+        b.train[i]
+            .depth
+            .as_ref()
+            .map(|p| read_depth_png(p, &[0, 65535]))
+            .transpose()
+    };
+    MapPoints::from_depth(&local, &poses, &mut depth, calib, model, precision)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+fn attach(
+    map: &mut Map,
+    p: MapPoints,
+    n: usize,
+    precision: DescriptorPrecision,
+    model: DepthModel,
+    xfeat_sha: &str,
+) -> Result<f64> {
+    let stats = p.stats();
+    let spec = GeometrySpec {
+        source: PointSource::Depth { model },
+        keypoints_per_image: n,
+        descriptors: precision,
+        xfeat_sha256: xfeat_sha.to_string(),
+        camera: p.camera,
+        camera_to_pose: p.camera_to_pose.to_matrix(),
+        refine: RefineSettings::default(),
+        stats,
+    };
+    map.set_points(p, spec)?;
+    Ok(stats.bytes_per_image)
+}
+
+/// Evaluates `b.map` (with its current points) on the block's queries under `s`.
+fn run(b: &Block, s: RefineSettings) -> Result<(RefinedReport, f64, Vec<posegnn::map::Answer>)> {
+    let local = truncated(&b.query_local, s.query_keypoints);
+    let truth: Vec<Pose> = b.queries.iter().map(|f| f.pose).collect();
+    let q = EvalQueries {
+        local: Some(&local),
+        settings: Some(s),
+        ..EvalQueries::coarse(&b.query_features, None)
+    };
+    let ev = evaluate(&b.map, &q, &truth)?;
+    let ms = ev
+        .answers
+        .iter()
+        .map(|a| (a.timings.matching + a.timings.pose).as_secs_f64() * 1e3)
+        .sum::<f64>()
+        / ev.answers.len().max(1) as f64;
+    let report = ev.report.refined.context("no refined report")?;
+    Ok((report, ms, ev.answers))
+}
+
+/// The poses RANSAC finds for each query against `per_query` training images far from it
+/// (0.75 m or 45 degrees at least, chosen by a seeded draw): harder cases than the block's own
+/// candidates, some right and many wrong. Their inliers and (translation, rotation) errors.
+fn hard_cases(
+    b: &Block,
+    s: &RefineSettings,
+    per_query: usize,
+) -> Result<Vec<(usize, f64, f64, usize)>> {
+    use posegnn::geometry::ransac::{RansacOptions, estimate_pose};
+    use posegnn::geometry::refine::RefineOptions;
+    use rand::{Rng, SeedableRng};
+    let points = b.map.points().context("no points")?;
+    let local = truncated(&b.query_local, s.query_keypoints);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let mut out = Vec::new();
+    let mut scratch = Vec::new();
+    for (q, f) in b.queries.iter().zip(&local) {
+        let far: Vec<usize> = b
+            .train
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| {
+                t.pose.translation_error(&q.pose) > 0.75
+                    || t.pose.rotation_error_deg(&q.pose) > 45.0
+            })
+            .map(|(i, _)| i)
+            .collect();
+        if far.is_empty() {
+            continue;
+        }
+        let camera = points.camera.scaled(f.image_size.0, f.image_size.1);
+        for _ in 0..per_query {
+            let c = far[rng.random_range(0..far.len())];
+            let img = points.image(c, &mut scratch);
+            let m = posegnn::local::mutual_nearest(&f.descriptors, img.descriptors, 64, None)?;
+            let corr: Vec<posegnn::geometry::Correspondence> = m
+                .iter()
+                .map(|m| {
+                    let p = img.points[m.b as usize];
+                    let k = f.keypoints[m.a as usize];
+                    posegnn::geometry::Correspondence {
+                        bearing: camera.bearing([k[0] as f64, k[1] as f64]),
+                        point: nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),
+                    }
+                })
+                .collect();
+            let opts = RansacOptions {
+                threshold_px: s.threshold_px,
+                refine: RefineOptions {
+                    loss_scale_px: s.threshold_px / 2.0,
+                    ..RansacOptions::default().refine
+                },
+                ..RansacOptions::default()
+            };
+            if let Ok(e) = estimate_pose(&corr, [camera.fx, camera.fy], &opts) {
+                let p = points.pose_of(&e.pose)?;
+                out.push((
+                    e.num_inliers,
+                    p.translation_error(&q.pose),
+                    p.rotation_error_deg(&q.pose),
+                    corr.len(),
+                ));
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
+    for kv in text.split(',').filter(|x| !x.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("{kv}: key=value"))?;
+        match k {
+            "candidates" => s.candidates = v.parse()?,
+            "pose_candidates" => s.pose_candidates = v.parse()?,
+            "threshold_px" => s.threshold_px = v.parse()?,
+            "min_inliers" => s.min_inliers = v.parse()?,
+            "min_similarity" => s.min_similarity = v.parse()?,
+            "query_keypoints" => s.query_keypoints = v.parse()?,
+            other => anyhow::bail!("unknown setting {other}"),
+        }
+    }
+    Ok(s)
+}
+
+fn block(args: &Args, validation: bool, xfeat: &Extractor) -> Result<Block> {
+    let full = posegnn::dataset::load(&args.dataset, &SplitFiles::default())?;
+    let n_val = (full.train.len() as f64 * 0.2).round() as usize;
+    // The harder validation's map: the training frames far from every validation camera.
+    let (split, fraction) = if validation && args.hard_validation > 0.0 {
+        let (train, val) = full.train.split_at(full.train.len() - n_val);
+        let far = |f: &&posegnn::dataset::Frame| {
+            val.iter()
+                .all(|v| v.pose.translation_error(&f.pose) > args.hard_validation)
+        };
+        let kept: Vec<&posegnn::dataset::Frame> = train.iter().filter(far).collect();
+        let list: String = kept
+            .iter()
+            .chain(val.iter().collect::<Vec<_>>().iter())
+            .map(|f| format!("{}\n", f.id))
+            .collect();
+        let file = args.out.join("split-train-hard.txt");
+        std::fs::write(&file, list)?;
+        tracing::info!(kept = kept.len(), of = train.len(), "harder validation map");
+        let fraction = n_val as f64 / (kept.len() + n_val) as f64;
+        (
+            SplitFiles {
+                train: Some(file),
+                test: None,
+            },
+            fraction,
+        )
+    } else {
+        (SplitFiles::default(), if validation { 0.2 } else { 0.0 })
+    };
+    let opts = MapOptions {
+        family: Family::NodePose,
+        dataset: args.dataset.clone(),
+        split: split.clone(),
+        backbone: BackboneKind::EfficientNetLite0,
+        weights: args.weights_dir.join("efficientnet_lite0.safetensors"),
+        k: 20,
+        exclude_adjacent: 10,
+        train: TrainConfig::default(),
+        validation_fraction: fraction,
+        cache_dir: Some(PathBuf::from("models/cache")),
+        batch_size: 8,
+        progress: true,
+        geometry: None,
+    };
+    let built = build_map(&opts)?;
+    let split = posegnn::dataset::load(&args.dataset, &split)?;
+    let n_train = built.map.len();
+    let (train, queries) = if validation {
+        let mut t = split.train;
+        let v = t.split_off(n_train);
+        (t, v)
+    } else {
+        (split.train, split.test)
+    };
+    let net = posegnn::backbone::load(BackboneKind::EfficientNetLite0, &opts.weights)?;
+    let sha = posegnn::weights::sha256_file(&opts.weights)?;
+    let cache = posegnn::dataset::features::FeatureCache::new(
+        Path::new("models/cache"),
+        &args.dataset,
+        "efficientnet-lite0",
+        &sha,
+    );
+    let query_features =
+        posegnn::dataset::features::extract(net.as_ref(), &queries, Some(&cache), 8, true)?;
+    let train_local = extract_local(xfeat, &train, 8, true)?;
+    let query_local = extract_local(xfeat, &queries, 8, true)?;
+    Ok(Block {
+        map: built.map,
+        train,
+        queries,
+        query_features,
+        train_local,
+        query_local,
+    })
+}
+
+fn main() -> Result<()> {
+    posegnn::cli::init_logging();
+    let args = Args::parse();
+    let part = |p: &str| args.only.is_empty() || args.only.iter().any(|o| o == p);
+    std::fs::create_dir_all(&args.out)?;
+    let xfeat_path = args.weights_dir.join("xfeat.safetensors");
+    let xfeat_sha = posegnn::weights::sha256_file(&xfeat_path)?;
+    let xfeat = Extractor::load(&xfeat_path, DetectOptions::default())?;
+    let calib = posegnn::dataset::calibration(&args.dataset)?
+        .context("the scene has no calibration.json")?;
+    let mut rows: Vec<Row> = Vec::new();
+    let mut threshold_rows = Vec::new();
+    println!(
+        "| part | setting | median cm | median deg | 2cm/2deg % | 5cm/5deg % | 10cm/10deg % | REFINED % | median inliers | KB/image | ms/query |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    let mut chosen = match &args.settings {
+        Some(text) => parse_settings(text, RefineSettings::default())?,
+        None => RefineSettings::default(),
+    };
+    let mut store = (
+        args.keypoints,
+        args.descriptors
+            .parse::<DescriptorPrecision>()
+            .map_err(anyhow::Error::msg)?,
+        DepthModel::Calibrated,
+    );
+    if part("store") || part("candidates") || part("threshold") {
+        let t = Instant::now();
+        let mut b = block(&args, true, &xfeat)?;
+        tracing::info!(
+            seconds = t.elapsed().as_secs_f64(),
+            "validation block ready"
+        );
+        // The reference's settings: the nearest image by global features, 8 px, every answer.
+        let base = RefineSettings {
+            candidates: 1,
+            pose_candidates: 0,
+            min_similarity: -1.0,
+            threshold_px: 8.0,
+            min_inliers: 0,
+            query_keypoints: 4096,
+        };
+        if part("store") {
+            for model in [DepthModel::Calibrated, DepthModel::Registered] {
+                let p = points(&b, 4096, DescriptorPrecision::F32, model, &calib)?;
+                let bytes = attach(
+                    &mut b.map,
+                    p,
+                    4096,
+                    DescriptorPrecision::F32,
+                    model,
+                    &xfeat_sha,
+                )?;
+                let (r, ms, _) = run(&b, base)?;
+                let r = row(
+                    "store",
+                    &format!("depth {model:?}, 4096 keypoints, f32"),
+                    "validation",
+                    &r,
+                    bytes,
+                    ms,
+                );
+                print_row(&r);
+                rows.push(r);
+            }
+            for n in [1024, 1536, 2048, 4096] {
+                for precision in [
+                    DescriptorPrecision::F32,
+                    DescriptorPrecision::F16,
+                    DescriptorPrecision::I8,
+                ] {
+                    if n == 4096 && precision == DescriptorPrecision::F32 {
+                        continue; // the first row above
+                    }
+                    let p = points(&b, n, precision, DepthModel::Calibrated, &calib)?;
+                    let bytes = attach(
+                        &mut b.map,
+                        p,
+                        n,
+                        precision,
+                        DepthModel::Calibrated,
+                        &xfeat_sha,
+                    )?;
+                    let (r, ms, _) = run(&b, base)?;
+                    let r = row(
+                        "store",
+                        &format!("{n} keypoints, {precision:?}"),
+                        "validation",
+                        &r,
+                        bytes,
+                        ms,
+                    );
+                    print_row(&r);
+                    rows.push(r);
+                }
+            }
+        }
+        let (n, precision, model) = store;
+        let p = points(&b, n, precision, model, &calib)?;
+        let bytes = attach(&mut b.map, p, n, precision, model, &xfeat_sha)?;
+        if part("candidates") {
+            let mut best: Option<(f64, RefineSettings)> = None;
+            let grid: Vec<(&str, RefineSettings)> = vec![
+                ("K_r 1", base),
+                (
+                    "K_r 2",
+                    RefineSettings {
+                        candidates: 2,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 3",
+                    RefineSettings {
+                        candidates: 3,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 5",
+                    RefineSettings {
+                        candidates: 5,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 1 + 2 by pose",
+                    RefineSettings {
+                        pose_candidates: 2,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 2 + 2 by pose",
+                    RefineSettings {
+                        candidates: 2,
+                        pose_candidates: 2,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 3 + 3 by pose",
+                    RefineSettings {
+                        candidates: 3,
+                        pose_candidates: 3,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 1, min similarity 0.8",
+                    RefineSettings {
+                        min_similarity: 0.8,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 1, 4 px",
+                    RefineSettings {
+                        threshold_px: 4.0,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 1, 12 px",
+                    RefineSettings {
+                        threshold_px: 12.0,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 1, 2048 query keypoints",
+                    RefineSettings {
+                        query_keypoints: 2048,
+                        ..base
+                    },
+                ),
+                (
+                    "K_r 3, 2048 query keypoints",
+                    RefineSettings {
+                        candidates: 3,
+                        query_keypoints: 2048,
+                        ..base
+                    },
+                ),
+            ];
+            let custom: Vec<(String, RefineSettings)> = match &args.grid {
+                Some(g) => g
+                    .split(';')
+                    .map(|s| Ok((s.to_string(), parse_settings(s, base)?)))
+                    .collect::<Result<_>>()?,
+                None => grid.into_iter().map(|(l, s)| (l.to_string(), s)).collect(),
+            };
+            for (label, s) in custom {
+                let (r, ms, _) = run(&b, s)?;
+                let score = r.answer.within_5cm_5deg;
+                if best.is_none_or(|(b, _)| score > b) {
+                    best = Some((score, s));
+                }
+                let r = row("candidates", &label, "validation", &r, bytes, ms);
+                print_row(&r);
+                rows.push(r);
+            }
+            if let Some((_, s)) = best.filter(|_| args.settings.is_none()) {
+                chosen = s;
+            }
+        }
+        if part("threshold") {
+            // Every pose RANSAC finds, whatever its support: then the share and the errors of
+            // those above each threshold. Validation answers are almost all right, so harder
+            // cases are made too: each query matched against training images far from it
+            // (at least 0.75 m or 45 degrees away), which give wrong poses as often as right ones.
+            let (_, _, answers) = run(
+                &b,
+                RefineSettings {
+                    min_inliers: 0,
+                    ..chosen
+                },
+            )?;
+            let truth: Vec<Pose> = b.queries.iter().map(|f| f.pose).collect();
+            let hard = hard_cases(&b, &chosen, 3)?;
+            let cases: Vec<serde_json::Value> = hard
+                .iter()
+                .map(|h| serde_json::json!({"inliers": h.0, "t": h.1, "r": h.2, "matches": h.3, "kind": "hard"}))
+                .chain(answers.iter().zip(&truth).filter_map(|(a, g)| {
+                    let ev = a.evidence.as_ref()?;
+                    let p = ev.pose?;
+                    Some(serde_json::json!({"inliers": ev.inliers, "t": p.translation_error(g), "r": p.rotation_error_deg(g), "matches": ev.matches, "rms": ev.rms_px, "kind": "validation"}))
+                }))
+                .collect();
+            std::fs::write(args.out.join("cases.json"), serde_json::to_string(&cases)?)?;
+            println!("\nREFINED threshold on validation (settings {chosen:?}):\n");
+            println!(
+                "| min inliers | REFINED % | median cm | p95 cm | median deg | p95 deg | REFINED worse than 10 cm / 5 deg | hard cases passing | of which worse than 10 cm / 5 deg | pooled: worse % |"
+            );
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            for t in [
+                0usize, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 110, 120, 130, 140, 150, 200,
+            ] {
+                let e: Vec<(f64, f64)> = answers
+                    .iter()
+                    .zip(&truth)
+                    .filter_map(|(a, g)| {
+                        let ev = a.evidence.as_ref()?;
+                        let p = ev.pose?;
+                        (ev.inliers >= t).then(|| (p.translation_error(g), p.rotation_error_deg(g)))
+                    })
+                    .collect();
+                let share = e.len() as f64 / answers.len() as f64;
+                let bad = e.iter().filter(|x| x.0 > 0.10 || x.1 > 5.0).count();
+                let passing = hard.iter().filter(|h| h.0 >= t).count();
+                let passing_bad = hard
+                    .iter()
+                    .filter(|h| h.0 >= t && (h.1 > 0.10 || h.2 > 5.0))
+                    .count();
+                let mut tr: Vec<f64> = e.iter().map(|x| x.0).collect();
+                let mut ro: Vec<f64> = e.iter().map(|x| x.1).collect();
+                let line = serde_json::json!({
+                    "min_inliers": t, "share": share,
+                    "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
+                    "median_deg": quantile(&mut ro.clone(), 0.5), "p95_deg": quantile(&mut ro, 0.95),
+                    "worse_than_10cm_5deg": bad, "refined": e.len(),
+                    "hard_passing": passing, "hard_passing_worse_than_10cm_5deg": passing_bad, "hard_tries": hard.len(),
+                });
+                println!(
+                    "| {t} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {bad} of {} | {passing} of {} | {passing_bad} | {:.1} |",
+                    100.0 * share,
+                    100.0 * line["median_m"].as_f64().unwrap_or(f64::NAN),
+                    100.0 * line["p95_m"].as_f64().unwrap_or(f64::NAN),
+                    line["median_deg"].as_f64().unwrap_or(f64::NAN),
+                    line["p95_deg"].as_f64().unwrap_or(f64::NAN),
+                    e.len(),
+                    hard.len(),
+                    100.0 * (bad + passing_bad) as f64 / (e.len() + passing).max(1) as f64
+                );
+                threshold_rows.push(line);
+            }
+        }
+        store = (n, precision, model);
+    }
+    if part("final") {
+        let mut b = block(&args, false, &xfeat)?;
+        let (n, precision, model) = store;
+        let p = points(&b, n, precision, model, &calib)?;
+        let bytes = attach(&mut b.map, p, n, precision, model, &xfeat_sha)?;
+        let (r, ms, answers) = run(&b, chosen)?;
+        // Every test answer's evidence, to report (never to choose) how the REFINED rule
+        // chosen on validation behaves here.
+        let cases: Vec<serde_json::Value> = answers
+            .iter()
+            .zip(&b.queries)
+            .filter_map(|(a, q)| {
+                let ev = a.evidence.as_ref()?;
+                let p = ev.pose?;
+                Some(serde_json::json!({"inliers": ev.inliers, "t": p.translation_error(&q.pose), "r": p.rotation_error_deg(&q.pose), "matches": ev.matches, "rms": ev.rms_px, "kind": "test"}))
+            })
+            .collect();
+        std::fs::write(
+            args.out.join("test-cases.json"),
+            serde_json::to_string(&cases)?,
+        )?;
+        let r = row("final", &format!("{chosen:?}"), "test", &r, bytes, ms);
+        print_row(&r);
+        rows.push(r);
+    }
+    let json = serde_json::json!({ "rows": rows, "threshold": threshold_rows, "chosen": format!("{chosen:?}") });
+    let path = args.out.join("results.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&json)?)?;
+    println!("results: {}", path.display());
+    Ok(())
+}
