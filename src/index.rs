@@ -174,7 +174,8 @@ impl ExactIndex {
         self.squared_distance(query, i).sqrt()
     }
 
-    fn squared_distance(&self, query: &[f32], i: usize) -> f32 {
+    /// Squared L2 distance from `query` to row `i`: the quantity [`ExactIndex::search`] ranks by.
+    pub fn squared_distance(&self, query: &[f32], i: usize) -> f32 {
         let span = i * self.dim..(i + 1) * self.dim;
         match &self.rows {
             Rows::F32(v) => squared_l2(query, &v[span]),

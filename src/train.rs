@@ -1,6 +1,6 @@
 //! Training a pose model on the full training graph: Adam(W), the paper's loss, a progress bar.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -468,6 +468,103 @@ impl GeometryOptions {
     }
 }
 
+/// A dataset's posed frames as images for [`Map::add_images`](crate::map::Map::add_images):
+/// features of the map's own backbone (the weights' SHA-256 must be the map's), and for a map
+/// with geometry the XFeat keypoints (`xfeat`, whose SHA-256 must be the map's) and the depth
+/// carried into the map's camera as the map's points were (through the dataset's
+/// `calibration.json` for the calibrated model).
+pub fn images_to_add(
+    map: &crate::map::Map,
+    dataset: &Path,
+    frames: &[crate::dataset::Frame],
+    weights: &Path,
+    xfeat: Option<&Path>,
+    batch_size: usize,
+    progress: bool,
+) -> Result<Vec<crate::map::NewImage>, BuildError> {
+    use crate::dataset::depth::DepthModel;
+    use crate::map::points::PointSource;
+    let sha = sha256_file(weights)?;
+    if sha != map.manifest.weights_sha256 {
+        return Err(BuildError::Options(format!(
+            "{} has SHA-256 {sha}; the map was built with {}",
+            weights.display(),
+            map.manifest.weights_sha256
+        )));
+    }
+    let net = crate::backbone::load(map.manifest.backbone, weights)?;
+    let features =
+        crate::dataset::features::extract(net.as_ref(), frames, None, batch_size, progress)
+            .map_err(Box::new)?;
+    let dim = map.index().dim();
+    let geo_err = |e: &dyn std::fmt::Display| BuildError::Geometry(e.to_string());
+    let (local, depth): (Vec<Option<_>>, Vec<Option<_>>) = match &map.manifest.geometry {
+        None => (vec![None; frames.len()], vec![None; frames.len()]),
+        Some(g) => {
+            let Some(xfeat) = xfeat else {
+                return Err(BuildError::Options(
+                    "the map has geometry: give the XFeat weights".into(),
+                ));
+            };
+            let xsha = sha256_file(xfeat)?;
+            if xsha != g.xfeat_sha256 {
+                return Err(BuildError::Options(format!(
+                    "{} has SHA-256 {xsha}; the map's keypoints come from {}",
+                    xfeat.display(),
+                    g.xfeat_sha256
+                )));
+            }
+            let extractor = crate::local::Extractor::load(
+                xfeat,
+                crate::local::DetectOptions {
+                    top_k: g.keypoints_per_image,
+                    ..Default::default()
+                },
+            )
+            .map_err(|e| geo_err(&e))?;
+            let local =
+                crate::dataset::features::extract_local(&extractor, frames, batch_size, progress)
+                    .map_err(Box::new)?;
+            let calibration = crate::dataset::calibration(dataset)?;
+            let invalid = [0u16, 65535];
+            let depth = frames
+                .iter()
+                .map(|f| -> Result<_, BuildError> {
+                    let (PointSource::Depth { model }, Some(path)) = (g.source, &f.depth) else {
+                        return Ok(None);
+                    };
+                    let raw = crate::dataset::depth::read_depth_png(path, &invalid)?;
+                    Ok(Some(match (model, &calibration) {
+                        (DepthModel::Calibrated, Some(c)) => {
+                            crate::dataset::depth::depth_in_color(&raw, c)
+                        }
+                        (DepthModel::Calibrated, None) => {
+                            return Err(BuildError::Options(format!(
+                                "the map's depth is calibrated but {} has no calibration.json",
+                                dataset.display()
+                            )));
+                        }
+                        (DepthModel::Registered, _) => raw,
+                    }))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            (local.into_iter().map(Some).collect(), depth)
+        }
+    };
+    Ok(frames
+        .iter()
+        .zip(features.chunks_exact(dim))
+        .zip(local.into_iter().zip(depth))
+        .map(|((f, x), (local, depth))| crate::map::NewImage {
+            id: f.id.clone(),
+            pose: f.pose,
+            features: x.to_vec(),
+            local,
+            depth,
+        })
+        .collect())
+}
+
 /// Why a map could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
@@ -880,6 +977,8 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         graph_pose,
         tensors_sha256: None,
         geometry: None,
+        tensors_file: None,
+        history: Vec::new(),
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();
     let mut map = match &gnn {

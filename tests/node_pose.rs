@@ -121,6 +121,8 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
         graph_pose: None,
         tensors_sha256: None,
         geometry: None,
+        tensors_file: None,
+        history: Vec::new(),
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
     let map = Map::new(

@@ -119,7 +119,8 @@ fn frame(dir: &Path, stem: &str, listed_in: &Path, line: usize) -> Result<Frame,
     })
 }
 
-fn frames_from_stems(dir: &Path, file: &Path) -> Result<Vec<Frame>, DatasetError> {
+/// The frames a file of frame stems (`seq-NN/frame-NNNNNN`, one per line) lists.
+pub fn frames_from_stems(dir: &Path, file: &Path) -> Result<Vec<Frame>, DatasetError> {
     let text = read_text(file)?;
     let mut frames = Vec::new();
     for (i, line) in text.lines().enumerate() {

@@ -164,6 +164,31 @@ pub struct Manifest {
     /// The geometric map (format 3 and later; absent, the map answers coarse only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub geometry: Option<GeometrySpec>,
+    /// The tensor file's name in the map directory when not `map.safetensors`: an updated map
+    /// writes its tensors under a new name and then replaces the manifest, so the manifest's
+    /// rename is the one step that commits a new version.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tensors_file: Option<String>,
+    /// The images added to or removed from the map since it was trained, oldest first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub history: Vec<HistoryEntry>,
+}
+
+/// One change of a map's images, as `manifest.json` records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HistoryEntry {
+    /// `add` or `remove`.
+    pub action: String,
+    /// Seconds since the Unix epoch.
+    pub unix_seconds: u64,
+    /// Who asked: the admin token's name, or `cli`.
+    pub by: String,
+    /// The frame ids added or removed.
+    pub frames: Vec<String>,
+    /// Training images after the change.
+    pub images_after: usize,
+    /// The content version the change was applied to.
+    pub from_version: String,
 }
 
 /// The geometric map: where its points came from, its camera, how it is stored and how

@@ -20,13 +20,15 @@ use crate::pose::{Pose, PoseError};
 pub mod localize;
 pub mod manifest;
 pub mod points;
+pub mod update;
 
 pub use localize::{Answer, Coarse, Evidence, Query, QueryOptions, Status, Timings};
 pub use manifest::{
-    FORMAT_VERSION, GeometrySpec, GraphPoseSpec, MANIFEST_FILE, Manifest, OLDEST_FORMAT_VERSION,
-    RefineSettings, TENSORS_FILE, TrainConfig, TrainingSummary,
+    FORMAT_VERSION, GeometrySpec, GraphPoseSpec, HistoryEntry, MANIFEST_FILE, Manifest,
+    OLDEST_FORMAT_VERSION, RefineSettings, TENSORS_FILE, TrainConfig, TrainingSummary,
 };
 pub use points::MapPoints;
+pub use update::{NewImage, UpdateReport};
 
 /// One network's parameters by checkpoint name (`layers.0.lin_rel.weight` ...).
 pub type Parameters = HashMap<String, Tensor>;
@@ -180,6 +182,17 @@ pub struct Map {
     points: Option<MapPoints>,
 }
 
+/// Flushes a written file to the disk, so a rename that follows never names a file whose
+/// bytes a crash could still lose.
+fn sync_file(path: &Path) -> Result<(), MapError> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|source| MapError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+}
+
 fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::Digest;
     format!("{:x}", sha2::Sha256::digest(bytes))
@@ -217,6 +230,7 @@ impl Map {
             graph.indices.clone(),
             None,
             None,
+            None,
         )
     }
 
@@ -244,6 +258,7 @@ impl Map {
             graph.indices.clone(),
             None,
             cell_standardize,
+            None,
         )
     }
 
@@ -258,6 +273,7 @@ impl Map {
         neighbors: Vec<u32>,
         caches: Option<Vec<Vec<Tensor>>>,
         cell_standardize: Option<crate::model::Standardize>,
+        standardize: Option<crate::model::Standardize>,
     ) -> Result<Self, MapError> {
         if model_tensors.is_empty() || model_tensors.len() != mlp_tensors.len() {
             return Err(MapError::Model(candle_core::Error::Msg(format!(
@@ -282,10 +298,14 @@ impl Map {
                 neighbors.len()
             ))));
         }
-        let standardize = manifest
-            .train
-            .standardize
-            .then(|| crate::model::Standardize::fit(&index.data(), manifest.input_dim));
+        // The statistics the networks were trained with: fitted on the training features, or
+        // kept from the map's first version once images were added or removed (the frozen
+        // networks expect the same inputs).
+        let standardize = manifest.train.standardize.then(|| {
+            standardize.unwrap_or_else(|| {
+                crate::model::Standardize::fit(&index.data(), manifest.input_dim)
+            })
+        });
         let mut caches = caches.map(Vec::into_iter);
         let mut members = Vec::with_capacity(model_tensors.len());
         let mut cell_members = Vec::new();
@@ -381,6 +401,25 @@ impl Map {
         self.manifest.geometry = Some(spec);
         self.points = Some(points);
         Ok(())
+    }
+
+    /// The training graph: K neighbour indices per training image, row-major.
+    pub fn training_neighbors(&self) -> &[u32] {
+        &self.neighbors
+    }
+
+    /// Each node-pose network's cached per-layer messages of the training nodes, as
+    /// (rows x width) values (an empty entry for a layer that sends none).
+    pub fn cached_messages(&self) -> Result<Vec<Vec<Vec<f32>>>, MapError> {
+        self.members
+            .iter()
+            .map(|m| {
+                m.cache
+                    .iter()
+                    .map(|t| Ok(t.flatten_all()?.to_vec1::<f32>()?))
+                    .collect::<Result<Vec<_>, MapError>>()
+            })
+            .collect()
     }
 
     /// The geometric map, when there is one.
@@ -485,6 +524,17 @@ impl Map {
                 Tensor::from_slice(inv_std, inv_std.len(), &dev)?,
             );
         }
+        if let Some(s) = &self.standardize {
+            let (mean, inv_std) = s.parts();
+            tensors.insert(
+                "train.mean".into(),
+                Tensor::from_slice(mean, mean.len(), &dev)?,
+            );
+            tensors.insert(
+                "train.inv_std".into(),
+                Tensor::from_slice(inv_std, inv_std.len(), &dev)?,
+            );
+        }
         tensors.insert(
             "train.features".into(),
             Tensor::from_slice(&self.index.data(), (n, self.index.dim()), &dev)?,
@@ -508,6 +558,10 @@ impl Map {
             "train.frame_ids".into(),
             Tensor::from_vec(ids, ids_len, &dev)?,
         );
+        if dir.join(MANIFEST_FILE).is_file() {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return self.save_over(dir, &tensors);
+        }
         let tensor_path = tmp.join(TENSORS_FILE);
         candle_core::safetensors::save(&tensors, &tensor_path).map_err(|source| {
             MapError::Tensors {
@@ -537,6 +591,69 @@ impl Map {
             let _ = std::fs::remove_dir_all(&old);
         } else {
             std::fs::rename(&tmp, dir).map_err(io(dir))?;
+        }
+        Ok(())
+    }
+
+    /// Replaces the map in `dir`, which holds one: the tensors under a new name first, then
+    /// the manifest by a rename, the one step that commits the new version; the previous
+    /// tensors are deleted after it. A crash before the rename leaves the previous version
+    /// whole and served (and a stray file the next save removes).
+    fn save_over(&self, dir: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), MapError> {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| MapError::Io { path, source }
+        };
+        let partial = dir.join(format!(".tensors.partial-{}", std::process::id()));
+        candle_core::safetensors::save(tensors, &partial).map_err(|source| MapError::Tensors {
+            path: partial.clone(),
+            source,
+        })?;
+        let written = std::fs::read(&partial).map_err(io(&partial))?;
+        let sha = sha256_hex(&written);
+        drop(written);
+        sync_file(&partial)?;
+        let name = format!("map-{}.safetensors", &sha[..16]);
+        let final_path = dir.join(&name);
+        std::fs::rename(&partial, &final_path).map_err(io(&final_path))?;
+        let manifest = Manifest {
+            tensors_sha256: Some(sha),
+            tensors_file: Some(name.clone()),
+            ..self.manifest.clone()
+        };
+        let manifest_tmp = dir.join(format!(".manifest.partial-{}", std::process::id()));
+        let json =
+            serde_json::to_string_pretty(&manifest).map_err(|source| MapError::Manifest {
+                path: manifest_tmp.clone(),
+                source,
+            })?;
+        std::fs::write(&manifest_tmp, json).map_err(io(&manifest_tmp))?;
+        sync_file(&manifest_tmp)?;
+        // Fault injection for the crash test: a pause with the new tensors written and the
+        // manifest not yet replaced, so a test can kill the process there.
+        if let Some(ms) = std::env::var("POSEGNN_TEST_PAUSE_BEFORE_COMMIT_MS")
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+        {
+            std::thread::sleep(std::time::Duration::from_millis(ms));
+        }
+        let manifest_path = dir.join(MANIFEST_FILE);
+        std::fs::rename(&manifest_tmp, &manifest_path).map_err(io(&manifest_path))?;
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        // What the committed manifest no longer names: the previous tensors, and leftovers of
+        // saves that died before their commit.
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for e in entries.flatten() {
+                let file = e.file_name().to_string_lossy().to_string();
+                let stale = (file.ends_with(".safetensors") && file != name)
+                    || file.starts_with(".tensors.partial-")
+                    || file.starts_with(".manifest.partial-");
+                if stale {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
         }
         Ok(())
     }
@@ -582,7 +699,7 @@ impl Map {
                 given: given.to_string(),
             });
         }
-        let path = dir.join(TENSORS_FILE);
+        let path = dir.join(manifest.tensors_file.as_deref().unwrap_or(TENSORS_FILE));
         let bad = |source| MapError::Tensors {
             path: path.clone(),
             source,
@@ -647,6 +764,24 @@ impl Map {
         } else {
             None
         };
+        let standardize = match (
+            tensors.remove("train.mean"),
+            tensors.remove("train.inv_std"),
+        ) {
+            (Some(mean), Some(inv_std)) => {
+                let mean = mean.to_vec1::<f32>().map_err(bad)?;
+                let inv_std = inv_std.to_vec1::<f32>().map_err(bad)?;
+                if mean.len() != manifest.input_dim || inv_std.len() != manifest.input_dim {
+                    return Err(bad(candle_core::Error::Msg(format!(
+                        "feature statistics of {} values for features of {}",
+                        mean.len(),
+                        manifest.input_dim
+                    ))));
+                }
+                Some(crate::model::Standardize::from_parts(mean, inv_std))
+            }
+            _ => None,
+        };
         let frame_ids: Vec<String> = String::from_utf8_lossy(&ids)
             .split('\n')
             .map(str::to_string)
@@ -700,6 +835,7 @@ impl Map {
             neighbors,
             caches,
             cell_standardize,
+            standardize,
         )
         .map_err(|e| match e {
             MapError::Model(source) => bad(source),

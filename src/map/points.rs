@@ -109,6 +109,21 @@ impl Descriptors {
         }
     }
 
+    /// The rows whose entries `rows` lists, in that order.
+    fn select(&self, rows: &[std::ops::Range<usize>]) -> Self {
+        fn pick<T: Copy>(v: &[T], rows: &[std::ops::Range<usize>]) -> Vec<T> {
+            let d = XFeat::DIM;
+            rows.iter()
+                .flat_map(|r| v[r.start * d..r.end * d].iter().copied())
+                .collect()
+        }
+        match self {
+            Self::F32(v) => Self::F32(pick(v, rows)),
+            Self::F16(v) => Self::F16(pick(v, rows)),
+            Self::I8(v) => Self::I8(pick(v, rows)),
+        }
+    }
+
     fn extend(&mut self, values: &[f32]) {
         match self {
             Self::F32(v) => v.extend_from_slice(values),
@@ -120,6 +135,29 @@ impl Descriptors {
             ),
         }
     }
+}
+
+/// One image's stored entries from colour-aligned depth: the keypoints with a depth, their
+/// world points (through `world_to_cam`, the image camera's pose) and descriptors.
+fn entries_from_depth(
+    camera: Camera,
+    world_to_cam: Rigid,
+    f: &LocalFeatures,
+    aligned: &DepthImage,
+) -> (Vec<[f32; 2]>, Vec<[f32; 3]>, Vec<f32>) {
+    let to_world = world_to_cam.inverse();
+    let (mut kps, mut pts, mut desc) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, kp) in f.keypoints.iter().enumerate() {
+        let Some(z) = aligned.at(kp[0].round() as i64, kp[1].round() as i64) else {
+            continue;
+        };
+        let n = camera.normalized([kp[0] as f64, kp[1] as f64]);
+        let xw = to_world.apply(&(Vector3::new(n[0], n[1], 1.0) * z as f64));
+        kps.push(*kp);
+        pts.push([xw.x as f32, xw.y as f32, xw.z as f32]);
+        desc.extend_from_slice(f.descriptor(k));
+    }
+    (kps, pts, desc)
 }
 
 /// Where a map's points came from.
@@ -274,6 +312,127 @@ impl MapPoints {
         self.offsets.push(last + keypoints.len() as u32);
     }
 
+    /// Appends an image's entries from its depth, aligned with the map's camera (registered
+    /// with the colour image, or carried into it by [`crate::dataset::depth::depth_in_color`]);
+    /// returns the entries added.
+    pub fn push_from_depth(
+        &mut self,
+        features: &LocalFeatures,
+        pose: &Pose,
+        depth: &DepthImage,
+    ) -> Result<usize, PointsError> {
+        if (depth.width, depth.height) != (self.camera.width, self.camera.height)
+            || features.image_size != (self.camera.width, self.camera.height)
+        {
+            return Err(PointsError::Mismatch(format!(
+                "depth of {}x{} and keypoints of a {}x{} image for a map whose camera is {}x{}",
+                depth.width,
+                depth.height,
+                features.image_size.0,
+                features.image_size.1,
+                self.camera.width,
+                self.camera.height
+            )));
+        }
+        let (kps, pts, desc) =
+            entries_from_depth(self.camera, self.image_camera(pose), features, depth);
+        self.push_image(&kps, &pts, &desc);
+        Ok(kps.len())
+    }
+
+    /// Appends an image's entries without depth: its keypoints matched (mutual nearest
+    /// neighbours above `min_similarity`) with the stored keypoints of the map images `near`,
+    /// each taking the stored world point where that point lies in front of the new camera and
+    /// projects within `max_px` of the keypoint (the known pose is the check). Returns the
+    /// entries added.
+    pub fn push_from_map(
+        &mut self,
+        features: &LocalFeatures,
+        pose: &Pose,
+        near: &[usize],
+        min_similarity: f32,
+        max_px: f64,
+    ) -> Result<usize, PointsError> {
+        let camera = self
+            .camera
+            .scaled(features.image_size.0, features.image_size.1);
+        let world_to_cam = self.image_camera(pose);
+        let mut best: HashMap<u32, ([f32; 3], f32)> = HashMap::new();
+        let mut scratch = Vec::new();
+        for &j in near.iter().filter(|&&j| j < self.images()) {
+            let img = self.image(j, &mut scratch);
+            let matches = mutual_nearest(
+                &features.descriptors,
+                img.descriptors,
+                XFeat::DIM,
+                Some(min_similarity),
+            )
+            .map_err(|e| PointsError::Mismatch(e.to_string()))?;
+            for m in matches {
+                let p = img.points[m.b as usize];
+                let xc = world_to_cam.apply(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                let Some(px) = camera.project(&xc).filter(|_| xc.z > 0.0) else {
+                    continue;
+                };
+                let kp = features.keypoints[m.a as usize];
+                if (px[0] - kp[0] as f64).hypot(px[1] - kp[1] as f64) > max_px {
+                    continue;
+                }
+                // One point per keypoint: the most similar stored descriptor's.
+                let e = best.entry(m.a).or_insert((p, f32::MIN));
+                if m.similarity > e.1 {
+                    *e = (p, m.similarity);
+                }
+            }
+        }
+        let mut chosen: Vec<(u32, [f32; 3])> = best.into_iter().map(|(k, (p, _))| (k, p)).collect();
+        chosen.sort_by_key(|c| c.0);
+        let kps: Vec<[f32; 2]> = chosen
+            .iter()
+            .map(|c| features.keypoints[c.0 as usize])
+            .collect();
+        let pts: Vec<[f32; 3]> = chosen.iter().map(|c| c.1).collect();
+        let desc: Vec<f32> = chosen
+            .iter()
+            .flat_map(|c| features.descriptor(c.0 as usize).to_vec())
+            .collect();
+        self.push_image(&kps, &pts, &desc);
+        Ok(kps.len())
+    }
+
+    /// The same map without the images where `keep` is false (indices shift down).
+    pub fn retain_images(&self, keep: &[bool]) -> Result<Self, PointsError> {
+        if keep.len() != self.images() {
+            return Err(PointsError::Mismatch(format!(
+                "{} flags for {} images",
+                keep.len(),
+                self.images()
+            )));
+        }
+        let rows: Vec<std::ops::Range<usize>> = (0..self.images())
+            .filter(|&i| keep[i])
+            .map(|i| self.offsets[i] as usize..self.offsets[i + 1] as usize)
+            .collect();
+        let mut offsets = vec![0u32];
+        for r in &rows {
+            offsets.push(offsets.last().copied().unwrap_or(0) + r.len() as u32);
+        }
+        Ok(Self {
+            offsets,
+            keypoints: rows
+                .iter()
+                .flat_map(|r| self.keypoints[r.clone()].to_vec())
+                .collect(),
+            points: rows
+                .iter()
+                .flat_map(|r| self.points[r.clone()].to_vec())
+                .collect(),
+            descriptors: self.descriptors.select(&rows),
+            camera: self.camera,
+            camera_to_pose: self.camera_to_pose,
+        })
+    }
+
     /// Points from depth: each training image's keypoints with a depth (colour-aligned
     /// through `calib` for [`DepthModel::Calibrated`], the keypoint's own depth pixel for
     /// [`DepthModel::Registered`]), carried to world by the image's pose.
@@ -313,19 +472,7 @@ impl MapPoints {
                     aligned.width, aligned.height, camera.width, camera.height
                 ))));
             }
-            let to_world = out.image_camera(pose).inverse();
-            let (mut kps, mut pts, mut desc) = (Vec::new(), Vec::new(), Vec::new());
-            for (k, kp) in f.keypoints.iter().enumerate() {
-                let Some(z) = aligned.at(kp[0].round() as i64, kp[1].round() as i64) else {
-                    continue;
-                };
-                let n = camera.normalized([kp[0] as f64, kp[1] as f64]);
-                let xc = Vector3::new(n[0], n[1], 1.0) * z as f64;
-                let xw = to_world.apply(&xc);
-                kps.push(*kp);
-                pts.push([xw.x as f32, xw.y as f32, xw.z as f32]);
-                desc.extend_from_slice(f.descriptor(k));
-            }
+            let (kps, pts, desc) = entries_from_depth(camera, out.image_camera(pose), f, &aligned);
             out.push_image(&kps, &pts, &desc);
         }
         Ok(out)

@@ -1,0 +1,237 @@
+//! `posegnn-map`: what a map holds, and posed images added to or removed from it without
+//! retraining (`Map::add_images` / `Map::remove_images`); the map is rewritten atomically with
+//! a new content version and a history entry.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use posegnn::dataset::seven_scenes::{SplitFiles, frames_from_stems};
+use posegnn::map::Map;
+use posegnn::weights;
+
+/// Inspect a map, or grow it with new posed images without retraining.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Add a dataset's posed frames (7-Scenes layout) to a map.
+    Add {
+        /// The map directory (rewritten in place, atomically).
+        #[arg(long)]
+        map: PathBuf,
+        /// The scene the frames come from.
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Frame stems to add, one per line (default: the scene's training frames the map
+        /// does not hold yet).
+        #[arg(long)]
+        frames: Option<PathBuf>,
+        /// Backbone weights (default: <weights dir>/<backbone>.safetensors).
+        #[arg(long, env = "POSEGNN_WEIGHTS")]
+        weights: Option<PathBuf>,
+        /// XFeat weights, for a map with geometry (default: <weights dir>/xfeat.safetensors).
+        #[arg(long)]
+        xfeat_weights: Option<PathBuf>,
+        /// Hide progress bars.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Remove frames from a map.
+    Remove {
+        /// The map directory (rewritten in place, atomically).
+        #[arg(long)]
+        map: PathBuf,
+        /// Frame ids to remove, one per line.
+        #[arg(long)]
+        frames: PathBuf,
+    },
+    /// What a map holds: images, sizes, versions, memory, history.
+    Info {
+        /// The map directory.
+        map: PathBuf,
+        /// Print the manifest's facts as JSON instead.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> Result<()> {
+    posegnn::cli::init_logging();
+    match Cli::parse().command {
+        Cmd::Add {
+            map: dir,
+            dataset,
+            frames,
+            weights: w,
+            xfeat_weights,
+            quiet,
+        } => {
+            let start = Instant::now();
+            let map = Map::load(&dir, None)?;
+            let frames = match frames {
+                Some(file) => frames_from_stems(&dataset, &file)?,
+                None => {
+                    let split = posegnn::dataset::load(&dataset, &SplitFiles::default())?;
+                    let have: std::collections::HashSet<&str> =
+                        map.frame_ids().iter().map(String::as_str).collect();
+                    split
+                        .train
+                        .into_iter()
+                        .filter(|f| !have.contains(f.id.as_str()))
+                        .collect()
+                }
+            };
+            anyhow::ensure!(!frames.is_empty(), "no frames to add");
+            let w = w.unwrap_or_else(|| weights::default_path(map.manifest.backbone));
+            let xfeat = map.manifest.geometry.as_ref().map(|_| {
+                xfeat_weights
+                    .clone()
+                    .unwrap_or_else(|| weights::default_path(weights::Network::XFeat))
+            });
+            let t = Instant::now();
+            let images = posegnn::train::images_to_add(
+                &map,
+                &dataset,
+                &frames,
+                &w,
+                xfeat.as_deref(),
+                8,
+                !quiet,
+            )?;
+            let features_s = t.elapsed().as_secs_f64();
+            let (grown, report) = map.add_images(images, "cli")?;
+            let t = Instant::now();
+            grown
+                .save(&dir)
+                .with_context(|| format!("writing {}", dir.display()))?;
+            let write_s = t.elapsed().as_secs_f64();
+            let written = Map::load(&dir, None)?;
+            println!(
+                "added {} images to {} ({} -> {} images; version {} -> {}): {} neighbourhoods changed, {} points added",
+                report.added,
+                dir.display(),
+                map.len(),
+                written.len(),
+                map.version(),
+                written.version(),
+                report.neighborhoods_changed,
+                report.points_added
+            );
+            let per = |s: f64| 1e3 * s / report.added.max(1) as f64;
+            println!(
+                "ms per image: features and keypoints {:.1}, neighbours {:.2}, messages {:.2}, points {:.2}, write {:.1}; total {:.1} s",
+                per(features_s),
+                per(report.neighbors_time.as_secs_f64()),
+                per(report.messages_time.as_secs_f64()),
+                per(report.points_time.as_secs_f64()),
+                per(write_s),
+                start.elapsed().as_secs_f64()
+            );
+        }
+        Cmd::Remove { map: dir, frames } => {
+            let map = Map::load(&dir, None)?;
+            let text = std::fs::read_to_string(&frames)
+                .with_context(|| format!("reading {}", frames.display()))?;
+            let ids: Vec<String> = text
+                .lines()
+                .map(str::trim)
+                .filter(|l| !l.is_empty() && !l.starts_with('#'))
+                .map(str::to_string)
+                .collect();
+            let (smaller, report) = map.remove_images(&ids, "cli")?;
+            smaller
+                .save(&dir)
+                .with_context(|| format!("writing {}", dir.display()))?;
+            let written = Map::load(&dir, None)?;
+            println!(
+                "removed {} images from {} ({} -> {} images; version {} -> {}): {} neighbourhoods re-searched",
+                report.removed,
+                dir.display(),
+                map.len(),
+                written.len(),
+                map.version(),
+                written.version(),
+                report.neighborhoods_changed
+            );
+        }
+        Cmd::Info { map: dir, json } => {
+            let map = Map::load(&dir, None)?;
+            let m = &map.manifest;
+            let tensors = dir.join(
+                m.tensors_file
+                    .as_deref()
+                    .unwrap_or(posegnn::map::TENSORS_FILE),
+            );
+            let bytes = std::fs::metadata(&tensors).map(|md| md.len()).unwrap_or(0);
+            let geometry = map.points().map(|p| p.stats());
+            if json {
+                let v = serde_json::json!({
+                    "map": dir.display().to_string(),
+                    "version": map.version(),
+                    "format_version": m.format_version,
+                    "library_version": m.library_version,
+                    "model": m.model,
+                    "kind": m.train.kind.name(),
+                    "backbone": m.backbone.name(),
+                    "images": map.len(),
+                    "k": m.k,
+                    "feature_dim": m.input_dim,
+                    "tensor_file_bytes": bytes,
+                    "geometry": geometry,
+                    "low_confidence_distance": m.training.low_confidence_distance,
+                    "history": m.history,
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+                return Ok(());
+            }
+            println!("map {} (version {})", dir.display(), map.version());
+            println!(
+                "  {} {} on {}, K = {}, format {}, written by posegnn {}",
+                m.model,
+                m.train.kind.name(),
+                m.backbone.name(),
+                m.k,
+                m.format_version,
+                m.library_version
+            );
+            println!(
+                "  {} training images, features of {} values, tensors {:.1} MiB",
+                map.len(),
+                m.input_dim,
+                bytes as f64 / (1024.0 * 1024.0)
+            );
+            match geometry {
+                Some(g) => println!(
+                    "  geometry: {:.0} points per image, {:.1} KiB per image, descriptors {:?}",
+                    g.points_per_image,
+                    g.bytes_per_image / 1024.0,
+                    g.descriptors
+                ),
+                None => println!("  no geometry (answers are coarse only)"),
+            }
+            println!(
+                "  low-confidence distance {:.3}",
+                m.training.low_confidence_distance
+            );
+            for h in &m.history {
+                println!(
+                    "  {} {} images by {} at {} (unix), {} after, from version {}",
+                    h.action,
+                    h.frames.len(),
+                    h.by,
+                    h.unix_seconds,
+                    h.images_after,
+                    h.from_version
+                );
+            }
+        }
+    }
+    Ok(())
+}
