@@ -380,7 +380,7 @@ fn added_images_bring_their_points_from_depth() {
     assert_eq!(points.images(), 30);
     let mut scratch = Vec::new();
     let mut total = 0;
-    for i in 24..30 {
+    for (i, frame) in frames.iter().enumerate().skip(24) {
         let img = points.image(i, &mut scratch);
         let want = local(i as u64)
             .keypoints
@@ -389,7 +389,7 @@ fn added_images_bring_their_points_from_depth() {
             .count();
         assert_eq!(img.keypoints.len(), want, "image {i}");
         // Each point 2 m in front of the camera along its keypoint's ray.
-        let pose = &frames[i].pose;
+        let pose = &frame.pose;
         for (k, p) in img.keypoints.iter().zip(img.points) {
             let cam = posegnn::geometry::Rigid::from_pose(pose);
             let c = cam.apply(&nalgebra::Vector3::new(
