@@ -91,7 +91,12 @@ impl Drop for Server {
 
 impl Server {
     fn start(f: &Fixture, extra: &[&str]) -> Server {
+        Server::start_with_env(f, extra, &[])
+    }
+
+    fn start_with_env(f: &Fixture, extra: &[&str], env: &[(&str, &str)]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_posegnn-server"))
+            .envs(env.iter().copied())
             .arg("--maps")
             .arg(&f.maps)
             .arg("--weights")
@@ -1761,4 +1766,330 @@ async fn the_python_client_prints_the_refinement() {
     );
     assert!(rf["matches"].as_u64().unwrap() > 0, "{v}");
     assert!(v["keypoints_us"].as_u64().unwrap() > 0, "{v}");
+}
+
+const TOKEN: &str = "grow the map";
+
+fn with_token<T>(message: T) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(message);
+    r.metadata_mut()
+        .insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
+    r
+}
+
+/// A copy of the geometric fixture map alone in a maps directory, served with an admin token.
+fn growing_server(g: &GeoFixture, name: &str, env: &[(&str, &str)]) -> (Server, PathBuf) {
+    let dir = common::scratch(name);
+    let maps = dir.join("maps");
+    copy_map(&g.maps.join("kitchen"), &maps.join("kitchen"));
+    let token = dir.join("token");
+    std::fs::write(&token, TOKEN).unwrap();
+    let xfeat = g.xfeat.to_str().unwrap().to_string();
+    let server = Server::start_with_env(
+        &g.base.with_maps(&maps),
+        &[
+            "--weights",
+            &xfeat,
+            "--auth-token-file",
+            token.to_str().unwrap(),
+        ],
+        env,
+    );
+    (server, maps.join("kitchen"))
+}
+
+fn add_request(frame: &posegnn::dataset::Frame) -> proto::AddImageRequest {
+    let [w, x, y, z] = frame.pose.rotation;
+    let p = frame.pose.position;
+    proto::AddImageRequest {
+        map_id: "kitchen".into(),
+        frame_id: frame.id.clone(),
+        image: std::fs::read(&frame.image).unwrap(),
+        pose: Some(proto::Pose {
+            position: Some(proto::Vector3 {
+                x: p[0],
+                y: p[1],
+                z: p[2],
+            }),
+            orientation: Some(proto::Quaternion { w, x, y, z }),
+        }),
+        camera: None,
+        // The fixture's depth is the depth camera's; sent as is it is not registered with the
+        // colour image, which only makes its points a little worse (this map's own points
+        // are calibrated).
+        depth_png: frame
+            .depth
+            .as_ref()
+            .map(|d| std::fs::read(d).unwrap())
+            .unwrap_or_default(),
+    }
+}
+
+async fn add(
+    admin: &mut AdminClient<Channel>,
+    items: Vec<proto::AddImageRequest>,
+) -> Result<proto::UpdateMapResponse, tonic::Status> {
+    admin
+        .add_images(with_token(tokio_stream::iter(items)))
+        .await
+        .map(|r| r.into_inner())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn images_added_and_removed_while_serving() {
+    let Some(g) = geo_fixture() else { return };
+    let (server, dir) = growing_server(g, "grow-served", &[]);
+    let channel = server.channel().await;
+    let mut client = RelocalizerClient::new(channel.clone());
+    let mut admin = AdminClient::new(channel);
+    let info = |m: proto::MapInfo| (m.n_training_images, m.map_version.clone());
+    let get = || proto::GetMapRequest {
+        map_id: "kitchen".into(),
+    };
+    let (n0, v0) = info(
+        client
+            .get_map(with_token(get()))
+            .await
+            .unwrap()
+            .into_inner(),
+    );
+    let frames = test_frames(g.base);
+
+    // Bad batches: each names its frame, and nothing of the batch is applied.
+    let good = add_request(&frames[0]);
+    let mut not_rotation = add_request(&frames[1]);
+    not_rotation
+        .pose
+        .as_mut()
+        .unwrap()
+        .orientation
+        .as_mut()
+        .unwrap()
+        .w = 2.0;
+    let mut nan = add_request(&frames[1]);
+    nan.pose.as_mut().unwrap().position.as_mut().unwrap().x = f64::NAN;
+    let mut garbage = add_request(&frames[1]);
+    garbage.image = b"not an image".to_vec();
+    let mut small_depth = add_request(&frames[1]);
+    small_depth.depth_png = {
+        let img =
+            image::ImageBuffer::<image::Luma<u16>, _>::from_raw(8, 6, vec![1000u16; 48]).unwrap();
+        let mut bytes = Vec::new();
+        image::DynamicImage::ImageLuma16(img)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .unwrap();
+        bytes
+    };
+    let mut known = add_request(&frames[1]);
+    known.frame_id = posegnn::map::Map::load(&dir, None).unwrap().frame_ids()[0].clone();
+    let mut wrong_camera = add_request(&frames[1]);
+    wrong_camera.camera = Some(proto::CameraIntrinsics {
+        fx: 400.0,
+        fy: 400.0,
+        cx: 320.0,
+        cy: 240.0,
+        k1: 0.0,
+        k2: 0.0,
+    });
+    for (bad, what) in [
+        (not_rotation, "rotation"),
+        (nan, "finite"),
+        (garbage, "image"),
+        (small_depth, "depth"),
+        (known, "already"),
+        (wrong_camera, "camera"),
+    ] {
+        let id = bad.frame_id.clone();
+        let err = add(&mut admin, vec![good.clone(), bad]).await.unwrap_err();
+        assert_eq!(
+            err.code(),
+            Code::InvalidArgument,
+            "{what}: {}",
+            err.message()
+        );
+        assert!(
+            err.message().contains(&id) && err.message().contains(what),
+            "{what}: {}",
+            err.message()
+        );
+    }
+    let mut elsewhere = add_request(&frames[1]);
+    elsewhere.map_id = "attic".into();
+    let err = add(&mut admin, vec![elsewhere.clone()]).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound, "{}", err.message());
+    let err = add(&mut admin, vec![good.clone(), elsewhere])
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+    let err = admin
+        .add_images(tokio_stream::iter(vec![good.clone()]))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    assert_eq!(
+        info(
+            client
+                .get_map(with_token(get()))
+                .await
+                .unwrap()
+                .into_inner()
+        ),
+        (n0, v0.clone()),
+        "a refused batch changed the map"
+    );
+
+    // Three test frames added: served at once, on disk, in the history.
+    let t = Instant::now();
+    let added = add(&mut admin, frames[..3].iter().map(add_request).collect())
+        .await
+        .unwrap();
+    let call = t.elapsed();
+    assert_eq!((added.added, added.images), (3, n0 + 3), "{added:?}");
+    assert_eq!(added.previous_version, v0);
+    assert_ne!(added.map_version, v0);
+    assert!(added.points_added > 100, "{added:?}");
+    let (n1, v1) = info(
+        client
+            .get_map(with_token(get()))
+            .await
+            .unwrap()
+            .into_inner(),
+    );
+    assert_eq!((n1, v1.as_str()), (n0 + 3, added.map_version.as_str()));
+    // A query of an added frame finds that frame as its nearest training image.
+    let mut req = encoded(&frames[1].image, "after");
+    req.return_neighbors = true;
+    let r = client.localize(with_token(req)).await.unwrap().into_inner();
+    assert_eq!(r.map_version, v1);
+    assert_eq!(r.neighbors[0].frame_id, frames[1].id);
+    println!(
+        "AddImages of 3 images answered in {:.2} s",
+        call.as_secs_f64()
+    );
+    let on_disk = posegnn::map::Map::load(&dir, None).unwrap();
+    assert_eq!(on_disk.len() as u32, n0 + 3);
+    let h = on_disk.manifest.history.last().unwrap();
+    assert_eq!(
+        (h.action.as_str(), h.by.as_str(), h.frames.len()),
+        ("add", "admin-token", 3)
+    );
+
+    // Removed again: an unknown id refuses the call, then the three go.
+    let remove = |ids: Vec<String>| proto::RemoveImagesRequest {
+        map_id: "kitchen".into(),
+        frame_ids: ids,
+    };
+    let err = admin
+        .remove_images(with_token(remove(vec![
+            frames[0].id.clone(),
+            "seq-99/frame-000000".into(),
+        ])))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+    let removed = admin
+        .remove_images(with_token(remove(
+            frames[..3].iter().map(|f| f.id.clone()).collect(),
+        )))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((removed.removed, removed.images), (3, n0));
+    let (n2, _) = info(
+        client
+            .get_map(with_token(get()))
+            .await
+            .unwrap()
+            .into_inner(),
+    );
+    assert_eq!(n2, n0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_killed_mid_update_restarts_on_the_previous_version() {
+    let Some(g) = geo_fixture() else { return };
+    // The update pauses with its new tensors written and the manifest not yet replaced.
+    let (mut server, dir) = growing_server(
+        g,
+        "grow-killed",
+        &[("POSEGNN_TEST_PAUSE_BEFORE_COMMIT_MS", "60000")],
+    );
+    let channel = server.channel().await;
+    let mut admin = AdminClient::new(channel.clone());
+    let before = posegnn::map::Map::load(&dir, None).unwrap();
+    let (n0, v0) = (before.len(), before.version().to_string());
+    drop(before);
+    let frames = test_frames(g.base);
+    let items: Vec<proto::AddImageRequest> = frames[..2].iter().map(add_request).collect();
+    let call = tokio::spawn(async move { add(&mut admin, items).await });
+    let start = Instant::now();
+    let written = loop {
+        let stray: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().to_string();
+                name.starts_with("map-") && name.ends_with(".safetensors")
+            })
+            .collect();
+        if !stray.is_empty() {
+            break stray;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the update never wrote its tensors"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+    assert!(
+        call.await.unwrap().is_err(),
+        "the killed server answered the update"
+    );
+    assert!(!written.is_empty());
+    // On disk: the previous version, whole.
+    let after = posegnn::map::Map::load(&dir, None).unwrap();
+    assert_eq!((after.len(), after.version()), (n0, v0.as_str()));
+    drop(after);
+    // Restarted, it serves that version, and the next update goes through and tidies up.
+    let maps = dir.parent().unwrap().to_path_buf();
+    let token = maps.parent().unwrap().join("token");
+    let xfeat = g.xfeat.to_str().unwrap().to_string();
+    let server = Server::start(
+        &g.base.with_maps(&maps),
+        &[
+            "--weights",
+            &xfeat,
+            "--auth-token-file",
+            token.to_str().unwrap(),
+        ],
+    );
+    let channel = server.channel().await;
+    let mut client = RelocalizerClient::new(channel.clone());
+    let m = client
+        .get_map(with_token(proto::GetMapRequest {
+            map_id: "kitchen".into(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (m.n_training_images as usize, m.map_version.as_str()),
+        (n0, v0.as_str())
+    );
+    let mut admin = AdminClient::new(channel);
+    let done = add(&mut admin, frames[..2].iter().map(add_request).collect())
+        .await
+        .unwrap();
+    assert_eq!(done.images as usize, n0 + 2);
+    let tensors: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.ends_with(".safetensors") || n.starts_with('.'))
+        .collect();
+    assert_eq!(tensors.len(), 1, "{tensors:?}");
 }

@@ -44,6 +44,12 @@ struct Args {
     /// Largest request message, bytes.
     #[arg(long, env = "POSEGNN_MAX_MESSAGE_BYTES", default_value_t = 16 << 20)]
     max_message_bytes: usize,
+    /// Images one Admin/AddImages call may carry.
+    #[arg(long, env = "POSEGNN_UPDATE_MAX_IMAGES", default_value_t = 256)]
+    update_max_images: usize,
+    /// Bytes (images and depth PNGs) one Admin/AddImages call may carry.
+    #[arg(long, env = "POSEGNN_UPDATE_MAX_BYTES", default_value_t = 512 << 20)]
+    update_max_bytes: usize,
     /// Largest image, width * height (decompression bombs are refused from the header).
     #[arg(long, env = "POSEGNN_MAX_PIXELS", default_value_t = 40_000_000)]
     max_pixels: u64,
@@ -145,6 +151,8 @@ async fn main() -> Result<()> {
             max_k: a.max_k,
             max_message_bytes: a.max_message_bytes,
             max_in_flight: a.queue_capacity,
+            max_update_images: a.update_max_images,
+            max_update_bytes: a.update_max_bytes,
         },
         shutdown_grace: Duration::from_millis(a.shutdown_grace_ms),
         auth_token: auth_token(a.auth_token_file.as_deref())?,

@@ -40,12 +40,22 @@ pub fn read_depth_png(path: &Path, invalid: &[u16]) -> Result<DepthImage, Datase
         path: path.to_path_buf(),
         source,
     })?;
+    decode_depth_png(&bytes, invalid, path)
+}
+
+/// [`read_depth_png`] on a file's bytes (`origin` names them in errors).
+pub fn decode_depth_png(
+    bytes: &[u8],
+    invalid: &[u16],
+    origin: &Path,
+) -> Result<DepthImage, DatasetError> {
+    let path = origin;
     let bad = |message: String| DatasetError::Parse {
         path: path.to_path_buf(),
         line: 1,
         message,
     };
-    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
         .map_err(|e| bad(format!("not a PNG: {e}")))?;
     let image::DynamicImage::ImageLuma16(img) = img else {
         return Err(bad(format!(

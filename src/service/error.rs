@@ -31,6 +31,12 @@ pub enum ServeError {
     /// A reload could not read the maps at all; the previous maps are still served.
     #[error("reload failed, the previous maps are still served: {0}")]
     ReloadFailed(String),
+    /// A call carries more than the server takes at once (images or bytes of an update).
+    #[error("too large: {0}")]
+    TooLarge(String),
+    /// The request is valid but the map's state refuses it (removing too many images).
+    #[error("{0}")]
+    FailedPrecondition(String),
     /// The client's deadline passed before the pose was computed.
     #[error("the deadline passed before the pose was computed")]
     DeadlineExceeded,
@@ -49,7 +55,8 @@ impl ServeError {
             Self::Unavailable(_) => Code::Unavailable,
             Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::PermissionDenied(_) => Code::PermissionDenied,
-            Self::ReloadFailed(_) => Code::FailedPrecondition,
+            Self::ReloadFailed(_) | Self::FailedPrecondition(_) => Code::FailedPrecondition,
+            Self::TooLarge(_) => Code::ResourceExhausted,
             Self::DeadlineExceeded => Code::DeadlineExceeded,
             Self::Internal(_) => Code::Internal,
         }
@@ -86,6 +93,17 @@ impl From<MapError> for ServeError {
     }
 }
 
+impl From<crate::map::update::UpdateError> for ServeError {
+    fn from(e: crate::map::update::UpdateError) -> Self {
+        use crate::map::update::UpdateError as U;
+        match e {
+            U::Invalid { .. } => Self::InvalidArgument(e.to_string()),
+            U::Unsupported(m) => Self::FailedPrecondition(m),
+            U::Map(m) => m.into(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,6 +130,11 @@ mod tests {
                 Code::FailedPrecondition,
             ),
             (ServeError::Unavailable("x".into()), Code::Unavailable),
+            (ServeError::TooLarge("x".into()), Code::ResourceExhausted),
+            (
+                ServeError::FailedPrecondition("x".into()),
+                Code::FailedPrecondition,
+            ),
             (ServeError::DeadlineExceeded, Code::DeadlineExceeded),
             (ServeError::Internal("x".into()), Code::Internal),
         ];

@@ -35,6 +35,10 @@ pub struct Limits {
     /// Requests admitted at once (decoding, queued or on the model); beyond it
     /// RESOURCE_EXHAUSTED.
     pub max_in_flight: usize,
+    /// Images one `AddImages` call may carry.
+    pub max_update_images: usize,
+    /// Bytes (images and depth) one `AddImages` call may carry.
+    pub max_update_bytes: usize,
 }
 
 impl Default for Limits {
@@ -44,6 +48,8 @@ impl Default for Limits {
             max_k: 256,
             max_message_bytes: 16 << 20,
             max_in_flight: 64,
+            max_update_images: 256,
+            max_update_bytes: 512 << 20,
         }
     }
 }
@@ -114,6 +120,11 @@ impl Relocalizer {
         let all = u32::try_from(self.inner.limits.max_in_flight.max(1)).unwrap_or(u32::MAX);
         // Holding every permit means every admitted request has let go of its own.
         let _all = self.inner.admission.acquire_many(all).await;
+    }
+
+    /// The limits it was started with.
+    pub fn limits(&self) -> &Limits {
+        &self.inner.limits
     }
 
     /// The set of maps being served now.
@@ -268,7 +279,7 @@ impl Relocalizer {
 }
 
 /// The map a request names in `ready`; an empty id means the only map, if there is one.
-fn find_map(ready: &Ready, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
+pub(super) fn find_map(ready: &Ready, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
     if id.is_empty() {
         // "The only map" only when no other map was meant to be there: with one failed,
         // an empty id could silently answer from the wrong map.

@@ -162,6 +162,15 @@ impl From<crate::local::LocalError> for LoadError {
     }
 }
 
+/// The weight file among `opts`' candidates whose SHA-256 is `sha256` (what a map records).
+pub fn weights_for(
+    opts: &LoadOptions,
+    kind: weights::Network,
+    sha256: &str,
+) -> Result<Option<PathBuf>, LoadError> {
+    WeightFinder::new(opts).find(kind, sha256)
+}
+
 /// Map directories: `dir` itself when it holds a manifest, else its sub-directories that do.
 pub fn map_dirs(dir: &Path) -> Result<Vec<(String, PathBuf)>, LoadError> {
     let io = |source| LoadError::Io {

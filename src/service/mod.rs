@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod refiner;
 pub mod reload;
 pub mod tls;
+pub mod update;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -160,7 +161,8 @@ pub async fn serve(
             },
         ))
         .add_service(tonic::service::interceptor::InterceptedService::new(
-            proto::admin_server::AdminServer::new(admin),
+            proto::admin_server::AdminServer::new(admin)
+                .max_decoding_message_size(config.limits.max_message_bytes),
             move |req| auth.check(req),
         ))
         .serve_with_incoming_shutdown(incoming, async {

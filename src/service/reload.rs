@@ -19,12 +19,14 @@ use super::refiner::Refiner;
 
 /// Loads the maps into a [`Relocalizer`]; reloads run one at a time.
 pub struct Reloader {
-    maps: PathBuf,
-    load: LoadOptions,
+    pub(super) maps: PathBuf,
+    pub(super) load: LoadOptions,
     batch: BatchConfig,
     metrics: Arc<Metrics>,
-    service: Relocalizer,
+    pub(super) service: Relocalizer,
     one_at_a_time: tokio::sync::Mutex<()>,
+    /// Map updates (`service::update`) run one at a time.
+    pub(super) updates: tokio::sync::Mutex<()>,
 }
 
 impl Reloader {
@@ -43,6 +45,7 @@ impl Reloader {
             metrics,
             service,
             one_at_a_time: tokio::sync::Mutex::new(()),
+            updates: tokio::sync::Mutex::new(()),
         }
     }
 
@@ -189,18 +192,55 @@ fn outcome_message(id: String, outcome: Outcome, ready: Option<&Ready>) -> proto
     }
 }
 
+impl Admin {
+    fn allowed(&self) -> Result<(), ServeError> {
+        if self.enabled {
+            Ok(())
+        } else {
+            Err(ServeError::PermissionDenied(
+                "admin calls are off: start the server with an auth token (--auth-token-file or POSEGNN_AUTH_TOKEN) to enable them".into(),
+            ))
+        }
+    }
+}
+
+/// Who a map's history says made a change through the service: the holder of the admin
+/// token (the server knows one token, so it has one name).
+const ADMIN: &str = "admin-token";
+
 #[tonic::async_trait]
 impl proto::admin_server::Admin for Admin {
+    async fn add_images(
+        &self,
+        request: Request<tonic::Streaming<proto::AddImageRequest>>,
+    ) -> Result<Response<proto::UpdateMapResponse>, Status> {
+        self.allowed()?;
+        let limits = *self.reloader.service.limits();
+        let (map_id, items) = super::update::collect(request.into_inner(), &limits).await?;
+        Ok(Response::new(
+            self.reloader
+                .add_images(map_id, items, ADMIN.into())
+                .await?,
+        ))
+    }
+
+    async fn remove_images(
+        &self,
+        request: Request<proto::RemoveImagesRequest>,
+    ) -> Result<Response<proto::UpdateMapResponse>, Status> {
+        self.allowed()?;
+        Ok(Response::new(
+            self.reloader
+                .remove_images(request.into_inner(), ADMIN.into())
+                .await?,
+        ))
+    }
+
     async fn reload_maps(
         &self,
         _request: Request<proto::ReloadMapsRequest>,
     ) -> Result<Response<proto::ReloadMapsResponse>, Status> {
-        if !self.enabled {
-            return Err(ServeError::PermissionDenied(
-                "admin calls are off: start the server with an auth token (--auth-token-file or POSEGNN_AUTH_TOKEN) to enable them".into(),
-            )
-            .into());
-        }
+        self.allowed()?;
         let started = Instant::now();
         let outcomes = self.reloader.reload().await?;
         let ready = self.reloader.service.ready().ok();

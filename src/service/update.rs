@@ -1,0 +1,330 @@
+//! `Admin/AddImages` and `Admin/RemoveImages`: a map grown (or shrunk) while it is served. The
+//! call's images are checked whole first (all or nothing), then one blocking task loads the
+//! map from disk, computes the images' features and keypoints with networks of the map's own
+//! weights, runs `Map::add_images`, and writes the new version into the maps directory (its
+//! manifest's rename is the commit); the reload that follows swaps it in like any other
+//! changed map, so requests in flight finish on the version they started with.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use super::error::ServeError;
+use super::grpc::{Limits, camera_of, model_input};
+use super::maps::{self, LoadOptions, Outcome};
+use super::proto;
+use super::reload::Reloader;
+use crate::image::DecodeLimits;
+use crate::map::{Map, NewImage, UpdateReport};
+use crate::pose::Pose;
+
+/// One checked image of an AddImages call, not yet through the networks.
+struct Checked {
+    id: String,
+    pose: Pose,
+    image: Vec<u8>,
+    camera: Option<proto::CameraIntrinsics>,
+    depth_png: Vec<u8>,
+}
+
+/// Reads the whole stream within the call limits, and checks what can be checked without the
+/// map: one map id, frame ids, poses.
+pub async fn collect(
+    mut stream: tonic::Streaming<proto::AddImageRequest>,
+    limits: &Limits,
+) -> Result<(String, Vec<proto::AddImageRequest>), ServeError> {
+    let mut items = Vec::new();
+    let mut bytes = 0usize;
+    while let Some(m) = stream
+        .message()
+        .await
+        .map_err(|s| ServeError::InvalidArgument(format!("the image stream: {}", s.message())))?
+    {
+        bytes += m.image.len() + m.depth_png.len();
+        if items.len() >= limits.max_update_images {
+            return Err(ServeError::TooLarge(format!(
+                "more than {} images in one AddImages call (--update-max-images)",
+                limits.max_update_images
+            )));
+        }
+        if bytes > limits.max_update_bytes {
+            return Err(ServeError::TooLarge(format!(
+                "more than {} bytes in one AddImages call (--update-max-bytes)",
+                limits.max_update_bytes
+            )));
+        }
+        items.push(m);
+    }
+    let Some(first) = items.first() else {
+        return Err(ServeError::InvalidArgument(
+            "the call carries no image".into(),
+        ));
+    };
+    let map_id = first.map_id.clone();
+    if let Some(other) = items.iter().find(|m| m.map_id != map_id) {
+        return Err(ServeError::InvalidArgument(format!(
+            "{}: one call updates one map ({:?}, not {:?})",
+            other.frame_id, map_id, other.map_id
+        )));
+    }
+    Ok((map_id, items))
+}
+
+fn check(m: proto::AddImageRequest) -> Result<Checked, ServeError> {
+    let bad = |why: String| ServeError::InvalidArgument(format!("{}: {why}", m.frame_id));
+    if m.frame_id.is_empty() || m.frame_id.contains('\n') {
+        return Err(ServeError::InvalidArgument(
+            "every image needs a frame id of one non-empty line".into(),
+        ));
+    }
+    let Some(p) = &m.pose else {
+        return Err(bad("no pose".into()));
+    };
+    let (Some(t), Some(q)) = (&p.position, &p.orientation) else {
+        return Err(bad("a pose needs a position and an orientation".into()));
+    };
+    let values = [t.x, t.y, t.z, q.w, q.x, q.y, q.z];
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(bad("the pose is not finite".into()));
+    }
+    // A quaternion far from unit length is not a rotation the client meant: refuse it rather
+    // than normalise it silently.
+    let norm = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
+    if (norm - 1.0).abs() > 1e-3 {
+        return Err(bad(format!(
+            "the orientation is not a rotation (quaternion norm {norm})"
+        )));
+    }
+    let pose = Pose::new([t.x, t.y, t.z], [q.w, q.x, q.y, q.z]).map_err(|e| bad(e.to_string()))?;
+    if m.image.is_empty() {
+        return Err(bad("no image".into()));
+    }
+    Ok(Checked {
+        id: m.frame_id,
+        pose,
+        image: m.image,
+        camera: m.camera,
+        depth_png: m.depth_png,
+    })
+}
+
+/// The images through the map's networks: features, keypoints, depth, each error naming its
+/// frame.
+fn prepare(
+    map: &Map,
+    items: Vec<Checked>,
+    load: &LoadOptions,
+    limits: DecodeLimits,
+) -> Result<Vec<NewImage>, ServeError> {
+    let m = &map.manifest;
+    let internal = |e: &dyn std::fmt::Display| ServeError::Internal(e.to_string());
+    let weights = maps::weights_for(load, m.backbone.into(), &m.weights_sha256)
+        .map_err(|e| internal(&e))?
+        .ok_or_else(|| {
+            ServeError::FailedPrecondition(format!(
+                "no {} weights with SHA-256 {} for this map",
+                m.backbone.name(),
+                m.weights_sha256
+            ))
+        })?;
+    let net = crate::backbone::load(m.backbone, &weights).map_err(|e| internal(&e))?;
+    let pre = net.preprocess();
+    let extractor = match &m.geometry {
+        None => None,
+        Some(g) => {
+            let file = maps::weights_for(load, crate::weights::Network::XFeat, &g.xfeat_sha256)
+                .map_err(|e| internal(&e))?
+                .ok_or_else(|| {
+                    ServeError::FailedPrecondition(format!(
+                        "no XFeat weights with SHA-256 {} for this map",
+                        g.xfeat_sha256
+                    ))
+                })?;
+            let options = crate::local::DetectOptions {
+                top_k: g.keypoints_per_image,
+                ..Default::default()
+            };
+            Some((
+                crate::local::Extractor::load(&file, options).map_err(|e| internal(&e))?,
+                g.camera,
+            ))
+        }
+    };
+    let mut out = Vec::with_capacity(items.len());
+    for item in items {
+        let bad = |why: String| ServeError::InvalidArgument(format!("{}: {why}", item.id));
+        let (input, size, rgb) = model_input(
+            proto::localize_request::Image::Encoded(item.image),
+            limits,
+            pre,
+            extractor.is_some(),
+        )
+        .map_err(|e| bad(e.to_string()))?;
+        let x = Tensor::from_vec(
+            input,
+            (1, 3, pre.height as usize, pre.width as usize),
+            &Device::Cpu,
+        )
+        .map_err(|e| internal(&e))?;
+        let features = net
+            .forward(&x)
+            .and_then(|f| Ok(f.pooled.flatten_all()?.to_vec1::<f32>()?))
+            .map_err(|e| internal(&e))?;
+        let (mut local, mut depth) = (None, None);
+        if let (Some((extractor, map_camera)), Some(rgb)) = (&extractor, rgb) {
+            let expected = map_camera.scaled(size.0, size.1);
+            if let Some(c) = &item.camera {
+                let given = camera_of(c, size).map_err(|e| bad(e.to_string()))?;
+                let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(1.0);
+                let same = close(given.fx, expected.fx)
+                    && close(given.fy, expected.fy)
+                    && close(given.cx, expected.cx)
+                    && close(given.cy, expected.cy)
+                    && close(given.k1, expected.k1)
+                    && close(given.k2, expected.k2);
+                if !same {
+                    return Err(bad(format!(
+                        "the camera {given:?} is not the map's {expected:?}; a map holds one camera"
+                    )));
+                }
+            }
+            if size != (map_camera.width, map_camera.height) {
+                return Err(bad(format!(
+                    "a {}x{} image for a map of {}x{} images",
+                    size.0, size.1, map_camera.width, map_camera.height
+                )));
+            }
+            let mut f = extractor
+                .extract(std::slice::from_ref(&rgb))
+                .map_err(|e| bad(e.to_string()))?;
+            local = f.pop();
+            if !item.depth_png.is_empty() {
+                let d = crate::dataset::depth::decode_depth_png(
+                    &item.depth_png,
+                    &[65535],
+                    Path::new("depth_png"),
+                )
+                .map_err(|e| bad(e.to_string()))?;
+                if (d.width, d.height) != size {
+                    return Err(bad(format!(
+                        "a depth PNG of {}x{} for a {}x{} image",
+                        d.width, d.height, size.0, size.1
+                    )));
+                }
+                depth = Some(d);
+            }
+        }
+        out.push(NewImage {
+            id: item.id,
+            pose: item.pose,
+            features,
+            local,
+            depth,
+        });
+    }
+    Ok(out)
+}
+
+fn map_dir(maps_dir: &Path, id: &str) -> Result<PathBuf, ServeError> {
+    maps::map_dirs(maps_dir)
+        .map_err(|e| ServeError::Internal(e.to_string()))?
+        .into_iter()
+        .find(|(m, _)| m == id)
+        .map(|(_, dir)| dir)
+        .ok_or_else(|| ServeError::NotFound(format!("no map {id:?} in the maps directory")))
+}
+
+impl Reloader {
+    /// Adds the call's images to its map, writes the new version and serves it.
+    pub async fn add_images(
+        &self,
+        map_id: String,
+        items: Vec<proto::AddImageRequest>,
+        by: String,
+    ) -> Result<proto::UpdateMapResponse, ServeError> {
+        let checked = items
+            .into_iter()
+            .map(check)
+            .collect::<Result<Vec<_>, _>>()?;
+        let limits = DecodeLimits {
+            max_pixels: self.service.limits().max_pixels,
+        };
+        let load = self.load.clone();
+        self.update(map_id, move |map| {
+            let images = prepare(map, checked, &load, limits)?;
+            Ok(map.add_images(images, &by)?)
+        })
+        .await
+    }
+
+    /// Removes frames from a map, writes the new version and serves it.
+    pub async fn remove_images(
+        &self,
+        req: proto::RemoveImagesRequest,
+        by: String,
+    ) -> Result<proto::UpdateMapResponse, ServeError> {
+        let ids = req.frame_ids;
+        self.update(req.map_id, move |map| Ok(map.remove_images(&ids, &by)?))
+            .await
+    }
+
+    /// One update at a time: the map read from disk (the served copy may hold its features
+    /// as f16), changed by `change`, written, then reloaded.
+    async fn update(
+        &self,
+        map_id: String,
+        change: impl FnOnce(&Map) -> Result<(Map, UpdateReport), ServeError> + Send + 'static,
+    ) -> Result<proto::UpdateMapResponse, ServeError> {
+        let _one = self.updates.lock().await;
+        let ready = self.service.ready()?;
+        let served = super::grpc::find_map(&ready, &map_id)?;
+        let map_id = served.id.clone();
+        let dir = map_dir(&self.maps, &map_id)?;
+        let started = Instant::now();
+        let (report, previous) = tokio::task::spawn_blocking(move || {
+            let map = Map::load(&dir, None)?;
+            let previous = map.version().to_string();
+            let (changed, report) = change(&map)?;
+            changed.save(&dir)?;
+            Ok::<_, ServeError>((report, previous))
+        })
+        .await
+        .map_err(|e| ServeError::Internal(format!("update task: {e}")))??;
+        let outcomes = self.reload().await?;
+        let served_now = self.service.ready()?;
+        let version = served_now
+            .maps
+            .get(&map_id)
+            .map(|m| m.map.version().to_string())
+            .unwrap_or_default();
+        if let Some((_, Outcome::Failed { reason, .. })) =
+            outcomes.iter().find(|(id, _)| *id == map_id)
+        {
+            return Err(ServeError::Internal(format!(
+                "the new version was written but did not load: {reason}"
+            )));
+        }
+        tracing::info!(
+            map = %map_id,
+            added = report.added,
+            removed = report.removed,
+            images = report.images,
+            from = %previous,
+            to = %version,
+            seconds = started.elapsed().as_secs_f64(),
+            "map updated"
+        );
+        Ok(proto::UpdateMapResponse {
+            map_id,
+            previous_version: previous,
+            map_version: version,
+            added: report.added as u32,
+            removed: report.removed as u32,
+            images: report.images as u32,
+            neighborhoods_changed: report.neighborhoods_changed as u32,
+            points_added: report.points_added as u32,
+            seconds: started.elapsed().as_secs_f64(),
+        })
+    }
+}
