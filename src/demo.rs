@@ -1,7 +1,9 @@
 //! The main job on the built-in default: fetch the backbone and XFeat weights, generate the
-//! synthetic demo scene (colour, exact depth, poses), train a geometric map on it, serve it with
-//! `posegnn-server`'s code on a local port, localize the scene's test sequence through gRPC like
-//! any client would, report the refined, coarse (GNN) and retrieval errors, and stop.
+//! synthetic demo scene (colour, exact depth, poses), train a geometric map on all but its last
+//! training loop, serve it with `posegnn-server`'s code on a local port, localize the scene's
+//! test sequence through gRPC like any client would, add the last loop live through
+//! `Admin/AddImages`, localize again, report the refined, coarse (GNN) and retrieval errors
+//! before and after, and stop.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -10,6 +12,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use crate::backbone::BackboneKind;
+use crate::dataset::Frame;
 use crate::dataset::seven_scenes::SplitFiles;
 use crate::dataset::synthetic::{self, SceneConfig};
 use crate::index::{HnswParams, Precision};
@@ -118,7 +121,22 @@ pub struct DemoReport {
     pub train_images: usize,
     /// Test images localized.
     pub test_images: usize,
-    /// The service's answers (refined where verified, else the GNN's) against ground truth.
+    /// Training images added live (the last training loop) through `Admin/AddImages`.
+    pub added_images: usize,
+    /// Seconds from that call to its answer (the new version served).
+    pub add_seconds: f64,
+    /// The served answers before the loop was added.
+    pub served_before: Metrics,
+    /// The test frames whose nearest training camera is on the added loop: before and after.
+    pub near_added_before: Metrics,
+    /// See `near_added_before`.
+    pub near_added_after: Metrics,
+    /// The nearest training image's pose for those frames (retrieval), before and after.
+    pub near_added_retrieval_before: Metrics,
+    /// See `near_added_retrieval_before`.
+    pub near_added_retrieval_after: Metrics,
+    /// The service's answers (refined where verified, else the GNN's) against ground truth,
+    /// after the loop was added.
     pub served: Metrics,
     /// The coarse answers (the GNN) the service returned beside them.
     pub coarse: Metrics,
@@ -163,10 +181,28 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     let t = Instant::now();
     let maps_dir = opts.dir.join("maps");
     let map_dir = maps_dir.join("demo");
+    // The map learns all training loops but the last, which is added while it is served.
+    let split = crate::dataset::load(&scene_dir, &SplitFiles::default())?;
+    let last = split
+        .train
+        .last()
+        .map(|f| f.sequence.clone())
+        .unwrap_or_default();
+    let (later, first): (Vec<Frame>, Vec<Frame>) = split
+        .train
+        .iter()
+        .cloned()
+        .partition(|f| f.sequence == last);
+    let stems = opts.dir.join("train-but-last-loop.txt");
+    let list: String = first.iter().map(|f| format!("{}\n", f.id)).collect();
+    std::fs::write(&stems, list).map_err(io(&stems))?;
     let built = crate::train::build_map(&MapOptions {
         family: crate::train::Family::NodePose,
         dataset: scene_dir.clone(),
-        split: SplitFiles::default(),
+        split: SplitFiles {
+            train: Some(stems),
+            test: None,
+        },
         backbone,
         weights: weights_file.clone(),
         k: opts.k,
@@ -187,7 +223,6 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
     let train_images = built.map.len();
     seconds.insert("train", t.elapsed().as_secs_f64());
 
-    let split = crate::dataset::load(&scene_dir, &SplitFiles::default())?;
     let train_poses: HashMap<String, Pose> =
         split.train.iter().map(|f| (f.id.clone(), f.pose)).collect();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -211,23 +246,54 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         },
         limits: Limits::default(),
         shutdown_grace: Duration::from_secs(5),
-        auth_token: None,
+        // The admin calls need a token; this one lives as long as the demo's server.
+        auth_token: Some(DEMO_TOKEN.into()),
         tls: None,
         reload_on_sighup: false,
     };
     let Served {
+        before,
+        after,
+        add_seconds,
+        startup_s,
+        localize_s,
+    } = runtime.block_on(serve_and_localize(
+        config,
+        &split.test,
+        &later,
+        &train_poses,
+    ))?;
+    let Answers {
         served,
         coarse,
         refined,
         nearest,
         mut rpc_ms,
-        startup_s,
-        localize_s,
-    } = runtime.block_on(serve_and_localize(config, &split.test, &train_poses))?;
+    } = after;
     seconds.insert("serve", startup_s);
     seconds.insert("localize", localize_s);
 
     let truth: Vec<Pose> = split.test.iter().map(|f| f.pose).collect();
+    // The test frames nearer a camera of the added loop than any of the first loops'.
+    let nearest_of = |t: &Pose, set: &[Frame]| {
+        set.iter()
+            .map(|f| t.translation_error(&f.pose))
+            .fold(f64::INFINITY, f64::min)
+    };
+    let near: Vec<bool> = truth
+        .iter()
+        .map(|t| nearest_of(t, &later) < nearest_of(t, &first))
+        .collect();
+    let subset = |poses: &[Pose]| -> Metrics {
+        let (p, t): (Vec<Pose>, Vec<Pose>) = poses
+            .iter()
+            .zip(&truth)
+            .zip(&near)
+            .filter(|(_, n)| **n)
+            .map(|((p, t), _)| (*p, *t))
+            .unzip();
+        Metrics::new(&p, &t)
+    };
     let plot = opts.dir.join("plot.png");
     crate::eval::plot(
         &plot,
@@ -253,6 +319,13 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         report_json: report_json.clone(),
         train_images,
         test_images: truth.len(),
+        added_images: later.len(),
+        add_seconds,
+        served_before: Metrics::new(&before.served, &truth),
+        near_added_before: subset(&before.served),
+        near_added_after: subset(&served),
+        near_added_retrieval_before: subset(&before.nearest),
+        near_added_retrieval_after: subset(&nearest),
         served: Metrics::new(&served, &truth),
         coarse: Metrics::new(&coarse, &truth),
         refined_only: Metrics::new(&refined_poses, &refined_truth),
@@ -295,22 +368,140 @@ fn ensure_scene(dir: &Path, config: &SceneConfig, progress: bool) -> Result<(), 
     Ok(())
 }
 
+/// The demo server's admin (and client) token.
+const DEMO_TOKEN: &str = "posegnn-demo";
+
 /// What came back over gRPC, per test frame.
-struct Served {
+struct Answers {
     served: Vec<Pose>,
     coarse: Vec<Pose>,
     refined: Vec<bool>,
     nearest: Vec<Pose>,
     rpc_ms: Vec<f64>,
+}
+
+/// The test sequence's answers before and after the last loop was added.
+struct Served {
+    before: Answers,
+    after: Answers,
+    add_seconds: f64,
     startup_s: f64,
     localize_s: f64,
 }
 
+type Channel = tonic::service::interceptor::InterceptedService<
+    tonic::transport::Channel,
+    fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>,
+>;
+
+fn with_token(mut r: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    let value = format!("Bearer {DEMO_TOKEN}")
+        .parse()
+        .map_err(|_| tonic::Status::internal("token"))?;
+    r.metadata_mut().insert("authorization", value);
+    Ok(r)
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, DemoError> {
+    std::fs::read(path).map_err(|source| DemoError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Every test frame through Localize.
+async fn localize_all(
+    client: &mut RelocalizerClient<Channel>,
+    test: &[crate::dataset::Frame],
+    train_poses: &HashMap<String, Pose>,
+) -> Result<Answers, DemoError> {
+    let mut a = Answers {
+        served: Vec::new(),
+        coarse: Vec::new(),
+        refined: Vec::new(),
+        nearest: Vec::new(),
+        rpc_ms: Vec::new(),
+    };
+    for frame in test {
+        let bytes = read(&frame.image)?;
+        let sent = Instant::now();
+        let answer = client
+            .localize(proto::LocalizeRequest {
+                image: Some(Image::Encoded(bytes)),
+                request_id: frame.id.clone(),
+                return_neighbors: true,
+                ..Default::default()
+            })
+            .await
+            .map_err(|status| DemoError::Localize {
+                frame: frame.id.clone(),
+                status: Box::new(status),
+            })?
+            .into_inner();
+        a.rpc_ms.push(sent.elapsed().as_secs_f64() * 1e3);
+        let bad = |what: &str| DemoError::Server(format!("{}: {what}", frame.id));
+        let pose_of = |pose: Option<proto::Pose>| -> Result<Pose, DemoError> {
+            let pose = pose.ok_or_else(|| bad("answer without a pose"))?;
+            let (p, q) = (
+                pose.position.ok_or_else(|| bad("no position"))?,
+                pose.orientation.ok_or_else(|| bad("no orientation"))?,
+            );
+            Pose::new([p.x, p.y, p.z], [q.w, q.x, q.y, q.z])
+                .map_err(|e| bad(&format!("invalid pose: {e}")))
+        };
+        a.served.push(pose_of(answer.pose)?);
+        a.coarse.push(pose_of(answer.coarse_pose)?);
+        a.refined.push(
+            answer
+                .refinement
+                .is_some_and(|r| r.status == proto::refinement::Status::Refined as i32),
+        );
+        let first = answer
+            .neighbors
+            .first()
+            .and_then(|n| train_poses.get(&n.frame_id))
+            .ok_or_else(|| bad("no known nearest neighbour"))?;
+        a.nearest.push(*first);
+    }
+    Ok(a)
+}
+
+/// The posed frames as one `AddImages` call, with their depth.
+fn add_requests(frames: &[Frame]) -> Result<Vec<proto::AddImageRequest>, DemoError> {
+    frames
+        .iter()
+        .map(|f| {
+            let [w, x, y, z] = f.pose.rotation;
+            let [px, py, pz] = f.pose.position;
+            Ok(proto::AddImageRequest {
+                map_id: "demo".into(),
+                frame_id: f.id.clone(),
+                image: read(&f.image)?,
+                pose: Some(proto::Pose {
+                    position: Some(proto::Vector3 {
+                        x: px,
+                        y: py,
+                        z: pz,
+                    }),
+                    orientation: Some(proto::Quaternion { w, x, y, z }),
+                }),
+                camera: None,
+                depth_png: match &f.depth {
+                    Some(d) => read(d)?,
+                    None => Vec::new(),
+                },
+            })
+        })
+        .collect()
+}
+
 /// Starts the server on a free local port, waits for SERVING, sends every test frame as an
-/// encoded PNG, and stops the server gracefully.
+/// encoded PNG, adds `added` through `Admin/AddImages`, sends the test frames again, and
+/// stops the server gracefully.
 async fn serve_and_localize(
     config: ServerConfig,
     test: &[crate::dataset::Frame],
+    added: &[Frame],
     train_poses: &HashMap<String, Pose>,
 ) -> Result<Served, DemoError> {
     let server_err = |e: &dyn std::fmt::Display| DemoError::Server(e.to_string());
@@ -333,53 +524,31 @@ async fn serve_and_localize(
     tracing::info!(%addr, "demo server serving");
 
     let t = Instant::now();
-    let mut client = RelocalizerClient::new(channel);
-    let (mut served, mut coarse, mut refined) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut nearest, mut rpc_ms) = (Vec::new(), Vec::new());
-    for frame in test {
-        let bytes = std::fs::read(&frame.image).map_err(|source| DemoError::Io {
-            path: frame.image.clone(),
-            source,
-        })?;
-        let sent = Instant::now();
-        let answer = client
-            .localize(proto::LocalizeRequest {
-                image: Some(Image::Encoded(bytes)),
-                request_id: frame.id.clone(),
-                return_neighbors: true,
-                ..Default::default()
-            })
-            .await
-            .map_err(|status| DemoError::Localize {
-                frame: frame.id.clone(),
-                status: Box::new(status),
-            })?
-            .into_inner();
-        rpc_ms.push(sent.elapsed().as_secs_f64() * 1e3);
-        let bad = |what: &str| DemoError::Server(format!("{}: {what}", frame.id));
-        let pose_of = |pose: Option<proto::Pose>| -> Result<Pose, DemoError> {
-            let pose = pose.ok_or_else(|| bad("answer without a pose"))?;
-            let (p, q) = (
-                pose.position.ok_or_else(|| bad("no position"))?,
-                pose.orientation.ok_or_else(|| bad("no orientation"))?,
-            );
-            Pose::new([p.x, p.y, p.z], [q.w, q.x, q.y, q.z])
-                .map_err(|e| bad(&format!("invalid pose: {e}")))
-        };
-        served.push(pose_of(answer.pose)?);
-        coarse.push(pose_of(answer.coarse_pose)?);
-        refined.push(
-            answer
-                .refinement
-                .is_some_and(|r| r.status == proto::refinement::Status::Refined as i32),
-        );
-        let first = answer
-            .neighbors
-            .first()
-            .and_then(|n| train_poses.get(&n.frame_id))
-            .ok_or_else(|| bad("no known nearest neighbour"))?;
-        nearest.push(*first);
-    }
+    let token: fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> = with_token;
+    let mut client = RelocalizerClient::with_interceptor(channel.clone(), token);
+    let before = localize_all(&mut client, test, train_poses).await?;
+    let sent = Instant::now();
+    let mut admin =
+        crate::service::proto::admin_client::AdminClient::with_interceptor(channel, token);
+    let grown = admin
+        .add_images(tokio_stream::iter(add_requests(added)?))
+        .await
+        .map_err(|status| DemoError::Localize {
+            frame: "AddImages".into(),
+            status: Box::new(status),
+        })?
+        .into_inner();
+    let add_seconds = sent.elapsed().as_secs_f64();
+    tracing::info!(
+        added = grown.added,
+        images = grown.images,
+        version = %grown.map_version,
+        seconds = add_seconds,
+        "the last loop added live"
+    );
+    let mut poses = train_poses.clone();
+    poses.extend(added.iter().map(|f| (f.id.clone(), f.pose)));
+    let after = localize_all(&mut client, test, &poses).await?;
     let localize_s = t.elapsed().as_secs_f64();
     let _ = stop.send(());
     server
@@ -387,11 +556,9 @@ async fn serve_and_localize(
         .map_err(|e| server_err(&e))?
         .map_err(|e| server_err(&e))?;
     Ok(Served {
-        served,
-        coarse,
-        refined,
-        nearest,
-        rpc_ms,
+        before,
+        after,
+        add_seconds,
         startup_s,
         localize_s,
     })

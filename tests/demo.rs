@@ -46,7 +46,8 @@ fn demo_localizes_the_synthetic_test_sequence_through_grpc() {
         }
         Err(e) => panic!("demo failed: {e}"),
     };
-    assert_eq!(report.train_images, 160);
+    // Three loops trained, the fourth added through the service.
+    assert_eq!(report.train_images, 120);
     assert_eq!(report.test_images, 40);
     assert_eq!(report.served.n, 40);
     let m = &report.served;
@@ -77,6 +78,34 @@ fn demo_localizes_the_synthetic_test_sequence_through_grpc() {
         "REFINED {r:?} against coarse {:?}",
         report.coarse
     );
+    // The last training loop came in live: 40 images, served by the grown map.
+    assert_eq!(report.added_images, 40);
+    let (b, a) = (&report.near_added_before, &report.near_added_after);
+    println!(
+        "near the added loop ({} frames): before {:.4} m / {:.2} deg, after {:.4} m / {:.2} deg",
+        a.n,
+        b.median_translation_m,
+        b.median_rotation_deg,
+        a.median_translation_m,
+        a.median_rotation_deg
+    );
+    assert!(a.n > 0, "no test frame is nearest the added loop");
+    let (rb, ra) = (
+        &report.near_added_retrieval_before,
+        &report.near_added_retrieval_after,
+    );
+    println!(
+        "retrieval there: before {:.3} m / {:.2} deg, after {:.3} m / {:.2} deg",
+        rb.median_translation_m,
+        rb.median_rotation_deg,
+        ra.median_translation_m,
+        ra.median_rotation_deg
+    );
+    // The demo's loops cover the same room: the refined answers there were at millimetres
+    // before the update and stay there (measured: 4.2 -> 4.9 mm median; retrieval 0.27 ->
+    // 0.36 m), so the update shows as served, not as a gain.
+    assert!(a.median_translation_m < 0.02, "{a:?}");
+    assert!(ra.median_translation_m.is_finite() && rb.median_translation_m.is_finite());
     assert!(report.plot.is_file() && report.report_json.is_file());
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report.report_json).unwrap()).unwrap();

@@ -52,6 +52,33 @@ enum Cmd {
         #[arg(long)]
         frames: PathBuf,
     },
+    /// Send a dataset's posed frames to a running server's Admin/AddImages, in batches (each
+    /// batch one call, one new version served).
+    Push {
+        /// Server address (`https://` with the TLS flags).
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        target: String,
+        #[command(flatten)]
+        tls: posegnn::cli::ClientTlsArgs,
+        /// The admin token.
+        #[arg(long, env = "POSEGNN_AUTH_TOKEN")]
+        token: String,
+        /// The map id on the server.
+        #[arg(long)]
+        map_id: String,
+        /// The scene the frames come from (7-Scenes layout).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Frame stems to send, one per line.
+        #[arg(long)]
+        frames: PathBuf,
+        /// Images per AddImages call.
+        #[arg(long, default_value_t = 10)]
+        batch: usize,
+        /// Send each frame's depth PNG too.
+        #[arg(long)]
+        depth: bool,
+    },
     /// What a map holds: images, sizes, versions, memory, history.
     Info {
         /// The map directory.
@@ -62,9 +89,92 @@ enum Cmd {
     },
 }
 
+/// Sends `frames` to a server in calls of `batch` images; prints each call's answer.
+async fn push(
+    endpoint: tonic::transport::Endpoint,
+    token: &str,
+    map_id: &str,
+    frames: &[posegnn::dataset::Frame],
+    batch: usize,
+    depth: bool,
+) -> Result<()> {
+    use posegnn::service::proto;
+    let channel = endpoint.connect().await.context("connecting")?;
+    let mut admin = proto::admin_client::AdminClient::new(channel);
+    for chunk in frames.chunks(batch.max(1)) {
+        let items = chunk
+            .iter()
+            .map(|f| -> Result<proto::AddImageRequest> {
+                let [w, x, y, z] = f.pose.rotation;
+                let [px, py, pz] = f.pose.position;
+                Ok(proto::AddImageRequest {
+                    map_id: map_id.to_string(),
+                    frame_id: f.id.clone(),
+                    image: std::fs::read(&f.image)
+                        .with_context(|| format!("reading {}", f.image.display()))?,
+                    pose: Some(proto::Pose {
+                        position: Some(proto::Vector3 {
+                            x: px,
+                            y: py,
+                            z: pz,
+                        }),
+                        orientation: Some(proto::Quaternion { w, x, y, z }),
+                    }),
+                    camera: None,
+                    depth_png: match (&f.depth, depth) {
+                        (Some(d), true) => {
+                            std::fs::read(d).with_context(|| format!("reading {}", d.display()))?
+                        }
+                        _ => Vec::new(),
+                    },
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut request = tonic::Request::new(tokio_stream::iter(items));
+        request.metadata_mut().insert(
+            "authorization",
+            format!("Bearer {token}").parse().context("the token")?,
+        );
+        let sent = Instant::now();
+        let r = admin
+            .add_images(request)
+            .await
+            .map_err(|s| anyhow::anyhow!("AddImages: {}: {}", s.code(), s.message()))?
+            .into_inner();
+        println!(
+            "{} images -> {} ({} -> {}), {:.2} s at the client, {:.2} s in the server",
+            r.added,
+            r.images,
+            r.previous_version,
+            r.map_version,
+            sent.elapsed().as_secs_f64(),
+            r.seconds
+        );
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
     match Cli::parse().command {
+        Cmd::Push {
+            target,
+            tls,
+            token,
+            map_id,
+            dataset,
+            frames,
+            batch,
+            depth,
+        } => {
+            let frames = frames_from_stems(&dataset, &frames)?;
+            let endpoint = tls.tls().endpoint(&target)?;
+            tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .enable_all()
+                .build()?
+                .block_on(push(endpoint, &token, &map_id, &frames, batch, depth))?;
+        }
         Cmd::Add {
             map: dir,
             dataset,

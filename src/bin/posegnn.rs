@@ -119,13 +119,32 @@ fn main() -> Result<()> {
         "demo: {} training and {} test images of the synthetic room",
         report.train_images, report.test_images
     );
-    println!("  posegnn over gRPC:  {}", m(&report.served));
+    println!(
+        "  posegnn over gRPC (after the update):  {}",
+        m(&report.served)
+    );
     println!(
         "    REFINED {:.0} % of answers, those: {}",
         100.0 * report.share_refined,
         m(&report.refined_only)
     );
     println!("  coarse (the GNN):   {}", m(&report.coarse));
+    println!(
+        "  the last training loop ({} images) added live through AddImages in {:.1} s:",
+        report.added_images, report.add_seconds
+    );
+    println!("    all test frames, before: {}", m(&report.served_before));
+    println!(
+        "    the {} test frames nearest the added loop: before {}",
+        report.near_added_after.n,
+        m(&report.near_added_before)
+    );
+    println!(
+        "    {:>w$}after  {}",
+        "",
+        m(&report.near_added_after),
+        w = 38 + report.near_added_after.n.to_string().len()
+    );
     println!("  nearest neighbour:  {}", m(&report.nearest_neighbor));
     println!(
         "  median Localize round trip: {:.1} ms",
