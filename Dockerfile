@@ -49,7 +49,8 @@ RUN apt-get update \
 
 COPY --from=build /src/target/release/posegnn-server /src/target/release/posegnn-health \
     /src/target/release/posegnn-weights /src/target/release/posegnn-train \
-    /src/target/release/posegnn-eval /src/target/release/posegnn-load /usr/local/bin/
+    /src/target/release/posegnn-eval /src/target/release/posegnn-load \
+    /src/target/release/posegnn-map /usr/local/bin/
 
 # A numeric user, so Kubernetes' runAsNonRoot can verify it without reading /etc/passwd.
 USER 10001:10001

@@ -266,7 +266,8 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
     let (map, queries) = synthetic_map(LayerKind::Wl);
     let dir = common::scratch("map-round-trip").join("map");
     map.save(&dir).unwrap();
-    // Saving again over an existing map replaces it.
+    // Saving again over an existing map replaces it: new tensors under their own name, then
+    // the manifest.
     map.save(&dir).unwrap();
     let loaded = Map::load(&dir, Some(&"ab".repeat(32))).unwrap();
     // The saved manifest carries the tensor file's checksum; otherwise it is the same.
@@ -274,6 +275,8 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
     assert!(checksum.starts_with(loaded.version()) && checksum.len() == 64);
     let mut without = loaded.manifest.clone();
     without.tensors_sha256 = None;
+    let tensors_file = without.tensors_file.take().unwrap();
+    assert!(tensors_file.starts_with("map-") && tensors_file.ends_with(".safetensors"));
     assert_eq!(without, map.manifest);
     assert_eq!(loaded.frame_ids(), map.frame_ids());
     let a: Vec<Pose> = poses_of(&map, &queries);
@@ -289,7 +292,7 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
     assert!(matches!(err, MapError::WeightsMismatch { .. }), "{err}");
 
     // A damaged tensor file is refused with the file named: one flipped bit, or cut short.
-    let tensors = dir.join("map.safetensors");
+    let tensors = dir.join(&tensors_file);
     let good = std::fs::read(&tensors).unwrap();
     let mut flipped = good.clone();
     flipped[good.len() / 2] ^= 0x10;
@@ -297,7 +300,7 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
         std::fs::write(&tensors, &damaged).unwrap();
         let err = Map::load(&dir, None).err().unwrap();
         assert!(matches!(err, MapError::Corrupt { .. }), "{err}");
-        assert!(err.to_string().contains("map.safetensors"), "{err}");
+        assert!(err.to_string().contains(&tensors_file), "{err}");
     }
     std::fs::write(&tensors, &good).unwrap();
     assert!(Map::load(&dir, None).is_ok());

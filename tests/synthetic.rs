@@ -269,7 +269,7 @@ fn triangulated_points_lie_on_the_rendered_surfaces() {
     // No bias: a wrong convention (principal point, pose frame, depth scale) shows here first.
     assert!(bias.abs() < 0.005, "relative depth bias {bias}");
     // The spread is XFeat's pixel-grid keypoints over the 2-5 degree baselines of neighbouring
-    // frames (measured: median 2.3 cm, 90 % within 9.8 cm; the issue asked for 1 cm).
+    // frames (measured: median 2.4 cm, 90 % within 10 cm; the issue asked for 1 cm).
     assert!(q(0.5) < 0.03, "median {} m", q(0.5));
     assert!(q(0.9) < 0.15, "90th percentile {} m", q(0.9));
 }

@@ -5,10 +5,10 @@
 //!
 //! Points come from depth (the depth camera's measurement carried into the colour camera, then
 //! to world by the training pose) or, for datasets without depth, by triangulation: every
-//! training image is matched with its nearest training images, the mutual matches that agree
-//! with the known poses are chained into tracks, and each track is triangulated and checked
-//! (two views at least, 2 degrees of triangulation angle, in front of every camera, within
-//! 4 px of every observation). Keypoints without a point are not stored.
+//! training image is matched with its nearest training images at least 10 cm away, and each
+//! keypoint is triangulated from its mutual matches there that agree with the known poses, and
+//! checked (two views at least, 2 degrees of triangulation angle, in front of every camera,
+//! within 4 px of every observation). Keypoints without a point are not stored.
 
 use std::collections::HashMap;
 
@@ -508,30 +508,18 @@ impl MapPoints {
             })
             .collect();
         let focal = [camera.fx, camera.fy];
-        // Nodes are (image, keypoint); union-find over verified mutual matches.
-        let base: Vec<usize> = features
-            .iter()
-            .scan(0, |acc, f| {
-                let b = *acc;
-                *acc += f.len();
-                Some(b)
-            })
-            .collect();
-        let total = base
-            .last()
-            .map_or(0, |&b| b + features.last().map_or(0, |f| f.len()));
-        let mut parent: Vec<usize> = (0..total).collect();
-        fn find(parent: &mut [usize], mut x: usize) -> usize {
-            while parent[x] != x {
-                parent[x] = parent[parent[x]];
-                x = parent[x];
-            }
-            x
-        }
+        // Each image's keypoints with their verified matches in its paired views. No chaining
+        // across images: over a video of hundreds of frames, transitive tracks merge wrong
+        // matches into components that swallow most keypoints; a star around each keypoint
+        // cannot.
+        let mut seen: Vec<HashMap<usize, Vec<(usize, usize)>>> = vec![HashMap::new(); n];
         let mut stats = TriangulationStats::default();
+        let views: Vec<Vec<usize>> = (0..n)
+            .map(|i| triangulation_views(poses, i, options.neighbors, options.min_baseline_m))
+            .collect();
         for i in 0..n {
-            for j in nearest_views(poses, i, options.neighbors) {
-                if j <= i && nearest_views(poses, j, options.neighbors).contains(&i) {
+            for &j in &views[i] {
+                if j <= i && views[j].contains(&i) {
                     continue; // this pair was matched from j's side
                 }
                 let m = mutual_nearest(
@@ -552,53 +540,42 @@ impl MapPoints {
                         continue;
                     }
                     stats.matches += 1;
-                    let (ra, rb) = (
-                        find(&mut parent, base[i] + a),
-                        find(&mut parent, base[j] + b),
-                    );
-                    if ra != rb {
-                        parent[ra] = rb;
-                    }
+                    seen[i].entry(a).or_default().push((j, b));
+                    seen[j].entry(b).or_default().push((i, a));
                 }
-            }
-        }
-        // Tracks: nodes by root; a track that holds two keypoints of one image is ambiguous.
-        let mut tracks: HashMap<usize, Vec<(usize, usize)>> = HashMap::new();
-        for i in 0..n {
-            for k in 0..features[i].len() {
-                let r = find(&mut parent, base[i] + k);
-                tracks.entry(r).or_default().push((i, k));
             }
         }
         let mut point_of: HashMap<(usize, usize), [f32; 3]> = HashMap::new();
-        for obs in tracks.values() {
-            if obs.len() < 2 {
-                continue;
-            }
-            stats.tracks += 1;
-            let mut images: Vec<usize> = obs.iter().map(|o| o.0).collect();
-            images.sort_unstable();
-            images.dedup();
-            if images.len() != obs.len() {
-                stats.rejected_ambiguous += 1;
-                continue;
-            }
-            let views: Vec<View> = obs
-                .iter()
-                .map(|&(i, k)| View {
-                    pose: cams[i],
-                    bearing: bearings[i][k],
-                    focal,
-                })
-                .collect();
-            match triangulate::triangulate(&views, &options.checks) {
-                Ok(p) => {
-                    stats.points += 1;
-                    for &o in obs {
-                        point_of.insert(o, [p.x as f32, p.y as f32, p.z as f32]);
-                    }
+        for (i, keypoints) in seen.iter().enumerate() {
+            for (&a, others) in keypoints {
+                // A view that matched this keypoint twice cannot say which is right.
+                let mut count: HashMap<usize, usize> = HashMap::new();
+                for o in others {
+                    *count.entry(o.0).or_default() += 1;
                 }
-                Err(_) => stats.rejected_checks += 1,
+                let obs: Vec<(usize, usize)> = std::iter::once((i, a))
+                    .chain(others.iter().copied().filter(|o| count[&o.0] == 1))
+                    .collect();
+                stats.tracks += 1;
+                if obs.len() < 2 {
+                    stats.rejected_ambiguous += 1;
+                    continue;
+                }
+                let views: Vec<View> = obs
+                    .iter()
+                    .map(|&(v, k)| View {
+                        pose: cams[v],
+                        bearing: bearings[v][k],
+                        focal,
+                    })
+                    .collect();
+                match triangulate::triangulate(&views, &options.checks) {
+                    Ok(p) => {
+                        stats.points += 1;
+                        point_of.insert((i, a), [p.x as f32, p.y as f32, p.z as f32]);
+                    }
+                    Err(_) => stats.rejected_checks += 1,
+                }
             }
         }
         for (i, f) in features.iter().enumerate() {
@@ -725,6 +702,10 @@ pub struct TriangulationOptions {
     pub epipolar_px: f64,
     /// The checks a point must pass.
     pub checks: PointChecks,
+    /// Views whose cameras are closer than this (metres) are not paired: consecutive frames of
+    /// a video are the nearest by pose but see every point at well under the 2 degrees a point
+    /// needs.
+    pub min_baseline_m: f64,
 }
 
 impl Default for TriangulationOptions {
@@ -734,6 +715,7 @@ impl Default for TriangulationOptions {
             min_similarity: 0.8,
             epipolar_px: 4.0,
             checks: PointChecks::default(),
+            min_baseline_m: 0.1,
         }
     }
 }
@@ -747,14 +729,27 @@ pub struct TriangulationStats {
     pub matches: usize,
     /// Matches whose rays do not meet.
     pub rejected_epipolar: usize,
-    /// Tracks of two observations or more.
+    /// Keypoints with at least one verified match (each a track of its own views).
     pub tracks: usize,
-    /// Tracks holding two keypoints of one image.
+    /// Of those, left without a second view once views that matched them twice are dropped.
     pub rejected_ambiguous: usize,
     /// Tracks failing a point check.
     pub rejected_checks: usize,
     /// Points kept.
     pub points: usize,
+}
+
+/// The `k` views nearest view `i` by [`pose_distance`] among those whose cameras are at least
+/// `min_baseline` metres from its own.
+pub fn triangulation_views(poses: &[Pose], i: usize, k: usize, min_baseline: f64) -> Vec<usize> {
+    let mut d: Vec<(f64, usize)> = poses
+        .iter()
+        .enumerate()
+        .filter(|&(j, p)| j != i && poses[i].translation_error(p) >= min_baseline)
+        .map(|(j, p)| (pose_distance(&poses[i], p), j))
+        .collect();
+    d.sort_by(|a, b| a.0.total_cmp(&b.0));
+    d.into_iter().take(k).map(|(_, j)| j).collect()
 }
 
 /// The `k` training images nearest image `i` by pose: camera-centre distance in metres plus
