@@ -466,35 +466,6 @@ async fn localize_all(
     Ok(a)
 }
 
-/// The posed frames as one `AddImages` call, with their depth.
-fn add_requests(frames: &[Frame]) -> Result<Vec<proto::AddImageRequest>, DemoError> {
-    frames
-        .iter()
-        .map(|f| {
-            let [w, x, y, z] = f.pose.rotation;
-            let [px, py, pz] = f.pose.position;
-            Ok(proto::AddImageRequest {
-                map_id: "demo".into(),
-                frame_id: f.id.clone(),
-                image: read(&f.image)?,
-                pose: Some(proto::Pose {
-                    position: Some(proto::Vector3 {
-                        x: px,
-                        y: py,
-                        z: pz,
-                    }),
-                    orientation: Some(proto::Quaternion { w, x, y, z }),
-                }),
-                camera: None,
-                depth_png: match &f.depth {
-                    Some(d) => read(d)?,
-                    None => Vec::new(),
-                },
-            })
-        })
-        .collect()
-}
-
 /// Starts the server on a free local port, waits for SERVING, sends every test frame as an
 /// encoded PNG, adds `added` through `Admin/AddImages`, sends the test frames again, and
 /// stops the server gracefully.
@@ -531,7 +502,13 @@ async fn serve_and_localize(
     let mut admin =
         crate::service::proto::admin_client::AdminClient::with_interceptor(channel, token);
     let grown = admin
-        .add_images(tokio_stream::iter(add_requests(added)?))
+        .add_images(tokio_stream::iter(
+            added
+                .iter()
+                .map(|f| crate::service::update::add_image_request("demo", f, true))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| DemoError::Server(format!("reading the added loop: {e}")))?,
+        ))
         .await
         .map_err(|status| DemoError::Localize {
             frame: "AddImages".into(),

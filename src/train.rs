@@ -892,11 +892,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
     nn_dist.sort_by(f32::total_cmp);
     // Each node's first graph neighbour already skips its own +-T frames: the distance a query
     // from another moment has to the map, which is what the confidence threshold judges.
-    let mut far_dist: Vec<f32> = (0..index.len())
-        .map(|i| index.distance(&index.row(i), graph.row(i)[0] as usize))
-        .collect();
-    far_dist.sort_by(f32::total_cmp);
-    let p95 = far_dist[(far_dist.len() * 95 / 100).min(far_dist.len() - 1)];
+    let p95 = crate::map::update::low_confidence_distance(&index, &graph.indices, opts.k);
     let poses: Vec<Pose> = train_frames.iter().map(|f| f.pose).collect();
     let model_features = opts.train.model_input(train_features, train_features, dim);
     let tg = TrainGraph::new(&model_features, dim, &graph.indices, opts.k, &poses)?;

@@ -634,9 +634,9 @@ async fn sigterm_under_load_answers_every_accepted_request() {
     assert_eq!(gone.code(), Code::Unavailable, "{}", gone.message());
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_python_grpcio_client_localizes_an_image() {
-    let Some(f) = fixture() else { return };
+/// The Python interpreter (`PYTHON`, default python3) when it has grpcio and grpcio-tools;
+/// without them the test is skipped, or fails under CI.
+fn python_with_grpc() -> Option<String> {
     let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
     let has_grpc = Command::new(&python)
         .args(["-c", "import grpc, grpc_tools"])
@@ -648,8 +648,17 @@ async fn a_python_grpcio_client_localizes_an_image() {
             "CI=true but {python} lacks grpcio / grpcio-tools (pip install -r examples/python/requirements.txt)"
         );
         common::skipped("python grpcio / grpcio-tools not installed");
-        return;
+        return None;
     }
+    Some(python)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_python_grpcio_client_localizes_an_image() {
+    let Some(f) = fixture() else { return };
+    let Some(python) = python_with_grpc() else {
+        return;
+    };
     let server = Server::start(f, &[]);
     server.client().await;
     let frames = test_frames(f);
@@ -1727,19 +1736,9 @@ async fn a_format_2_map_is_answered_coarse_with_its_status() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_python_client_prints_the_refinement() {
     let Some(g) = geo_fixture() else { return };
-    let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
-    let has_grpc = Command::new(&python)
-        .args(["-c", "import grpc, grpc_tools"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !has_grpc {
-        assert!(
-            !common::in_ci(),
-            "CI=true but {python} lacks grpcio / grpcio-tools"
-        );
-        common::skipped("python grpcio / grpcio-tools not installed");
+    let Some(python) = python_with_grpc() else {
         return;
-    }
+    };
     let server = g.start();
     server.client().await;
     let frames = test_frames(g.base);
@@ -1799,30 +1798,10 @@ fn growing_server(g: &GeoFixture, name: &str, env: &[(&str, &str)]) -> (Server, 
 }
 
 fn add_request(frame: &posegnn::dataset::Frame) -> proto::AddImageRequest {
-    let [w, x, y, z] = frame.pose.rotation;
-    let p = frame.pose.position;
-    proto::AddImageRequest {
-        map_id: "kitchen".into(),
-        frame_id: frame.id.clone(),
-        image: std::fs::read(&frame.image).unwrap(),
-        pose: Some(proto::Pose {
-            position: Some(proto::Vector3 {
-                x: p[0],
-                y: p[1],
-                z: p[2],
-            }),
-            orientation: Some(proto::Quaternion { w, x, y, z }),
-        }),
-        camera: None,
-        // The fixture's depth is the depth camera's; sent as is it is not registered with the
-        // colour image, which only makes its points a little worse (this map's own points
-        // are calibrated).
-        depth_png: frame
-            .depth
-            .as_ref()
-            .map(|d| std::fs::read(d).unwrap())
-            .unwrap_or_default(),
-    }
+    // The fixture's depth is the depth camera's; sent as is it is not registered with the
+    // colour image, which only makes its points a little worse (this map's own points are
+    // calibrated).
+    posegnn::service::update::add_image_request("kitchen", frame, true).unwrap()
 }
 
 async fn add(

@@ -104,32 +104,8 @@ async fn push(
     for chunk in frames.chunks(batch.max(1)) {
         let items = chunk
             .iter()
-            .map(|f| -> Result<proto::AddImageRequest> {
-                let [w, x, y, z] = f.pose.rotation;
-                let [px, py, pz] = f.pose.position;
-                Ok(proto::AddImageRequest {
-                    map_id: map_id.to_string(),
-                    frame_id: f.id.clone(),
-                    image: std::fs::read(&f.image)
-                        .with_context(|| format!("reading {}", f.image.display()))?,
-                    pose: Some(proto::Pose {
-                        position: Some(proto::Vector3 {
-                            x: px,
-                            y: py,
-                            z: pz,
-                        }),
-                        orientation: Some(proto::Quaternion { w, x, y, z }),
-                    }),
-                    camera: None,
-                    depth_png: match (&f.depth, depth) {
-                        (Some(d), true) => {
-                            std::fs::read(d).with_context(|| format!("reading {}", d.display()))?
-                        }
-                        _ => Vec::new(),
-                    },
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
+            .map(|f| posegnn::service::update::add_image_request(map_id, f, depth))
+            .collect::<std::io::Result<Vec<_>>>()?;
         let mut request = tonic::Request::new(tokio_stream::iter(items));
         request.metadata_mut().insert(
             "authorization",

@@ -235,23 +235,8 @@ impl Map {
         report.neighbors_time = t.elapsed();
 
         let t = Instant::now();
-        let history = HistoryEntry {
-            action: "add".into(),
-            unix_seconds: unix_now(),
-            by: by.to_string(),
-            frames: images.iter().map(|i| i.id.clone()).collect(),
-            images_after: n,
-            from_version: self.version.clone(),
-        };
-        let map = self.rebuilt(
-            &union,
-            features,
-            poses,
-            ids,
-            neighbors,
-            points,
-            Some(history),
-        )?;
+        let history = self.change("add", by, images.iter().map(|i| i.id.clone()).collect(), n);
+        let map = self.rebuilt(features, poses, ids, neighbors, points, Some(history))?;
         report.messages_time = t.elapsed();
         report.images = map.len();
         Ok((map, report))
@@ -342,23 +327,8 @@ impl Map {
             .map_err(|e| UpdateError::Unsupported(e.to_string()))?;
         report.points_time = t.elapsed();
         let t = Instant::now();
-        let history = HistoryEntry {
-            action: "remove".into(),
-            unix_seconds: unix_now(),
-            by: by.to_string(),
-            frames: ids.to_vec(),
-            images_after: n,
-            from_version: self.version.clone(),
-        };
-        let map = self.rebuilt(
-            &union,
-            features,
-            poses,
-            new_ids,
-            neighbors,
-            points,
-            Some(history),
-        )?;
+        let history = self.change("remove", by, ids.to_vec(), n);
+        let map = self.rebuilt(features, poses, new_ids, neighbors, points, Some(history))?;
         report.messages_time = t.elapsed();
         report.images = map.len();
         Ok((map, report))
@@ -376,14 +346,29 @@ impl Map {
         neighbors: Vec<u32>,
         points: Option<super::MapPoints>,
     ) -> Result<Map, MapError> {
-        let index = crate::index::ExactIndex::new(features.clone(), self.index.dim())?;
-        self.rebuilt(&index, features, poses, ids, neighbors, points, None)
+        self.rebuilt(features, poses, ids, neighbors, points, None)
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// The history entry of a change applied to this version.
+    fn change(
+        &self,
+        action: &str,
+        by: &str,
+        frames: Vec<String>,
+        images_after: usize,
+    ) -> HistoryEntry {
+        HistoryEntry {
+            action: action.into(),
+            unix_seconds: unix_now(),
+            by: by.to_string(),
+            frames,
+            images_after,
+            from_version: self.version.clone(),
+        }
+    }
+
     fn rebuilt(
         &self,
-        index: &crate::index::ExactIndex,
         features: Vec<f32>,
         poses: Vec<Pose>,
         ids: Vec<String>,
@@ -400,7 +385,6 @@ impl Map {
             ))));
         }
         let mut manifest = self.manifest.clone();
-        manifest.training.low_confidence_distance = low_confidence_distance(index, &neighbors, k);
         manifest.training.n_images = poses.len();
         let axis = |f: fn(f64, f64) -> f64, start: f64| -> [f64; 3] {
             std::array::from_fn(|a| poses.iter().map(|p| p.position[a]).fold(start, f))
@@ -433,12 +417,14 @@ impl Map {
             self.standardize.clone(),
         )?;
         map.points = points;
+        map.manifest.training.low_confidence_distance =
+            low_confidence_distance(&map.index, &map.neighbors, k);
         Ok(map)
     }
 }
 
 /// The 95th percentile of the training nodes' distances to their first graph neighbour, the
-/// threshold past which a query is LOW_CONFIDENCE (as `train::build_map` computes it).
+/// threshold past which a query is LOW_CONFIDENCE (training and every update compute it here).
 pub fn low_confidence_distance(
     index: &crate::index::ExactIndex,
     neighbors: &[u32],

@@ -124,29 +124,40 @@ impl Batcher {
     }
 }
 
+/// A batch: `first` and whatever joins it within `max_wait`, up to `max_batch` jobs (what is
+/// already queued joins without waiting). Both model threads batch this way.
+pub(super) fn gather<T>(rx: &Receiver<T>, first: T, config: BatchConfig) -> Vec<T> {
+    let mut jobs = vec![first];
+    let until = Instant::now() + config.max_wait;
+    while jobs.len() < config.max_batch.max(1) {
+        if let Ok(j) = rx.try_recv() {
+            jobs.push(j);
+            continue;
+        }
+        let now = Instant::now();
+        if now >= until {
+            break;
+        }
+        match rx.recv_timeout(until - now) {
+            Ok(j) => jobs.push(j),
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    jobs
+}
+
+/// What a caught panic says.
+pub(super) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
 fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics: &Metrics) {
     while let Ok(first) = rx.recv() {
-        let mut jobs = vec![first];
-        let until = Instant::now() + config.max_wait;
-        while jobs.len() < config.max_batch.max(1) {
-            // What is already queued joins without waiting; then wait out max_wait.
-            match rx.try_recv() {
-                Ok(j) => {
-                    jobs.push(j);
-                    continue;
-                }
-                Err(_) => {
-                    let now = Instant::now();
-                    if now >= until {
-                        break;
-                    }
-                    match rx.recv_timeout(until - now) {
-                        Ok(j) => jobs.push(j),
-                        Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
-                    }
-                }
-            }
-        }
+        let jobs = gather(&rx, first, config);
         metrics.queue_depth().dec_by(jobs.len() as i64);
         let now = Instant::now();
         let live: Vec<Job> = jobs
@@ -186,11 +197,7 @@ fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics:
                 }
             }
             Err(panic) => {
-                let what = panic
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| panic.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into());
+                let what = panic_message(panic.as_ref());
                 tracing::error!("model thread caught a panic: {what}");
                 for job in live {
                     let _ = job

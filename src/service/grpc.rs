@@ -363,7 +363,8 @@ fn vector(v: [f64; 3]) -> proto::Vector3 {
     }
 }
 
-fn pose(p: &Pose) -> proto::Pose {
+/// A pose as the protocol carries it.
+pub fn pose(p: &Pose) -> proto::Pose {
     let [w, x, y, z] = p.rotation;
     proto::Pose {
         position: Some(vector(p.position)),

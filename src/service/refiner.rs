@@ -6,7 +6,7 @@
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::time::{Duration, Instant};
 
 use image::RgbImage;
@@ -84,26 +84,7 @@ impl Refiner {
 
 fn run(rx: Receiver<RefineJob>, mut extractor: Extractor, config: BatchConfig, metrics: &Metrics) {
     while let Ok(first) = rx.recv() {
-        let mut jobs = vec![first];
-        let until = Instant::now() + config.max_wait;
-        while jobs.len() < config.max_batch.max(1) {
-            match rx.try_recv() {
-                Ok(j) => {
-                    jobs.push(j);
-                    continue;
-                }
-                Err(_) => {
-                    let now = Instant::now();
-                    if now >= until {
-                        break;
-                    }
-                    match rx.recv_timeout(until - now) {
-                        Ok(j) => jobs.push(j),
-                        Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
-                    }
-                }
-            }
-        }
+        let jobs = super::batcher::gather(&rx, first, config);
         let now = Instant::now();
         let mut live: Vec<RefineJob> = Vec::with_capacity(jobs.len());
         for j in jobs {
@@ -139,11 +120,7 @@ fn run(rx: Receiver<RefineJob>, mut extractor: Extractor, config: BatchConfig, m
                     }
                 }
                 Err(panic) => {
-                    let what = panic
-                        .downcast_ref::<&str>()
-                        .map(|s| s.to_string())
-                        .or_else(|| panic.downcast_ref::<String>().cloned())
-                        .unwrap_or_else(|| "unknown panic".into());
+                    let what = super::batcher::panic_message(panic.as_ref());
                     tracing::error!("keypoint thread caught a panic: {what}");
                     for job in group {
                         let _ = job

@@ -226,6 +226,31 @@ fn prepare(
     Ok(out)
 }
 
+/// A dataset frame as one message of an `AddImages` call: its image file, pose, and (with
+/// `depth`, where it has one) its depth PNG, as they are on disk. The clients' side; an error
+/// names the file.
+pub fn add_image_request(
+    map_id: &str,
+    frame: &crate::dataset::Frame,
+    depth: bool,
+) -> std::io::Result<proto::AddImageRequest> {
+    let read = |path: &Path| {
+        std::fs::read(path)
+            .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
+    };
+    Ok(proto::AddImageRequest {
+        map_id: map_id.to_string(),
+        frame_id: frame.id.clone(),
+        image: read(&frame.image)?,
+        pose: Some(super::grpc::pose(&frame.pose)),
+        camera: None,
+        depth_png: match (&frame.depth, depth) {
+            (Some(d), true) => read(d)?,
+            _ => Vec::new(),
+        },
+    })
+}
+
 fn map_dir(maps_dir: &Path, id: &str) -> Result<PathBuf, ServeError> {
     maps::map_dirs(maps_dir)
         .map_err(|e| ServeError::Internal(e.to_string()))?
