@@ -85,7 +85,7 @@ mod tests {
 
     #[test]
     fn the_candle_op_refuses_inputs_of_the_wrong_shape() {
-        if !crate::kernels::dispatch::avx512_products() {
+        if crate::kernels::dispatch::products().is_none() {
             return;
         }
         let g = Geometry {
@@ -114,7 +114,7 @@ mod choice {
 
     #[test]
     fn winograd_where_it_suits_and_asked_the_direct_kernel_elsewhere() {
-        if !crate::kernels::dispatch::avx512_products() {
+        if crate::kernels::dispatch::products().is_none() {
             return;
         }
         let g = Geometry {
@@ -151,7 +151,7 @@ mod speed {
     #[test]
     #[ignore]
     fn direct_conv_alone() {
-        if !crate::kernels::dispatch::avx512_products() {
+        if crate::kernels::dispatch::products().is_none() {
             return;
         }
         let dev = Device::Cpu;

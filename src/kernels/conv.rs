@@ -246,8 +246,9 @@ impl ConvBn {
     /// bias, packed for the product kernel where the CPU and `POSEGNN_KERNELS` allow.
     fn from_folded(spec: ConvSpec, weight: Tensor, bias: Tensor) -> Result<Self> {
         let (c, k) = (spec.c_out, spec.c_in * spec.kernel * spec.kernel);
+        let planar = Self::planar(spec, &weight, &bias)?;
         let packed = match kernels() {
-            _ if spec.depthwise || weight.device().is_cuda() => None,
+            _ if spec.depthwise || weight.device().is_cuda() || planar.is_some() => None,
             Kernels::Stock => None,
             Kernels::Fast | Kernels::Direct => {
                 sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1()?, c, k)
@@ -258,7 +259,7 @@ impl ConvBn {
         };
         let weight = match packed {
             Some(p) => Weight::Packed(Arc::new((p, bias.flatten_all()?.to_vec1()?))),
-            None => match Self::planar(spec, &weight, &bias)? {
+            None => match planar {
                 Some(p) => Weight::Planar(weight, Arc::new(p)),
                 None => Weight::Tensor(weight),
             },

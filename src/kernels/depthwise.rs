@@ -4,13 +4,14 @@
 //!
 //! One plane at a time: the plane is padded once into a per-thread scratch, then every group of
 //! outputs sums all taps in registers and is stored once. The plane loop is plain Rust that the
-//! compiler vectorises; on CPUs with AVX-512 ([`dispatch::isa`]) an intrinsics version keeps 16
-//! outputs per register.
+//! compiler vectorises; on CPUs with a vector backend ([`dispatch::vector`]) the same loop
+//! written over [`simd`] keeps 16 outputs in one register (AVX-512) or two (AVX2).
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape};
 
 use super::base::{Act, Padding};
-use super::dispatch::{self, Isa};
+use super::dispatch;
+use super::simd::{self, Body, Simd};
 use super::units;
 
 /// Depthwise 2-D convolution (one k x k filter per channel, no bias) as a candle custom op.
@@ -260,7 +261,7 @@ fn depthwise_plane(
     }
 }
 
-/// One plane on the best backend [`dispatch::isa`] allows.
+/// One plane on the backend [`dispatch::vector`] reports.
 fn plane_on_isa(
     g: &DwGeometry,
     src: &[f32],
@@ -269,39 +270,49 @@ fn plane_on_isa(
     dst: &mut [f32],
     scratch: &mut DwScratch,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if dispatch::isa() >= Isa::Avx512 && g.kh * g.kw <= wide::MAX_TAPS {
-        // SAFETY: the CPU has every feature the function is compiled for (dispatch checked).
-        return unsafe { wide::depthwise_plane(g, src, filt, epi, dst, scratch) };
+    if let Some(vector) = dispatch::vector()
+        && g.kh * g.kw <= MAX_TAPS
+    {
+        let body = Plane {
+            g,
+            src,
+            filt,
+            epi,
+            dst,
+            scratch,
+        };
+        // SAFETY: the CPU has the backend `dispatch` reports.
+        return unsafe { simd::run(vector, body) };
     }
     depthwise_plane(g, src, filt, epi, dst, scratch)
 }
 
-#[cfg(target_arch = "x86_64")]
-mod wide {
-    use std::arch::x86_64::*;
+/// Taps the register version handles (7x7 at most); larger kernels take the plain loop.
+const MAX_TAPS: usize = 49;
 
-    use super::{Act, pad_plane};
-    use super::{DwEpilogue, DwGeometry, DwScratch};
+/// [`depthwise_plane`] with each group of 16 outputs in registers.
+struct Plane<'a> {
+    g: &'a DwGeometry,
+    src: &'a [f32],
+    filt: &'a [f32],
+    epi: DwEpilogue,
+    dst: &'a mut [f32],
+    scratch: &'a mut DwScratch,
+}
 
-    /// Taps handled here (7x7 at most); larger kernels take the baseline path.
-    pub(super) const MAX_TAPS: usize = 49;
+impl Body for Plane<'_> {
+    type Out = ();
 
-    /// [`super::depthwise_plane`] with each group of 16 outputs in one register.
-    #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-    pub(super) fn depthwise_plane(
-        g: &DwGeometry,
-        src: &[f32],
-        filt: &[f32],
-        epi: DwEpilogue,
-        dst: &mut [f32],
-        scratch: &mut DwScratch,
-    ) {
-        let (bias, zero, six) = (
-            _mm512_set1_ps(epi.bias),
-            _mm512_setzero_ps(),
-            _mm512_set1_ps(6.0),
-        );
+    #[inline(always)]
+    unsafe fn run<S: Simd>(self) {
+        let Plane {
+            g,
+            src,
+            filt,
+            epi,
+            dst,
+            scratch,
+        } = self;
         let DwGeometry {
             kh, kw, s, oh, ow, ..
         } = *g;
@@ -315,27 +326,35 @@ mod wide {
             let (ky, kx) = (t / kw, t % kw);
             *slot = (ky * row_len + (kx % s) * phase_len + kx / s, filt[t]);
         }
+        // SAFETY (all `S` calls): the CPU has `S` (`run`'s contract).
+        let bias = unsafe { S::splat(epi.bias) };
         for oy in 0..oh {
             let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
             let base = oy * s * row_len;
-            for ox0 in (0..ow).step_by(16) {
-                let mut acc = _mm512_setzero_ps();
-                for &(off, wgt) in &taps[..n_taps] {
-                    let x = &padded[base + off + ox0..base + off + ox0 + 16];
-                    // SAFETY: `x` is a slice of exactly 16 values.
-                    let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
-                    acc = _mm512_fmadd_ps(_mm512_set1_ps(wgt), v, acc);
+            for ox0 in (0..ow).step_by(DW_LANES) {
+                // `pad_plane` pads each phase to whole groups of DW_LANES outputs.
+                for lane in (0..DW_LANES).step_by(S::W) {
+                    let ox = ox0 + lane;
+                    if ox >= ow {
+                        break;
+                    }
+                    let mut acc = unsafe { S::zero() };
+                    for &(off, wgt) in &taps[..n_taps] {
+                        let x = &padded[base + off + ox..base + off + ox + S::W];
+                        // SAFETY: `x` is a slice of exactly W values.
+                        acc = unsafe { S::fma(S::splat(wgt), S::load(x.as_ptr()), acc) };
+                    }
+                    let acc = unsafe { simd::act::<S>(S::add(acc, bias), epi.act) };
+                    let out = &mut dst_row[ox..(ox + S::W).min(ow)];
+                    // SAFETY: the store covers exactly `out.len()` lanes of `out`.
+                    unsafe {
+                        if out.len() == S::W {
+                            S::store(out.as_mut_ptr(), acc)
+                        } else {
+                            S::store_first(out.as_mut_ptr(), acc, out.len())
+                        }
+                    }
                 }
-                acc = _mm512_add_ps(acc, bias);
-                acc = match epi.act {
-                    Act::Identity => acc,
-                    Act::Relu => _mm512_max_ps(acc, zero),
-                    Act::Relu6 => _mm512_min_ps(_mm512_max_ps(acc, zero), six),
-                };
-                let out = &mut dst_row[ox0..(ox0 + 16).min(ow)];
-                let mask = ((1u32 << out.len()) - 1) as __mmask16;
-                // SAFETY: the mask covers exactly `out.len()` lanes of `out`.
-                unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr(), mask, acc) };
             }
         }
     }

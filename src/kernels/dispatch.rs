@@ -1,20 +1,22 @@
 //! The one place that decides which code the kernels run: the CPU's vector instruction set,
 //! detected once, and the `POSEGNN_KERNELS` choice. No kernel detects the CPU itself; each one
-//! asks [`isa`] and picks its backend from the answer, so a new backend (say, AVX2 versions of
-//! the AVX-512 products) is one more arm in each kernel's match, not another detection.
+//! asks [`isa`] (or [`vector`]) and picks its backend from the answer.
 //!
-//! The crate is compiled for baseline x86-64 (SSE2) so one binary runs on any CPU; the faster
-//! backends are functions compiled for their instruction set (`#[target_feature]`) and called
+//! The crate is compiled for baseline x86-64 (SSE2) so one binary runs on any CPU; the kernels
+//! are written once over [`super::simd`] and compiled per backend (`#[target_feature]`), called
 //! only where this module has seen the CPU report it.
 
 use std::sync::OnceLock;
+
+use super::simd::Vector;
 
 /// The vector instruction set the kernels may use, ordered: a backend for one level runs on
 /// every level above it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Isa {
-    /// No detection (or not x86-64): plain Rust, as the compiler vectorises it for the target.
-    Baseline,
+    /// None of our vector kernels (not x86-64, or a CPU without AVX2 + FMA, or forced): the
+    /// networks run on candle's own path.
+    Scalar,
     /// AVX2 with FMA (AMD Zen 2/3, Intel Haswell and later): 8-lane f32 registers.
     Avx2,
     /// AVX-512 F and VL with FMA (Intel Skylake-SP and later, AMD Zen 4): 16-lane registers.
@@ -22,38 +24,109 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The name `POSEGNN_ISA` takes and the benchmarks print.
+    /// The name `POSEGNN_ISA` takes, the logs and `posegnn_build_info` print.
     pub fn name(self) -> &'static str {
         match self {
-            Isa::Baseline => "baseline",
+            Isa::Scalar => "scalar",
             Isa::Avx2 => "avx2",
             Isa::Avx512 => "avx512",
         }
     }
+
+    /// The vector backend of this level, if it has one.
+    pub fn vector(self) -> Option<Vector> {
+        match self {
+            Isa::Scalar => None,
+            Isa::Avx2 => Some(Vector::Avx2),
+            Isa::Avx512 => Some(Vector::Avx512),
+        }
+    }
 }
 
-/// Environment variable that caps the instruction set (`avx2`, `baseline`): the kernels then
-/// run the backend they would run on a lesser CPU, so one machine can test every path. It never
-/// raises the level above what the CPU has.
+/// Environment variable forcing the kernels' backend (`avx512`, `avx2`, `scalar`): one
+/// machine can then test every path it can run. A backend the CPU lacks is refused
+/// ([`check`]); unset, the best one the CPU has is used.
 pub const ISA_ENV: &str = "POSEGNN_ISA";
 
-/// The best instruction set this CPU has, capped by `POSEGNN_ISA` (checked once).
+/// Why `POSEGNN_ISA` cannot be honoured.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum IsaError {
+    /// Not a backend name.
+    #[error("{ISA_ENV}={0}: expected avx512, avx2, scalar (or neon on aarch64)")]
+    Unknown(String),
+    /// A backend this CPU (or this build) cannot run.
+    #[error("{ISA_ENV}={wanted}: this CPU has no {wanted} (the best it has is {best})")]
+    Unavailable {
+        /// The backend asked for.
+        wanted: String,
+        /// The best one this CPU has.
+        best: &'static str,
+    },
+}
+
+/// The level `POSEGNN_ISA` asks for on a CPU whose best level is `detected`.
+fn choose(var: Option<&str>, detected: Isa) -> Result<Isa, IsaError> {
+    let wanted = match var {
+        None | Some("") => return Ok(detected),
+        Some("avx512") => Isa::Avx512,
+        Some("avx2") => Isa::Avx2,
+        Some("scalar" | "baseline") => Isa::Scalar,
+        // No NEON backend is written (nothing here can build or test aarch64, see `simd`).
+        Some("neon") => {
+            return Err(IsaError::Unavailable {
+                wanted: "neon".into(),
+                best: detected.name(),
+            });
+        }
+        Some(other) => return Err(IsaError::Unknown(other.into())),
+    };
+    if wanted > detected {
+        return Err(IsaError::Unavailable {
+            wanted: wanted.name().into(),
+            best: detected.name(),
+        });
+    }
+    Ok(wanted)
+}
+
+fn choice() -> &'static Result<Isa, IsaError> {
+    static CHOICE: OnceLock<Result<Isa, IsaError>> = OnceLock::new();
+    CHOICE.get_or_init(|| choose(std::env::var(ISA_ENV).ok().as_deref(), detect()))
+}
+
+/// Refuses a `POSEGNN_ISA` this CPU cannot honour; the binaries call it first and exit with
+/// its message. Returns the level in use.
+pub fn check() -> Result<Isa, IsaError> {
+    choice().clone()
+}
+
+/// The instruction set the kernels use: the best this CPU has, or the one `POSEGNN_ISA`
+/// forces (checked once). A refused `POSEGNN_ISA` (see [`check`]) is logged and the CPU's
+/// best level used, for library users that never called [`check`].
 pub fn isa() -> Isa {
-    static ISA: OnceLock<Isa> = OnceLock::new();
-    *ISA.get_or_init(|| {
-        let detected = detect();
-        let cap = match std::env::var(ISA_ENV).as_deref() {
-            Err(_) | Ok("") => Isa::Avx512,
-            Ok("avx512") => Isa::Avx512,
-            Ok("avx2") => Isa::Avx2,
-            Ok("baseline") => Isa::Baseline,
-            Ok(other) => {
-                tracing::warn!("{ISA_ENV}={other}: expected avx512, avx2 or baseline; ignored");
-                Isa::Avx512
-            }
-        };
-        detected.min(cap)
-    })
+    match choice() {
+        Ok(isa) => *isa,
+        Err(e) => {
+            static LOGGED: OnceLock<()> = OnceLock::new();
+            LOGGED.get_or_init(|| tracing::error!("{e}; using {}", detect().name()));
+            detect()
+        }
+    }
+}
+
+/// The vector backend the kernels run on, `None` on the scalar level.
+pub fn vector() -> Option<Vector> {
+    isa().vector()
+}
+
+/// Every vector backend this CPU has at or below the level in use: what the kernels' own
+/// tests run each kernel on.
+pub fn supported_vectors() -> Vec<Vector> {
+    [Isa::Avx2, Isa::Avx512]
+        .into_iter()
+        .filter(|&l| l <= isa())
+        .filter_map(Isa::vector)
+        .collect()
 }
 
 fn detect() -> Isa {
@@ -67,7 +140,7 @@ fn detect() -> Isa {
             return Isa::Avx2;
         }
     }
-    Isa::Baseline
+    Isa::Scalar
 }
 
 /// Whether AMX-BF16 is present and this process may use it (Linux lends the tile state only to
@@ -167,16 +240,19 @@ pub fn kernels() -> Kernels {
     })
 }
 
-/// Whether the packed products (`sgemm`) and the blocked layout (`nchwc`, `winograd`) have a
-/// backend on this CPU: AVX-512 only, so far.
-pub fn avx512_products() -> bool {
-    isa() >= Isa::Avx512
+/// The vector backend of the packed products (`sgemm`) and the blocked layout (`nchwc`,
+/// `winograd`): the level's, unless `POSEGNN_KERNELS=stock` keeps candle's matmul.
+pub fn products() -> Option<Vector> {
+    if kernels() == Kernels::Stock {
+        return None;
+    }
+    vector()
 }
 
 /// Whether the dense convolutions of ResNet50 run on the blocked layout (`nchwc`): the default
-/// `fast` kernels on a CPU with a backend for it.
+/// `fast` kernels on a CPU with a vector backend.
 pub fn nchwc_enabled() -> bool {
-    matches!(kernels(), Kernels::Fast | Kernels::Direct) && avx512_products()
+    matches!(kernels(), Kernels::Fast | Kernels::Direct) && vector().is_some()
 }
 
 /// A one-line description of the CPU and the kernels in use, for benchmark output.

@@ -4,6 +4,7 @@
 //! The files are layered; each depends only on those above it in this list:
 //!
 //! - [`base`]: the shared types (activation, padding, the multi-writer output pointer);
+//! - [`simd`]: the portable vector layer the kernels are written on (AVX2, AVX-512);
 //! - [`dispatch`]: the CPU's instruction set and the `POSEGNN_KERNELS` choice, decided once;
 //! - [`units`]: a layer's units of work shared out over the thread pool;
 //! - [`depthwise`], [`sgemm`], [`nchwc`]: the kernels;
@@ -19,5 +20,6 @@ pub mod nchwc;
 pub mod planar;
 pub mod resize;
 pub mod sgemm;
+pub mod simd;
 pub mod units;
 pub mod winograd;

@@ -1,5 +1,5 @@
 //! NCHWc: activations blocked by 16 channels, (N, C/16, H, W, 16), and a direct convolution
-//! on that layout, for ResNet50 on CPUs with AVX-512.
+//! on that layout, for ResNet50, written once over [`simd`] for AVX-512 and AVX2.
 //!
 //! In NCHW a convolution is a matrix product whose right-hand side must first be packed (or
 //! unfolded) into panels; that packing, its memory traffic and the ragged tiles of the small
@@ -16,6 +16,11 @@
 //! the next group's, since at batch 1 the 100 MB of weights come from memory on every pass.
 //!
 //! The 3-channel stem reads the planar (N, 3, H, W) image instead (one "block" per channel).
+//!
+//! The block stays 16 channels on every backend, so the layout, the packing, Winograd and the
+//! tests are one; a block is one register on AVX-512 and two on AVX2, and the tile follows the
+//! register file: 4 blocks x 6 pixels (24 of 32 registers) on AVX-512, 1 block x 6 pixels (12
+//! of 16) on AVX2, a group of 4 blocks then run as 4 tiles over the same input.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -23,6 +28,7 @@ use rayon::prelude::*;
 use super::base::Act;
 use super::base::OutPtr;
 use super::dispatch;
+use super::simd::{self, Body, Simd, Vector};
 use super::units;
 
 /// Channels per block: one 16-lane vector.
@@ -33,7 +39,8 @@ pub(super) const GROUP: usize = 4;
 /// stage, 1.2 MB per 3x3 group): two groups must fit in L2 at once, the one in use and the
 /// next one being prefetched.
 const GROUP_BYTES: usize = 640 << 10;
-/// Output pixels per tile: 4 x 6 accumulators plus 4 weight vectors fit the 32 registers.
+/// Output pixels per tile: 4 x 6 accumulators plus 4 weight vectors fit AVX-512's 32
+/// registers (and AVX2's 16 hold 2 x 6 plus 2: one block of 16 channels).
 const PX: usize = 6;
 /// A group's weights up to this size are read whole by every tile (they stay in the 48 KB
 /// L1); deeper layers walk their input blocks in chunks of at most [`CHUNK_BYTES`] instead,
@@ -94,6 +101,8 @@ pub struct DirectConv {
     sets: usize,
     /// One bias per output channel.
     bias: Vec<f32>,
+    /// The backend the tiles run on.
+    vector: Vector,
 }
 
 /// (N, blocks, Hp, Wp) of a batch (blocks are channels for a planar one).
@@ -166,9 +175,9 @@ impl DirectConv {
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
         let (lanes, k) = (g.lanes(), g.kernel);
-        if !dispatch::avx512_products() {
-            return Err(Unsupported("this CPU has no AVX-512".into()));
-        }
+        let Some(vector) = dispatch::products() else {
+            return Err(Unsupported("no vector backend on this CPU".into()));
+        };
         if g.c_out == 0
             || !g.c_out.is_multiple_of(GROUP * LANES)
             || g.c_in == 0
@@ -205,7 +214,20 @@ impl DirectConv {
             group: gb,
             sets: sets.len(),
             bias,
+            vector,
         })
+    }
+
+    /// The same layer on another backend (which the CPU must have): the tests run each one.
+    #[cfg(test)]
+    pub(crate) fn on(mut self, vector: Vector) -> Self {
+        self.vector = vector;
+        self
+    }
+
+    /// The backend the tiles run on.
+    pub(super) fn vector(&self) -> Vector {
+        self.vector
     }
 
     /// One weight set in the kernel's order, `gb` output blocks per group.
@@ -450,6 +472,11 @@ impl DirectConv {
             skip: 0,
         };
         let bias = self.bias.as_ptr();
+        // A group is one tile of 4 blocks on AVX-512, four of one block on AVX2.
+        let (tile_blocks, parts) = match self.vector {
+            Vector::Avx512 => (GROUP, 1),
+            Vector::Avx2 => (1, GROUP),
+        };
         for step in 0..steps {
             let (set, group) = (step / part.len(), step % part.len());
             // SAFETY (offsets): inside the weights (asserted), `x` and `out` (the caller's).
@@ -465,16 +492,30 @@ impl DirectConv {
                 // Prefetching never faults: past the weights' end it is only wasted.
                 let pf = next.wrapping_add(t * ib * geo.prefetch_per_tap * LANES);
                 let r = std::ptr::null();
-                // SAFETY: AVX-512 was checked when the weights were packed; a tile reads `ib`
-                // blocks of n pixels of this set and writes gb blocks of n pixels of `out`.
-                unsafe {
-                    match n {
-                        6 => tile::<6, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
-                        5 => tile::<5, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
-                        4 => tile::<4, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
-                        3 => tile::<3, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
-                        2 => tile::<2, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
-                        _ => tile::<1, LANES, GROUP>(&geo, x, w, bias, r, o, pf),
+                for part in 0..parts {
+                    let (skip, pf) = (part * tile_blocks * LANES, if part == 0 { pf } else { std::ptr::null() });
+                    let geo = Tile {
+                        prefetch_per_tap: if part == 0 { geo.prefetch_per_tap } else { 0 },
+                        ..geo
+                    };
+                    let o = o.wrapping_add(part * tile_blocks * geo.plane_out);
+                    // SAFETY: the backend was checked when the weights were packed; a tile
+                    // reads `ib` blocks of n pixels of this set and writes `tile_blocks` blocks
+                    // of n pixels of `out`.
+                    unsafe {
+                        run_tile(
+                            self.vector,
+                            (tile_blocks, n, LANES),
+                            TileArgs {
+                                t: &geo,
+                                x,
+                                w: w.wrapping_add(skip),
+                                bias: bias.wrapping_add(skip),
+                                res: r,
+                                out: o,
+                                pf,
+                            },
+                        )
                     }
                 }
                 p0 += n;
@@ -619,10 +660,12 @@ impl Rows<'_> {
         // Tiles of near-equal width (56 = 6 x 6 + 4 x 5, not 9 x 6 + 2): a narrow tile does
         // little arithmetic per weight vector it streams from L2. A group of 4 on a row of at
         // most 8 columns runs as two tiles of 2 blocks x the whole row, for the same reason.
-        let (tile_blocks, parts, widest) = match (gb, self.flat || self.ow > 8) {
-            (GROUP, true) => (GROUP, 1, PX),
-            (GROUP, false) => (2, 2, 8),
-            _ => (2, 1, 8),
+        // AVX2's registers hold one block of 6 pixels: a group runs as `gb` tiles.
+        let (tile_blocks, parts, widest) = match (self.conv.vector, gb, self.flat || self.ow > 8) {
+            (Vector::Avx2, _, _) => (1, gb, PX),
+            (Vector::Avx512, GROUP, true) => (GROUP, 1, PX),
+            (Vector::Avx512, GROUP, false) => (2, 2, 8),
+            (Vector::Avx512, _, _) => (2, 1, 8),
         };
         let (tiles, spans) = self.tiles(extent, widest);
         // While this group's bands 1.. compute from cache, they prefetch the next group's
@@ -688,39 +731,26 @@ impl Rows<'_> {
                     };
                     let w = w.wrapping_add(part * tile_blocks * LANES);
                     let bias = bias.wrapping_add(part * tile_blocks * LANES);
-                    // SAFETY: AVX-512 was checked when the weights were packed; the input reads
-                    // stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <= wp
-                    // of blocks b0..b0 + cb (`run` derived oh and ow so; a flat map reads
+                    // SAFETY: the backend was checked when the weights were packed; the input
+                    // reads stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <=
+                    // wp of blocks b0..b0 + cb (`run` derived oh and ow so; a flat map reads
                     // pixels below oh * ow), the weights hold `per_group` vectors for this
                     // group from block b0 on and the bias gb * LANES values. Prefetching never
                     // faults: past the weights' end it is only wasted.
                     unsafe {
-                        match (tile_blocks, sp.px, l) {
-                            (GROUP, 6, LANES) => tile::<6, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, 5, LANES) => tile::<5, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, 4, LANES) => tile::<4, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, 3, LANES) => tile::<3, LANES, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, 6, _) => tile::<6, 1, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, 5, _) => tile::<5, 1, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, 4, _) => tile::<4, 1, 4>(&geo, x, w, bias, r, o, pf),
-                            (GROUP, _, _) => tile::<3, 1, 4>(&geo, x, w, bias, r, o, pf),
-                            (_, 8, LANES) => tile::<8, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 7, LANES) => tile::<7, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 6, LANES) => tile::<6, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 5, LANES) => tile::<5, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 4, LANES) => tile::<4, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 3, LANES) => tile::<3, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 2, LANES) => tile::<2, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, _, LANES) => tile::<1, LANES, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 8, _) => tile::<8, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 7, _) => tile::<7, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 6, _) => tile::<6, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 5, _) => tile::<5, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 4, _) => tile::<4, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 3, _) => tile::<3, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, 2, _) => tile::<2, 1, 2>(&geo, x, w, bias, r, o, pf),
-                            (_, _, _) => tile::<1, 1, 2>(&geo, x, w, bias, r, o, pf),
-                        }
+                        run_tile(
+                            self.conv.vector,
+                            (tile_blocks, sp.px, l),
+                            TileArgs {
+                                t: &geo,
+                                x,
+                                w,
+                                bias,
+                                res: r,
+                                out: o,
+                                pf,
+                            },
+                        )
                     }
                     pf = pf.wrapping_add(cb * k * k * geo.prefetch_per_tap * LANES);
                 }
@@ -788,47 +818,117 @@ struct Tile {
     skip: usize,
 }
 
-/// One tile: G x 16 output channels by `N` pixels, over `blocks` input blocks, prefetching
-/// lines from `pf` on; it starts from `bias` (+ `res`), or from `out` when accumulating.
-///
-/// # Safety
-/// AVX-512F is present; `x` reads `blocks` blocks x `kernel` rows x (`(N - 1) * px_stride +
-/// kernel * L`) values inside the input; `w` holds blocks * kernel^2 * L steps of `w_step`
-/// values, 64-byte aligned, of which each step reads the first G vectors; `bias` G * 16
-/// values; `out` (and `res` unless null) G blocks x N pixels.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-// Indexing by pixel and block keeps the accumulators a fixed grid the compiler holds in
-// registers once the constant-bound loops are unrolled.
-#[allow(clippy::needless_range_loop)]
-unsafe fn tile<const N: usize, const L: usize, const G: usize>(
-    t: &Tile,
+/// The operands of one tile (see [`TileCall`]).
+#[derive(Clone, Copy)]
+struct TileArgs<'a> {
+    t: &'a Tile,
     x: *const f32,
     w: *const f32,
     bias: *const f32,
+    /// Null, or the residual added to the first chunk's sums.
     res: *const f32,
     out: *mut f32,
     pf: *const f32,
-) {
-    use std::arch::x86_64::*;
+}
+
+/// One tile of `blocks` output blocks by `px` pixels reading `l` input lanes per block (16,
+/// or 1 for the planar stem), on `vector`.
+///
+/// # Safety
+/// The CPU has `vector`; the operands satisfy [`TileCall::run`]'s contract.
+unsafe fn run_tile(vector: Vector, (blocks, px, l): (usize, usize, usize), a: TileArgs<'_>) {
+    macro_rules! by_px {
+        ($l:expr, $v:expr) => {
+            match px {
+                8 => simd::run(vector, TileCall::<8, $l, $v>(a)),
+                7 => simd::run(vector, TileCall::<7, $l, $v>(a)),
+                6 => simd::run(vector, TileCall::<6, $l, $v>(a)),
+                5 => simd::run(vector, TileCall::<5, $l, $v>(a)),
+                4 => simd::run(vector, TileCall::<4, $l, $v>(a)),
+                3 => simd::run(vector, TileCall::<3, $l, $v>(a)),
+                2 => simd::run(vector, TileCall::<2, $l, $v>(a)),
+                _ => simd::run(vector, TileCall::<1, $l, $v>(a)),
+            }
+        };
+    }
+    // Registers per pixel: 16 channels a block, `vector.lanes()` a register.
+    let regs = blocks * LANES / vector.lanes();
+    // SAFETY: the caller's.
+    unsafe {
+        match (regs, l == LANES) {
+            (4, true) => by_px!(LANES, 4),
+            (4, false) => by_px!(1, 4),
+            (2, true) => by_px!(LANES, 2),
+            (2, false) => by_px!(1, 2),
+            (_, true) => by_px!(LANES, 1),
+            (_, false) => by_px!(1, 1),
+        }
+    }
+}
+
+/// One tile: `V` registers of output channels (G = V * W / 16 blocks of 16) by `N` pixels,
+/// over `blocks` input blocks, prefetching lines from `pf` on; it starts from `bias`
+/// (+ `res`), or from `out` when accumulating.
+///
+/// # Safety (of `run`)
+/// The CPU has `S`; `x` reads `blocks` blocks x `kernel` rows x (`(N - 1) * px_stride +
+/// kernel * L`) values inside the input; `w` holds blocks * kernel^2 * L steps of `w_step`
+/// values, of which each step reads the first G vectors of 16; `bias` G * 16 values; `out`
+/// (and `res` unless null) G blocks x N pixels.
+struct TileCall<'a, const N: usize, const L: usize, const V: usize>(TileArgs<'a>);
+
+impl<const N: usize, const L: usize, const V: usize> Body for TileCall<'_, N, L, V> {
+    type Out = ();
+
+    #[inline(always)]
+    unsafe fn run<S: Simd>(self) {
+        // SAFETY: the contract above.
+        unsafe { tile::<S, N, L, V>(self.0) }
+    }
+}
+
+/// The body of [`TileCall`].
+///
+/// # Safety
+/// As for [`TileCall`].
+#[inline(always)]
+// Indexing by pixel and register keeps the accumulators a fixed grid the compiler holds in
+// registers once the constant-bound loops are unrolled.
+#[allow(clippy::needless_range_loop)]
+unsafe fn tile<S: Simd, const N: usize, const L: usize, const V: usize>(a: TileArgs<'_>) {
+    let TileArgs {
+        t,
+        x,
+        w,
+        bias,
+        res,
+        out,
+        pf,
+    } = a;
+    let per_block = LANES / S::W;
+    // Output blocks of the tile.
+    let g = V / per_block;
     let mut pf = pf;
-    let mut acc = [[_mm512_setzero_ps(); N]; G];
-    // SAFETY (all raw accesses below): within the bounds the caller guarantees.
-    let at =
-        |f: usize, p: usize| f * t.plane_out + p * LANES + if p >= t.wrap { t.skip } else { 0 };
-    for (f, a) in acc.iter_mut().enumerate() {
-        for (p, v) in a.iter_mut().enumerate() {
-            let at = at(f, p);
-            *v = if t.accumulate {
-                unsafe { _mm512_loadu_ps(out.add(at)) }
-            } else if res.is_null() {
-                unsafe { _mm512_loadu_ps(bias.add(f * LANES)) }
-            } else {
-                unsafe {
-                    _mm512_add_ps(
-                        _mm512_loadu_ps(bias.add(f * LANES)),
-                        _mm512_loadu_ps(res.add(at)),
-                    )
+    // SAFETY (all raw accesses and `S` calls below): within the bounds the caller guarantees,
+    // on the CPU it guarantees.
+    let mut acc = [[unsafe { S::zero() }; N]; V];
+    // Register v holds lanes (v % per_block) * W.. of block v / per_block.
+    let at = |v: usize, p: usize| {
+        (v / per_block) * t.plane_out
+            + p * LANES
+            + (v % per_block) * S::W
+            + if p >= t.wrap { t.skip } else { 0 }
+    };
+    for (v, a) in acc.iter_mut().enumerate() {
+        for (p, r) in a.iter_mut().enumerate() {
+            let at = at(v, p);
+            *r = unsafe {
+                if t.accumulate {
+                    S::load(out.add(at))
+                } else if res.is_null() {
+                    S::load(bias.add(v * S::W))
+                } else {
+                    S::add(S::load(bias.add(v * S::W)), S::load(res.add(at)))
                 }
             };
         }
@@ -843,8 +943,9 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
             let ahead = x.wrapping_add((b + 2) * t.block_stride);
             for ky in 0..t.kernel {
                 let row = ahead.wrapping_add(ky * t.row_stride);
+                // One 64-byte line per 16 values.
                 for at in (0..span).step_by(LANES) {
-                    _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(at).cast());
+                    unsafe { S::prefetch_l1(row.wrapping_add(at)) };
                 }
             }
         }
@@ -854,23 +955,23 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
             for kx in 0..t.kernel {
                 let xk = unsafe { xr.add(kx * L) };
                 for _ in 0..t.prefetch_per_tap {
-                    _mm_prefetch::<_MM_HINT_T1>(pf.cast());
+                    unsafe { S::prefetch_l2(pf) };
                     pf = pf.wrapping_add(LANES);
                 }
                 // Two lanes per step: the loop's own instructions halve (the 4 x 6 tile with
                 // its operands in L1, one thread: 158 -> 173 GFLOP/s, 92% of the FMA peak;
                 // by 4 the weights in L2 lose it again). A wider grid would spill.
-                let unroll = if L >= 2 && N * G <= 24 { 2 } else { 1 };
+                let unroll = if L >= 2 && N * g <= 24 { 2 } else { 1 };
                 for i0 in 0..L / unroll {
                     for j in 0..unroll {
                         let i = i0 * unroll + j;
-                        let wv: [__m512; G] = std::array::from_fn(|f| unsafe {
-                            _mm512_load_ps(wp.add(j * t.w_step + f * LANES))
+                        let wv: [S::F; V] = std::array::from_fn(|v| unsafe {
+                            S::load(wp.add(j * t.w_step + v * S::W))
                         });
                         for p in 0..N {
-                            let v = _mm512_set1_ps(unsafe { *xk.add(p * t.px_stride + i) });
-                            for f in 0..G {
-                                acc[f][p] = _mm512_fmadd_ps(wv[f], v, acc[f][p]);
+                            let x = unsafe { S::splat(*xk.add(p * t.px_stride + i)) };
+                            for v in 0..V {
+                                acc[v][p] = unsafe { S::fma(wv[v], x, acc[v][p]) };
                             }
                         }
                     }
@@ -879,32 +980,11 @@ unsafe fn tile<const N: usize, const L: usize, const G: usize>(
             }
         }
     }
-    let zero = _mm512_setzero_ps();
-    let six = _mm512_set1_ps(6.0);
-    for (f, a) in acc.iter().enumerate() {
-        for (p, &v) in a.iter().enumerate() {
-            let at = at(f, p);
-            let v = match t.act {
-                Act::Identity => v,
-                Act::Relu => _mm512_max_ps(v, zero),
-                Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
-            };
-            unsafe { _mm512_storeu_ps(out.add(at), v) };
+    for (v, a) in acc.iter().enumerate() {
+        for (p, &r) in a.iter().enumerate() {
+            unsafe { S::store(out.add(at(v, p)), simd::act::<S>(r, t.act)) };
         }
     }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn tile<const N: usize, const L: usize, const G: usize>(
-    _: &Tile,
-    _: *const f32,
-    _: *const f32,
-    _: *const f32,
-    _: *const f32,
-    _: *mut f32,
-    _: *const f32,
-) {
-    unreachable!("DirectConv cannot be built without AVX-512")
 }
 
 /// How a blocked layer runs on an input's values and dims, with a residual or none.
@@ -1039,12 +1119,11 @@ impl MaxPool {
             || (),
             |_, i, dst| {
                 let src = &x[i * hp * wp * LANES..(i + 1) * hp * wp * LANES];
-                #[cfg(target_arch = "x86_64")]
-                if dispatch::avx512_products() {
-                    // SAFETY: the CPU has AVX-512F (checked just above).
-                    return unsafe { max_pool_plane_avx512(&plane, src, dst) };
+                match dispatch::vector() {
+                    // SAFETY: the CPU has the backend `dispatch` reports.
+                    Some(v) => unsafe { simd::run(v, PoolPlane { g: &plane, src, dst }) },
+                    None => max_pool_plane(&plane, src, dst),
                 }
-                max_pool_plane(&plane, src, dst);
             },
         );
         Ok((out, (n, blocks, oh, ow)))
@@ -1076,36 +1155,46 @@ fn max_pool_plane(g: &Plane, src: &[f32], dst: &mut [f32]) {
     }
 }
 
-/// [`max_pool_plane`] on 16-lane registers, one `vmaxps` per window tap (the crate's baseline
-/// SSE2 build would take four).
-///
-/// # Safety
-/// The CPU has AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn max_pool_plane_avx512(g: &Plane, src: &[f32], dst: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let oh = dst.len() / LANES / g.ow;
-    // Every window read below lies inside the plane (the caller derived oh and ow from it).
-    assert!(
-        oh == 0
-            || ((oh - 1) * g.st + g.k - 1) * g.wp * LANES + ((g.ow - 1) * g.st + g.k) * LANES
-                <= src.len(),
-        "max pool window out of bounds"
-    );
-    let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
-    for oy in 0..oh {
-        for ox in 0..g.ow {
-            let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
-            for ky in 0..g.k {
-                let row = (oy * g.st + ky) * g.wp + ox * g.st;
-                for kx in 0..g.k {
-                    // SAFETY: inside `src` by the assertion above.
-                    m = _mm512_max_ps(m, unsafe { _mm512_loadu_ps(s.add((row + kx) * LANES)) });
+/// [`max_pool_plane`] on registers, one `max` per window tap and register (the crate's
+/// baseline SSE2 build would take four per 16 values).
+struct PoolPlane<'a> {
+    g: &'a Plane,
+    src: &'a [f32],
+    dst: &'a mut [f32],
+}
+
+impl Body for PoolPlane<'_> {
+    type Out = ();
+
+    #[inline(always)]
+    unsafe fn run<S: Simd>(self) {
+        let PoolPlane { g, src, dst } = self;
+        let oh = dst.len() / LANES / g.ow;
+        // Every window read below lies inside the plane (the caller derived oh and ow from it).
+        assert!(
+            oh == 0
+                || ((oh - 1) * g.st + g.k - 1) * g.wp * LANES + ((g.ow - 1) * g.st + g.k) * LANES
+                    <= src.len(),
+            "max pool window out of bounds"
+        );
+        let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+        for oy in 0..oh {
+            for ox in 0..g.ow {
+                for v in (0..LANES).step_by(S::W) {
+                    // SAFETY: inside `src` by the assertion above, inside `dst` as
+                    // oy * ow + ox < dst.len() / LANES; the CPU has `S` (`run`'s contract).
+                    unsafe {
+                        let mut m = S::splat(f32::NEG_INFINITY);
+                        for ky in 0..g.k {
+                            let row = (oy * g.st + ky) * g.wp + ox * g.st;
+                            for kx in 0..g.k {
+                                m = S::max(m, S::load(s.add((row + kx) * LANES + v)));
+                            }
+                        }
+                        S::store(d.add((oy * g.ow + ox) * LANES + v), m);
+                    }
                 }
             }
-            // SAFETY: oy * ow + ox < dst.len() / LANES.
-            unsafe { _mm512_storeu_ps(d.add((oy * g.ow + ox) * LANES), m) };
         }
     }
 }
@@ -1302,9 +1391,17 @@ pub(crate) mod tests {
     /// Every geometry ResNet50 uses, on ragged sizes: the blocked convolution against candle's.
     #[test]
     fn direct_convolution_matches_candle_on_every_geometry() {
-        if !dispatch::avx512_products() {
+        let vectors = dispatch::supported_vectors();
+        if vectors.is_empty() {
+            eprintln!("SKIPPED: no vector backend on this CPU, the kernel is never used here");
             return;
         }
+        for vector in vectors {
+            every_geometry(vector);
+        }
+    }
+
+    fn every_geometry(vector: Vector) {
         let dev = Device::Cpu;
         // (c_in, c_out, kernel, stride, pad, planar, out_border, h, w, residual)
         let cases = [
@@ -1345,7 +1442,8 @@ pub(crate) mod tests {
                 &weight.flatten_all().unwrap().to_vec1().unwrap(),
                 bias.to_vec1().unwrap(),
             )
-            .unwrap();
+            .unwrap()
+            .on(vector);
             let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
             let (want, residual) = reference(&x, &weight, &bias, (pad, s), with_res);
             let input = if planar {
@@ -1382,7 +1480,7 @@ pub(crate) mod tests {
             let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
             // f32 rounding grows with the depth of the sum (~sqrt(K) ulps of its size).
             let tol = 2e-5 * ((c_in * k * k) as f32).sqrt();
-            assert!(err < tol, "case {i} {g:?}: {err} (tolerance {tol})");
+            assert!(err < tol, "{vector:?} case {i} {g:?}: {err} (tolerance {tol})");
             let abs_sum =
                 |t: &Tensor| -> f32 { t.abs().unwrap().sum_all().unwrap().to_scalar().unwrap() };
             let (total, inner) = (abs_sum(&got), abs_sum(&interior));
@@ -1472,7 +1570,7 @@ pub(crate) mod tests {
 
     #[test]
     fn unsupported_shapes_and_mismatched_inputs_are_refused() {
-        if !dispatch::avx512_products() {
+        if dispatch::products().is_none() {
             return;
         }
         let g = Geometry {
@@ -1498,9 +1596,12 @@ mod speed {
     #[test]
     #[ignore]
     fn tile_alone() {
-        if !dispatch::avx512_products() {
-            return;
+        for vector in dispatch::supported_vectors() {
+            alone(vector);
         }
+    }
+
+    fn alone(vector: Vector) {
         // 16 blocks: weights 64 KB (L1 and L2); 64: 256 KB; 256: 1 MB (L2).
         for blocks in [16, 64, 256] {
             let x = vec![Lanes([0.01; LANES]); blocks * 16];
@@ -1521,31 +1622,29 @@ mod speed {
                 wrap: usize::MAX,
                 skip: 0,
             };
-            let (xp, wp, op) = (
-                x.as_ptr().cast::<f32>(),
-                w.as_ptr().cast::<f32>(),
-                out.as_mut_ptr().cast::<f32>(),
-            );
-            let b = bias.as_ptr();
+            let args = TileArgs {
+                t: &t,
+                x: x.as_ptr().cast::<f32>(),
+                w: w.as_ptr().cast::<f32>(),
+                bias: bias.as_ptr(),
+                res: std::ptr::null(),
+                out: out.as_mut_ptr().cast::<f32>(),
+                pf: x.as_ptr().cast::<f32>(),
+            };
             let reps = 3_200_000 / blocks;
-            let mut line = format!("{blocks} input blocks:");
-            for (name, macs) in [
-                ("4x16 by 6", 4 * 6),
-                ("2x16 by 14", 2 * 14),
-                ("2x16 by 7", 14),
-            ] {
+            let mut line = format!("{vector:?}, {blocks} input blocks:");
+            let tiles: &[(&str, usize, usize)] = match vector {
+                Vector::Avx512 => &[("4x16 by 6", 4, 6), ("2x16 by 8", 2, 8), ("2x16 by 7", 2, 7)],
+                Vector::Avx2 => &[("1x16 by 6", 1, 6), ("1x16 by 4", 1, 4)],
+            };
+            for &(name, blocks_out, px) in tiles {
+                let macs = blocks_out * px;
                 let mut best = f64::MAX;
                 for _ in 0..5 {
                     let start = std::time::Instant::now();
                     for _ in 0..reps {
-                        // SAFETY: AVX-512 checked above; the operands hold what the tile reads.
-                        unsafe {
-                            match macs {
-                                24 => tile::<6, LANES, 4>(&t, xp, wp, b, std::ptr::null(), op, xp),
-                                28 => tile::<14, LANES, 2>(&t, xp, wp, b, std::ptr::null(), op, xp),
-                                _ => tile::<7, LANES, 2>(&t, xp, wp, b, std::ptr::null(), op, xp),
-                            }
-                        };
+                        // SAFETY: the CPU has `vector`; the operands hold what the tile reads.
+                        unsafe { run_tile(vector, (blocks_out, px, LANES), args) };
                     }
                     best = best.min(start.elapsed().as_secs_f64());
                 }

@@ -1,6 +1,6 @@
-//! The f32 matrix product behind every dense convolution: weights packed once at load, an
-//! AVX-512 micro-kernel, and the bias, activation and residual add applied as each tile is
-//! stored.
+//! The f32 matrix product behind every dense convolution: weights packed once at load, one
+//! micro-kernel written over [`simd`] (8 x 32 tiles on AVX-512, 6 x 16 on AVX2), and the bias,
+//! activation and residual add applied as each tile is stored.
 //!
 //! A convolution is `out[image] = act(W · X[image] + bias (+ residual))` with W (C_out, K) and
 //! X (K, H*W). The `gemm` crate behind candle's `matmul` repacks W on every call, writes the
@@ -11,19 +11,28 @@
 //! work is split into one independent piece per thread (images first, then columns or rows),
 //! each with its own packing buffer: no barrier inside a product.
 //!
-//! CPUs without AVX-512 (and non-x86 builds) never reach the kernel: [`PackedWeights::new`]
-//! returns `None` there and the caller keeps candle's matmul.
+//! CPUs without a vector backend (and non-x86 builds) never reach the kernel:
+//! [`PackedWeights::new`] returns `None` there and the caller keeps candle's matmul.
 
 use super::base::{Act, OutPtr, grown};
 use super::dispatch;
+use super::simd::{self, Body, Simd, Vector};
 use super::units;
 
-/// Rows of the output per micro-tile (output channels; every channel count of the three
-/// backbones is a multiple of 8, so no row is wasted).
-pub const MR: usize = 8;
-/// Columns of the output per micro-tile (pixels): two 16-lane registers.
-pub const NR: usize = 32;
-/// Depth of one packed block: a KC x MR weight panel (8 KiB) stays in L1 while X streams.
+/// The micro-tile of a backend: (rows, columns) of the output it keeps in registers.
+/// AVX-512: 8 output channels x 32 pixels (two 16-lane registers), 16 of the 32 registers
+/// accumulating. AVX2: 6 x 16 (two 8-lane registers), 12 of the 16 (the shape BLIS and
+/// OpenBLAS use on Haswell): per k two loads of X and six broadcasts of W feed 12 FMAs.
+pub const fn tile_shape(v: Vector) -> (usize, usize) {
+    match v {
+        Vector::Avx512 => (8, 32),
+        Vector::Avx2 => (6, 16),
+    }
+}
+
+/// Columns of the AMX path's f32 panels (its pair rows are cut from them).
+const NR: usize = 32;
+/// Depth of one packed block: a KC x MR weight panel (6-8 KiB) stays in L1 while X streams.
 const KC: usize = 256;
 /// Output columns per packed X block (KC x NC = 512 KiB, in L2, swept once per weight panel).
 const NC: usize = 512;
@@ -35,27 +44,39 @@ const NC: usize = 512;
 pub struct PackedWeights {
     m: usize,
     k: usize,
+    /// The backend the panels are cut for, and its tile's rows and columns.
+    vector: Vector,
+    mr: usize,
+    nr: usize,
     data: Vec<f32>,
     /// The weights as bf16 pairs for the AMX kernel (then `data` is empty), see [`amx`].
     amx: Option<Vec<u32>>,
 }
 
 impl PackedWeights {
-    /// Packs a row-major (m, k) matrix; `None` when this CPU has no AVX-512 kernel.
+    /// Packs a row-major (m, k) matrix for the backend in use; `None` when this CPU has no
+    /// vector backend (or `POSEGNN_KERNELS=stock`).
     pub fn new(w: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !dispatch::avx512_products() || w.len() != m * k || m == 0 || k == 0 {
+        Self::for_vector(dispatch::products()?, w, m, k)
+    }
+
+    /// Packs a row-major (m, k) matrix for `vector`'s micro-kernel (which the CPU must have
+    /// when the product runs: [`dispatch::supported_vectors`]).
+    pub fn for_vector(vector: Vector, w: &[f32], m: usize, k: usize) -> Option<Self> {
+        if w.len() != m * k || m == 0 || k == 0 {
             return None;
         }
-        let m_pad = m.div_ceil(MR) * MR;
+        let (mr, nr) = tile_shape(vector);
+        let m_pad = m.div_ceil(mr) * mr;
         let mut data = vec![0f32; m_pad * k];
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
             let block = &mut data[pc * m_pad..(pc + kc) * m_pad];
-            for (panel, dst) in block.chunks_exact_mut(MR * kc).enumerate() {
-                for i in 0..MR.min(m - panel * MR) {
-                    let row = &w[(panel * MR + i) * k + pc..(panel * MR + i) * k + pc + kc];
+            for (panel, dst) in block.chunks_exact_mut(mr * kc).enumerate() {
+                for i in 0..mr.min(m - panel * mr) {
+                    let row = &w[(panel * mr + i) * k + pc..(panel * mr + i) * k + pc + kc];
                     for (p, &v) in row.iter().enumerate() {
-                        dst[p * MR + i] = v;
+                        dst[p * mr + i] = v;
                     }
                 }
             }
@@ -63,6 +84,9 @@ impl PackedWeights {
         Some(Self {
             m,
             k,
+            vector,
+            mr,
+            nr,
             data,
             amx: None,
         })
@@ -71,13 +95,20 @@ impl PackedWeights {
     /// Packs a row-major (m, k) matrix for the AMX bf16 kernel; `None` where the CPU (or the
     /// kernel's permission) has no AMX.
     pub fn bf16_amx(w: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !amx::available() || !dispatch::avx512_products() || w.len() != m * k || m == 0 || k == 0
+        if !amx::available()
+            || dispatch::vector() != Some(Vector::Avx512)
+            || w.len() != m * k
+            || m == 0
+            || k == 0
         {
             return None;
         }
         Some(Self {
             m,
             k,
+            vector: Vector::Avx512,
+            mr: amx::ROWS,
+            nr: amx::ROWS,
             data: Vec::new(),
             amx: Some(amx::pack_weights(w, m, k)),
         })
@@ -88,10 +119,16 @@ impl PackedWeights {
         self.amx.is_some()
     }
 
-    /// The kc x MR micro-panel of rows `row..row + MR` for the K block starting at `pc`.
+    /// The kc x mr micro-panel of rows `row..row + mr` for the K block starting at `pc`.
     fn panel(&self, row: usize, pc: usize, kc: usize) -> &[f32] {
-        let at = pc * self.m.div_ceil(MR) * MR + row * kc;
-        &self.data[at..at + MR * kc]
+        let mr = self.mr;
+        let at = pc * self.m.div_ceil(mr) * mr + row * kc;
+        &self.data[at..at + mr * kc]
+    }
+
+    /// The backend the weights are packed for.
+    pub fn vector(&self) -> Vector {
+        self.vector
     }
 
     /// Output rows (channels).
@@ -219,8 +256,7 @@ pub fn conv_product(
     // Under test an element no piece writes reads as NaN, which every product test catches.
     #[cfg(test)]
     spare.fill(std::mem::MaybeUninit::new(f32::NAN));
-    let row_unit = if w.is_bf16() { amx::ROWS } else { MR };
-    let pieces = split(images, m, cols, rayon::current_num_threads(), row_unit);
+    let pieces = split(images, m, cols, rayon::current_num_threads(), w.mr, w.nr);
     let all = OutPtr {
         ptr: spare.as_mut_ptr().cast::<f32>(),
         len,
@@ -260,7 +296,14 @@ pub(crate) struct Piece {
 
 /// Splits the product into at least `threads` pieces where that helps: whole images when there
 /// are enough of them, else each image into column bands (wide outputs) or row bands (thin ones).
-fn split(images: usize, m: usize, cols: usize, threads: usize, row_unit: usize) -> Vec<Piece> {
+fn split(
+    images: usize,
+    m: usize,
+    cols: usize,
+    threads: usize,
+    row_unit: usize,
+    col_unit: usize,
+) -> Vec<Piece> {
     let parts = if images >= threads {
         1
     } else {
@@ -268,7 +311,7 @@ fn split(images: usize, m: usize, cols: usize, threads: usize, row_unit: usize) 
     };
     let mut pieces = Vec::new();
     for image in 0..images {
-        let col_panels = cols.div_ceil(NR);
+        let col_panels = cols.div_ceil(col_unit);
         let row_panels = m.div_ceil(row_unit);
         if parts > 1 && col_panels >= 4 * parts {
             for i in 0..parts {
@@ -277,8 +320,8 @@ fn split(images: usize, m: usize, cols: usize, threads: usize, row_unit: usize) 
                     image,
                     r0: 0,
                     r1: m,
-                    c0: a * NR,
-                    c1: (b * NR).min(cols),
+                    c0: a * col_unit,
+                    c1: (b * col_unit).min(cols),
                 });
             }
         } else if parts > 1 && row_panels >= parts {
@@ -320,31 +363,31 @@ fn run_piece(
     piece: Piece,
     out: OutPtr,
 ) {
-    let k = w.k;
+    let (k, mr, nr) = (w.k, w.mr, w.nr);
     let (_, cols, _) = input.dims(k);
     PACK.with_borrow_mut(|pack| {
         for jc in (piece.c0..piece.c1).step_by(NC) {
             let nc = NC.min(piece.c1 - jc);
-            let col_panels = nc.div_ceil(NR);
+            let col_panels = nc.div_ceil(nr);
             for pc in (0..k).step_by(KC) {
                 let kc = KC.min(k - pc);
                 match input {
-                    Input::Matrix { cols } => pack_x(x, cols, pc, kc, jc, nc, pack),
-                    Input::Unfold(u) => pack_unfold(x, &u, pc, kc, jc, nc, pack),
+                    Input::Matrix { cols } => pack_x(x, cols, pc, kc, jc, nc, nr, pack),
+                    Input::Unfold(u) => pack_unfold(x, &u, pc, kc, jc, nc, nr, pack),
                 }
                 let tile = |row: usize, jr: usize| {
-                    let col = jc + jr * NR;
+                    let col = jc + jr * nr;
                     let t = Tile {
                         row,
                         col,
-                        rows: MR.min(w.m - row),
-                        cols: NR.min(jc + nc - col),
+                        rows: mr.min(w.m - row),
+                        cols: nr.min(jc + nc - col),
                         ld: cols,
                         first: pc == 0,
                         last: pc + kc == k,
                     };
-                    let b = &pack[jr * kc * NR..(jr + 1) * kc * NR];
-                    micro_kernel(kc, w.panel(row, pc, kc), b, out, residual, epi, t);
+                    let b = &pack[jr * kc * nr..(jr + 1) * kc * nr];
+                    micro_kernel(w, kc, w.panel(row, pc, kc), b, out, residual, epi, t);
                 };
                 // One weight panel stays in L1 while the row of tiles sweeps the packed X
                 // block in L2: the tiles' stores then run along eight output rows at a time.
@@ -352,7 +395,7 @@ fn run_piece(
                 // scatters each sweep's stores over every output row, up to 192 streams, and
                 // measured half as fast on ResNet50's wide 1x1 layers (K = 64: 59 -> 112
                 // GFLOP/s).
-                for row in (piece.r0..piece.r1).step_by(MR) {
+                for row in (piece.r0..piece.r1).step_by(mr) {
                     for jr in 0..col_panels {
                         tile(row, jr);
                     }
@@ -362,8 +405,9 @@ fn run_piece(
     });
 }
 
-/// Packs rows pc..pc+kc, columns jc..jc+nc of the row-major (K, cols) `x` into panels of NR
+/// Packs rows pc..pc+kc, columns jc..jc+nc of the row-major (K, cols) `x` into panels of `nr`
 /// columns (k-major inside a panel), zero-padding the last panel.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn pack_x(
     x: &[f32],
     cols: usize,
@@ -371,21 +415,18 @@ pub(crate) fn pack_x(
     kc: usize,
     jc: usize,
     nc: usize,
+    nr: usize,
     pack: &mut Vec<f32>,
 ) {
     // Every value is overwritten below (the padding explicitly).
-    let pack = grown(pack, nc.div_ceil(NR) * kc * NR);
+    let pack = grown(pack, nc.div_ceil(nr) * kc * nr);
     // Row by row of X: each source row is read once, front to back, into all its panels.
     for p in 0..kc {
         let src = &x[(pc + p) * cols + jc..(pc + p) * cols + jc + nc];
-        for (jr, chunk) in src.chunks(NR).enumerate() {
-            let d = &mut pack[jr * kc * NR + p * NR..jr * kc * NR + (p + 1) * NR];
-            if let (Ok(d), Ok(chunk)) = (
-                <&mut [f32; NR]>::try_from(&mut *d),
-                <&[f32; NR]>::try_from(chunk),
-            ) {
-                *d = *chunk;
-            } else {
+        for (jr, chunk) in src.chunks(nr).enumerate() {
+            let d = &mut pack[jr * kc * nr + p * nr..jr * kc * nr + (p + 1) * nr];
+            // Whole panels as fixed-size copies (a call to memcpy per 64-128 bytes otherwise).
+            if !copy_whole::<16>(d, chunk) && !copy_whole::<32>(d, chunk) {
                 d[..chunk.len()].copy_from_slice(chunk);
                 d[chunk.len()..].fill(0.0);
             }
@@ -393,8 +434,21 @@ pub(crate) fn pack_x(
     }
 }
 
+/// Copies `src` into `dst` when both hold exactly `N` values; false otherwise.
+#[inline(always)]
+fn copy_whole<const N: usize>(dst: &mut [f32], src: &[f32]) -> bool {
+    match (<&mut [f32; N]>::try_from(dst), <&[f32; N]>::try_from(src)) {
+        (Ok(d), Ok(s)) => {
+            *d = *s;
+            true
+        }
+        _ => false,
+    }
+}
+
 /// Packs rows pc..pc+kc, columns jc..jc+nc of the im2col unfolding of the (C, H, W) image `x`
 /// like [`pack_x`], reading the image directly.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn pack_unfold(
     x: &[f32],
     u: &Unfold,
@@ -402,10 +456,11 @@ pub(crate) fn pack_unfold(
     kc: usize,
     jc: usize,
     nc: usize,
+    nr: usize,
     pack: &mut Vec<f32>,
 ) {
     // The block sits in L2; zeroing it first leaves only the pixels inside the image to write.
-    let pack = grown(pack, nc.div_ceil(NR) * kc * NR);
+    let pack = grown(pack, nc.div_ceil(nr) * kc * nr);
     pack.fill(0.0);
     let (taps, s) = (u.kh * u.kw, u.stride);
     let (first_row, last_row) = (jc / u.ow, (jc + nc - 1) / u.ow);
@@ -427,9 +482,9 @@ pub(crate) fn pack_unfold(
             // Runs of outputs that stay inside one panel are contiguous in the pack.
             while j < end {
                 let d = j - jc;
-                let (panel, lane) = (d / NR, d % NR);
-                let run = (end - j).min(NR - lane);
-                let at = panel * kc * NR + p * NR + lane;
+                let (panel, lane) = (d / nr, d % nr);
+                let run = (end - j).min(nr - lane);
+                let at = panel * kc * nr + p * nr + lane;
                 let dst = &mut pack[at..at + run];
                 let ix = (j - row_start) * s + kx - u.pad_left;
                 if s == 1 {
@@ -625,7 +680,7 @@ pub mod amx {
         let groups = nc.div_ceil(ROWS);
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
-            pack_unfold(x, u, pc, kc, jc, nc, pack);
+            pack_unfold(x, u, pc, kc, jc, nc, NR, pack);
             // f32 panels of NR = 32 columns, kc deep -> pair rows of 16 columns.
             for g in 0..groups {
                 let src = &pack[g * kc * NR..(g + 1) * kc * NR];
@@ -881,8 +936,10 @@ struct Tile {
     last: bool,
 }
 
-/// One MR x NR output tile over one K block; dispatches to the AVX-512 kernel.
+/// One output tile over one K block, on the backend the weights were packed for.
+#[allow(clippy::too_many_arguments)]
 fn micro_kernel(
+    w: &PackedWeights,
     kc: usize,
     a: &[f32],
     b: &[f32],
@@ -891,13 +948,14 @@ fn micro_kernel(
     epi: Epilogue,
     t: Tile,
 ) {
+    let (mr, nr) = (w.mr, w.nr);
     // Every index the kernel touches, checked once here so the kernel can use raw loads.
     let end = (t.row + t.rows - 1) * t.ld + t.col + t.cols;
     assert!(
-        a.len() == kc * MR
-            && b.len() == kc * NR
-            && t.rows <= MR
-            && t.cols <= NR
+        a.len() == kc * mr
+            && b.len() == kc * nr
+            && t.rows <= mr
+            && t.cols <= nr
             && t.rows > 0
             && t.cols > 0
             && t.col + t.cols <= t.ld
@@ -906,58 +964,80 @@ fn micro_kernel(
             && epi.bias.len() >= t.row + t.rows,
         "sgemm tile out of bounds"
     );
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: `PackedWeights::new` only exists where `dispatch::avx512_products()` found AVX-512, and the
-    // assertion above bounds every load and store the kernel makes.
-    unsafe {
-        avx512::kernel(kc, a, b, out, residual, epi, t)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("PackedWeights cannot be built without AVX-512")
+    let body = MicroTile {
+        kc,
+        a,
+        b,
+        out,
+        residual,
+        epi,
+        t,
+    };
+    // SAFETY: `PackedWeights` for a backend is only used where the CPU has it
+    // (`dispatch::products` / `supported_vectors`), and the assertion above bounds every load
+    // and store the kernel makes.
+    unsafe { simd::run(w.vector, body) }
 }
 
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use std::arch::x86_64::*;
+/// The arguments of one [`micro_kernel`] call.
+struct MicroTile<'a> {
+    kc: usize,
+    a: &'a [f32],
+    b: &'a [f32],
+    out: OutPtr,
+    residual: Option<&'a [f32]>,
+    epi: Epilogue<'a>,
+    t: Tile,
+}
 
-    use super::{Act, Epilogue, MR, NR, OutPtr, Tile};
+impl Body for MicroTile<'_> {
+    type Out = ();
 
-    /// 16-lane vectors per tile row.
-    const NV: usize = NR / 16;
+    #[inline(always)]
+    unsafe fn run<S: Simd>(self) {
+        // SAFETY: forwarded (the tile's shape is the backend's `tile_shape`).
+        unsafe {
+            match S::VECTOR {
+                Vector::Avx512 => self.tile::<S, 8, 2>(),
+                Vector::Avx2 => self.tile::<S, 6, 2>(),
+            }
+        }
+    }
+}
 
-    /// The 8 x 32 micro-kernel: 16 accumulators, per k two loads of X and eight broadcasts of W.
+impl MicroTile<'_> {
+    /// The MR x (NV * W) micro-kernel: MR * NV accumulators; per k, NV loads of X and MR
+    /// broadcasts of W.
     ///
     /// # Safety
-    /// The CPU has AVX-512F; `a` holds kc*MR and `b` kc*NR values; the tile's rows and columns,
+    /// The CPU has `S`; `a` holds kc*MR and `b` kc*NV*W values; the tile's rows and columns,
     /// and the residual's, lie inside `out` (checked by the caller), and no other thread
     /// writes this tile.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn kernel(
-        kc: usize,
-        a: &[f32],
-        b: &[f32],
-        out: OutPtr,
-        residual: Option<&[f32]>,
-        epi: Epilogue,
-        t: Tile,
-    ) {
-        // One lane mask per 16-column vector: full, partial at the tile's last column, or empty.
-        let mut mask = [0 as __mmask16; NV];
-        for (v, m) in mask.iter_mut().enumerate() {
-            let lanes = t.cols.saturating_sub(v * 16).min(16);
-            *m = ((1u32 << lanes) - 1) as __mmask16;
-        }
+    #[inline(always)]
+    unsafe fn tile<S: Simd, const MR: usize, const NV: usize>(self) {
+        let MicroTile {
+            kc,
+            a,
+            b,
+            out,
+            residual,
+            epi,
+            t,
+        } = self;
+        let (w, nr) = (S::W, NV * S::W);
+        // Lanes of each vector of a row: all, the tile's last partial ones, or none.
+        let lanes: [usize; NV] = std::array::from_fn(|v| t.cols.saturating_sub(v * w).min(w));
         let o = out.ptr;
-        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        // SAFETY (all raw accesses and `S` calls below): inside `out` / `residual` / `a` / `b`
+        // by the caller's bounds check; only the lanes below `lanes[v]` are accessed.
+        let mut acc = [[unsafe { S::zero() }; NV]; MR];
         for (i, r) in acc.iter_mut().enumerate().take(t.rows) {
             if t.first {
-                *r = [_mm512_set1_ps(epi.bias[t.row + i]); NV];
+                *r = [unsafe { S::splat(epi.bias[t.row + i]) }; NV];
             } else {
-                // SAFETY (all raw accesses below): inside `out` / `residual` / `a` / `b` by
-                // the caller's bounds check; masked lanes are not accessed.
                 let p = unsafe { o.add((t.row + i) * t.ld + t.col) };
                 for (v, rv) in r.iter_mut().enumerate() {
-                    *rv = unsafe { _mm512_maskz_loadu_ps(mask[v], p.add(16 * v)) };
+                    *rv = unsafe { load_lanes::<S>(p.add(w * v), lanes[v]) };
                 }
             }
         }
@@ -966,37 +1046,64 @@ mod avx512 {
             // Both operands stream: fetch a line of each well ahead of use (past the end of
             // this panel that is the start of the next one, which the next call reads). A
             // prefetch never faults, so addresses past the buffers are harmless.
-            _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(p * MR + 64 * MR).cast());
-            _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(p * NR + 16 * NR).cast());
-            let mut bv = [_mm512_setzero_ps(); NV];
-            for (v, x) in bv.iter_mut().enumerate() {
-                *x = unsafe { _mm512_loadu_ps(bp.add(p * NR + 16 * v)) };
+            unsafe {
+                S::prefetch_l1(ap.wrapping_add(p * MR + 64 * MR));
+                S::prefetch_l1(bp.wrapping_add(p * nr + 16 * nr));
             }
+            let bv: [S::F; NV] = std::array::from_fn(|v| unsafe { S::load(bp.add(p * nr + w * v)) });
             for (i, r) in acc.iter_mut().enumerate() {
-                let ai = _mm512_set1_ps(unsafe { *ap.add(p * MR + i) });
+                let ai = unsafe { S::splat(*ap.add(p * MR + i)) };
                 for (rv, x) in r.iter_mut().zip(bv) {
-                    *rv = _mm512_fmadd_ps(ai, x, *rv);
+                    *rv = unsafe { S::fma(ai, x, *rv) };
                 }
             }
         }
-        let zero = _mm512_setzero_ps();
-        let six = _mm512_set1_ps(6.0);
         for (i, r) in acc.iter_mut().enumerate().take(t.rows) {
             let at = (t.row + i) * t.ld + t.col;
             for (v, rv) in r.iter_mut().enumerate() {
                 if t.last {
                     if let Some(res) = residual {
-                        let q = unsafe { res.as_ptr().add(at + 16 * v) };
-                        *rv = _mm512_add_ps(*rv, unsafe { _mm512_maskz_loadu_ps(mask[v], q) });
+                        let q = unsafe { res.as_ptr().add(at + w * v) };
+                        *rv = unsafe { S::add(*rv, load_lanes::<S>(q, lanes[v])) };
                     }
-                    *rv = match epi.act {
-                        Act::Identity => *rv,
-                        Act::Relu => _mm512_max_ps(*rv, zero),
-                        Act::Relu6 => _mm512_min_ps(_mm512_max_ps(*rv, zero), six),
-                    };
+                    *rv = unsafe { simd::act::<S>(*rv, epi.act) };
                 }
-                unsafe { _mm512_mask_storeu_ps(o.add(at + 16 * v), mask[v], *rv) };
+                unsafe { store_lanes::<S>(o.add(at + w * v), *rv, lanes[v]) };
             }
+        }
+    }
+}
+
+/// `n` lanes from `p`: a plain load when full, masked when partial, zero when empty.
+///
+/// # Safety
+/// The CPU has `S`; `p` is readable for `n <= W` values.
+#[inline(always)]
+unsafe fn load_lanes<S: Simd>(p: *const f32, n: usize) -> S::F {
+    // SAFETY: the caller's.
+    unsafe {
+        if n == S::W {
+            S::load(p)
+        } else if n == 0 {
+            S::zero()
+        } else {
+            S::load_first(p, n)
+        }
+    }
+}
+
+/// The first `n` lanes of `v` to `p`: a plain store when full, masked when partial.
+///
+/// # Safety
+/// The CPU has `S`; `p` is writable for `n <= W` values.
+#[inline(always)]
+unsafe fn store_lanes<S: Simd>(p: *mut f32, v: S::F, n: usize) {
+    // SAFETY: the caller's.
+    unsafe {
+        if n == S::W {
+            S::store(p, v)
+        } else if n > 0 {
+            S::store_first(p, v, n)
         }
     }
 }
@@ -1063,12 +1170,24 @@ mod tests {
             .collect()
     }
 
+    /// Every backend this CPU runs; under CI an x86-64 CPU without one is a failure (the
+    /// kernel's tests would all pass vacuously).
+    fn backends() -> Vec<Vector> {
+        let v = dispatch::supported_vectors();
+        if v.is_empty() {
+            eprintln!("SKIPPED: no vector backend on this CPU, the kernel is never used here");
+        }
+        v
+    }
+
     #[test]
     fn matches_a_plain_triple_loop_on_ragged_shapes() {
-        if !dispatch::avx512_products() {
-            eprintln!("SKIPPED: this CPU has no AVX-512, the kernel is never used here");
-            return;
+        for vector in backends() {
+            ragged_shapes(vector);
         }
+    }
+
+    fn ragged_shapes(vector: Vector) {
         // Rows not a multiple of MR, columns not of NR, depth over several KC blocks, one and
         // several images, wide outputs split by columns and thin ones by rows.
         for (images, m, k, cols) in [
@@ -1084,7 +1203,7 @@ mod tests {
             let x = values(images * k * cols, 2);
             let bias = values(m, 3);
             let res = values(images * m * cols, 4);
-            let packed = PackedWeights::new(&w, m, k).expect("avx512 present");
+            let packed = PackedWeights::for_vector(vector, &w, m, k).expect("valid shape");
             for (act, residual) in [
                 (Act::Identity, None),
                 (Act::Relu, Some(&res[..])),
@@ -1097,7 +1216,8 @@ mod tests {
                 };
                 let got = conv_product(&packed, &x, images, Input::Matrix { cols }, epi).unwrap();
                 let want = reference(&w, &x, m, k, cols, epi);
-                assert_close(&got, &want, k, &format!("{images}x{m}x{k}x{cols} {act:?}"));
+                let what = format!("{vector:?} {images}x{m}x{k}x{cols} {act:?}");
+                assert_close(&got, &want, k, &what);
             }
         }
     }
@@ -1142,7 +1262,8 @@ mod tests {
 
     #[test]
     fn packing_from_the_image_equals_packing_its_unfolded_matrix() {
-        if !dispatch::avx512_products() {
+        let vectors = backends();
+        if vectors.is_empty() {
             return;
         }
         // 3 x 9 x 11 image, 3x3 kernel, stride 2, one zero row / column of padding.
@@ -1187,23 +1308,27 @@ mod tests {
             residual: None,
             act: Act::Identity,
         };
-        let mut packings = vec![PackedWeights::new(&weights, m, k).unwrap()];
+        let mut packings: Vec<_> = vectors
+            .iter()
+            .filter_map(|&v| PackedWeights::for_vector(v, &weights, m, k))
+            .collect();
         packings.extend(PackedWeights::bf16_amx(&weights, m, k));
         for packed in &packings {
             let direct = conv_product(packed, &image, 1, Input::Unfold(unfold), epi).unwrap();
             let cols = Input::Matrix { cols: oh * ow };
             let via_matrix = conv_product(packed, &unfolded, 1, cols, epi).unwrap();
             let worst = max_abs_diff(&direct, &via_matrix);
-            assert!(worst < 1e-5, "bf16 {}: {worst}", packed.is_bf16());
+            let what = (packed.vector(), packed.is_bf16());
+            assert!(worst < 1e-5, "{what:?}: {worst}");
         }
     }
 
     #[test]
     fn mismatched_operands_are_refused() {
-        if !dispatch::avx512_products() {
+        let Some(&vector) = backends().first() else {
             return;
-        }
-        let packed = PackedWeights::new(&[1.0; 16 * 4], 16, 4).unwrap();
+        };
+        let packed = PackedWeights::for_vector(vector, &[1.0; 16 * 4], 16, 4).unwrap();
         let bias = [0.0; 16];
         let epi = Epilogue {
             bias: &bias,
@@ -1218,7 +1343,7 @@ mod tests {
             ..epi
         };
         assert!(conv_product(&packed, &[0.0; 4 * 10], 1, cols(10), bad).is_err());
-        assert!(PackedWeights::new(&[1.0; 10], 3, 4).is_none());
+        assert!(PackedWeights::for_vector(vector, &[1.0; 10], 3, 4).is_none());
     }
 }
 #[cfg(test)]
@@ -1231,14 +1356,19 @@ mod kernel_speed {
     #[test]
     #[ignore]
     fn kernel_alone() {
-        if !dispatch::avx512_products() {
-            return;
+        for vector in dispatch::supported_vectors() {
+            alone(vector);
         }
+    }
+
+    fn alone(vector: Vector) {
+        let (mr, nr) = tile_shape(vector);
         let kc = 256;
-        let a = vec![0.001f32; kc * MR];
-        let b = vec![0.002f32; kc * NR];
-        let bias = vec![0f32; MR];
-        let mut out = vec![0f32; MR * NR];
+        let w = PackedWeights::for_vector(vector, &vec![0.001f32; mr * kc], mr, kc).unwrap();
+        let a = vec![0.001f32; kc * mr];
+        let b = vec![0.002f32; kc * nr];
+        let bias = vec![0f32; mr];
+        let mut out = vec![0f32; mr * nr];
         let o = OutPtr {
             ptr: out.as_mut_ptr(),
             len: out.len(),
@@ -1251,21 +1381,21 @@ mod kernel_speed {
         let t = Tile {
             row: 0,
             col: 0,
-            rows: MR,
-            cols: NR,
-            ld: NR,
+            rows: mr,
+            cols: nr,
+            ld: nr,
             first: false,
             last: false,
         };
         let n = 200_000;
         let start = std::time::Instant::now();
         for _ in 0..n {
-            micro_kernel(kc, &a, &b, o, None, epi, t);
+            micro_kernel(&w, kc, &a, &b, o, None, epi, t);
         }
         let s = start.elapsed().as_secs_f64();
         println!(
-            "kernel alone: {:.0} GFLOP/s",
-            (n * kc * MR * NR * 2) as f64 / s / 1e9
+            "kernel alone ({vector:?}, {mr} x {nr}): {:.0} GFLOP/s",
+            (n * kc * mr * nr * 2) as f64 / s / 1e9
         );
     }
 }

@@ -15,6 +15,7 @@
 
 use super::base::Act;
 use super::base::OutPtr;
+use super::simd::{self, Body, Simd};
 use super::nchwc::{
     Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported, forward_op,
 };
@@ -43,6 +44,13 @@ const CHUNK_BYTES: usize = 5 << 18;
 const PART_BYTES: usize = 2 << 20;
 
 impl Winograd {
+    /// The same layer on another backend (which the CPU must have): the tests run each one.
+    #[cfg(test)]
+    pub(crate) fn on(mut self, vector: super::simd::Vector) -> Self {
+        self.products = self.products.on(vector);
+        self
+    }
+
     /// Whether `g` has a Winograd form here: a blocked 3x3 convolution of stride 1, padding 1.
     pub fn suits(g: &Geometry) -> bool {
         g.kernel == 3 && g.stride == 1 && g.pad == 1 && !g.planar
@@ -365,34 +373,38 @@ impl Job<'_> {
             h: self.h,
             w: self.w,
         };
-        // SAFETY: AVX-512F was checked when the products were packed; each step reads and
+        let vector = self.conv.products.vector();
+        // SAFETY: the backend was checked when the products were packed; each step reads and
         // writes inside the regions asserted above (the transforms skip rows and columns past
         // the maps).
         unsafe {
             let point_stride = self.blocks * tc * LANES;
             for b in 0..self.blocks {
-                input_tiles(
-                    &tiles,
-                    x.as_ptr().add(b * plane_in),
-                    v.ptr.add(b * tc * LANES),
+                let body = InputTiles {
+                    g: &tiles,
+                    src: x.as_ptr().add(b * plane_in),
+                    out: v.ptr.add(b * tc * LANES),
                     point_stride,
-                );
+                };
+                simd::run(vector, body);
             }
             self.conv.products.products(v.ptr, tc, m.ptr, groups);
             let base = image * self.out_blocks * plane_out + (self.ob * owp + self.ob) * LANES;
             for (local, b) in blocks_out.clone().enumerate() {
                 let at = base + b * plane_out;
-                output_tiles(
-                    &tiles,
-                    m.ptr.add(local * tc * LANES),
-                    part_blocks * tc * LANES,
-                    self.conv.bias.as_ptr().add(b * LANES),
-                    self.residual
+                let body = OutputTiles {
+                    g: &tiles,
+                    m: m.ptr.add(local * tc * LANES),
+                    point_stride: part_blocks * tc * LANES,
+                    bias: self.conv.bias.as_ptr().add(b * LANES),
+                    res: self
+                        .residual
                         .map_or(std::ptr::null(), |r| r.ptr.add(at).cast_const()),
-                    self.act,
-                    out.ptr.add(at),
-                    owp,
-                );
+                    act: self.act,
+                    out: out.ptr.add(at),
+                    row_stride: owp,
+                };
+                simd::run(vector, body);
             }
         }
         if self.ob > 0 {
@@ -452,74 +464,78 @@ struct Tiles {
     w: usize,
 }
 
-/// V = Bt d B of the chunk's tiles of one input plane, 16 channels at once: point p of tile j
-/// stored at `out + p * point_stride + j * 16`. Rows and columns past the plane read as zeros
-/// (an odd height or width).
+/// V = Bt d B of the chunk's tiles of one input plane, 16 channels at once (one register or
+/// two): point p of tile j stored at `out + p * point_stride + j * 16`. Rows and columns past
+/// the plane read as zeros (an odd height or width).
 ///
-/// # Safety
-/// AVX-512F is present; `src` holds the plane (`hp` x `wp` x 16), `out` the points' values.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-// Indexing the 4 x 4 tile by row and column keeps it a fixed grid of registers.
-#[allow(clippy::needless_range_loop)]
-unsafe fn input_tiles(g: &Tiles, src: *const f32, out: *mut f32, point_stride: usize) {
-    use std::arch::x86_64::*;
-    // Bt = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], on the rows then on
-    // the columns: adds and subtracts only.
-    let bt = |a: __m512, b: __m512, c: __m512, d: __m512| {
-        [
-            _mm512_sub_ps(a, c),
-            _mm512_add_ps(b, c),
-            _mm512_sub_ps(c, b),
-            _mm512_sub_ps(b, d),
-        ]
-    };
-    for j in 0..g.tc {
-        let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
-        let mut d = [[_mm512_setzero_ps(); 4]; 4];
-        for (i, row) in d.iter_mut().enumerate() {
-            let r = 2 * ty + i;
-            if r >= g.hp {
-                break;
-            }
-            for (k, v) in row.iter_mut().enumerate() {
-                let c = 2 * tx + k;
-                if c < g.wp {
-                    // SAFETY: r < hp, c < wp: inside the plane.
-                    *v = unsafe { _mm512_loadu_ps(src.add((r * g.wp + c) * LANES)) };
+/// # Safety (of `run`)
+/// The CPU has the backend; `src` holds the plane (`hp` x `wp` x 16), `out` the points' values.
+struct InputTiles<'a> {
+    g: &'a Tiles,
+    src: *const f32,
+    out: *mut f32,
+    point_stride: usize,
+}
+
+impl Body for InputTiles<'_> {
+    type Out = ();
+
+    #[inline(always)]
+    // Indexing the 4 x 4 tile by row and column keeps it a fixed grid of registers.
+    #[allow(clippy::needless_range_loop)]
+    unsafe fn run<S: Simd>(self) {
+        let InputTiles {
+            g,
+            src,
+            out,
+            point_stride,
+        } = self;
+        // SAFETY (all `S` calls and raw accesses below): the contract above.
+        // Bt = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], on the rows then on
+        // the columns: adds and subtracts only.
+        let bt = |a: S::F, b: S::F, c: S::F, d: S::F| unsafe {
+            [S::sub(a, c), S::add(b, c), S::sub(c, b), S::sub(b, d)]
+        };
+        for j in 0..g.tc {
+            let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
+            for lane in (0..LANES).step_by(S::W) {
+                let mut d = [[unsafe { S::zero() }; 4]; 4];
+                for (i, row) in d.iter_mut().enumerate() {
+                    let r = 2 * ty + i;
+                    if r >= g.hp {
+                        break;
+                    }
+                    for (k, v) in row.iter_mut().enumerate() {
+                        let c = 2 * tx + k;
+                        if c < g.wp {
+                            // r < hp, c < wp: inside the plane.
+                            *v = unsafe { S::load(src.add((r * g.wp + c) * LANES + lane)) };
+                        }
+                    }
+                }
+                let cols: [[S::F; 4]; 4] =
+                    std::array::from_fn(|k| bt(d[0][k], d[1][k], d[2][k], d[3][k]));
+                for i in 0..4 {
+                    let v = bt(cols[0][i], cols[1][i], cols[2][i], cols[3][i]);
+                    for (k, v) in v.into_iter().enumerate() {
+                        let at = (4 * i + k) * point_stride + j * LANES + lane;
+                        unsafe { S::store(out.add(at), v) };
+                    }
                 }
             }
         }
-        let cols: [[__m512; 4]; 4] =
-            std::array::from_fn(|k| bt(d[0][k], d[1][k], d[2][k], d[3][k]));
-        for i in 0..4 {
-            let v = bt(cols[0][i], cols[1][i], cols[2][i], cols[3][i]);
-            for (k, v) in v.into_iter().enumerate() {
-                let at = (4 * i + k) * point_stride + j * LANES;
-                // SAFETY: the caller's bound on every point of every tile of the chunk.
-                unsafe { _mm512_storeu_ps(out.add(at), v) };
-            }
-        }
     }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn input_tiles(_: &Tiles, _: *const f32, _: *mut f32, _: usize) {
-    unreachable!("Winograd cannot be built without AVX-512")
 }
 
 /// At M A + bias (+ residual), activated, of the chunk's tiles in one output block: point p of
 /// tile j read at `m + p * point_stride + j * 16`, output pixel (y, x) (of `h` x `w`, rows
 /// `row_stride` pixels apart) written at `out + (y * row_stride + x) * 16`.
 ///
-/// # Safety
-/// AVX-512F is present; `m` holds the points' values, `bias` 16 values, `out` (and `res` unless
-/// null) the block's pixels.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-unsafe fn output_tiles(
-    g: &Tiles,
+/// # Safety (of `run`)
+/// The CPU has the backend; `m` holds the points' values, `bias` 16 values, `out` (and `res`
+/// unless null) the block's pixels.
+struct OutputTiles<'a> {
+    g: &'a Tiles,
     m: *const f32,
     point_stride: usize,
     bias: *const f32,
@@ -527,71 +543,69 @@ unsafe fn output_tiles(
     act: Act,
     out: *mut f32,
     row_stride: usize,
-) {
-    use std::arch::x86_64::*;
-    // SAFETY (all raw accesses below): within the bounds the caller guarantees.
-    let bias = unsafe { _mm512_loadu_ps(bias) };
-    let (zero, six) = (_mm512_setzero_ps(), _mm512_set1_ps(6.0));
-    // At = [[1, 1, 1, 0], [0, 1, -1, -1]].
-    let at = |a: __m512, b: __m512, c: __m512, d: __m512| {
-        [
-            _mm512_add_ps(_mm512_add_ps(a, b), c),
-            _mm512_sub_ps(_mm512_sub_ps(b, c), d),
-        ]
-    };
-    for j in 0..g.tc {
-        let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
-        let p: [__m512; POINTS] = std::array::from_fn(|p| unsafe {
-            _mm512_loadu_ps(m.add(p * point_stride + j * LANES))
-        });
-        // Rows first: s[k] holds column k of At M.
-        let s: [[__m512; 2]; 4] = std::array::from_fn(|k| at(p[k], p[4 + k], p[8 + k], p[12 + k]));
-        for i in 0..2 {
-            let y = 2 * ty + i;
-            if y >= g.h {
-                break;
-            }
-            let v = at(s[0][i], s[1][i], s[2][i], s[3][i]);
-            for (k, v) in v.into_iter().enumerate() {
-                let x = 2 * tx + k;
-                if x >= g.w {
-                    break;
+}
+
+impl Body for OutputTiles<'_> {
+    type Out = ();
+
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)]
+    unsafe fn run<S: Simd>(self) {
+        let OutputTiles {
+            g,
+            m,
+            point_stride,
+            bias,
+            res,
+            act,
+            out,
+            row_stride,
+        } = self;
+        // SAFETY (all `S` calls and raw accesses below): the contract above.
+        // At = [[1, 1, 1, 0], [0, 1, -1, -1]].
+        let at = |a: S::F, b: S::F, c: S::F, d: S::F| unsafe {
+            [S::add(S::add(a, b), c), S::sub(S::sub(b, c), d)]
+        };
+        for j in 0..g.tc {
+            let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
+            for lane in (0..LANES).step_by(S::W) {
+                let bias = unsafe { S::load(bias.add(lane)) };
+                let p: [S::F; POINTS] = std::array::from_fn(|p| unsafe {
+                    S::load(m.add(p * point_stride + j * LANES + lane))
+                });
+                // Rows first: s[k] holds column k of At M.
+                let s: [[S::F; 2]; 4] =
+                    std::array::from_fn(|k| at(p[k], p[4 + k], p[8 + k], p[12 + k]));
+                for i in 0..2 {
+                    let y = 2 * ty + i;
+                    if y >= g.h {
+                        break;
+                    }
+                    let v = at(s[0][i], s[1][i], s[2][i], s[3][i]);
+                    for (k, v) in v.into_iter().enumerate() {
+                        let x = 2 * tx + k;
+                        if x >= g.w {
+                            break;
+                        }
+                        let o = (y * row_stride + x) * LANES + lane;
+                        let mut v = unsafe { S::add(v, bias) };
+                        if !res.is_null() {
+                            v = unsafe { S::add(v, S::load(res.add(o))) };
+                        }
+                        unsafe { S::store(out.add(o), simd::act::<S>(v, act)) };
+                    }
                 }
-                let o = (y * row_stride + x) * LANES;
-                let mut v = _mm512_add_ps(v, bias);
-                if !res.is_null() {
-                    v = _mm512_add_ps(v, unsafe { _mm512_loadu_ps(res.add(o)) });
-                }
-                v = match act {
-                    Act::Identity => v,
-                    Act::Relu => _mm512_max_ps(v, zero),
-                    Act::Relu6 => _mm512_min_ps(_mm512_max_ps(v, zero), six),
-                };
-                unsafe { _mm512_storeu_ps(out.add(o), v) };
             }
         }
     }
 }
 
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn output_tiles(
-    _: &Tiles,
-    _: *const f32,
-    _: usize,
-    _: *const f32,
-    _: *const f32,
-    _: Act,
-    _: *mut f32,
-    _: usize,
-) {
-    unreachable!("Winograd cannot be built without AVX-512")
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::dispatch::avx512_products as available;
+    fn available() -> bool {
+        crate::kernels::dispatch::products().is_some()
+    }
     use crate::kernels::nchwc::tests::{max_abs_diff, reference};
     use crate::kernels::nchwc::{from_nchw, to_nchw};
     use candle_core::{Device, Tensor};
@@ -601,9 +615,12 @@ mod tests {
     /// several per image, split by output channels or not.
     #[test]
     fn winograd_matches_candle_and_the_direct_kernel() {
-        if !available() {
-            return;
+        for vector in crate::kernels::dispatch::supported_vectors() {
+            against_candle(vector);
         }
+    }
+
+    fn against_candle(vector: crate::kernels::simd::Vector) {
         let dev = Device::Cpu;
         // (batch, c_in, c_out, h, w, out_border, residual)
         let cases = [
@@ -631,8 +648,12 @@ mod tests {
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
             let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
             assert!(Winograd::suits(&g), "case {i}");
-            let wino = Winograd::new(g, &values, bias.to_vec1().unwrap()).unwrap();
-            let direct = DirectConv::new(g, &values, bias.to_vec1().unwrap()).unwrap();
+            let wino = Winograd::new(g, &values, bias.to_vec1().unwrap())
+                .unwrap()
+                .on(vector);
+            let direct = DirectConv::new(g, &values, bias.to_vec1().unwrap())
+                .unwrap()
+                .on(vector);
             let x = Tensor::randn(0f32, 1., (batch, c_in, h, w), &dev).unwrap();
             let (want, residual) = reference(&x, &weight, &bias, (1, 1), with_res);
             let input = from_nchw(&x, 1).unwrap();
@@ -677,8 +698,8 @@ mod tests {
             // extra sums stay well inside it (3e-5 at K = 2304 against 1e-3).
             let tol = 2e-5 * ((c_in * 9) as f32).sqrt();
             let direct_err = max_abs_diff(&got, &by_direct);
-            println!("case {i}: {err:e} from candle, {direct_err:e} from direct");
-            assert!(err < tol, "case {i} {g:?}: {err} (tolerance {tol})");
+            println!("{vector:?} case {i}: {err:e} from candle, {direct_err:e} from direct");
+            assert!(err < tol, "{vector:?} case {i} {g:?}: {err} (tolerance {tol})");
             assert!(
                 direct_err < tol,
                 "case {i}: {direct_err} from the direct kernel"
