@@ -31,6 +31,14 @@ pub fn init_logging_as(format: LogFormat) {
     }
 }
 
+/// Refuses a `POSEGNN_ISA` the CPU cannot honour and logs the kernels' backend: every binary
+/// that runs a network calls it once, after the logging is set up.
+pub fn check_kernels() -> Result<(), crate::kernels::dispatch::IsaError> {
+    crate::kernels::dispatch::check()?;
+    crate::kernels::dispatch::log_choice();
+    Ok(())
+}
+
 /// Where extracted features are cached.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CacheArgs {

@@ -405,6 +405,39 @@ async fn maps_are_listed_and_reflection_and_metrics_work() {
     ] {
         assert!(text.contains(needle), "{needle} missing from:\n{text}");
     }
+    // The kernels' backend, as this process (same CPU, same POSEGNN_ISA) chose it.
+    let kernels = format!("kernels=\"{}\"", posegnn::kernels::dispatch::isa().name());
+    let info = text
+        .lines()
+        .find(|l| l.starts_with("posegnn_build_info{"))
+        .unwrap_or_else(|| panic!("posegnn_build_info missing from:\n{text}"));
+    assert!(info.contains(&kernels) && info.ends_with(" 1"), "{info}");
+}
+
+/// A backend the CPU (or this build) lacks is refused at start with a clear message: no x86
+/// machine has NEON, and AVX-512 is refused where the CPU has only AVX2.
+#[test]
+fn a_forced_backend_the_cpu_lacks_is_refused() {
+    let mut refused = vec!["neon"];
+    if posegnn::kernels::dispatch::check()
+        .is_ok_and(|i| i < posegnn::kernels::dispatch::Isa::Avx512)
+        && std::env::var_os("POSEGNN_ISA").is_none()
+    {
+        refused.push("avx512");
+    }
+    for isa in refused {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_posegnn-server"))
+            .args(["--listen", "127.0.0.1:0"])
+            .env("POSEGNN_ISA", isa)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{isa}: the server started");
+        assert!(
+            stderr.contains(&format!("POSEGNN_ISA={isa}: this CPU has no {isa}")),
+            "{isa}: {stderr}"
+        );
+    }
 }
 
 /// A plain HTTP/1.1 GET, body returned.

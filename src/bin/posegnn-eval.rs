@@ -54,6 +54,7 @@ struct Args {
 
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
+    posegnn::cli::check_kernels()?;
     let a = Args::parse();
     let manifest = Map::read_manifest(&a.map)?;
     let weights_path = a

@@ -132,6 +132,7 @@ async fn push(
 
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
+    posegnn::cli::check_kernels()?;
     match Cli::parse().command {
         Cmd::Push {
             target,

@@ -39,6 +39,7 @@ struct Cli {
 
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
+    posegnn::cli::check_kernels()?;
     let cli = Cli::parse();
     let weights = match cli.weights {
         Some(path) => path,

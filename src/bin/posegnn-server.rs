@@ -128,6 +128,7 @@ async fn shutdown_signal() {
 async fn main() -> Result<()> {
     let a = Args::parse();
     posegnn::cli::init_logging_as(a.log_format);
+    posegnn::cli::check_kernels()?;
     let config = ServerConfig {
         maps: a.maps,
         load: LoadOptions {

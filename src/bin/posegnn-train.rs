@@ -178,6 +178,7 @@ fn geometry(a: &Args) -> Result<Option<GeometryOptions>> {
 
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
+    posegnn::cli::check_kernels()?;
     let a = Args::parse();
     let geometry = geometry(&a)?;
     let backbone: BackboneKind = a.backbone.parse()?;

@@ -84,6 +84,7 @@ enum Cmd {
 
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
+    posegnn::cli::check_kernels()?;
     let cli = Cli::parse();
     if let Some(Cmd::Scene { out, scene }) = cli.command {
         let config = scene.config();

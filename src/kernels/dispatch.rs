@@ -214,6 +214,18 @@ pub enum Kernels {
     Bf16Amx,
 }
 
+impl Kernels {
+    /// The name `POSEGNN_KERNELS` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Stock => "stock",
+            Kernels::Fast => "fast",
+            Kernels::Direct => "direct",
+            Kernels::Bf16Amx => "bf16-amx",
+        }
+    }
+}
+
 /// Environment variable choosing [`Kernels`].
 pub const KERNELS_ENV: &str = "POSEGNN_KERNELS";
 
@@ -263,4 +275,49 @@ pub fn describe() -> String {
         kernels(),
         if amx() { ", amx" } else { "" }
     )
+}
+
+/// Logs the kernels' backend once at start-up (every binary that runs a network calls it
+/// after [`check`]): which code a process runs, and what the CPU offered.
+pub fn log_choice() {
+    tracing::info!(
+        kernels = isa().name(),
+        best = detect().name(),
+        choice = kernels().name(),
+        amx = amx(),
+        "compute kernels"
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn posegnn_isa_lowers_the_level_and_refuses_what_the_cpu_lacks() {
+        assert_eq!(choose(None, Isa::Avx2), Ok(Isa::Avx2));
+        assert_eq!(choose(Some(""), Isa::Avx512), Ok(Isa::Avx512));
+        assert_eq!(choose(Some("avx2"), Isa::Avx512), Ok(Isa::Avx2));
+        assert_eq!(choose(Some("scalar"), Isa::Avx2), Ok(Isa::Scalar));
+        assert_eq!(choose(Some("avx512"), Isa::Avx512), Ok(Isa::Avx512));
+        let refused = choose(Some("avx512"), Isa::Avx2).unwrap_err();
+        assert_eq!(
+            refused.to_string(),
+            "POSEGNN_ISA=avx512: this CPU has no avx512 (the best it has is avx2)"
+        );
+        assert!(matches!(
+            choose(Some("avx2"), Isa::Scalar),
+            Err(IsaError::Unavailable { .. })
+        ));
+        assert!(matches!(
+            choose(Some("neon"), Isa::Avx2),
+            Err(IsaError::Unavailable { .. })
+        ));
+        assert!(matches!(
+            choose(Some("sse9"), Isa::Avx2),
+            Err(IsaError::Unknown(_))
+        ));
+        assert_eq!(Isa::Avx2.vector(), Some(Vector::Avx2));
+        assert_eq!(Isa::Scalar.vector(), None);
+    }
 }

@@ -493,7 +493,10 @@ impl DirectConv {
                 let pf = next.wrapping_add(t * ib * geo.prefetch_per_tap * LANES);
                 let r = std::ptr::null();
                 for part in 0..parts {
-                    let (skip, pf) = (part * tile_blocks * LANES, if part == 0 { pf } else { std::ptr::null() });
+                    let (skip, pf) = (
+                        part * tile_blocks * LANES,
+                        if part == 0 { pf } else { std::ptr::null() },
+                    );
                     let geo = Tile {
                         prefetch_per_tap: if part == 0 { geo.prefetch_per_tap } else { 0 },
                         ..geo
@@ -1121,7 +1124,16 @@ impl MaxPool {
                 let src = &x[i * hp * wp * LANES..(i + 1) * hp * wp * LANES];
                 match dispatch::vector() {
                     // SAFETY: the CPU has the backend `dispatch` reports.
-                    Some(v) => unsafe { simd::run(v, PoolPlane { g: &plane, src, dst }) },
+                    Some(v) => unsafe {
+                        simd::run(
+                            v,
+                            PoolPlane {
+                                g: &plane,
+                                src,
+                                dst,
+                            },
+                        )
+                    },
                     None => max_pool_plane(&plane, src, dst),
                 }
             },
@@ -1480,7 +1492,10 @@ pub(crate) mod tests {
             let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
             // f32 rounding grows with the depth of the sum (~sqrt(K) ulps of its size).
             let tol = 2e-5 * ((c_in * k * k) as f32).sqrt();
-            assert!(err < tol, "{vector:?} case {i} {g:?}: {err} (tolerance {tol})");
+            assert!(
+                err < tol,
+                "{vector:?} case {i} {g:?}: {err} (tolerance {tol})"
+            );
             let abs_sum =
                 |t: &Tensor| -> f32 { t.abs().unwrap().sum_all().unwrap().to_scalar().unwrap() };
             let (total, inner) = (abs_sum(&got), abs_sum(&interior));
@@ -1634,7 +1649,11 @@ mod speed {
             let reps = 3_200_000 / blocks;
             let mut line = format!("{vector:?}, {blocks} input blocks:");
             let tiles: &[(&str, usize, usize)] = match vector {
-                Vector::Avx512 => &[("4x16 by 6", 4, 6), ("2x16 by 8", 2, 8), ("2x16 by 7", 2, 7)],
+                Vector::Avx512 => &[
+                    ("4x16 by 6", 4, 6),
+                    ("2x16 by 8", 2, 8),
+                    ("2x16 by 7", 2, 7),
+                ],
                 Vector::Avx2 => &[("1x16 by 6", 1, 6), ("1x16 by 4", 1, 4)],
             };
             for &(name, blocks_out, px) in tiles {

@@ -1050,7 +1050,8 @@ impl MicroTile<'_> {
                 S::prefetch_l1(ap.wrapping_add(p * MR + 64 * MR));
                 S::prefetch_l1(bp.wrapping_add(p * nr + 16 * nr));
             }
-            let bv: [S::F; NV] = std::array::from_fn(|v| unsafe { S::load(bp.add(p * nr + w * v)) });
+            let bv: [S::F; NV] =
+                std::array::from_fn(|v| unsafe { S::load(bp.add(p * nr + w * v)) });
             for (i, r) in acc.iter_mut().enumerate() {
                 let ai = unsafe { S::splat(*ap.add(p * MR + i)) };
                 for (rv, x) in r.iter_mut().zip(bv) {

@@ -317,7 +317,10 @@ mod tests {
                         S::load_first(self.b.as_ptr().add(i), m),
                     );
                     let v = S::fma(a, b, S::sub(S::add(a, S::splat(1.0)), b));
-                    let v = act::<S>(S::min(S::max(v, S::splat(-4.0)), S::splat(40.0)), Act::Relu6);
+                    let v = act::<S>(
+                        S::min(S::max(v, S::splat(-4.0)), S::splat(40.0)),
+                        Act::Relu6,
+                    );
                     S::store_first(self.out.as_mut_ptr().add(i), v, m);
                 }
                 i += m;

@@ -15,10 +15,10 @@
 
 use super::base::Act;
 use super::base::OutPtr;
-use super::simd::{self, Body, Simd};
 use super::nchwc::{
     Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported, forward_op,
 };
+use super::simd::{self, Body, Simd};
 
 /// Points of a transformed tile (4 x 4).
 const POINTS: usize = 16;
@@ -699,7 +699,10 @@ mod tests {
             let tol = 2e-5 * ((c_in * 9) as f32).sqrt();
             let direct_err = max_abs_diff(&got, &by_direct);
             println!("{vector:?} case {i}: {err:e} from candle, {direct_err:e} from direct");
-            assert!(err < tol, "{vector:?} case {i} {g:?}: {err} (tolerance {tol})");
+            assert!(
+                err < tol,
+                "{vector:?} case {i} {g:?}: {err} (tolerance {tol})"
+            );
             assert!(
                 direct_err < tol,
                 "case {i}: {direct_err} from the direct kernel"

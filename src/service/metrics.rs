@@ -1,5 +1,7 @@
-//! Prometheus metrics: a latency histogram per stage, the batch-size histogram, the queue depth
-//! and requests by map and status code, served as text on `/metrics`.
+//! Prometheus metrics: a latency histogram per stage, the batch-size histogram, the queue depth,
+//! requests by map and status code, and `posegnn_build_info` (the version and the kernels'
+//! backend, so an operator can see why two servers differ in speed), served as text on
+//! `/metrics`.
 
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -13,6 +15,7 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::metrics::info::Info;
 use prometheus_client::registry::Registry;
 use tokio::net::TcpListener;
 
@@ -27,6 +30,18 @@ struct StageLabel {
 struct RequestLabels {
     map: String,
     code: String,
+}
+
+/// Labels of `posegnn_build_info`.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct BuildLabels {
+    version: String,
+    /// The vector backend of the kernels (`avx512`, `avx2`, `scalar`).
+    kernels: String,
+    /// `POSEGNN_KERNELS`' choice (`fast`, `direct`, `bf16-amx`, `stock`).
+    choice: String,
+    /// Whether the AMX tiles may be used (`POSEGNN_KERNELS=bf16-amx` then runs on them).
+    amx: String,
 }
 
 /// The server's metrics.
@@ -78,6 +93,17 @@ impl Metrics {
             "requests",
             "Localize requests by map and gRPC status code",
             requests.clone(),
+        );
+        use crate::kernels::dispatch;
+        registry.register(
+            "build",
+            "Version and the compute kernels' backend (value 1)",
+            Info::new(BuildLabels {
+                version: env!("CARGO_PKG_VERSION").into(),
+                kernels: dispatch::isa().name().into(),
+                choice: dispatch::kernels().name().into(),
+                amx: dispatch::amx().to_string(),
+            }),
         );
         Self {
             registry,
