@@ -3,16 +3,19 @@ prints the ratios.
 
     cargo build --release --example backbone_time --example fma_peak
     python benches/peers/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
-                            [--only-onnxruntime]
+                            [--only-onnxruntime] [--isas avx512,avx2]
 
 Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own
 kernels), posegnn with candle's matmul for the dense convolutions (`POSEGNN_KERNELS=stock`,
 the path before backbone/sgemm.rs) and posegnn's opt-in bf16 AMX path
 (`POSEGNN_KERNELS=bf16-amx`; f32 where the CPU has no AMX), one after the other,
 so slow and fast phases of a noisy machine fall on every implementation alike; the table shows
-the median over rounds. The floor is the model's FLOPs (counted by PyTorch) at this machine's
-fp32 peak (`examples/fma_peak`). `--only-onnxruntime` times posegnn and onnxruntime alone, in
-turn: rounds a fifth as long, so a noisy machine's phases split them less.
+the median over rounds. posegnn runs once per kernel backend in `--isas` (default: every one
+this CPU has, from `examples/fma_peak`; `POSEGNN_ISA` forces each), the first being the one a
+plain run picks. The floor is the model's FLOPs (counted by PyTorch) at this machine's fp32 peak
+on the first backend (`examples/fma_peak`); every backend's peak is in the JSON.
+`--only-onnxruntime` times posegnn and onnxruntime alone, in turn: rounds a fifth as long, so a
+noisy machine's phases split them less.
 
 ResNet50 uses the golden seeded weights (the arithmetic is what is timed; real ImageNet weights
 cost the same). EfficientNet-Lite0 uses the real weights through a PyTorch definition written
@@ -133,8 +136,10 @@ WEIGHTS = {"resnet50": "golden/resnet50_random_f16.safetensors",
            "efficientnet_lite0": "weights/efficientnet_lite0.safetensors"}
 
 
-def ours_ms(binary, shared, name, batch, reps, threads, kernels):
+def ours_ms(binary, shared, name, batch, reps, threads, kernels, isa=None):
     env = dict(os.environ, RAYON_NUM_THREADS=str(threads), POSEGNN_KERNELS=kernels)
+    if isa:
+        env["POSEGNN_ISA"] = isa
     out = subprocess.run([binary, OURS_NAME[name], os.path.join(shared, WEIGHTS[name]),
                           str(batch), str(reps)], env=env, check=True, capture_output=True,
                          text=True).stdout
@@ -142,11 +147,14 @@ def ours_ms(binary, shared, name, batch, reps, threads, kernels):
 
 
 def peak_gflops(binary):
+    """{isa: the best GFLOP/s over its thread counts}, best backend first."""
     if not os.path.exists(binary):
-        return None
+        return {}
     out = subprocess.run([binary], check=True, capture_output=True, text=True).stdout
-    found = re.findall(r"([0-9]+) thread\(s\): ([0-9.]+) GFLOP/s", out)
-    return max(float(g) for _, g in found) if found else None
+    peaks = {}
+    for isa, _, g in re.findall(r"(\w+), ([0-9]+) thread\(s\): ([0-9.]+) GFLOP/s", out):
+        peaks[isa] = max(peaks.get(isa, 0.0), float(g))
+    return peaks
 
 
 def flops(model):
@@ -165,6 +173,8 @@ def main():
                     help="posegnn's timing binary (cargo build --release --example backbone_time)")
     ap.add_argument("--peak", default="target/release/examples/fma_peak")
     ap.add_argument("--json")
+    ap.add_argument("--isas", help="comma-separated kernel backends to time posegnn on "
+                    "(default: every one fma_peak finds, best first)")
     ap.add_argument("--only-onnxruntime", action="store_true",
                     help="time ours and onnxruntime only (shorter rounds, fewer processes "
                          "between the two: the quieter side-by-side)")
@@ -173,7 +183,10 @@ def main():
         raise SystemExit(f"{args.ours} not found: run `cargo build --release --example "
                          "backbone_time --example fma_peak` first")
     torch.set_num_threads(args.threads)
-    peak = peak_gflops(args.peak)
+    peaks = peak_gflops(args.peak)
+    isas = args.isas.split(",") if args.isas else (list(peaks) or [None])
+    peak = peaks.get(isas[0]) if isas[0] else None
+    extra = isas[1:]  # further backends, timed as "posegnn-<isa>"
     times = {}  # (model, batch, impl) -> [ms per batch, one per round]
     gflop = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -203,12 +216,18 @@ def main():
                         with torch.inference_mode():
                             pt = median_ms(lambda: model(x), 3, reps)
                     ox = median_ms(lambda: sess.run(None, {"x": xn}), 3, reps)
-                    us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "fast")
+                    us = ours_ms(args.ours, args.shared, name, batch, reps, args.threads, "fast",
+                                 isas[0])
+                    for isa in extra:
+                        ms = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
+                                     "fast", isa)
+                        times.setdefault((name, batch, f"posegnn-{isa}"), []).append(ms)
                     if not args.only_onnxruntime:
                         st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
                                      "stock")
-                        bf = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
-                                     "bf16-amx")
+                        bf = (ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
+                                      "bf16-amx", isas[0])
+                              if isas[0] in ("avx512", None) else float("nan"))
                     for impl, ms in (("pytorch", pt), ("onnxruntime", ox), ("posegnn", us),
                                      ("candle-matmul", st), ("posegnn-bf16-amx", bf)):
                         times.setdefault((name, batch, impl), []).append(ms)
@@ -219,13 +238,14 @@ def main():
     rows = []
     print()
     print("| model | batch | posegnn ms/image | posegnn, candle matmul | PyTorch | onnxruntime | floor | "
-          "posegnn / onnxruntime | posegnn / PyTorch | posegnn bf16 (AMX, opt-in) | bf16 / onnxruntime |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "posegnn / onnxruntime | posegnn / PyTorch | posegnn bf16 (AMX, opt-in) | bf16 / onnxruntime |"
+          + "".join(f" posegnn POSEGNN_ISA={i} (/ onnxruntime) |" for i in extra))
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |" + " --- |" * len(extra))
     for name in gflop:
         for batch in (1, 8):
             med = {impl: statistics.median(times[(name, batch, impl)]) / batch
                    for impl in ("posegnn", "candle-matmul", "pytorch", "onnxruntime",
-                                "posegnn-bf16-amx")}
+                                "posegnn-bf16-amx") + tuple(f"posegnn-{i}" for i in extra)}
             floor = gflop[name] / peak * 1e3 if peak else None
             for impl, ms in med.items():
                 if math.isnan(ms):
@@ -237,12 +257,22 @@ def main():
             print(f"| {name} | {batch} | {med['posegnn']:.2f} | {med['candle-matmul']:.2f} | "
                   f"{med['pytorch']:.2f} | {med['onnxruntime']:.2f} | {fl} | "
                   f"{med['posegnn'] / med['onnxruntime']:.2f}x | {med['posegnn'] / med['pytorch']:.2f}x | "
-                  f"{med['posegnn-bf16-amx']:.2f} | {med['posegnn-bf16-amx'] / med['onnxruntime']:.2f}x |")
+                  f"{med['posegnn-bf16-amx']:.2f} | {med['posegnn-bf16-amx'] / med['onnxruntime']:.2f}x |"
+                  + "".join(f" POSEGNN_ISA={i}: {med[f'posegnn-{i}']:.2f} "
+                            f"({med[f'posegnn-{i}'] / med['onnxruntime']:.2f}x) |" for i in extra))
     print(f"\n{args.threads} threads, {args.rounds} rounds (medians); GFLOP per image: "
           + ", ".join(f"{n} {g:.2f}" for n, g in gflop.items())
-          + (f"; fp32 peak {peak:.0f} GFLOP/s (examples/fma_peak)" if peak else ""))
-    info = {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
-            "rounds": args.rounds, "peak_gflops": peak, "gflop_per_image": gflop,
+          + (f"; fp32 peak {peak:.0f} GFLOP/s on {isas[0]} (examples/fma_peak)" if peak else "")
+          + "".join(f", {i} {g:.0f}" for i, g in peaks.items() if i != isas[0]))
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    info = {"cpu": cpu, "threads": args.threads, "isas": isas,
+            "rounds": args.rounds, "peak_gflops": peak, "peaks_gflops": peaks,
+            "gflop_per_image": gflop,
             "torch": torch.__version__, "onnxruntime": ort.__version__, "rows": rows}
     if args.json:
         with open(args.json, "w") as f:

@@ -1654,7 +1654,12 @@ mod speed {
                     ("2x16 by 8", 2, 8),
                     ("2x16 by 7", 2, 7),
                 ],
-                Vector::Avx2 => &[("1x16 by 6", 1, 6), ("1x16 by 4", 1, 4)],
+                Vector::Avx2 => &[
+                    ("1x16 by 6", 1, 6),
+                    ("1x16 by 4", 1, 4),
+                    ("2x16 by 3", 2, 3),
+                    ("2x16 by 2", 2, 2),
+                ],
             };
             for &(name, blocks_out, px) in tiles {
                 let macs = blocks_out * px;
