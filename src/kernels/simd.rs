@@ -39,6 +39,8 @@ impl Vector {
 /// # Safety
 /// Every method requires the CPU to have the backend's instruction set (the caller is inside
 /// [`run`]); the pointer methods read or write `W` values (`n` for the `_first` ones) there.
+// One contract for every method (above) rather than the same `# Safety` section fourteen times.
+#[allow(clippy::missing_safety_doc)]
 pub trait Simd: Copy {
     /// One register of `W` f32 lanes.
     type F: Copy;
@@ -339,7 +341,7 @@ mod tests {
             .collect();
         for vector in dispatch::supported_vectors() {
             // One value past the end stays untouched by the masked tail store.
-            let mut out = vec![f32::NAN; 38];
+            let mut out = [f32::NAN; 38];
             let (body, guard) = out.split_at_mut(37);
             let ops = Ops {
                 a: &a,
