@@ -128,8 +128,8 @@ enum Weight {
     /// at least [`PLANAR_MIN_WIDTH`] outputs wide (the product on narrower ones). Kept only
     /// for layers of at most [`PLANAR_MAX_DEPTH`] values per output, whose weights are small.
     Planar(Tensor, Arc<planar::PlanarConv>),
-    /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX-512), with the bias as a
-    /// plain vector.
+    /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX2 or AVX-512), with the bias
+    /// as a plain vector.
     Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
     /// Packed for the blocked-layout kernels: this layer reads and writes NCHWc tensors.
     Blocked(Arc<blocked::Conv>),
@@ -268,8 +268,10 @@ impl ConvBn {
     }
 
     /// The [`planar`] form of a dense k x k layer with symmetric padding, where the default
-    /// kernels run on an AVX2 CPU, the one it was measured on (with AVX-512, `sgemm` unfolds
-    /// the input as it packs it; without AVX2, candle's product was faster on deep layers).
+    /// kernels run on an AVX2 CPU, the one it was measured on: there it beats `sgemm` with the
+    /// image unfolded while packing (XFeat detect-and-compute 57-60 against 65-72 ms); with
+    /// AVX-512 `sgemm` runs these layers; without AVX2, candle's product was faster on deep
+    /// layers.
     fn planar(
         spec: ConvSpec,
         weight: &Tensor,

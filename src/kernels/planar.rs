@@ -562,8 +562,8 @@ mod speed {
                 planar.forward(&x, Act::Relu).unwrap();
             });
             let ts = best(&|| {
-                // The product path of `ConvBn` below AVX-512 (its bias add fused with the ReLU
-                // there; a separate ReLU here).
+                // The product path `ConvBn` had on AVX2 before `sgemm` ran there, and has on
+                // the scalar level (its bias add fused with the ReLU there; a separate ReLU here).
                 im2col_conv(&x, &wt, s, Padding::Symmetric(1))
                     .unwrap()
                     .relu()
