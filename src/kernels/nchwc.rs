@@ -152,6 +152,16 @@ impl Buffers {
     }
 }
 
+/// The backend a layer is built for: the one `dispatch` reports, or under test the one
+/// [`tests::built_for`] asks.
+fn build_vector() -> Option<Vector> {
+    #[cfg(test)]
+    if let Some(v) = tests::FORCED.get() {
+        return Some(v);
+    }
+    dispatch::products()
+}
+
 /// Why a convolution cannot run on the blocked kernel.
 #[derive(Debug, thiserror::Error)]
 #[error("nchwc: {0}")]
@@ -175,7 +185,7 @@ impl DirectConv {
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
         let (lanes, k) = (g.lanes(), g.kernel);
-        let Some(vector) = dispatch::products() else {
+        let Some(vector) = build_vector() else {
             return Err(Unsupported("no vector backend on this CPU".into()));
         };
         if g.c_out == 0
@@ -204,9 +214,10 @@ impl DirectConv {
         let gb = if per_group > GROUP_BYTES { 2 } else { GROUP };
         let vectors = g.c_out / LANES * blocks * k * k * lanes;
         let mut weights = vec![Lanes([0.0; LANES]); sets.len() * vectors];
+        let part_major = vector == Vector::Avx2;
         for (set, weight) in sets.iter().enumerate() {
             let packed = &mut weights[set * vectors..(set + 1) * vectors];
-            Self::pack(g, gb, weight, packed);
+            Self::pack(g, gb, part_major, weight, packed);
         }
         Ok(Self {
             g,
@@ -218,20 +229,43 @@ impl DirectConv {
         })
     }
 
-    /// The same layer on another backend (which the CPU must have): the tests run each one.
-    #[cfg(test)]
-    pub(crate) fn on(mut self, vector: Vector) -> Self {
-        self.vector = vector;
-        self
-    }
-
     /// The backend the tiles run on.
     pub(super) fn vector(&self) -> Vector {
         self.vector
     }
 
-    /// One weight set in the kernel's order, `gb` output blocks per group.
-    fn pack(g: Geometry, gb: usize, weight: &[f32], weights: &mut [Lanes]) {
+    /// Whether a group's weights are stored block by block (AVX2, whose tile holds one output
+    /// block: each tile then streams one contiguous run, not every fourth line of the group's)
+    /// rather than with the group's blocks side by side for every input lane (AVX-512, whose
+    /// tile holds the whole group). Measured on Zen 3, ResNet50 batch 1: 0.81x the time of the
+    /// interleaved layout (median of 14 alternated pairs, 0.73-1.12), batch 8 level (0.89-1.25).
+    fn part_major(&self) -> bool {
+        self.vector == Vector::Avx2
+    }
+
+    /// Floats between one input lane's weight vectors and the next's, for one output block.
+    fn lane_step(&self) -> usize {
+        if self.part_major() {
+            LANES
+        } else {
+            self.group * LANES
+        }
+    }
+
+    /// Floats from a group's weights to those of its output block `f`.
+    fn block_offset(&self, f: usize) -> usize {
+        let g = &self.g;
+        if self.part_major() {
+            f * (g.c_in / g.lanes()) * g.kernel * g.kernel * g.lanes() * LANES
+        } else {
+            f * LANES
+        }
+    }
+
+    /// One weight set in the kernel's order, `gb` output blocks per group: per group, per input
+    /// block, tap and input lane the group's `gb` vectors side by side, or (`part_major`) per
+    /// group and output block its run over input blocks, taps and lanes.
+    fn pack(g: Geometry, gb: usize, part_major: bool, weight: &[f32], weights: &mut [Lanes]) {
         let (lanes, k) = (g.lanes(), g.kernel);
         let blocks = g.c_in / lanes;
         for co in 0..g.c_out {
@@ -240,7 +274,12 @@ impl DirectConv {
                 let (b, i) = (ci / lanes, ci % lanes);
                 for ky in 0..k {
                     for kx in 0..k {
-                        let at = ((((group * blocks + b) * k + ky) * k + kx) * lanes + i) * gb + f;
+                        let tap = ((b * k + ky) * k + kx) * lanes + i;
+                        let at = if part_major {
+                            (group * gb + f) * blocks * k * k * lanes + tap
+                        } else {
+                            (group * blocks * k * k * lanes + tap) * gb + f
+                        };
                         weights[at].0[lane] = weight[((co * g.c_in + ci) * k + ky) * k + kx];
                     }
                 }
@@ -463,7 +502,7 @@ impl DirectConv {
             row_stride: px * LANES,
             px_stride: LANES,
             kernel: 1,
-            w_step: gb * LANES,
+            w_step: self.lane_step(),
             prefetch_per_tap: per_group.div_ceil(tiles * ib),
             plane_out: px * LANES,
             act: Act::Identity,
@@ -512,7 +551,7 @@ impl DirectConv {
                             TileArgs {
                                 t: &geo,
                                 x,
-                                w: w.wrapping_add(skip),
+                                w: w.wrapping_add(self.block_offset(part * tile_blocks)),
                                 bias: bias.wrapping_add(skip),
                                 res: r,
                                 out: o,
@@ -690,7 +729,7 @@ impl Rows<'_> {
             row_stride: self.wp * l,
             px_stride: g.stride * l,
             kernel: k,
-            w_step: gb * LANES,
+            w_step: self.conv.lane_step(),
             prefetch_per_tap: share.div_ceil(spans * parts * taps),
             plane_out,
             act: self.act,
@@ -708,7 +747,7 @@ impl Rows<'_> {
         for b0 in (0..self.in_blocks).step_by(self.chunk) {
             let cb = self.chunk.min(self.in_blocks - b0);
             let last = b0 + cb == self.in_blocks;
-            let w = w.wrapping_add(b0 * k * k * l * gb * LANES);
+            let w = w.wrapping_add(b0 * k * k * l * self.conv.lane_step());
             let x_planes = (image * self.in_blocks + b0) * self.hp * self.wp * l;
             for i in 0..spans {
                 let sp = self.span(extent, tiles, i);
@@ -732,7 +771,7 @@ impl Rows<'_> {
                         Some(r) if b0 == 0 => unsafe { r.ptr.add(at) }.cast_const(),
                         _ => std::ptr::null(),
                     };
-                    let w = w.wrapping_add(part * tile_blocks * LANES);
+                    let w = w.wrapping_add(self.conv.block_offset(part * tile_blocks));
                     let bias = bias.wrapping_add(part * tile_blocks * LANES);
                     // SAFETY: the backend was checked when the weights were packed; the input
                     // reads stay below row (oh - 1) * s + k <= hp and column (ow - 1) * s + k <=
@@ -1368,6 +1407,21 @@ pub(crate) mod tests {
     use super::*;
     use candle_core::Device;
 
+    thread_local! {
+        /// The backend layers built on this thread are packed for (see [`built_for`]).
+        pub(super) static FORCED: std::cell::Cell<Option<Vector>> =
+            const { std::cell::Cell::new(None) };
+    }
+
+    /// `build()` with every layer it makes on this thread packed for `vector` (which the CPU
+    /// must have): the tests run each backend's layout and tiles.
+    pub(crate) fn built_for<T>(vector: Vector, build: impl FnOnce() -> T) -> T {
+        FORCED.set(Some(vector));
+        let made = build();
+        FORCED.set(None);
+        made
+    }
+
     /// The largest absolute difference, NaN counting as infinite.
     pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
@@ -1449,13 +1503,14 @@ pub(crate) mod tests {
             };
             let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, k, k), &dev).unwrap();
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
-            let conv = DirectConv::new(
-                g,
-                &weight.flatten_all().unwrap().to_vec1().unwrap(),
-                bias.to_vec1().unwrap(),
-            )
-            .unwrap()
-            .on(vector);
+            let conv = built_for(vector, || {
+                DirectConv::new(
+                    g,
+                    &weight.flatten_all().unwrap().to_vec1().unwrap(),
+                    bias.to_vec1().unwrap(),
+                )
+            })
+            .unwrap();
             let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
             let (want, residual) = reference(&x, &weight, &bias, (pad, s), with_res);
             let input = if planar {

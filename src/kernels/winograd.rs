@@ -44,13 +44,6 @@ const CHUNK_BYTES: usize = 5 << 18;
 const PART_BYTES: usize = 2 << 20;
 
 impl Winograd {
-    /// The same layer on another backend (which the CPU must have): the tests run each one.
-    #[cfg(test)]
-    pub(crate) fn on(mut self, vector: super::simd::Vector) -> Self {
-        self.products = self.products.on(vector);
-        self
-    }
-
     /// Whether `g` has a Winograd form here: a blocked 3x3 convolution of stride 1, padding 1.
     pub fn suits(g: &Geometry) -> bool {
         g.kernel == 3 && g.stride == 1 && g.pad == 1 && !g.planar
@@ -648,12 +641,14 @@ mod tests {
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
             let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
             assert!(Winograd::suits(&g), "case {i}");
-            let wino = Winograd::new(g, &values, bias.to_vec1().unwrap())
-                .unwrap()
-                .on(vector);
-            let direct = DirectConv::new(g, &values, bias.to_vec1().unwrap())
-                .unwrap()
-                .on(vector);
+            let wino = crate::kernels::nchwc::tests::built_for(vector, || {
+                Winograd::new(g, &values, bias.to_vec1().unwrap())
+            })
+            .unwrap();
+            let direct = crate::kernels::nchwc::tests::built_for(vector, || {
+                DirectConv::new(g, &values, bias.to_vec1().unwrap())
+            })
+            .unwrap();
             let x = Tensor::randn(0f32, 1., (batch, c_in, h, w), &dev).unwrap();
             let (want, residual) = reference(&x, &weight, &bias, (1, 1), with_res);
             let input = from_nchw(&x, 1).unwrap();
