@@ -1816,9 +1816,14 @@ fn growing_server(g: &GeoFixture, name: &str, env: &[(&str, &str)]) -> (Server, 
     copy_map(&g.maps.join("kitchen"), &maps.join("kitchen"));
     let token = dir.join("token");
     std::fs::write(&token, TOKEN).unwrap();
+    (serve_growing(g, &maps, &token, env), maps.join("kitchen"))
+}
+
+/// `maps` served with XFeat's weights and the admin token in `token`.
+fn serve_growing(g: &GeoFixture, maps: &Path, token: &Path, env: &[(&str, &str)]) -> Server {
     let xfeat = g.xfeat.to_str().unwrap().to_string();
-    let server = Server::start_with_env(
-        &g.base.with_maps(&maps),
+    Server::start_with_env(
+        &g.base.with_maps(maps),
         &[
             "--weights",
             &xfeat,
@@ -1826,8 +1831,7 @@ fn growing_server(g: &GeoFixture, name: &str, env: &[(&str, &str)]) -> (Server, 
             token.to_str().unwrap(),
         ],
         env,
-    );
-    (server, maps.join("kitchen"))
+    )
 }
 
 fn add_request(frame: &posegnn::dataset::Frame) -> proto::AddImageRequest {
@@ -2070,16 +2074,7 @@ async fn a_server_killed_mid_update_restarts_on_the_previous_version() {
     // Restarted, it serves that version, and the next update goes through and tidies up.
     let maps = dir.parent().unwrap().to_path_buf();
     let token = maps.parent().unwrap().join("token");
-    let xfeat = g.xfeat.to_str().unwrap().to_string();
-    let server = Server::start(
-        &g.base.with_maps(&maps),
-        &[
-            "--weights",
-            &xfeat,
-            "--auth-token-file",
-            token.to_str().unwrap(),
-        ],
-    );
+    let server = serve_growing(g, &maps, &token, &[]);
     let channel = server.channel().await;
     let mut client = RelocalizerClient::new(channel.clone());
     let m = client

@@ -44,10 +44,8 @@ const NC: usize = 512;
 pub struct PackedWeights {
     m: usize,
     k: usize,
-    /// The backend the panels are cut for, and its tile's rows and columns.
+    /// The backend the panels are cut for.
     vector: Vector,
-    mr: usize,
-    nr: usize,
     data: Vec<f32>,
     /// The weights as bf16 pairs for the AMX kernel (then `data` is empty), see [`amx`].
     amx: Option<Vec<u32>>,
@@ -66,7 +64,7 @@ impl PackedWeights {
         if w.len() != m * k || m == 0 || k == 0 {
             return None;
         }
-        let (mr, nr) = tile_shape(vector);
+        let (mr, _) = tile_shape(vector);
         let m_pad = m.div_ceil(mr) * mr;
         let mut data = vec![0f32; m_pad * k];
         for pc in (0..k).step_by(KC) {
@@ -85,8 +83,6 @@ impl PackedWeights {
             m,
             k,
             vector,
-            mr,
-            nr,
             data,
             amx: None,
         })
@@ -107,8 +103,6 @@ impl PackedWeights {
             m,
             k,
             vector: Vector::Avx512,
-            mr: amx::ROWS,
-            nr: amx::ROWS,
             data: Vec::new(),
             amx: Some(amx::pack_weights(w, m, k)),
         })
@@ -121,7 +115,7 @@ impl PackedWeights {
 
     /// The kc x mr micro-panel of rows `row..row + mr` for the K block starting at `pc`.
     fn panel(&self, row: usize, pc: usize, kc: usize) -> &[f32] {
-        let mr = self.mr;
+        let (mr, _) = self.tile();
         let at = pc * self.m.div_ceil(mr) * mr + row * kc;
         &self.data[at..at + mr * kc]
     }
@@ -129,6 +123,15 @@ impl PackedWeights {
     /// The backend the weights are packed for.
     pub fn vector(&self) -> Vector {
         self.vector
+    }
+
+    /// (rows, columns) of the output one micro-tile covers: the backend's, or AMX's 32 x 32.
+    fn tile(&self) -> (usize, usize) {
+        if self.amx.is_some() {
+            (amx::ROWS, amx::ROWS)
+        } else {
+            tile_shape(self.vector)
+        }
     }
 
     /// Output rows (channels).
@@ -256,7 +259,8 @@ pub fn conv_product(
     // Under test an element no piece writes reads as NaN, which every product test catches.
     #[cfg(test)]
     spare.fill(std::mem::MaybeUninit::new(f32::NAN));
-    let pieces = split(images, m, cols, rayon::current_num_threads(), w.mr, w.nr);
+    let (mr, nr) = w.tile();
+    let pieces = split(images, m, cols, rayon::current_num_threads(), mr, nr);
     let all = OutPtr {
         ptr: spare.as_mut_ptr().cast::<f32>(),
         len,
@@ -363,7 +367,7 @@ fn run_piece(
     piece: Piece,
     out: OutPtr,
 ) {
-    let (k, mr, nr) = (w.k, w.mr, w.nr);
+    let (k, (mr, nr)) = (w.k, w.tile());
     let (_, cols, _) = input.dims(k);
     PACK.with_borrow_mut(|pack| {
         for jc in (piece.c0..piece.c1).step_by(NC) {
@@ -948,7 +952,7 @@ fn micro_kernel(
     epi: Epilogue,
     t: Tile,
 ) {
-    let (mr, nr) = (w.mr, w.nr);
+    let (mr, nr) = w.tile();
     // Every index the kernel touches, checked once here so the kernel can use raw loads.
     let end = (t.row + t.rows - 1) * t.ld + t.col + t.cols;
     assert!(

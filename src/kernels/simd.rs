@@ -70,10 +70,29 @@ pub trait Simd: Copy {
     unsafe fn max(a: Self::F, b: Self::F) -> Self::F;
     /// Lane-wise minimum.
     unsafe fn min(a: Self::F, b: Self::F) -> Self::F;
-    /// Fetch the line holding `p` into L1 (never faults, any address).
-    unsafe fn prefetch_l1(p: *const f32);
+    /// Fetch the line holding `p` into L1 (never faults, any address). The same SSE
+    /// instruction on every x86-64 backend.
+    #[inline(always)]
+    unsafe fn prefetch_l1(p: *const f32) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: a prefetch never faults; SSE is part of every x86-64 CPU.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.cast())
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = p;
+    }
     /// Fetch the line holding `p` into L2 (never faults, any address).
-    unsafe fn prefetch_l2(p: *const f32);
+    #[inline(always)]
+    unsafe fn prefetch_l2(p: *const f32) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as for `prefetch_l1`.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(p.cast())
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = p;
+    }
 }
 
 /// `act(v)` lane-wise.
@@ -206,14 +225,6 @@ mod x86 {
         unsafe fn min(a: __m256, b: __m256) -> __m256 {
             unsafe { _mm256_min_ps(a, b) }
         }
-        #[inline(always)]
-        unsafe fn prefetch_l1(p: *const f32) {
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
-        }
-        #[inline(always)]
-        unsafe fn prefetch_l2(p: *const f32) {
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast()) }
-        }
     }
 
     /// The AVX2 mask whose lanes below `n` are set (`maskload` / `maskstore` test the sign
@@ -273,14 +284,6 @@ mod x86 {
         #[inline(always)]
         unsafe fn min(a: __m512, b: __m512) -> __m512 {
             unsafe { _mm512_min_ps(a, b) }
-        }
-        #[inline(always)]
-        unsafe fn prefetch_l1(p: *const f32) {
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
-        }
-        #[inline(always)]
-        unsafe fn prefetch_l2(p: *const f32) {
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast()) }
         }
     }
 
