@@ -202,23 +202,88 @@ fn run(b: &Block, s: RefineSettings) -> Result<(RefinedReport, f64, Vec<posegnn:
     Ok((report, ms, ev.answers))
 }
 
-/// The poses RANSAC finds for each query against `per_query` training images far from it
-/// (0.75 m or 45 degrees at least, chosen by a seeded draw): harder cases than the block's own
-/// candidates, some right and many wrong. Their inliers and (translation, rotation) errors.
-fn hard_cases(
-    b: &Block,
-    s: &RefineSettings,
-    per_query: usize,
-) -> Result<Vec<(usize, f64, f64, usize)>> {
-    use posegnn::geometry::ransac::{RansacOptions, estimate_pose};
-    use posegnn::geometry::refine::RefineOptions;
+/// One answer of the study with everything the REFINED rule may use, and its true errors.
+#[derive(Debug, Clone, Serialize)]
+struct Case {
+    kind: &'static str,
+    inliers: usize,
+    first_inliers: usize,
+    matches: usize,
+    ratio: f64,
+    rms: f64,
+    passes: usize,
+    change_m: f64,
+    change_deg: f64,
+    /// sqrt of the trace of the position block of the uncalibrated covariance, metres.
+    sigma_m: f64,
+    t: f64,
+    r: f64,
+    /// The uncalibrated covariance (scale 1, no floor) and the error, to fit the model.
+    #[serde(skip)]
+    cov: Option<posegnn::map::Covariance>,
+    #[serde(skip)]
+    error: [f64; 6],
+}
+
+fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Case> {
+    let ev = a.evidence.as_ref()?;
+    let p = ev.pose?;
+    let e = posegnn::geometry::covariance::pose_error(&p, truth);
+    Some(Case {
+        kind,
+        inliers: ev.inliers,
+        first_inliers: ev.first_inliers,
+        matches: ev.matches,
+        ratio: ev.inlier_ratio,
+        rms: ev.rms_px,
+        passes: ev.passes,
+        change_m: ev.pass_change.0,
+        change_deg: ev.pass_change.1,
+        sigma_m: ev
+            .covariance
+            .map_or(f64::NAN, |c| (c[0][0] + c[1][1] + c[2][2]).sqrt()),
+        t: p.translation_error(truth),
+        r: p.rotation_error_deg(truth),
+        cov: ev.covariance,
+        error: std::array::from_fn(|i| e[i]),
+    })
+}
+
+/// Every query's case under `s` (REFINED rule off, raw covariance).
+fn cases(b: &Block, s: &RefineSettings, kind: &'static str) -> Result<Vec<Case>> {
+    let raw = RefineSettings {
+        min_inliers: 0,
+        covariance_scale: 1.0,
+        covariance_floor_m: 0.0,
+        covariance_floor_deg: 0.0,
+        ..*s
+    };
+    let (_, _, answers) = run(b, raw)?;
+    Ok(answers
+        .iter()
+        .zip(&b.queries)
+        .filter_map(|(a, q)| case(kind, a, &q.pose))
+        .collect())
+}
+
+/// The whole geometric stage for each query seeded with `per_query` training images far from
+/// it (0.75 m or 45 degrees at least, a seeded draw) instead of its retrieved one: harder
+/// cases than the block's own, some right and many wrong, and what every pass makes of them.
+fn hard_cases(b: &Block, s: &RefineSettings, per_query: usize) -> Result<Vec<Case>> {
+    use posegnn::map::{Query, QueryOptions};
     use rand::{Rng, SeedableRng};
-    let points = b.map.points().context("no points")?;
+    let raw = RefineSettings {
+        min_inliers: 0,
+        covariance_scale: 1.0,
+        covariance_floor_m: 0.0,
+        covariance_floor_deg: 0.0,
+        ..*s
+    };
     let local = truncated(&b.query_local, s.query_keypoints);
+    let dim = b.map.index().dim();
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     let mut out = Vec::new();
-    let mut scratch = Vec::new();
-    for (q, f) in b.queries.iter().zip(&local) {
+    for (qi, (q, f)) in b.queries.iter().zip(&local).enumerate() {
         let far: Vec<usize> = b
             .train
             .iter()
@@ -232,42 +297,53 @@ fn hard_cases(
         if far.is_empty() {
             continue;
         }
-        let camera = points.camera.scaled(f.image_size.0, f.image_size.1);
         for _ in 0..per_query {
             let c = far[rng.random_range(0..far.len())];
-            let img = points.image(c, &mut scratch);
-            let m = posegnn::local::mutual_nearest(&f.descriptors, img.descriptors, 64, None)?;
-            let corr: Vec<posegnn::geometry::Correspondence> = m
-                .iter()
-                .map(|m| {
-                    let p = img.points[m.b as usize];
-                    let k = f.keypoints[m.a as usize];
-                    posegnn::geometry::Correspondence {
-                        bearing: camera.bearing([k[0] as f64, k[1] as f64]),
-                        point: nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),
-                    }
-                })
-                .collect();
-            let opts = RansacOptions {
-                threshold_px: s.threshold_px,
-                refine: RefineOptions {
-                    loss_scale_px: s.threshold_px / 2.0,
-                    ..RansacOptions::default().refine
+            let query = Query {
+                features: &b.query_features[qi * dim..(qi + 1) * dim],
+                cells: None,
+                local: Some(f),
+                camera: None,
+                options: QueryOptions {
+                    k: None,
+                    refine: true,
+                    settings: Some(raw),
                 },
-                ..RansacOptions::default()
             };
-            if let Ok(e) = estimate_pose(&corr, [camera.fx, camera.fy], &opts) {
-                let p = points.pose_of(&e.pose)?;
-                out.push((
-                    e.num_inliers,
-                    p.translation_error(&q.pose),
-                    p.rotation_error_deg(&q.pose),
-                    corr.len(),
-                ));
+            let a = b.map.localize_seeded(&query, Some(&[c]))?;
+            if let Some(c) = case("hard", &a, &q.pose) {
+                out.push(c);
             }
         }
     }
     Ok(out)
+}
+
+/// The covariance model `scale * normal equations + floor^2`: its share of errors inside the
+/// 95 % ellipsoid and RMS z-score per axis over `cases`.
+fn coverage(cases: &[&Case], scale: f64, floor_m: f64, floor_deg: f64) -> (f64, [f64; 6]) {
+    use posegnn::geometry::covariance::{CHI2_6_95, mahalanobis2};
+    let mut inside = 0usize;
+    let mut z2 = [0.0f64; 6];
+    let mut n = 0usize;
+    for c in cases {
+        let Some(cov) = c.cov else { continue };
+        let mut m = nalgebra::Matrix6::from_fn(|i, j| cov[i][j] * scale);
+        let fr = floor_deg.to_radians();
+        for i in 0..6 {
+            m[(i, i)] += if i < 3 { floor_m * floor_m } else { fr * fr };
+        }
+        let e = nalgebra::Vector6::from_column_slice(&c.error);
+        if mahalanobis2(&e, &m).is_some_and(|d| d < CHI2_6_95) {
+            inside += 1;
+        }
+        for i in 0..6 {
+            z2[i] += e[i] * e[i] / m[(i, i)];
+        }
+        n += 1;
+    }
+    let n = n.max(1) as f64;
+    (inside as f64 / n, z2.map(|v| (v / n).sqrt()))
 }
 
 fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
@@ -282,6 +358,14 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "min_inliers" => s.min_inliers = v.parse()?,
             "min_similarity" => s.min_similarity = v.parse()?,
             "query_keypoints" => s.query_keypoints = v.parse()?,
+            "passes" => s.passes = v.parse()?,
+            "pose_views" => s.pose_views = v.parse()?,
+            "max_view_angle_deg" => s.max_view_angle_deg = v.parse()?,
+            "projection_px" => s.projection_px = v.parse()?,
+            "projection_min_similarity" => s.projection_min_similarity = v.parse()?,
+            "covariance_scale" => s.covariance_scale = v.parse()?,
+            "covariance_floor_m" => s.covariance_floor_m = v.parse()?,
+            "covariance_floor_deg" => s.covariance_floor_deg = v.parse()?,
             other => anyhow::bail!("unknown setting {other}"),
         }
     }
@@ -407,6 +491,8 @@ fn main() -> Result<()> {
             threshold_px: 8.0,
             min_inliers: 0,
             query_keypoints: 4096,
+            passes: 1,
+            ..RefineSettings::default()
         };
         if part("store") {
             for model in [DepthModel::Calibrated, DepthModel::Registered] {
@@ -573,75 +659,134 @@ fn main() -> Result<()> {
             }
         }
         if part("threshold") {
-            // Every pose RANSAC finds, whatever its support: then the share and the errors of
-            // those above each threshold. Validation answers are almost all right, so harder
-            // cases are made too: each query matched against training images far from it
-            // (at least 0.75 m or 45 degrees away), which give wrong poses as often as right ones.
-            let (_, _, answers) = run(
-                &b,
-                RefineSettings {
-                    min_inliers: 0,
-                    ..chosen
-                },
-            )?;
-            let truth: Vec<Pose> = b.queries.iter().map(|f| f.pose).collect();
+            // Every pose the stage finds, whatever its support, on validation and on hard
+            // cases (each query seeded with training images far from it); then the share and
+            // the errors of those above each threshold.
+            let val = cases(&b, &chosen, "validation")?;
             let hard = hard_cases(&b, &chosen, 3)?;
-            let cases: Vec<serde_json::Value> = hard
-                .iter()
-                .map(|h| serde_json::json!({"inliers": h.0, "t": h.1, "r": h.2, "matches": h.3, "kind": "hard"}))
-                .chain(answers.iter().zip(&truth).filter_map(|(a, g)| {
-                    let ev = a.evidence.as_ref()?;
-                    let p = ev.pose?;
-                    Some(serde_json::json!({"inliers": ev.inliers, "t": p.translation_error(g), "r": p.rotation_error_deg(g), "matches": ev.matches, "rms": ev.rms_px, "kind": "validation"}))
-                }))
-                .collect();
-            std::fs::write(args.out.join("cases.json"), serde_json::to_string(&cases)?)?;
-            println!("\nREFINED threshold on validation (settings {chosen:?}):\n");
+            std::fs::write(
+                args.out.join("validation-cases.json"),
+                serde_json::to_string(&val.iter().chain(&hard).collect::<Vec<_>>())?,
+            )?;
+            let bad = |c: &Case| c.t > 0.10 || c.r > 5.0;
+            println!("\nREFINED threshold on validation + hard cases (settings {chosen:?}):\n");
             println!(
-                "| min inliers | REFINED % | median cm | p95 cm | median deg | p95 deg | REFINED worse than 10 cm / 5 deg | hard cases passing | of which worse than 10 cm / 5 deg | pooled: worse % |"
+                "| min inliers | validation REFINED % | their median cm | p95 cm | worse than 10 cm / 5 deg | hard cases passing (of {}) | of which worse | pooled: worse % |",
+                hard.len()
             );
-            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+            let mut picked = None;
             for t in [
-                0usize, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 110, 120, 130, 140, 150, 200,
+                0usize, 20, 40, 60, 80, 100, 120, 140, 160, 180, 200, 250, 300, 400,
             ] {
-                let e: Vec<(f64, f64)> = answers
-                    .iter()
-                    .zip(&truth)
-                    .filter_map(|(a, g)| {
-                        let ev = a.evidence.as_ref()?;
-                        let p = ev.pose?;
-                        (ev.inliers >= t).then(|| (p.translation_error(g), p.rotation_error_deg(g)))
-                    })
-                    .collect();
-                let share = e.len() as f64 / answers.len() as f64;
-                let bad = e.iter().filter(|x| x.0 > 0.10 || x.1 > 5.0).count();
-                let passing = hard.iter().filter(|h| h.0 >= t).count();
-                let passing_bad = hard
-                    .iter()
-                    .filter(|h| h.0 >= t && (h.1 > 0.10 || h.2 > 5.0))
-                    .count();
-                let mut tr: Vec<f64> = e.iter().map(|x| x.0).collect();
-                let mut ro: Vec<f64> = e.iter().map(|x| x.1).collect();
+                let pass: Vec<&Case> = val.iter().filter(|c| c.inliers >= t).collect();
+                let hard_pass: Vec<&Case> = hard.iter().filter(|c| c.inliers >= t).collect();
+                let share = pass.len() as f64 / b.queries.len() as f64;
+                let vbad = pass.iter().filter(|c| bad(c)).count();
+                let hbad = hard_pass.iter().filter(|c| bad(c)).count();
+                let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
+                let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
                 let line = serde_json::json!({
                     "min_inliers": t, "share": share,
                     "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
-                    "median_deg": quantile(&mut ro.clone(), 0.5), "p95_deg": quantile(&mut ro, 0.95),
-                    "worse_than_10cm_5deg": bad, "refined": e.len(),
-                    "hard_passing": passing, "hard_passing_worse_than_10cm_5deg": passing_bad, "hard_tries": hard.len(),
+                    "worse_than_10cm_5deg": vbad, "refined": pass.len(),
+                    "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
+                    "pooled_worse": pooled,
                 });
+                let chosen_mark = if picked.is_none() && pooled <= 0.02 {
+                    " **chosen**"
+                } else {
+                    ""
+                };
+                if picked.is_none() && pooled <= 0.02 {
+                    picked = Some(t);
+                }
                 println!(
-                    "| {t} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {bad} of {} | {passing} of {} | {passing_bad} | {:.1} |",
+                    "| {t}{chosen_mark} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
                     100.0 * share,
                     100.0 * line["median_m"].as_f64().unwrap_or(f64::NAN),
                     100.0 * line["p95_m"].as_f64().unwrap_or(f64::NAN),
-                    line["median_deg"].as_f64().unwrap_or(f64::NAN),
-                    line["p95_deg"].as_f64().unwrap_or(f64::NAN),
-                    e.len(),
-                    hard.len(),
-                    100.0 * (bad + passing_bad) as f64 / (e.len() + passing).max(1) as f64
+                    pass.len(),
+                    hard_pass.len(),
+                    100.0 * pooled
                 );
                 threshold_rows.push(line);
             }
+            if args.settings.is_none() {
+                if let Some(t) = picked {
+                    chosen.min_inliers = t;
+                }
+            }
+            // The covariance model, fitted on the validation answers the rule passes: the
+            // scale and floors whose 95 % ellipsoids hold closest to 95 % of the errors with
+            // per-axis z-scores nearest 1.
+            let refined: Vec<&Case> = val
+                .iter()
+                .filter(|c| c.inliers >= chosen.min_inliers)
+                .collect();
+            let mut best: Option<(f64, f64, f64, f64)> = None;
+            println!(
+                "\nCovariance model on the {} REFINED validation answers:\n",
+                refined.len()
+            );
+            println!("| scale | floor cm | floor deg | inside 95 % | z RMS x y z rx ry rz |");
+            println!("| --- | --- | --- | --- | --- |");
+            for scale in [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0] {
+                for floor_m in [0.0, 0.005, 0.01, 0.015, 0.02, 0.03] {
+                    for floor_deg in [0.0, 0.25, 0.5, 1.0] {
+                        let (inside, z) = coverage(&refined, scale, floor_m, floor_deg);
+                        let loss = (inside - 0.95).abs() * 10.0
+                            + z.iter().map(|v| v.ln().abs()).sum::<f64>() / 6.0;
+                        if best.is_none_or(|b| loss < b.0) {
+                            best = Some((loss, scale, floor_m, floor_deg));
+                        }
+                        if floor_deg == 0.5 || (scale == 1.0 && floor_m == 0.0 && floor_deg == 0.0)
+                        {
+                            println!(
+                                "| {scale} | {:.1} | {floor_deg} | {:.1} | {} |",
+                                100.0 * floor_m,
+                                100.0 * inside,
+                                z.iter()
+                                    .map(|v| format!("{v:.2}"))
+                                    .collect::<Vec<_>>()
+                                    .join(" ")
+                            );
+                        }
+                    }
+                }
+            }
+            if let (Some((_, scale, fm, fd)), None) = (best, &args.settings) {
+                chosen.covariance_scale = scale;
+                chosen.covariance_floor_m = fm;
+                chosen.covariance_floor_deg = fd;
+            }
+            let (inside, z) = coverage(
+                &refined,
+                chosen.covariance_scale,
+                chosen.covariance_floor_m,
+                chosen.covariance_floor_deg,
+            );
+            println!(
+                "chosen: scale {} floor {} m {} deg: inside {:.1} %, z RMS {z:.2?}",
+                chosen.covariance_scale,
+                chosen.covariance_floor_m,
+                chosen.covariance_floor_deg,
+                100.0 * inside
+            );
+            let (_, _, answers) = run(&b, chosen)?;
+            let truth: Vec<Pose> = b.queries.iter().map(|f| f.pose).collect();
+            let report = posegnn::eval::refined_report(&answers, &truth);
+            let r = row(
+                "threshold",
+                &format!("{chosen:?}"),
+                "validation",
+                &report,
+                bytes,
+                0.0,
+            );
+            print_row(&r);
+            println!("covariance on validation: {:?}", report.covariance);
+            rows.push(r);
         }
         store = (n, precision, model);
     }
@@ -653,19 +798,20 @@ fn main() -> Result<()> {
         let (r, ms, answers) = run(&b, chosen)?;
         // Every test answer's evidence, to report (never to choose) how the REFINED rule
         // chosen on validation behaves here.
-        let cases: Vec<serde_json::Value> = answers
+        let test: Vec<Case> = answers
             .iter()
             .zip(&b.queries)
-            .filter_map(|(a, q)| {
-                let ev = a.evidence.as_ref()?;
-                let p = ev.pose?;
-                Some(serde_json::json!({"inliers": ev.inliers, "t": p.translation_error(&q.pose), "r": p.rotation_error_deg(&q.pose), "matches": ev.matches, "rms": ev.rms_px, "kind": "test"}))
-            })
+            .filter_map(|(a, q)| case("test", a, &q.pose))
             .collect();
         std::fs::write(
             args.out.join("test-cases.json"),
-            serde_json::to_string(&cases)?,
+            serde_json::to_string(&test)?,
         )?;
+        println!("covariance on test: {:?}", r.covariance);
+        println!(
+            "REFINED worse than 10 cm / 5 deg on test: {:.1} %",
+            100.0 * r.refined_worse_10cm_5deg
+        );
         let r = row("final", &format!("{chosen:?}"), "test", &r, bytes, ms);
         print_row(&r);
         rows.push(r);

@@ -112,6 +112,17 @@ pub struct RefineArgs {
     /// XFeat keypoints per query.
     #[arg(long)]
     pub query_keypoints: Option<usize>,
+    /// Passes of the geometric stage (1: the retrieved images only; each later pass matches
+    /// the map images nearest the pose so far).
+    #[arg(long)]
+    pub passes: Option<usize>,
+    /// Map images nearest the estimated pose matched in each later pass.
+    #[arg(long)]
+    pub pose_views: Option<usize>,
+    /// Later passes match by projection within this radius, pixels (0: mutual nearest
+    /// neighbours against the pose-nearest images).
+    #[arg(long)]
+    pub projection_px: Option<f64>,
 }
 
 impl RefineArgs {
@@ -124,6 +135,10 @@ impl RefineArgs {
             min_inliers: self.min_inliers.unwrap_or(base.min_inliers),
             min_similarity: self.min_similarity.unwrap_or(base.min_similarity),
             query_keypoints: self.query_keypoints.unwrap_or(base.query_keypoints),
+            passes: self.passes.unwrap_or(base.passes),
+            pose_views: self.pose_views.unwrap_or(base.pose_views),
+            projection_px: self.projection_px.unwrap_or(base.projection_px),
+            ..base
         }
     }
 }

@@ -269,6 +269,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         refined,
         nearest,
         mut rpc_ms,
+        covariance,
     } = after;
     seconds.insert("serve", startup_s);
     seconds.insert("localize", localize_s);
@@ -295,14 +296,21 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         Metrics::new(&p, &t)
     };
     let plot = opts.dir.join("plot.png");
-    crate::eval::plot(
+    let ellipses: Vec<(Pose, crate::map::Covariance, bool)> = served
+        .iter()
+        .zip(&covariance)
+        .zip(&refined)
+        .map(|((p, c), r)| (*p, *c, *r))
+        .collect();
+    crate::eval::plot_with_uncertainty(
         &plot,
         &truth,
         &[
-            ("posegnn (gRPC, refined)", &served),
+            ("posegnn (gRPC, served)", &served),
             ("coarse (GNN)", &coarse),
             ("nearest neighbour", &nearest),
         ],
+        &ellipses,
     )?;
     let (refined_poses, refined_truth): (Vec<Pose>, Vec<Pose>) = served
         .iter()
@@ -378,6 +386,8 @@ struct Answers {
     refined: Vec<bool>,
     nearest: Vec<Pose>,
     rpc_ms: Vec<f64>,
+    /// Each answer's covariance as served (row-major 6x6).
+    covariance: Vec<crate::map::Covariance>,
 }
 
 /// The test sequence's answers before and after the last loop was added.
@@ -421,6 +431,7 @@ async fn localize_all(
         refined: Vec::new(),
         nearest: Vec::new(),
         rpc_ms: Vec::new(),
+        covariance: Vec::new(),
     };
     for frame in test {
         let bytes = read(&frame.image)?;
@@ -449,6 +460,14 @@ async fn localize_all(
             Pose::new([p.x, p.y, p.z], [q.w, q.x, q.y, q.z])
                 .map_err(|e| bad(&format!("invalid pose: {e}")))
         };
+        if answer.pose_covariance.len() != 36
+            || answer.pose_covariance.iter().any(|v| !v.is_finite())
+        {
+            return Err(bad("the answer's covariance is not 36 finite values"));
+        }
+        a.covariance.push(std::array::from_fn(|i| {
+            std::array::from_fn(|j| answer.pose_covariance[6 * i + j])
+        }));
         a.served.push(pose_of(answer.pose)?);
         a.coarse.push(pose_of(answer.coarse_pose)?);
         a.refined.push(

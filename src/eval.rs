@@ -5,7 +5,9 @@ use std::path::Path;
 use crate::geometry::Camera;
 use crate::local::LocalFeatures;
 use crate::map::{Answer, Map, MapError, Query, QueryOptions, RefineSettings};
-use crate::metrics::{Baselines, Metrics, RefinedReport, Report, errors, quantile};
+use crate::metrics::{
+    Baselines, CovarianceReport, Metrics, RefinedReport, Report, errors, quantile,
+};
 use crate::pose::Pose;
 
 /// A fixed-width table of the report for the terminal: the served answer and the REFINED ones
@@ -57,6 +59,20 @@ pub fn table(report: &Report, model_name: &str) -> String {
             r.median_matches,
             r.median_inliers,
             r.statuses
+        );
+        let c = &r.covariance;
+        s += &format!(
+            "REFINED worse than 10 cm / 5 deg: {:.1} %; covariance: {:.1} % of {} REFINED errors inside their 95 % ellipsoid (z RMS {}), {:.1} % of {} coarse\n",
+            100.0 * r.refined_worse_10cm_5deg,
+            100.0 * c.refined_inside_95,
+            c.refined,
+            c.refined_z_rms
+                .iter()
+                .map(|v| format!("{v:.2}"))
+                .collect::<Vec<_>>()
+                .join(" "),
+            100.0 * c.coarse_inside_95,
+            c.coarse
         );
     }
     s
@@ -112,6 +128,44 @@ fn register_font() -> bool {
 /// The top view drops the axis along which the ground truth varies least: a hand-held camera
 /// keeps its height, and datasets disagree on which axis is vertical (7-Scenes: y; a z-up map: z).
 pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Result<(), PlotError> {
+    plot_with_uncertainty(path, truth, predicted, &[])
+}
+
+/// The 95 % ellipse of a position covariance's (ax, ay) block: its outline as points.
+fn ellipse(
+    centre: (f64, f64),
+    c: &crate::map::Covariance,
+    ax: usize,
+    ay: usize,
+) -> Vec<(f64, f64)> {
+    let m = nalgebra::Matrix2::new(c[ax][ax], c[ax][ay], c[ay][ax], c[ay][ay]);
+    let eig = m.symmetric_eigen();
+    // chi-square, 2 degrees of freedom, 95 %.
+    let k = 5.991_f64.sqrt();
+    (0..=48)
+        .map(|i| {
+            let a = std::f64::consts::TAU * i as f64 / 48.0;
+            let (u, v) = (
+                k * eig.eigenvalues[0].max(0.0).sqrt() * a.cos(),
+                k * eig.eigenvalues[1].max(0.0).sqrt() * a.sin(),
+            );
+            let e = eig.eigenvectors;
+            (
+                centre.0 + e[(0, 0)] * u + e[(0, 1)] * v,
+                centre.1 + e[(1, 0)] * u + e[(1, 1)] * v,
+            )
+        })
+        .collect()
+}
+
+/// [`plot`] with the 95 % position ellipses of answers drawn in the top view: `(pose,
+/// covariance, refined)` each, REFINED ones in the first series' colour, coarse ones grey.
+pub fn plot_with_uncertainty(
+    path: &Path,
+    truth: &[Pose],
+    predicted: &[(&str, &[Pose])],
+    uncertainty: &[(Pose, crate::map::Covariance, bool)],
+) -> Result<(), PlotError> {
     use plotters::prelude::*;
     let err = |e: &dyn std::fmt::Display| PlotError {
         path: path.display().to_string(),
@@ -158,10 +212,17 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
     if text {
         builder
             .caption(
-                format!(
-                    "test trajectory, top view ({}, {} in metres)",
-                    names[ax], names[ay]
-                ),
+                if uncertainty.is_empty() {
+                    format!(
+                        "test trajectory, top view ({}, {} in metres)",
+                        names[ax], names[ay]
+                    )
+                } else {
+                    format!(
+                        "test trajectory, top view ({}, {} in metres), 95 % ellipses",
+                        names[ax], names[ay]
+                    )
+                },
                 ("sans-serif", 22),
             )
             .x_label_area_size(35)
@@ -181,6 +242,17 @@ pub fn plot(path: &Path, truth: &[Pose], predicted: &[(&str, &[Pose])]) -> Resul
             .map(|p| (p.position[ax], p.position[ay]))
             .collect::<Vec<_>>()
     };
+    for (pose, cov, refined) in uncertainty {
+        let style = if *refined {
+            colors[0].mix(0.9).stroke_width(1)
+        } else {
+            RGBColor(150, 150, 150).mix(0.5).stroke_width(1)
+        };
+        let outline = ellipse((pose.position[ax], pose.position[ay]), cov, ax, ay);
+        chart
+            .draw_series(std::iter::once(PathElement::new(outline, style)))
+            .map_err(|e| err(&e))?;
+    }
     let series = chart
         .draw_series(LineSeries::new(line(truth), BLACK.stroke_width(2)))
         .map_err(|e| err(&e))?;
@@ -486,7 +558,10 @@ pub fn refined_report(answers: &[Answer], truth: &[Pose]) -> RefinedReport {
         .iter()
         .filter_map(|a| a.evidence.as_ref().map(|e| e.matches as f64))
         .collect();
+    let worse = e.iter().filter(|x| x.0 > 0.10 || x.1 > 5.0).count();
     RefinedReport {
+        refined_worse_10cm_5deg: worse as f64 / e.len().max(1) as f64,
+        covariance: covariance_report(answers, truth),
         answer: Metrics::new(&served, truth),
         refined_only: Metrics::new(&refined, &refined_truth),
         refined_p95_translation_m: quantile(&mut e.iter().map(|x| x.0).collect::<Vec<_>>(), 0.95),
@@ -495,6 +570,40 @@ pub fn refined_report(answers: &[Answer], truth: &[Pose]) -> RefinedReport {
         statuses,
         median_inliers: crate::metrics::median(&mut inliers),
         median_matches: crate::metrics::median(&mut matches),
+    }
+}
+
+/// Checks each answer's covariance against its true error (see [`CovarianceReport`]).
+pub fn covariance_report(answers: &[Answer], truth: &[Pose]) -> CovarianceReport {
+    use crate::geometry::covariance::{CHI2_6_95, mahalanobis2, pose_error};
+    let matrix = |c: &crate::map::Covariance| nalgebra::Matrix6::from_fn(|i, j| c[i][j]);
+    let mut z: Vec<[f64; 6]> = Vec::new();
+    let (mut inside, mut coarse, mut coarse_inside) = (0usize, 0usize, 0usize);
+    for (a, t) in answers.iter().zip(truth) {
+        let e = pose_error(&a.pose, t);
+        let m = matrix(&a.covariance);
+        let d2 = mahalanobis2(&e, &m);
+        if a.status.is_refined() {
+            z.push(std::array::from_fn(|i| e[i] / m[(i, i)].sqrt()));
+            inside += usize::from(d2.is_some_and(|d| d < CHI2_6_95));
+        } else {
+            coarse += 1;
+            coarse_inside += usize::from(d2.is_some_and(|d| d < CHI2_6_95));
+        }
+    }
+    let axis = |i: usize| -> Vec<f64> { z.iter().map(|v| v[i]).collect() };
+    CovarianceReport {
+        refined: z.len(),
+        refined_inside_95: inside as f64 / z.len().max(1) as f64,
+        refined_z_rms: std::array::from_fn(|i| {
+            let v = axis(i);
+            (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+        }),
+        refined_z_median_abs: std::array::from_fn(|i| {
+            crate::metrics::median(&mut axis(i).iter().map(|x| x.abs()).collect::<Vec<_>>())
+        }),
+        coarse,
+        coarse_inside_95: coarse_inside as f64 / coarse.max(1) as f64,
     }
 }
 

@@ -115,6 +115,32 @@ pub struct RefinedReport {
     pub median_inliers: f64,
     /// Median matches (2-D/3-D correspondences) per query.
     pub median_matches: f64,
+    /// Share of the REFINED answers worse than 10 cm or 5 degrees (the precision the REFINED
+    /// rule is held to).
+    #[serde(default)]
+    pub refined_worse_10cm_5deg: f64,
+    /// Whether the answers' covariances describe their errors.
+    #[serde(default)]
+    pub covariance: CovarianceReport,
+}
+
+/// How well the answers' covariances describe their true errors: the share of errors inside
+/// their own 95 % ellipsoid (calibrated: about 0.95) and the per-axis z-scores
+/// (error / predicted standard deviation; calibrated: RMS about 1).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CovarianceReport {
+    /// REFINED answers with a covariance.
+    pub refined: usize,
+    /// Share of them whose (position, rotation) error lies inside the 95 % ellipsoid.
+    pub refined_inside_95: f64,
+    /// RMS z-score per axis (x, y, z, rotation about X, Y, Z).
+    pub refined_z_rms: [f64; 6],
+    /// Median |z| per axis (calibrated Gaussian: 0.674).
+    pub refined_z_median_abs: [f64; 6],
+    /// Coarse answers.
+    pub coarse: usize,
+    /// Share of them inside their 95 % ellipsoid.
+    pub coarse_inside_95: f64,
 }
 
 /// The `q`-quantile (0..1, nearest rank) of `v`; NaN when empty.

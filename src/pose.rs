@@ -233,15 +233,20 @@ impl Pose {
             .sqrt()
     }
 
-    /// Angle of the relative rotation, 2 acos(|<q1, q2>|), degrees.
+    /// Angle of the relative rotation, degrees: 2 atan2(|v|, |w|) of q1* q2, exact near zero
+    /// (2 acos(|<q1, q2>|) turns a dot product that rounds to 1 - 1e-16 into 1.7e-6 degrees,
+    /// and is flat there, so it cannot resolve small angles either).
     pub fn rotation_error_deg(&self, other: &Pose) -> f64 {
-        let dot: f64 = self
-            .rotation
-            .iter()
-            .zip(&other.rotation)
-            .map(|(a, b)| a * b)
-            .sum();
-        2.0 * dot.abs().min(1.0).acos().to_degrees()
+        let [aw, ax, ay, az] = self.rotation;
+        let [bw, bx, by, bz] = other.rotation;
+        // The conjugate of a times b, each vector term a difference of two products that
+        // cancels exactly when a = b.
+        let w = aw * bw + ax * bx + ay * by + az * bz;
+        let x = (aw * bx - ax * bw) + (az * by - ay * bz);
+        let y = (aw * by - ay * bw) + (ax * bz - az * bx);
+        let z = (aw * bz - az * bw) + (ay * bx - ax * by);
+        let v = (x * x + y * y + z * z).sqrt();
+        2.0 * v.atan2(w.abs()).to_degrees()
     }
 }
 
@@ -374,10 +379,28 @@ mod tests {
             rotation: [-c, -s, 0.0, 0.0],
             ..b
         };
-        assert!(close(b.rotation_error_deg(&neg), 0.0, 1e-6));
+        assert!(close(b.rotation_error_deg(&neg), 0.0, 1e-12));
         assert_eq!(
             Pose::new([0.0; 3], [0.0; 4]),
             Err(PoseError::ZeroQuaternion)
         );
+    }
+
+    #[test]
+    fn the_rotation_error_is_exact_near_zero() {
+        // A unit quaternion whose squared norm rounds below 1: identical poses must give 0,
+        // whatever the CPU's rounding (2 acos gave 1.7e-6 degrees here).
+        let q = [0.36, 0.48, -0.64, 0.48];
+        let a = Pose {
+            position: [0.0; 3],
+            rotation: q,
+        };
+        assert_eq!(a.rotation_error_deg(&a), 0.0);
+        // A nanoradian about z is resolved to 1e-6 of itself.
+        let h = 0.5e-9f64;
+        let b = Pose::new([0.0; 3], [h.cos(), 0.0, 0.0, h.sin()]).unwrap();
+        let one = Pose::new([0.0; 3], [1.0, 0.0, 0.0, 0.0]).unwrap();
+        let got = one.rotation_error_deg(&b).to_radians();
+        assert!((got - 1e-9).abs() < 1e-15, "{got}");
     }
 }

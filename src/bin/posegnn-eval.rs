@@ -8,7 +8,7 @@ use clap::Parser;
 use posegnn::backbone;
 use posegnn::dataset::features::{FeatureCache, extract, extract_cells, extract_local};
 use posegnn::dataset::seven_scenes::SplitFiles;
-use posegnn::eval::{EvalQueries, evaluate, plot, table};
+use posegnn::eval::{EvalQueries, evaluate, plot_with_uncertainty, table};
 use posegnn::local::{DetectOptions, Extractor};
 use posegnn::map::Map;
 use posegnn::pose::Pose;
@@ -136,10 +136,16 @@ fn main() -> Result<()> {
             ("nearest neighbour", ev.nearest_neighbor.as_slice()),
             ("mlp", ev.mlp.as_slice()),
         ];
+        let mut ellipses = Vec::new();
         if ev.report.refined.is_some() {
             series.insert(0, ("refined (served)", served.as_slice()));
+            ellipses = ev
+                .answers
+                .iter()
+                .map(|x| (x.pose, x.covariance, x.status.is_refined()))
+                .collect();
         }
-        plot(path, &truth, &series)?;
+        plot_with_uncertainty(path, &truth, &series, &ellipses)?;
         println!("plot: {}", path.display());
     }
     Ok(())

@@ -7,6 +7,7 @@
 //! - [`p3p`]: Lambda Twist (Persson & Nordberg, ECCV 2018), up to four poses from three points;
 //! - [`refine`]: Levenberg-Marquardt on the reprojection error with a Cauchy loss;
 //! - [`ransac`]: LO-RANSAC around both, adaptive iteration count;
+//! - [`covariance`]: how certain a refined pose is, in ROS's `PoseWithCovariance` order;
 //! - [`triangulate`]: DLT then Gauss-Newton, with the checks a map point must pass.
 //!
 //! Poses here are world-to-camera rigid motions ([`Rigid`]: `x_cam = r * x_world + t`), the
@@ -14,6 +15,7 @@
 //! of the crate.
 
 pub mod camera;
+pub mod covariance;
 pub mod p3p;
 pub mod ransac;
 pub mod refine;

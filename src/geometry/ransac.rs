@@ -26,6 +26,9 @@ pub struct RansacOptions {
     pub seed: u64,
     /// The local optimisation's and the final refinement's settings.
     pub refine: RefineOptions,
+    /// A pose to score before any sample (an earlier pass's estimate): when it is right, its
+    /// inlier ratio sets the iteration count from the start.
+    pub prior: Option<Rigid>,
 }
 
 impl Default for RansacOptions {
@@ -40,6 +43,7 @@ impl Default for RansacOptions {
                 max_iterations: 25,
                 loss_scale_px: 4.0,
             },
+            prior: None,
         }
     }
 }
@@ -102,6 +106,25 @@ fn needed(ratio: f64, confidence: f64) -> f64 {
     (1.0 - confidence).ln() / (1.0 - p).ln()
 }
 
+/// The P3P poses of one random minimal sample (three distinct correspondences).
+fn sample(rng: &mut StdRng, corr: &[Correspondence]) -> Vec<Rigid> {
+    let n = corr.len();
+    let i = rng.random_range(0..n);
+    let mut j = rng.random_range(0..n - 1);
+    if j >= i {
+        j += 1;
+    }
+    let mut k = rng.random_range(0..n - 2);
+    for taken in [i.min(j), i.max(j)] {
+        if k >= taken {
+            k += 1;
+        }
+    }
+    let bearings = [corr[i].bearing, corr[j].bearing, corr[k].bearing];
+    let points = [corr[i].point, corr[j].point, corr[k].point];
+    p3p::lambda_twist(&bearings, &points)
+}
+
 /// The pose of a camera (of focal lengths `focal`, pixels) that sees each correspondence's
 /// point along its bearing, robust to outliers.
 pub fn estimate_pose(
@@ -137,24 +160,16 @@ pub fn estimate_pose(
     let mut best: Option<(Rigid, f64, usize)> = None;
     let mut iterations = 0;
     let mut limit = opts.max_iterations as f64;
+    let mut prior = opts.prior;
     while (iterations as f64) < limit.max(opts.min_iterations as f64)
         && iterations < opts.max_iterations
     {
         iterations += 1;
-        let i = rng.random_range(0..n);
-        let mut j = rng.random_range(0..n - 1);
-        if j >= i {
-            j += 1;
-        }
-        let mut k = rng.random_range(0..n - 2);
-        for taken in [i.min(j), i.max(j)] {
-            if k >= taken {
-                k += 1;
-            }
-        }
-        let bearings = [corr[i].bearing, corr[j].bearing, corr[k].bearing];
-        let points = [corr[i].point, corr[j].point, corr[k].point];
-        for pose in p3p::lambda_twist(&bearings, &points) {
+        let hypotheses = match prior.take() {
+            Some(p) => vec![p],
+            None => sample(&mut rng, corr),
+        };
+        for pose in hypotheses {
             let (s, count) = score(&pose, corr, focal, t2);
             if best.as_ref().is_some_and(|b| s >= b.1) || count < 4 {
                 continue;
@@ -246,6 +261,53 @@ mod tests {
             })
             .collect();
         (pose, corr, cam)
+    }
+
+    #[test]
+    fn a_right_prior_ends_the_search_early_and_a_wrong_one_is_outscored() {
+        // 60 % inliers: without a prior the adaptive count needs ~40 samples for 0.9999, with
+        // the true pose scored first the count is set from the start (min_iterations rules).
+        let (truth, corr, cam) = scene(4, 300, 0.4, 0.5);
+        let focal = [cam.fx, cam.fy];
+        let base = RansacOptions {
+            threshold_px: 4.0,
+            min_iterations: 5,
+            ..Default::default()
+        };
+        let with = estimate_pose(
+            &corr,
+            focal,
+            &RansacOptions {
+                prior: Some(truth),
+                ..base
+            },
+        )
+        .unwrap();
+        let (dt, dr) = with.pose.errors(&truth);
+        assert!(dt < 0.01 && dr < 0.1, "{dt} {dr}");
+        let without = estimate_pose(&corr, focal, &base).unwrap();
+        assert!(
+            with.iterations <= without.iterations,
+            "{} vs {}",
+            with.iterations,
+            without.iterations
+        );
+        // A prior far off finds no support; the samples still find the pose.
+        let wrong = Rigid {
+            r: truth.r,
+            t: truth.t + Vector3::new(0.5, -0.3, 0.2),
+        };
+        let e = estimate_pose(
+            &corr,
+            focal,
+            &RansacOptions {
+                prior: Some(wrong),
+                ..base
+            },
+        )
+        .unwrap();
+        let (dt, dr) = e.pose.errors(&truth);
+        assert!(dt < 0.01 && dr < 0.1, "{dt} {dr}");
     }
 
     #[test]

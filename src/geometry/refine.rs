@@ -73,8 +73,38 @@ pub fn cost(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], scale_px: f6
         .sum()
 }
 
+/// The pixel residual of one correspondence and its two Jacobian rows with respect to the
+/// left perturbation (w, v); None for a point not in front of the camera.
+#[inline]
+pub fn jacobian(
+    pose: &Rigid,
+    c: &Correspondence,
+    focal: [f64; 2],
+) -> Option<([f64; 2], [Vector6<f64>; 2])> {
+    let (r, xc) = residual(pose, c, focal);
+    if xc.z <= 1e-9 || c.bearing.z <= 1e-12 {
+        return None;
+    }
+    let (x, y, z) = (xc.x, xc.y, xc.z);
+    let iz = 1.0 / z;
+    // d(residual)/d(x_cam), then d(x_cam)/d(w, v) = [-[x_cam]x, I].
+    let du = [focal[0] * iz, 0.0, -focal[0] * x * iz * iz];
+    let dv = [0.0, focal[1] * iz, -focal[1] * y * iz * iz];
+    let row = |d: [f64; 3]| {
+        Vector6::new(
+            d[2] * y - d[1] * z,
+            d[0] * z - d[2] * x,
+            d[1] * x - d[0] * y,
+            d[0],
+            d[1],
+            d[2],
+        )
+    };
+    Some((r, [row(du), row(dv)]))
+}
+
 /// `pose` moved by the left perturbation (w, v).
-fn step(pose: &Rigid, d: &Vector6<f64>) -> Rigid {
+pub fn step(pose: &Rigid, d: &Vector6<f64>) -> Rigid {
     let w = Vector3::new(d[0], d[1], d[2]);
     let v = Vector3::new(d[3], d[4], d[5]);
     let e = Rotation3::from_scaled_axis(w);
@@ -111,29 +141,10 @@ pub fn refine_pose(
         let mut h = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
         for c in corr {
-            let (r, xc) = residual(&current, c, focal);
-            if xc.z <= 1e-9 {
+            let Some((r, [ju, jv])) = jacobian(&current, c, focal) else {
                 continue;
-            }
-            let s = r[0] * r[0] + r[1] * r[1];
-            let w = 1.0 / (1.0 + s / c2);
-            let (x, y, z) = (xc.x, xc.y, xc.z);
-            let iz = 1.0 / z;
-            // d(residual)/d(x_cam), then d(x_cam)/d(w, v) = [-[x_cam]x, I].
-            let du = [focal[0] * iz, 0.0, -focal[0] * x * iz * iz];
-            let dv = [0.0, focal[1] * iz, -focal[1] * y * iz * iz];
-            let row = |d: [f64; 3]| {
-                // d . (-[x]x) for the rotation part: -d . (e_k x x) = -(x x d)_k ... written out.
-                Vector6::new(
-                    d[2] * y - d[1] * z,
-                    d[0] * z - d[2] * x,
-                    d[1] * x - d[0] * y,
-                    d[0],
-                    d[1],
-                    d[2],
-                )
             };
-            let (ju, jv) = (row(du), row(dv));
+            let w = 1.0 / (1.0 + (r[0] * r[0] + r[1] * r[1]) / c2);
             h += (ju * ju.transpose() + jv * jv.transpose()) * w;
             g += (ju * r[0] + jv * r[1]) * w;
         }

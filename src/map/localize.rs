@@ -1,21 +1,30 @@
 //! The one query path, from a query's features to its answer, used alike by the server,
 //! `posegnn-eval` and the demo: the coarse pose (search, then the GNN), then, where the map has
-//! geometry and the query its keypoints, the verified pose: candidate training images, mutual
-//! matches against their stored descriptors, 2-D/3-D correspondences pooled over them, P3P in
-//! LO-RANSAC and refinement. An answer is REFINED only with the evidence for it; otherwise it
-//! is the coarse pose with the reason.
+//! geometry and the query its keypoints, the verified pose in passes: first the candidate
+//! training images by global features, mutual matches against their stored descriptors, P3P in
+//! LO-RANSAC and refinement; then, from that pose, the map images nearest it (`views`), their
+//! points matched by projection (`projection`) and the pose solved again, while its support
+//! grows. Every answer carries its covariance (`geometry::covariance`, inflated by the map's
+//! model fitted on validation). An answer is REFINED only with the evidence for it; otherwise
+//! it is the coarse pose with the reason.
 
 use std::time::{Duration, Instant};
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix6, Vector3};
 
 use super::manifest::RefineSettings;
+use super::points::MapPoints;
+use super::projection::{KeypointGrid, ProjectionMatches, ProjectionOptions};
 use super::{Localization, Map, MapError};
-use crate::geometry::ransac::{self, RansacOptions};
+use crate::geometry::ransac::{self, Estimate, RansacOptions};
 use crate::geometry::refine::RefineOptions;
-use crate::geometry::{Camera, Correspondence};
+use crate::geometry::{Camera, Correspondence, covariance};
 use crate::local::{LocalFeatures, XFeat, mutual_nearest};
 use crate::pose::Pose;
+
+/// A 6x6 covariance of a camera-to-world pose in ROS's `PoseWithCovariance` order (x, y, z,
+/// rotation about the map's fixed X, Y, Z axes), m^2 and rad^2, row-major.
+pub type Covariance = [[f64; 6]; 6];
 
 /// What a query asks for beyond its features.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -128,6 +137,14 @@ pub struct Evidence {
     pub iterations: usize,
     /// The pose found, refined or not (None when RANSAC found none).
     pub pose: Option<Pose>,
+    /// Passes that improved the pose (1: the first alone).
+    pub passes: usize,
+    /// Inliers of the first pass's pose.
+    pub first_inliers: usize,
+    /// How far the final pose moved from the first pass's: metres and degrees.
+    pub pass_change: (f64, f64),
+    /// The covariance of `pose` (calibrated by the map's model), when it has one.
+    pub covariance: Option<Covariance>,
 }
 
 /// Time per stage of [`Map::localize`].
@@ -155,6 +172,9 @@ pub struct Answer {
     pub coarse: Localization,
     /// What refinement found, when it was tried.
     pub evidence: Option<Evidence>,
+    /// The covariance of `pose`: the refined pose's, or the coarse stage's (from the map's
+    /// validation errors, wide).
+    pub covariance: Covariance,
     /// Time per stage.
     pub timings: Timings,
 }
@@ -162,9 +182,66 @@ pub struct Answer {
 /// Correspondences below this number are not worth a RANSAC.
 const MIN_MATCHES: usize = 12;
 
+/// The coarse pose's covariance when the map has no validation report: 1 m and 30 degrees on
+/// every axis (what a coarse answer is worth on the scenes measured here, rounded up).
+const COARSE_SIGMA_M: f64 = 1.0;
+const COARSE_SIGMA_DEG: f64 = 30.0;
+
+/// mean |e| / sigma of a 3-D isotropic Gaussian: sqrt(8 / pi).
+const MEAN_NORM_3D: f64 = 1.595_769_1;
+
+fn diagonal(sigma_m: f64, sigma_rad: f64) -> Covariance {
+    let mut c = [[0.0; 6]; 6];
+    for (i, row) in c.iter_mut().enumerate() {
+        row[i] = if i < 3 {
+            sigma_m * sigma_m
+        } else {
+            sigma_rad * sigma_rad
+        };
+    }
+    c
+}
+
+fn to_array(m: &Matrix6<f64>) -> Covariance {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+/// What one pass of the geometric stage produced.
+struct Pass {
+    corr: Vec<Correspondence>,
+    estimate: Estimate,
+    images: Vec<usize>,
+}
+
 impl Map {
+    /// The covariance served with a coarse answer: isotropic, from the mean errors of the
+    /// map's validation report (the sigma whose 3-D Gaussian has that mean error), else wide.
+    pub fn coarse_covariance(&self) -> Covariance {
+        let sigma = self.manifest.validation.as_ref().and_then(|r| {
+            let m = &r.model;
+            (m.mean_translation_m.is_finite() && m.mean_rotation_deg.is_finite()).then(|| {
+                (
+                    (m.mean_translation_m / MEAN_NORM_3D).max(0.05),
+                    (m.mean_rotation_deg / MEAN_NORM_3D).max(2.0),
+                )
+            })
+        });
+        let (m, deg) = sigma.unwrap_or((COARSE_SIGMA_M, COARSE_SIGMA_DEG));
+        diagonal(m, deg.to_radians())
+    }
+
     /// Localizes one query: the coarse pose, then the verified one where possible.
     pub fn localize(&self, query: &Query<'_>) -> Result<Answer, MapError> {
+        self.localize_seeded(query, None)
+    }
+
+    /// [`Map::localize`] with the first pass's training images given instead of found by
+    /// global features (a study's hard cases; `None`: as `localize`).
+    pub fn localize_seeded(
+        &self,
+        query: &Query<'_>,
+        first_images: Option<&[usize]>,
+    ) -> Result<Answer, MapError> {
         let t = Instant::now();
         let neighbors = self.search(query.features, query.options.k)?;
         let search = t.elapsed();
@@ -181,11 +258,13 @@ impl Map {
             graph,
             ..Timings::default()
         };
+        let coarse_covariance = self.coarse_covariance();
         let coarse_answer = |status| Answer {
             pose: coarse.pose,
             status,
             coarse: coarse.clone(),
             evidence: None,
+            covariance: coarse_covariance,
             timings,
         };
         if !query.options.refine {
@@ -201,8 +280,231 @@ impl Map {
         let camera = query
             .camera
             .unwrap_or_else(|| points.camera.scaled(local.image_size.0, local.image_size.1));
-        // Candidates: nearest by global features, then nearest the coarse pose.
+        // First pass: candidates by global features, then nearest the coarse pose.
         let t = Instant::now();
+        let images: Vec<usize> = match first_images {
+            Some(given) => given.to_vec(),
+            None => self.first_candidates(query, &coarse, &settings)?,
+        };
+        let bearings: Vec<Vector3<f64>> = local
+            .keypoints
+            .iter()
+            .map(|k| camera.bearing([k[0] as f64, k[1] as f64]))
+            .collect();
+        let mut scratch = Vec::new();
+        let corr =
+            mutual_correspondences(points, local, &bearings, &images, &settings, &mut scratch)?;
+        timings.matching = t.elapsed();
+        let mut evidence = Evidence {
+            matches: corr.len(),
+            inliers: 0,
+            inlier_ratio: 0.0,
+            rms_px: 0.0,
+            images: images.clone(),
+            iterations: 0,
+            pose: None,
+            passes: 0,
+            first_inliers: 0,
+            pass_change: (0.0, 0.0),
+            covariance: None,
+        };
+        let with = |status, evidence, pose, covariance, timings| Answer {
+            pose,
+            status,
+            coarse: coarse.clone(),
+            evidence: Some(evidence),
+            covariance,
+            timings,
+        };
+        if corr.len() < MIN_MATCHES {
+            let status = Status::Coarse(Coarse::TooFewMatches {
+                matches: corr.len(),
+                need: MIN_MATCHES,
+            });
+            return Ok(with(
+                status,
+                evidence,
+                coarse.pose,
+                coarse_covariance,
+                timings,
+            ));
+        }
+        let t = Instant::now();
+        let opts = RansacOptions {
+            threshold_px: settings.threshold_px,
+            refine: RefineOptions {
+                loss_scale_px: settings.threshold_px / 2.0,
+                ..RansacOptions::default().refine
+            },
+            ..RansacOptions::default()
+        };
+        let focal = [camera.fx, camera.fy];
+        let estimate = ransac::estimate_pose(&corr, focal, &opts);
+        timings.pose = t.elapsed();
+        let estimate = match estimate {
+            Ok(e) => e,
+            Err(e) => {
+                let status = Status::Coarse(Coarse::NoPose(e.to_string()));
+                return Ok(with(
+                    status,
+                    evidence,
+                    coarse.pose,
+                    coarse_covariance,
+                    timings,
+                ));
+            }
+        };
+        let first_pose = points.pose_of(&estimate.pose)?;
+        evidence.first_inliers = estimate.num_inliers;
+        let mut best = Pass {
+            corr,
+            estimate,
+            images,
+        };
+        evidence.passes = 1;
+        // Later passes: the map images nearest the pose so far, matched by projection.
+        if settings.passes > 1 {
+            let grid = (settings.projection_px > 0.0)
+                .then(|| KeypointGrid::new(&local.keypoints, local.image_size, 8.0));
+            let axis = points.camera_to_pose.r * Vector3::z();
+            for _ in 1..settings.passes {
+                let t = Instant::now();
+                let pose = points.pose_of(&best.estimate.pose)?;
+                let mut images: Vec<usize> = self
+                    .views()
+                    .nearest(
+                        &pose,
+                        axis,
+                        settings.pose_views,
+                        settings.max_view_angle_deg,
+                    )
+                    .into_iter()
+                    .map(|v| v.index)
+                    .collect();
+                let corr = match &grid {
+                    Some(grid) => {
+                        for &i in &best.images {
+                            if !images.contains(&i) {
+                                images.push(i);
+                            }
+                        }
+                        let mut found = ProjectionMatches::new(local.len());
+                        let opts = ProjectionOptions {
+                            radius_px: settings.projection_px,
+                            min_similarity: settings.projection_min_similarity,
+                        };
+                        for &i in &images {
+                            let img = points.image(i, &mut scratch);
+                            found.add_image(local, grid, &camera, &best.estimate.pose, &img, opts);
+                        }
+                        found.correspondences(&bearings)
+                    }
+                    None => mutual_correspondences(
+                        points,
+                        local,
+                        &bearings,
+                        &images,
+                        &settings,
+                        &mut scratch,
+                    )?,
+                };
+                timings.matching += t.elapsed();
+                if corr.len() < MIN_MATCHES {
+                    break;
+                }
+                let t = Instant::now();
+                let next = ransac::estimate_pose(
+                    &corr,
+                    focal,
+                    &RansacOptions {
+                        prior: Some(best.estimate.pose),
+                        ..opts
+                    },
+                );
+                timings.pose += t.elapsed();
+                match next {
+                    Ok(e) if e.num_inliers > best.estimate.num_inliers => {
+                        best = Pass {
+                            corr,
+                            estimate: e,
+                            images,
+                        };
+                        evidence.passes += 1;
+                    }
+                    _ => break,
+                }
+            }
+        }
+        let Pass {
+            corr,
+            estimate,
+            images,
+        } = best;
+        let pose = points.pose_of(&estimate.pose)?;
+        evidence.matches = corr.len();
+        evidence.images = images;
+        evidence.inliers = estimate.num_inliers;
+        evidence.inlier_ratio = estimate.num_inliers as f64 / corr.len().max(1) as f64;
+        evidence.rms_px = estimate.rms_px;
+        evidence.iterations = estimate.iterations;
+        evidence.pose = Some(pose);
+        evidence.pass_change = (
+            pose.translation_error(&first_pose),
+            pose.rotation_error_deg(&first_pose),
+        );
+        let inliers: Vec<Correspondence> = corr
+            .iter()
+            .zip(&estimate.inliers)
+            .filter(|(_, m)| **m)
+            .map(|(c, _)| *c)
+            .collect();
+        let cov =
+            covariance::perturbation_covariance(&estimate.pose, &inliers, focal).map(|(c, _)| {
+                let world = covariance::to_world(&estimate.pose, &points.camera_to_pose, &c);
+                let mut m = world * settings.covariance_scale;
+                let (fm, fr) = (
+                    settings.covariance_floor_m,
+                    settings.covariance_floor_deg.to_radians(),
+                );
+                for i in 0..6 {
+                    m[(i, i)] += if i < 3 { fm * fm } else { fr * fr };
+                }
+                to_array(&m)
+            });
+        evidence.covariance = cov;
+        if estimate.num_inliers < settings.min_inliers {
+            let status = Status::Coarse(Coarse::TooFewInliers {
+                inliers: estimate.num_inliers,
+                need: settings.min_inliers,
+            });
+            return Ok(with(
+                status,
+                evidence,
+                coarse.pose,
+                coarse_covariance,
+                timings,
+            ));
+        }
+        let Some(cov) = cov else {
+            let status = Status::Coarse(Coarse::NoPose("a singular covariance".into()));
+            return Ok(with(
+                status,
+                evidence,
+                coarse.pose,
+                coarse_covariance,
+                timings,
+            ));
+        };
+        Ok(with(Status::Refined, evidence, pose, cov, timings))
+    }
+
+    /// The first pass's map images: nearest by global features, then nearest the coarse pose.
+    fn first_candidates(
+        &self,
+        query: &Query<'_>,
+        coarse: &Localization,
+        settings: &RefineSettings,
+    ) -> Result<Vec<usize>, MapError> {
         let mut images: Vec<usize> = if settings.candidates <= coarse.neighbors.len() {
             coarse
                 .neighbors
@@ -218,102 +520,53 @@ impl Map {
                 .collect()
         };
         if settings.pose_candidates > 0 {
-            let mut by_pose: Vec<(f64, usize)> = self
-                .poses()
-                .iter()
-                .enumerate()
-                .map(|(i, p)| (super::points::pose_distance(&coarse.pose, p), i))
-                .collect();
-            by_pose.sort_by(|a, b| a.0.total_cmp(&b.0));
-            for (_, i) in by_pose.into_iter().take(settings.pose_candidates) {
-                if !images.contains(&i) {
-                    images.push(i);
+            let axis = self
+                .points()
+                .map_or(Vector3::z(), |p| p.camera_to_pose.r * Vector3::z());
+            for v in self
+                .views()
+                .nearest(&coarse.pose, axis, settings.pose_candidates, 180.0)
+            {
+                if !images.contains(&v.index) {
+                    images.push(v.index);
                 }
             }
         }
-        let bearings: Vec<Vector3<f64>> = local
-            .keypoints
-            .iter()
-            .map(|k| camera.bearing([k[0] as f64, k[1] as f64]))
-            .collect();
-        let mut corr = Vec::new();
-        let mut scratch = Vec::new();
-        let min_similarity = (settings.min_similarity > -1.0).then_some(settings.min_similarity);
-        for &c in &images {
-            let img = points.image(c, &mut scratch);
-            if img.points.is_empty() {
-                continue;
-            }
-            let matches = mutual_nearest(
-                &local.descriptors,
-                img.descriptors,
-                XFeat::DIM,
-                min_similarity,
-            )
-            .map_err(|e| MapError::Model(candle_core::Error::Msg(e.to_string())))?;
-            corr.extend(matches.iter().map(|m| {
-                let p = img.points[m.b as usize];
-                Correspondence {
-                    bearing: bearings[m.a as usize],
-                    point: Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),
-                }
-            }));
-        }
-        timings.matching = t.elapsed();
-        let mut evidence = Evidence {
-            matches: corr.len(),
-            inliers: 0,
-            inlier_ratio: 0.0,
-            rms_px: 0.0,
-            images,
-            iterations: 0,
-            pose: None,
-        };
-        let with = |status, evidence, pose, timings| Answer {
-            pose,
-            status,
-            coarse: coarse.clone(),
-            evidence: Some(evidence),
-            timings,
-        };
-        if corr.len() < MIN_MATCHES {
-            let status = Status::Coarse(Coarse::TooFewMatches {
-                matches: corr.len(),
-                need: MIN_MATCHES,
-            });
-            return Ok(with(status, evidence, coarse.pose, timings));
-        }
-        let t = Instant::now();
-        let opts = RansacOptions {
-            threshold_px: settings.threshold_px,
-            refine: RefineOptions {
-                loss_scale_px: settings.threshold_px / 2.0,
-                ..RansacOptions::default().refine
-            },
-            ..RansacOptions::default()
-        };
-        let estimate = ransac::estimate_pose(&corr, [camera.fx, camera.fy], &opts);
-        timings.pose = t.elapsed();
-        let estimate = match estimate {
-            Ok(e) => e,
-            Err(e) => {
-                let status = Status::Coarse(Coarse::NoPose(e.to_string()));
-                return Ok(with(status, evidence, coarse.pose, timings));
-            }
-        };
-        let pose = points.pose_of(&estimate.pose)?;
-        evidence.inliers = estimate.num_inliers;
-        evidence.inlier_ratio = estimate.num_inliers as f64 / corr.len() as f64;
-        evidence.rms_px = estimate.rms_px;
-        evidence.iterations = estimate.iterations;
-        evidence.pose = Some(pose);
-        if estimate.num_inliers < settings.min_inliers {
-            let status = Status::Coarse(Coarse::TooFewInliers {
-                inliers: estimate.num_inliers,
-                need: settings.min_inliers,
-            });
-            return Ok(with(status, evidence, coarse.pose, timings));
-        }
-        Ok(with(Status::Refined, evidence, pose, timings))
+        Ok(images)
     }
+}
+
+/// Mutual nearest-neighbour matches of the query against each of `images`, pooled as 2-D/3-D
+/// correspondences.
+fn mutual_correspondences(
+    points: &MapPoints,
+    local: &LocalFeatures,
+    bearings: &[Vector3<f64>],
+    images: &[usize],
+    settings: &RefineSettings,
+    scratch: &mut Vec<f32>,
+) -> Result<Vec<Correspondence>, MapError> {
+    let min_similarity = (settings.min_similarity > -1.0).then_some(settings.min_similarity);
+    let mut corr = Vec::new();
+    for &c in images {
+        let img = points.image(c, scratch);
+        if img.points.is_empty() {
+            continue;
+        }
+        let matches = mutual_nearest(
+            &local.descriptors,
+            img.descriptors,
+            XFeat::DIM,
+            min_similarity,
+        )
+        .map_err(|e| MapError::Model(candle_core::Error::Msg(e.to_string())))?;
+        corr.extend(matches.iter().map(|m| {
+            let p = img.points[m.b as usize];
+            Correspondence {
+                bearing: bearings[m.a as usize],
+                point: Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),
+            }
+        }));
+    }
+    Ok(corr)
 }

@@ -217,8 +217,10 @@ pub struct GeometrySpec {
     pub stats: super::points::PointStats,
 }
 
-/// How a query is refined, recorded with the map (chosen on validation, BENCHMARKS.md).
+/// How a query is refined, recorded with the map (chosen on validation, docs/refine-study.md).
+/// Fields missing from an older manifest take today's defaults.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct RefineSettings {
     /// Candidate training images by global-feature distance (the query's nearest first).
     pub candidates: usize,
@@ -232,13 +234,28 @@ pub struct RefineSettings {
     pub min_inliers: usize,
     /// XFeat keypoints per query.
     pub query_keypoints: usize,
+    /// Passes of the geometric stage: the first against the candidates above, each later one
+    /// against the map images nearest the previous pass's pose, while the support grows.
+    pub passes: usize,
+    /// Map images nearest the estimated pose matched in each later pass.
+    pub pose_views: usize,
+    /// Those images' viewing directions are within this angle of the estimate's, degrees.
+    pub max_view_angle_deg: f64,
+    /// Later passes match by projection within this radius, pixels (0: mutual nearest
+    /// neighbours against the pose-nearest images instead).
+    pub projection_px: f64,
+    /// A match by projection needs at least this cosine similarity.
+    pub projection_min_similarity: f32,
+    /// The REFINED answer's covariance: the normal equations' times this ...
+    pub covariance_scale: f64,
+    /// ... plus this standard deviation on each position axis, metres ...
+    pub covariance_floor_m: f64,
+    /// ... and this on each rotation axis, degrees (errors of the map itself).
+    pub covariance_floor_deg: f64,
 }
 
 impl Default for RefineSettings {
-    /// The settings chosen on the redkitchen validation block (docs/refine-study.md): the
-    /// nearest training image by global features alone (the images nearest the coarse pose
-    /// added nothing for 4x the time), every mutual match, a 4 px threshold, 4096 query
-    /// keypoints, and the REFINED rule of the study's threshold table.
+    /// The settings chosen on the redkitchen validation block (docs/refine-study.md).
     fn default() -> Self {
         Self {
             candidates: 1,
@@ -247,6 +264,14 @@ impl Default for RefineSettings {
             threshold_px: 4.0,
             min_inliers: 120,
             query_keypoints: 4096,
+            passes: 3,
+            pose_views: 3,
+            max_view_angle_deg: 60.0,
+            projection_px: 8.0,
+            projection_min_similarity: 0.7,
+            covariance_scale: 1.0,
+            covariance_floor_m: 0.0,
+            covariance_floor_deg: 0.0,
         }
     }
 }

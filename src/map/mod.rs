@@ -20,9 +20,11 @@ use crate::pose::{Pose, PoseError};
 pub mod localize;
 pub mod manifest;
 pub mod points;
+pub mod projection;
 pub mod update;
+pub mod views;
 
-pub use localize::{Answer, Coarse, Evidence, Query, QueryOptions, Status, Timings};
+pub use localize::{Answer, Coarse, Covariance, Evidence, Query, QueryOptions, Status, Timings};
 pub use manifest::{
     FORMAT_VERSION, GeometrySpec, GraphPoseSpec, HistoryEntry, MANIFEST_FILE, Manifest,
     OLDEST_FORMAT_VERSION, RefineSettings, TENSORS_FILE, TrainConfig, TrainingSummary,
@@ -180,6 +182,8 @@ pub struct Map {
     version: String,
     /// The geometric map, when the map has one.
     points: Option<MapPoints>,
+    /// The training poses, searchable by pose (views near an estimated pose).
+    views: views::ViewIndex,
 }
 
 /// Flushes a written file to the disk, so a rename that follows never names a file whose
@@ -370,6 +374,7 @@ impl Map {
             cell_standardize,
             mlp,
             index: Arc::new(index),
+            views: views::ViewIndex::new(&poses),
             poses,
             frame_ids,
             neighbors,
@@ -420,6 +425,11 @@ impl Map {
                     .collect::<Result<Vec<_>, MapError>>()
             })
             .collect()
+    }
+
+    /// The training poses as a spatial index.
+    pub fn views(&self) -> &views::ViewIndex {
+        &self.views
     }
 
     /// The geometric map, when there is one.

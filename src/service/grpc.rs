@@ -443,6 +443,7 @@ fn response(
         }),
         coarse_pose: Some(pose(&loc.pose)),
         refinement: Some(refinement(map, &answer.answer)),
+        pose_covariance: answer.answer.covariance.iter().flatten().copied().collect(),
         map_id: map.id.clone(),
         map_version: map.map.version().to_string(),
         request_id,
@@ -502,6 +503,8 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
             (S::Coarse(Coarse::TooFewInliers { .. }), Some(p)) => Some(pose(&p)),
             _ => None,
         },
+        passes: ev.map_or(0, |e| e.passes as u32),
+        first_pass_inliers: ev.map_or(0, |e| e.first_inliers as u32),
     }
 }
 
