@@ -46,6 +46,9 @@ struct Args {
     /// parts (otherwise the candidates part's best by 5 cm / 5 deg).
     #[arg(long)]
     settings: Option<String>,
+    /// The chosen settings as JSON (a run's `chosen.json`), under `--settings`.
+    #[arg(long)]
+    settings_json: Option<PathBuf>,
     /// Keypoints per training image of the map the candidates, threshold and final parts use.
     #[arg(long, default_value_t = 4096)]
     keypoints: usize,
@@ -221,14 +224,17 @@ struct Case {
     /// The uncalibrated covariance (scale 1, no floor) and the error, to fit the model.
     #[serde(skip)]
     cov: Option<posegnn::map::Covariance>,
+    /// The error in the estimate's own axes (m, rad).
+    local: [f64; 6],
     #[serde(skip)]
-    error: [f64; 6],
+    estimate: Pose,
+    #[serde(skip)]
+    truth: Pose,
 }
 
 fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Case> {
     let ev = a.evidence.as_ref()?;
     let p = ev.pose?;
-    let e = posegnn::geometry::covariance::pose_error(&p, truth);
     Some(Case {
         kind,
         inliers: ev.inliers,
@@ -245,7 +251,12 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
         t: p.translation_error(truth),
         r: p.rotation_error_deg(truth),
         cov: ev.covariance,
-        error: std::array::from_fn(|i| e[i]),
+        local: {
+            let e = posegnn::map::calibrate::local_error(&p, truth);
+            std::array::from_fn(|i| e[i])
+        },
+        estimate: p,
+        truth: *truth,
     })
 }
 
@@ -254,8 +265,7 @@ fn cases(b: &Block, s: &RefineSettings, kind: &'static str) -> Result<Vec<Case>>
     let raw = RefineSettings {
         min_inliers: 0,
         covariance_scale: 1.0,
-        covariance_floor_m: 0.0,
-        covariance_floor_deg: 0.0,
+        covariance_floor: [[0.0; 6]; 6],
         ..*s
     };
     let (_, _, answers) = run(b, raw)?;
@@ -275,8 +285,7 @@ fn hard_cases(b: &Block, s: &RefineSettings, per_query: usize) -> Result<Vec<Cas
     let raw = RefineSettings {
         min_inliers: 0,
         covariance_scale: 1.0,
-        covariance_floor_m: 0.0,
-        covariance_floor_deg: 0.0,
+        covariance_floor: [[0.0; 6]; 6],
         ..*s
     };
     let local = truncated(&b.query_local, s.query_keypoints);
@@ -319,31 +328,26 @@ fn hard_cases(b: &Block, s: &RefineSettings, per_query: usize) -> Result<Vec<Cas
     Ok(out)
 }
 
-/// The covariance model `scale * normal equations + floor^2`: its share of errors inside the
-/// 95 % ellipsoid and RMS z-score per axis over `cases`.
-fn coverage(cases: &[&Case], scale: f64, floor_m: f64, floor_deg: f64) -> (f64, [f64; 6]) {
-    use posegnn::geometry::covariance::{CHI2_6_95, mahalanobis2};
-    let mut inside = 0usize;
-    let mut z2 = [0.0f64; 6];
-    let mut n = 0usize;
-    for c in cases {
-        let Some(cov) = c.cov else { continue };
-        let mut m = nalgebra::Matrix6::from_fn(|i, j| cov[i][j] * scale);
-        let fr = floor_deg.to_radians();
-        for i in 0..6 {
-            m[(i, i)] += if i < 3 { floor_m * floor_m } else { fr * fr };
-        }
-        let e = nalgebra::Vector6::from_column_slice(&c.error);
-        if mahalanobis2(&e, &m).is_some_and(|d| d < CHI2_6_95) {
-            inside += 1;
-        }
-        for i in 0..6 {
-            z2[i] += e[i] * e[i] / m[(i, i)];
-        }
-        n += 1;
-    }
-    let n = n.max(1) as f64;
-    (inside as f64 / n, z2.map(|v| (v / n).sqrt()))
+/// The answers' shared bias in their own axes (per-axis median of the local errors of those
+/// with 100 inliers or more): reported, not corrected (it did not carry over from the
+/// validation block to the test frames).
+fn report_bias(cases: &[Case]) {
+    let samples: Vec<(Pose, Pose)> = cases
+        .iter()
+        .filter(|c| c.inliers >= 100)
+        .map(|c| (c.estimate, c.truth))
+        .collect();
+    let b = posegnn::map::calibrate::median_bias(&samples);
+    println!(
+        "bias of {} answers in their own axes: {:.1} {:.1} {:.1} cm, {:.2} {:.2} {:.2} deg",
+        samples.len(),
+        100.0 * b[0],
+        100.0 * b[1],
+        100.0 * b[2],
+        b[3].to_degrees(),
+        b[4].to_degrees(),
+        b[5].to_degrees()
+    );
 }
 
 fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
@@ -360,12 +364,18 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "query_keypoints" => s.query_keypoints = v.parse()?,
             "passes" => s.passes = v.parse()?,
             "pose_views" => s.pose_views = v.parse()?,
+            "mutual_passes" => s.mutual_passes = v.parse()?,
+            "mutual_views" => s.mutual_views = v.parse()?,
             "max_view_angle_deg" => s.max_view_angle_deg = v.parse()?,
             "projection_px" => s.projection_px = v.parse()?,
             "projection_min_similarity" => s.projection_min_similarity = v.parse()?,
             "covariance_scale" => s.covariance_scale = v.parse()?,
-            "covariance_floor_m" => s.covariance_floor_m = v.parse()?,
-            "covariance_floor_deg" => s.covariance_floor_deg = v.parse()?,
+            "covariance_floor" => {
+                let f: Vec<f64> = v.split(':').map(|x| x.parse()).collect::<Result<_, _>>()?;
+                anyhow::ensure!(f.len() == 36, "covariance_floor: 36 values a:b:...");
+                s.covariance_floor = std::array::from_fn(|i| std::array::from_fn(|j| f[6 * i + j]));
+            }
+            "max_pass_change_m" => s.max_pass_change_m = v.parse()?,
             other => anyhow::bail!("unknown setting {other}"),
         }
     }
@@ -465,9 +475,13 @@ fn main() -> Result<()> {
         "| part | setting | median cm | median deg | 2cm/2deg % | 5cm/5deg % | 10cm/10deg % | REFINED % | median inliers | KB/image | ms/query |"
     );
     println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-    let mut chosen = match &args.settings {
-        Some(text) => parse_settings(text, RefineSettings::default())?,
+    let base = match &args.settings_json {
+        Some(path) => serde_json::from_str(&std::fs::read_to_string(path)?)?,
         None => RefineSettings::default(),
+    };
+    let mut chosen = match &args.settings {
+        Some(text) => parse_settings(text, base)?,
+        None => base,
     };
     let mut store = (
         args.keypoints,
@@ -662,117 +676,151 @@ fn main() -> Result<()> {
             // Every pose the stage finds, whatever its support, on validation and on hard
             // cases (each query seeded with training images far from it); then the share and
             // the errors of those above each threshold.
+            let given = |key: &str| args.settings.as_ref().is_some_and(|s| s.contains(key));
             let val = cases(&b, &chosen, "validation")?;
             let hard = hard_cases(&b, &chosen, 3)?;
+            report_bias(&val);
             std::fs::write(
                 args.out.join("validation-cases.json"),
                 serde_json::to_string(&val.iter().chain(&hard).collect::<Vec<_>>())?,
             )?;
             let bad = |c: &Case| c.t > 0.10 || c.r > 5.0;
-            println!("\nREFINED threshold on validation + hard cases (settings {chosen:?}):\n");
+            println!("\nREFINED rule on validation + hard cases (settings {chosen:?}):\n");
             println!(
-                "| min inliers | validation REFINED % | their median cm | p95 cm | worse than 10 cm / 5 deg | hard cases passing (of {}) | of which worse | pooled: worse % |",
+                "| min inliers | max change by projection | validation REFINED % | their median cm | p95 cm | worse than 10 cm / 5 deg | hard cases passing (of {}) | of which worse | pooled: worse % |",
                 hard.len()
             );
-            println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
-            let mut picked = None;
-            for t in [
-                0usize, 20, 40, 60, 80, 100, 120, 140, 160, 180, 200, 250, 300, 400,
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            // The rule kept: among those whose pooled worse share is at most 2 % (the
+            // issue's bound), the smallest inlier threshold (queries far from the map's views
+            // have less support than this block's), then the most validation REFINED and hard
+            // cases passing.
+            let mut picked: Option<(usize, f64, f64, usize, usize)> = None;
+            for (cm, deg) in [
+                (1e9, 1e9),
+                (0.03, 1.0),
+                (0.02, 1.0),
+                (0.02, 0.5),
+                (0.015, 0.5),
+                (0.01, 0.3),
             ] {
-                let pass: Vec<&Case> = val.iter().filter(|c| c.inliers >= t).collect();
-                let hard_pass: Vec<&Case> = hard.iter().filter(|c| c.inliers >= t).collect();
-                let share = pass.len() as f64 / b.queries.len() as f64;
-                let vbad = pass.iter().filter(|c| bad(c)).count();
-                let hbad = hard_pass.iter().filter(|c| bad(c)).count();
-                let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
-                let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
-                let line = serde_json::json!({
-                    "min_inliers": t, "share": share,
-                    "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
-                    "worse_than_10cm_5deg": vbad, "refined": pass.len(),
-                    "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
-                    "pooled_worse": pooled,
-                });
-                let chosen_mark = if picked.is_none() && pooled <= 0.02 {
-                    " **chosen**"
-                } else {
-                    ""
-                };
-                if picked.is_none() && pooled <= 0.02 {
-                    picked = Some(t);
+                for t in [0usize, 50, 100, 150, 200, 300, 400] {
+                    let ok = |c: &&Case| c.inliers >= t && c.change_m <= cm && c.change_deg <= deg;
+                    let pass: Vec<&Case> = val.iter().filter(ok).collect();
+                    let hard_pass: Vec<&Case> = hard.iter().filter(ok).collect();
+                    let share = pass.len() as f64 / b.queries.len() as f64;
+                    let vbad = pass.iter().filter(|c| bad(c)).count();
+                    let hbad = hard_pass.iter().filter(|c| bad(c)).count();
+                    let pooled =
+                        (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
+                    let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
+                    let line = serde_json::json!({
+                        "min_inliers": t, "max_change_m": if cm < 1e8 { serde_json::json!(cm) } else { serde_json::Value::Null },
+                        "max_change_deg": if deg < 1e8 { serde_json::json!(deg) } else { serde_json::Value::Null },
+                        "share": share,
+                        "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
+                        "worse_than_10cm_5deg": vbad, "refined": pass.len(),
+                        "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
+                        "pooled_worse": pooled,
+                    });
+                    let key = (std::cmp::Reverse(t), pass.len(), hard_pass.len());
+                    if pooled <= 0.02
+                        && picked.is_none_or(|p| key > (std::cmp::Reverse(p.0), p.3, p.4))
+                    {
+                        picked = Some((t, cm, deg, pass.len(), hard_pass.len()));
+                    }
+                    let change = if cm < 1e8 {
+                        format!("{:.1} cm / {deg} deg", 100.0 * cm)
+                    } else {
+                        "none".into()
+                    };
+                    println!(
+                        "| {t} | {change} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
+                        100.0 * share,
+                        100.0 * line["median_m"].as_f64().unwrap_or(f64::NAN),
+                        100.0 * line["p95_m"].as_f64().unwrap_or(f64::NAN),
+                        pass.len(),
+                        hard_pass.len(),
+                        100.0 * pooled
+                    );
+                    threshold_rows.push(line);
                 }
-                println!(
-                    "| {t}{chosen_mark} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
-                    100.0 * share,
-                    100.0 * line["median_m"].as_f64().unwrap_or(f64::NAN),
-                    100.0 * line["p95_m"].as_f64().unwrap_or(f64::NAN),
-                    pass.len(),
-                    hard_pass.len(),
-                    100.0 * pooled
-                );
-                threshold_rows.push(line);
             }
-            if args.settings.is_none() {
-                if let Some(t) = picked {
-                    chosen.min_inliers = t;
-                }
+            println!("picked: {picked:?}");
+            if let Some((t, cm, deg, _, _)) = picked.filter(|_| !given("min_inliers")) {
+                chosen.min_inliers = t;
+                chosen.max_pass_change_m = cm;
+                chosen.max_pass_change_deg = deg;
             }
-            // The covariance model, fitted on the validation answers the rule passes: the
-            // scale and floors whose 95 % ellipsoids hold closest to 95 % of the errors with
-            // per-axis z-scores nearest 1.
-            let refined: Vec<&Case> = val
+            // The covariance model (map::calibrate::fit_covariance), fitted on the validation
+            // answers the rule passes.
+            let samples: Vec<posegnn::map::calibrate::Sample> = val
                 .iter()
-                .filter(|c| c.inliers >= chosen.min_inliers)
+                .filter(|c| {
+                    c.inliers >= chosen.min_inliers
+                        && c.change_m <= chosen.max_pass_change_m
+                        && c.change_deg <= chosen.max_pass_change_deg
+                })
+                .filter_map(|c| {
+                    Some(posegnn::map::calibrate::Sample {
+                        estimate: c.estimate,
+                        truth: c.truth,
+                        normal: c.cov?,
+                    })
+                })
                 .collect();
-            let mut best: Option<(f64, f64, f64, f64)> = None;
-            println!(
-                "\nCovariance model on the {} REFINED validation answers:\n",
-                refined.len()
-            );
-            println!("| scale | floor cm | floor deg | inside 95 % | z RMS x y z rx ry rz |");
-            println!("| --- | --- | --- | --- | --- |");
-            for scale in [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0] {
-                for floor_m in [0.0, 0.005, 0.01, 0.015, 0.02, 0.03] {
-                    for floor_deg in [0.0, 0.25, 0.5, 1.0] {
-                        let (inside, z) = coverage(&refined, scale, floor_m, floor_deg);
-                        let loss = (inside - 0.95).abs() * 10.0
-                            + z.iter().map(|v| v.ln().abs()).sum::<f64>() / 6.0;
-                        if best.is_none_or(|b| loss < b.0) {
-                            best = Some((loss, scale, floor_m, floor_deg));
+            // The model must hold on images it was not fitted on: each candidate (floor shape,
+            // size k, scale of the normal equations) is fitted on one half of the block (by
+            // frame order) and checked on the other, both ways; kept: the one whose checked
+            // coverages are nearest 95 %, then refitted on the whole block.
+            use posegnn::map::calibrate::{CovarianceModel, Shape, coverage, second_moment};
+            let (first, second) = samples.split_at(samples.len() / 2);
+            let mut best: Option<(f64, Shape, f64, f64)> = None;
+            for shape in [Shape::Full, Shape::Diagonal] {
+                for scale in [0.0, 1.0, 10.0, 100.0] {
+                    for k in [1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0] {
+                        let mut cross = Vec::new();
+                        for (fit, check) in [(first, second), (second, first)] {
+                            let m = CovarianceModel {
+                                scale,
+                                floor: second_moment(fit, shape, k),
+                            };
+                            cross.push(coverage(check, &m).0);
                         }
-                        if floor_deg == 0.5 || (scale == 1.0 && floor_m == 0.0 && floor_deg == 0.0)
-                        {
+                        let miss = cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>();
+                        if k == 1.0 || best.is_none_or(|b| miss < b.0) {
                             println!(
-                                "| {scale} | {:.1} | {floor_deg} | {:.1} | {} |",
-                                100.0 * floor_m,
-                                100.0 * inside,
-                                z.iter()
-                                    .map(|v| format!("{v:.2}"))
-                                    .collect::<Vec<_>>()
-                                    .join(" ")
+                                "covariance {shape:?} scale {scale} k {k}: the other half's coverage {cross:.3?}"
                             );
+                        }
+                        if best.is_none_or(|b| miss < b.0) {
+                            best = Some((miss, shape, scale, k));
                         }
                     }
                 }
             }
-            if let (Some((_, scale, fm, fd)), None) = (best, &args.settings) {
-                chosen.covariance_scale = scale;
-                chosen.covariance_floor_m = fm;
-                chosen.covariance_floor_deg = fd;
+            if let (Some((_, shape, scale, k)), false) = (best, given("covariance_")) {
+                let model = CovarianceModel {
+                    scale,
+                    floor: second_moment(&samples, shape, k),
+                };
+                let (inside, z) = coverage(&samples, &model);
+                chosen.covariance_scale = model.scale;
+                chosen.covariance_floor = model.floor;
+                let flat: Vec<String> = model
+                    .floor
+                    .iter()
+                    .flatten()
+                    .map(|v| format!("{v:.6e}"))
+                    .collect();
+                println!(
+                    "\ncovariance model ({shape:?}, k {k}) on {} REFINED validation answers: scale {} floor {}: inside {:.1} %, z RMS {z:.2?}",
+                    samples.len(),
+                    model.scale,
+                    flat.join(":"),
+                    100.0 * inside
+                );
             }
-            let (inside, z) = coverage(
-                &refined,
-                chosen.covariance_scale,
-                chosen.covariance_floor_m,
-                chosen.covariance_floor_deg,
-            );
-            println!(
-                "chosen: scale {} floor {} m {} deg: inside {:.1} %, z RMS {z:.2?}",
-                chosen.covariance_scale,
-                chosen.covariance_floor_m,
-                chosen.covariance_floor_deg,
-                100.0 * inside
-            );
             let (_, _, answers) = run(&b, chosen)?;
             let truth: Vec<Pose> = b.queries.iter().map(|f| f.pose).collect();
             let report = posegnn::eval::refined_report(&answers, &truth);
@@ -803,6 +851,7 @@ fn main() -> Result<()> {
             .zip(&b.queries)
             .filter_map(|(a, q)| case("test", a, &q.pose))
             .collect();
+        report_bias(&test);
         std::fs::write(
             args.out.join("test-cases.json"),
             serde_json::to_string(&test)?,
@@ -816,7 +865,12 @@ fn main() -> Result<()> {
         print_row(&r);
         rows.push(r);
     }
-    let json = serde_json::json!({ "rows": rows, "threshold": threshold_rows, "chosen": format!("{chosen:?}") });
+    // The chosen settings as `posegnn-train --refine-settings` reads them.
+    std::fs::write(
+        args.out.join("chosen.json"),
+        serde_json::to_string_pretty(&chosen)?,
+    )?;
+    let json = serde_json::json!({ "rows": rows, "threshold": threshold_rows, "chosen": chosen });
     let path = args.out.join("results.json");
     std::fs::write(&path, serde_json::to_string_pretty(&json)?)?;
     println!("results: {}", path.display());

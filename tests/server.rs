@@ -1601,6 +1601,23 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
         assert_eq!(rf.inliers as usize, ev.inliers, "{}", frame.id);
         assert_eq!(rf.min_inliers as usize, geometry.refine.min_inliers);
         assert_eq!(rf.images_matched.len(), ev.images.len());
+        assert_eq!(rf.passes as usize, ev.passes);
+        assert_eq!(rf.first_pass_inliers as usize, ev.first_inliers);
+        // The covariance as served: 36 values, the offline answer's, symmetric with a
+        // positive diagonal (what a PoseWithCovarianceStamped consumer checks).
+        assert_eq!(r.pose_covariance.len(), 36);
+        for i in 0..6 {
+            assert!(r.pose_covariance[7 * i] > 0.0, "{:?}", r.pose_covariance);
+            for j in 0..6 {
+                let got = r.pose_covariance[6 * i + j];
+                let w = want.covariance[i][j];
+                assert!(
+                    (got - w).abs() <= 1e-6 * w.abs().max(1e-12),
+                    "{i} {j}: {got} vs {w}"
+                );
+                assert_eq!(got, r.pose_covariance[6 * j + i]);
+            }
+        }
         match want.status {
             posegnn::map::Status::Refined => {
                 refined += 1;
@@ -1636,6 +1653,17 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
         proto::refinement::Status::NotRequested as i32
     );
     assert_eq!(r.pose, r.coarse_pose);
+    // A coarse answer's covariance is the wide diagonal one of the coarse stage.
+    assert_eq!(r.pose_covariance.len(), 36);
+    let coarse_cov = map.coarse_covariance();
+    for i in 0..6 {
+        assert_eq!(r.pose_covariance[7 * i], coarse_cov[i][i]);
+    }
+    assert!(
+        r.pose_covariance[0].sqrt() >= 0.05,
+        "{:?}",
+        r.pose_covariance
+    );
     let t = r.timing.unwrap();
     assert_eq!(t.keypoints_us, 0, "no keypoints when refinement is off");
 
@@ -1798,6 +1826,9 @@ async fn the_python_client_prints_the_refinement() {
     );
     assert!(rf["matches"].as_u64().unwrap() > 0, "{v}");
     assert!(v["keypoints_us"].as_u64().unwrap() > 0, "{v}");
+    let cov = v["pose_covariance"].as_array().unwrap();
+    assert_eq!(cov.len(), 36, "{v}");
+    assert!(cov.iter().all(|c| c.as_f64().unwrap().is_finite()), "{v}");
 }
 
 const TOKEN: &str = "grow the map";

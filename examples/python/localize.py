@@ -94,7 +94,11 @@ def main():
             "inlier_ratio": f.inlier_ratio,
             "reprojection_rms_px": f.reprojection_rms_px,
             "images_matched": list(f.images_matched),
+            "passes": f.passes,
         },
+        # Row-major 6x6, ROS PoseWithCovariance order: x, y, z, rotation about X, Y, Z.
+        "pose_covariance": list(r.pose_covariance),
+        "position_sigma_m": [r.pose_covariance[7 * i] ** 0.5 for i in range(3)] if len(r.pose_covariance) == 36 else [],
         "total_us": r.timing.total_us,
         "keypoints_us": r.timing.keypoints_us,
         "matching_us": r.timing.matching_us,

@@ -54,6 +54,9 @@ struct Args {
     /// Map id (empty: the server's only map).
     #[arg(long, default_value = "")]
     map: String,
+    /// Ask for the coarse pose only (the request's `skip_refinement`), to compare both paths.
+    #[arg(long)]
+    skip_refinement: bool,
     /// Requests in flight at once (closed loop: this many clients back to back).
     #[arg(long, default_value_t = 1)]
     concurrency: usize,
@@ -246,15 +249,15 @@ impl Budget {
     }
 }
 
-fn request(items: &[Item], n: u64, map: &str) -> (usize, LocalizeRequest) {
+/// Request `n`: image `n mod len` into the run's `template` (map id, skip_refinement).
+fn request(items: &[Item], n: u64, template: &LocalizeRequest) -> (usize, LocalizeRequest) {
     let i = (n % items.len() as u64) as usize;
     (
         i,
         LocalizeRequest {
-            map_id: map.to_string(),
             image: Some(Image::Encoded(items[i].bytes.clone())),
             request_id: n.to_string(),
-            ..Default::default()
+            ..template.clone()
         },
     )
 }
@@ -300,6 +303,11 @@ async fn main() -> Result<()> {
         until: a.duration.map(|d| start + Duration::from_secs_f64(d)),
     });
     let tally = Arc::new(Mutex::new(Tally::new()?));
+    let template = LocalizeRequest {
+        map_id: a.map.clone(),
+        skip_refinement: a.skip_refinement,
+        ..Default::default()
+    };
     let mut tasks = Vec::new();
     match a.rate {
         None => {
@@ -309,7 +317,7 @@ async fn main() -> Result<()> {
                     items.clone(),
                     budget.clone(),
                     tally.clone(),
-                    a.map.clone(),
+                    template.clone(),
                 );
                 let stream = a.stream;
                 tasks.push(tokio::spawn(async move {
@@ -342,8 +350,12 @@ async fn main() -> Result<()> {
                         .or_default() += 1;
                     continue;
                 };
-                let (mut client, items, tally, map) =
-                    (client.clone(), items.clone(), tally.clone(), a.map.clone());
+                let (mut client, items, tally, map) = (
+                    client.clone(),
+                    items.clone(),
+                    tally.clone(),
+                    template.clone(),
+                );
                 tasks.push(tokio::spawn(async move {
                     let (i, req) = request(&items, n, &map);
                     let mut req = tonic::Request::new(req);
@@ -448,7 +460,7 @@ async fn unary_client(
     items: &[Item],
     budget: &Budget,
     tally: &Mutex<Tally>,
-    map: &str,
+    map: &LocalizeRequest,
     timeout: Duration,
 ) {
     while let Some(n) = budget.take() {
@@ -467,7 +479,7 @@ async fn stream_client(
     items: &[Item],
     budget: &Budget,
     tally: &Mutex<Tally>,
-    map: &str,
+    map: &LocalizeRequest,
 ) {
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let mut answers = match client

@@ -120,6 +120,12 @@ struct Args {
     /// The images' camera as fx,fy,cx,cy (pixels), for a scene without calibration.json.
     #[arg(long)]
     camera: Option<String>,
+    /// Refinement settings recorded in the map, as JSON (the `chosen` object a study writes,
+    /// e.g. docs/refine-study/chosen.json for 7-Scenes' calibration: its pose correction and
+    /// covariance model were fitted on redkitchen's validation block); fields it lacks and the
+    /// flags below override take the defaults.
+    #[arg(long)]
+    refine_settings: Option<PathBuf>,
     /// Refinement settings recorded in the map (defaults chosen on validation).
     #[command(flatten)]
     refine: posegnn::cli::RefineArgs,
@@ -170,6 +176,12 @@ fn geometry(a: &Args) -> Result<Option<GeometryOptions>> {
     g.points = points;
     g.keypoints = a.keypoints;
     g.descriptors = a.descriptors.parse().map_err(anyhow::Error::msg)?;
+    if let Some(path) = &a.refine_settings {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        g.refine = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a refinement settings object", path.display()))?;
+    }
     g.refine = a.refine.apply(g.refine);
     g.query_keypoints = g.refine.query_keypoints;
     g.camera = camera;

@@ -87,6 +87,18 @@ pub enum Coarse {
     },
     /// No pose explains the correspondences.
     NoPose(String),
+    /// The passes by projection moved the pose further from the mutual matches' pose than
+    /// the map allows (their matches may follow a wrong pose).
+    PassesDisagree {
+        /// Moved, metres.
+        m: f64,
+        /// Moved, degrees.
+        deg: f64,
+        /// Allowed, metres.
+        max_m: f64,
+        /// Allowed, degrees.
+        max_deg: f64,
+    },
 }
 
 /// Which answer a query got.
@@ -115,6 +127,7 @@ impl Status {
                 Coarse::TooFewMatches { .. } => "too-few-matches",
                 Coarse::TooFewInliers { .. } => "too-few-inliers",
                 Coarse::NoPose(_) => "no-pose",
+                Coarse::PassesDisagree { .. } => "passes-disagree",
             },
         }
     }
@@ -141,7 +154,8 @@ pub struct Evidence {
     pub passes: usize,
     /// Inliers of the first pass's pose.
     pub first_inliers: usize,
-    /// How far the final pose moved from the first pass's: metres and degrees.
+    /// How far the passes by projection moved the pose from the last one found by mutual
+    /// matches (which depends on no earlier pose): metres and degrees.
     pub pass_change: (f64, f64),
     /// The covariance of `pose` (calibrated by the map's model), when it has one.
     pub covariance: Option<Covariance>,
@@ -277,6 +291,10 @@ impl Map {
             return Ok(coarse_answer(Status::Coarse(Coarse::NoKeypoints)));
         };
         let settings = query.options.settings.unwrap_or(spec.refine);
+        // A geometric pose as served: in the map's convention.
+        let served = |camera: &crate::geometry::Rigid| -> Result<Pose, MapError> {
+            Ok(points.pose_of(camera)?)
+        };
         let camera = query
             .camera
             .unwrap_or_else(|| points.camera.scaled(local.image_size.0, local.image_size.1));
@@ -354,7 +372,7 @@ impl Map {
                 ));
             }
         };
-        let first_pose = points.pose_of(&estimate.pose)?;
+        let first_pose = served(&estimate.pose)?;
         evidence.first_inliers = estimate.num_inliers;
         let mut best = Pass {
             corr,
@@ -363,26 +381,31 @@ impl Map {
         };
         evidence.passes = 1;
         // Later passes: the map images nearest the pose so far, matched by projection.
+        // The pose of the last pass whose matches did not depend on a pose (mutual nearest
+        // neighbours): passes by projection only look where that pose says, so how far they
+        // move it is evidence of their own bias.
+        let mut unbiased = first_pose;
         if settings.passes > 1 {
             let grid = (settings.projection_px > 0.0)
                 .then(|| KeypointGrid::new(&local.keypoints, local.image_size, 8.0));
             let axis = points.camera_to_pose.r * Vector3::z();
-            for _ in 1..settings.passes {
+            for pass in 1..settings.passes {
+                let mutual = pass <= settings.mutual_passes || grid.is_none();
                 let t = Instant::now();
-                let pose = points.pose_of(&best.estimate.pose)?;
+                let pose = served(&best.estimate.pose)?;
+                let k = if mutual {
+                    settings.mutual_views
+                } else {
+                    settings.pose_views
+                };
                 let mut images: Vec<usize> = self
                     .views()
-                    .nearest(
-                        &pose,
-                        axis,
-                        settings.pose_views,
-                        settings.max_view_angle_deg,
-                    )
+                    .nearest(&pose, axis, k, settings.max_view_angle_deg)
                     .into_iter()
                     .map(|v| v.index)
                     .collect();
-                let corr = match &grid {
-                    Some(grid) => {
+                let corr = match (&grid, mutual) {
+                    (Some(grid), false) => {
                         for &i in &best.images {
                             if !images.contains(&i) {
                                 images.push(i);
@@ -399,7 +422,7 @@ impl Map {
                         }
                         found.correspondences(&bearings)
                     }
-                    None => mutual_correspondences(
+                    _ => mutual_correspondences(
                         points,
                         local,
                         &bearings,
@@ -410,20 +433,22 @@ impl Map {
                 };
                 timings.matching += t.elapsed();
                 if corr.len() < MIN_MATCHES {
+                    if mutual {
+                        continue;
+                    }
                     break;
                 }
                 let t = Instant::now();
-                let next = ransac::estimate_pose(
-                    &corr,
-                    focal,
-                    &RansacOptions {
-                        prior: Some(best.estimate.pose),
-                        ..opts
-                    },
-                );
+                // A mutual pass solves afresh: its pose must not lean on the one that chose
+                // its images.
+                let prior = (!mutual).then_some(best.estimate.pose);
+                let next = ransac::estimate_pose(&corr, focal, &RansacOptions { prior, ..opts });
                 timings.pose += t.elapsed();
                 match next {
                     Ok(e) if e.num_inliers > best.estimate.num_inliers => {
+                        if mutual {
+                            unbiased = served(&e.pose)?;
+                        }
                         best = Pass {
                             corr,
                             estimate: e,
@@ -431,6 +456,9 @@ impl Map {
                         };
                         evidence.passes += 1;
                     }
+                    // A mutual pass that finds less keeps the pose so far; the projection
+                    // passes still run from it.
+                    _ if mutual => {}
                     _ => break,
                 }
             }
@@ -440,7 +468,7 @@ impl Map {
             estimate,
             images,
         } = best;
-        let pose = points.pose_of(&estimate.pose)?;
+        let pose = served(&estimate.pose)?;
         evidence.matches = corr.len();
         evidence.images = images;
         evidence.inliers = estimate.num_inliers;
@@ -449,8 +477,8 @@ impl Map {
         evidence.iterations = estimate.iterations;
         evidence.pose = Some(pose);
         evidence.pass_change = (
-            pose.translation_error(&first_pose),
-            pose.rotation_error_deg(&first_pose),
+            pose.translation_error(&unbiased),
+            pose.rotation_error_deg(&unbiased),
         );
         let inliers: Vec<Correspondence> = corr
             .iter()
@@ -461,14 +489,11 @@ impl Map {
         let cov =
             covariance::perturbation_covariance(&estimate.pose, &inliers, focal).map(|(c, _)| {
                 let world = covariance::to_world(&estimate.pose, &points.camera_to_pose, &c);
-                let mut m = world * settings.covariance_scale;
-                let (fm, fr) = (
-                    settings.covariance_floor_m,
-                    settings.covariance_floor_deg.to_radians(),
-                );
-                for i in 0..6 {
-                    m[(i, i)] += if i < 3 { fm * fm } else { fr * fr };
-                }
+                let model = super::calibrate::CovarianceModel {
+                    scale: settings.covariance_scale,
+                    floor: settings.covariance_floor,
+                };
+                let m = model.apply(&pose, &world);
                 to_array(&m)
             });
         evidence.covariance = cov;
@@ -476,6 +501,22 @@ impl Map {
             let status = Status::Coarse(Coarse::TooFewInliers {
                 inliers: estimate.num_inliers,
                 need: settings.min_inliers,
+            });
+            return Ok(with(
+                status,
+                evidence,
+                coarse.pose,
+                coarse_covariance,
+                timings,
+            ));
+        }
+        let (m, deg) = evidence.pass_change;
+        if m > settings.max_pass_change_m || deg > settings.max_pass_change_deg {
+            let status = Status::Coarse(Coarse::PassesDisagree {
+                m,
+                deg,
+                max_m: settings.max_pass_change_m,
+                max_deg: settings.max_pass_change_deg,
             });
             return Ok(with(
                 status,

@@ -237,7 +237,13 @@ pub struct RefineSettings {
     /// Passes of the geometric stage: the first against the candidates above, each later one
     /// against the map images nearest the previous pass's pose, while the support grows.
     pub passes: usize,
-    /// Map images nearest the estimated pose matched in each later pass.
+    /// Of the later passes, the first this many match by mutual nearest neighbours against
+    /// the `mutual_views` map images nearest the pose so far and solve afresh (no prior); the
+    /// rest match the `pose_views` nearest by projection.
+    pub mutual_passes: usize,
+    /// Map images nearest the estimated pose matched in each mutual pass.
+    pub mutual_views: usize,
+    /// Map images nearest the estimated pose matched in each pass by projection.
     pub pose_views: usize,
     /// Those images' viewing directions are within this angle of the estimate's, degrees.
     pub max_view_angle_deg: f64,
@@ -248,30 +254,52 @@ pub struct RefineSettings {
     pub projection_min_similarity: f32,
     /// The REFINED answer's covariance: the normal equations' times this ...
     pub covariance_scale: f64,
-    /// ... plus this standard deviation on each position axis, metres ...
-    pub covariance_floor_m: f64,
-    /// ... and this on each rotation axis, degrees (errors of the map itself).
-    pub covariance_floor_deg: f64,
+    /// ... plus this covariance in the answer's own axes (its pose frame: position x, y, z,
+    /// then rotation about them; m^2, rad^2), rotated into the map's frame: the errors of the
+    /// map itself (depth, calibration, its poses), correlated across every inlier, which the
+    /// normal equations of independent pixel errors do not see. Fitted on validation.
+    pub covariance_floor: [[f64; 6]; 6],
+    /// REFINED only if the passes by projection moved the pose at most this far from the
+    /// last pose of mutual matches, metres ...
+    pub max_pass_change_m: f64,
+    /// ... and degrees.
+    pub max_pass_change_deg: f64,
 }
 
 impl Default for RefineSettings {
-    /// The settings chosen on the redkitchen validation block (docs/refine-study.md).
+    /// The settings chosen on the redkitchen validation block (docs/refine-study.md,
+    /// docs/refine-study/chosen.json): the top-1 image by global features, then one pass of
+    /// mutual matches against the two map images nearest that pose and one by projection
+    /// (4.0 px) over the three nearest the next; 6.0 px; REFINED from 150 inliers when the
+    /// projection pass moved the pose at most 1 cm / 0.3 deg; the covariance
+    /// model whose 95 % ellipsoids, fitted on one half of the block, held closest to 95 % of the
+    /// other half's errors.
     fn default() -> Self {
         Self {
             candidates: 1,
             pose_candidates: 0,
             min_similarity: -1.0,
-            threshold_px: 4.0,
-            min_inliers: 120,
+            threshold_px: 6.0,
+            min_inliers: 150,
             query_keypoints: 4096,
             passes: 3,
+            mutual_passes: 1,
+            mutual_views: 2,
             pose_views: 3,
             max_view_angle_deg: 60.0,
-            projection_px: 8.0,
+            projection_px: 4.0,
             projection_min_similarity: 0.7,
-            covariance_scale: 1.0,
-            covariance_floor_m: 0.0,
-            covariance_floor_deg: 0.0,
+            covariance_scale: 0.0,
+            covariance_floor: [
+                [0.003561935655677734, 0.0, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0009539450907169583, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0004749812517923996, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0004663766938139905, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0015560198565548644, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 6.454476500209953e-05],
+            ],
+            max_pass_change_m: 0.01,
+            max_pass_change_deg: 0.3,
         }
     }
 }

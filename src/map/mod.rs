@@ -17,6 +17,7 @@ use crate::model::layers::Adjacency;
 use crate::model::{GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConfig};
 use crate::pose::{Pose, PoseError};
 
+pub mod calibrate;
 pub mod localize;
 pub mod manifest;
 pub mod points;

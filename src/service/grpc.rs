@@ -474,6 +474,19 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
                 format!("the pose found has {inliers} inliers, {need} needed"),
             ),
             Coarse::NoPose(why) => (P::NoPose, why.clone()),
+            Coarse::PassesDisagree {
+                m,
+                deg,
+                max_m,
+                max_deg,
+            } => (
+                P::PassesDisagree,
+                format!(
+                    "matching by projection moved the pose {:.1} cm / {deg:.2} deg from the mutual matches' pose (at most {:.1} cm / {max_deg:.2} deg)",
+                    100.0 * m,
+                    100.0 * max_m
+                ),
+            ),
         },
     };
     let ids = map.map.frame_ids();
@@ -500,7 +513,9 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
             .as_ref()
             .map_or(0, |g| g.refine.min_inliers as u32),
         unverified_pose: match (&a.status, ev.and_then(|e| e.pose)) {
-            (S::Coarse(Coarse::TooFewInliers { .. }), Some(p)) => Some(pose(&p)),
+            (S::Coarse(Coarse::TooFewInliers { .. } | Coarse::PassesDisagree { .. }), Some(p)) => {
+                Some(pose(&p))
+            }
             _ => None,
         },
         passes: ev.map_or(0, |e| e.passes as u32),

@@ -1,0 +1,146 @@
+//! The geometric stage in passes on real frames (redkitchen fixture, calibrated depth): later
+//! passes only ever raise the support, a single pass is the first pass alone, every answer
+//! carries a usable covariance, and a first pass seeded with a far image still ends in an
+//! answer with its evidence.
+
+mod common;
+
+use posegnn::backbone::BackboneKind;
+use posegnn::dataset::features::extract_local;
+use posegnn::dataset::seven_scenes::SplitFiles;
+use posegnn::eval::{EvalQueries, evaluate};
+use posegnn::local::{DetectOptions, Extractor};
+use posegnn::map::{Query, QueryOptions, RefineSettings, TrainConfig};
+use posegnn::pose::Pose;
+use posegnn::train::{Family, GeometryOptions, MapOptions, build_map};
+
+/// A symmetric matrix whose Cholesky factor exists: positive definite.
+fn positive_definite(c: &posegnn::map::Covariance) -> bool {
+    let m = nalgebra::Matrix6::from_fn(|i, j| c[i][j]);
+    (0..6).all(|i| (0..6).all(|j| m[(i, j)] == m[(j, i)] && m[(i, j)].is_finite()))
+        && m.cholesky().is_some()
+}
+
+#[test]
+fn passes_raise_the_support_and_every_answer_has_a_covariance() {
+    let (Some(dataset), Some(weights), Some(xfeat)) = (
+        common::file("data/fixtures/redkitchen-40"),
+        common::file("weights/efficientnet_lite0.safetensors"),
+        common::file("weights/xfeat.safetensors"),
+    ) else {
+        return;
+    };
+    let built = build_map(&MapOptions {
+        family: Family::NodePose,
+        dataset: dataset.clone(),
+        split: SplitFiles::default(),
+        backbone: BackboneKind::EfficientNetLite0,
+        weights: weights.clone(),
+        k: 5,
+        exclude_adjacent: 0,
+        train: TrainConfig {
+            epochs: 60,
+            ensemble: 1,
+            ..TrainConfig::default()
+        },
+        validation_fraction: 0.0,
+        cache_dir: None,
+        batch_size: 8,
+        progress: false,
+        geometry: Some(GeometryOptions::new(xfeat.clone())),
+    })
+    .unwrap();
+    let map = built.map;
+    let split = posegnn::dataset::load(&dataset, &SplitFiles::default()).unwrap();
+    let net = posegnn::backbone::load(BackboneKind::EfficientNetLite0, &weights).unwrap();
+    let features =
+        posegnn::dataset::features::extract(net.as_ref(), &split.test, None, 8, false).unwrap();
+    let extractor = Extractor::load(&xfeat, DetectOptions::default()).unwrap();
+    let local = extract_local(&extractor, &split.test, 4, false).unwrap();
+    let truth: Vec<Pose> = split.test.iter().map(|f| f.pose).collect();
+    let settings = map.manifest.geometry.as_ref().unwrap().refine;
+    assert!(settings.passes > 1, "the map's default runs later passes");
+
+    let run = |s: RefineSettings| {
+        let q = EvalQueries {
+            local: Some(&local),
+            settings: Some(s),
+            ..EvalQueries::coarse(&features, None)
+        };
+        evaluate(&map, &q, &truth).unwrap()
+    };
+    let one = run(RefineSettings {
+        passes: 1,
+        min_inliers: 0,
+        ..settings
+    });
+    let many = run(RefineSettings {
+        min_inliers: 0,
+        ..settings
+    });
+    let coarse = map.coarse_covariance();
+    let mut grew = 0;
+    for (a, b) in one.answers.iter().zip(&many.answers) {
+        let (Some(e1), Some(en)) = (&a.evidence, &b.evidence) else {
+            continue;
+        };
+        // One pass is the first pass alone; the same first pass starts the longer run.
+        if e1.pose.is_some() {
+            assert_eq!(e1.passes, 1);
+            assert_eq!(e1.inliers, e1.first_inliers);
+        }
+        assert_eq!(en.first_inliers, e1.first_inliers);
+        assert!(en.passes <= settings.passes);
+        // A later pass is kept only when it raises the support.
+        assert!(en.inliers >= e1.inliers, "{} < {}", en.inliers, e1.inliers);
+        if en.passes > 1 {
+            grew += 1;
+            assert!(en.inliers > en.first_inliers);
+        }
+        if let Some(c) = &en.covariance {
+            assert!(positive_definite(c), "{c:?}");
+        }
+    }
+    assert!(
+        grew * 2 >= split.test.len(),
+        "{grew} of {} grew",
+        split.test.len()
+    );
+    for a in &many.answers {
+        assert!(positive_definite(&a.covariance), "{:?}", a.covariance);
+        if a.status.is_refined() {
+            // A verified pose is far more certain than the coarse one.
+            assert!(a.covariance[0][0] < coarse[0][0] / 10.0);
+        } else {
+            assert_eq!(a.covariance, coarse);
+        }
+    }
+
+    // A first pass seeded with the training image farthest from the query: the stage still
+    // answers, with its evidence, and never claims more than it found.
+    let dim = map.index().dim();
+    for (i, f) in split.test.iter().enumerate().take(3) {
+        let far = (0..map.len())
+            .max_by(|&a, &b| {
+                map.poses()[a]
+                    .translation_error(&f.pose)
+                    .total_cmp(&map.poses()[b].translation_error(&f.pose))
+            })
+            .unwrap();
+        let query = Query {
+            features: &features[i * dim..(i + 1) * dim],
+            cells: None,
+            local: Some(&local[i]),
+            camera: None,
+            options: QueryOptions::refined(),
+        };
+        let a = map.localize_seeded(&query, Some(&[far])).unwrap();
+        if let Some(ev) = &a.evidence {
+            assert!(!ev.images.is_empty());
+            assert!(ev.inliers <= ev.matches);
+        }
+        if a.status.is_refined() {
+            assert!(a.evidence.as_ref().unwrap().inliers >= settings.min_inliers);
+        }
+    }
+}
