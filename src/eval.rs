@@ -179,6 +179,7 @@ pub fn plot_with_uncertainty(
         RGBColor(214, 39, 40),
         RGBColor(31, 119, 180),
         RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
     ];
 
     let extent = |axis: usize| {

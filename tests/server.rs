@@ -1656,8 +1656,8 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
     // A coarse answer's covariance is the wide diagonal one of the coarse stage.
     assert_eq!(r.pose_covariance.len(), 36);
     let coarse_cov = map.coarse_covariance();
-    for i in 0..6 {
-        assert_eq!(r.pose_covariance[7 * i], coarse_cov[i][i]);
+    for (i, row) in coarse_cov.iter().enumerate() {
+        assert_eq!(r.pose_covariance[7 * i], row[i]);
     }
     assert!(
         r.pose_covariance[0].sqrt() >= 0.05,

@@ -591,8 +591,9 @@ pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
 }
 
 /// The call's deadline from its `grpc-timeout` header (`<digits><H|M|S|m|u|n>`), moved a tenth
-/// of the timeout (at most 10 ms) earlier: tonic's own timeout layer answers CANCELLED at the
-/// exact deadline, and the client should get DEADLINE_EXCEEDED from us first.
+/// of the timeout (at most 25 ms) earlier: tonic's own timeout layer answers CANCELLED at the
+/// exact deadline, and the client should get DEADLINE_EXCEEDED from us first (with 10 ms a
+/// loaded 2-core host answered late enough for the client's timer to win: tests/server.rs).
 pub fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
     let value = req.metadata().get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
@@ -606,7 +607,7 @@ pub fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    let margin = (d / 10).min(Duration::from_millis(10));
+    let margin = (d / 10).min(Duration::from_millis(25));
     Instant::now().checked_add(d - margin)
 }
 
@@ -714,7 +715,7 @@ mod tests {
             d.is_some_and(|d| {
                 d <= want
                     && want - d
-                        <= (want / 10).min(Duration::from_millis(10)) + Duration::from_millis(50)
+                        <= (want / 10).min(Duration::from_millis(25)) + Duration::from_millis(50)
             })
         };
         assert!(near(with("250m"), Duration::from_millis(250)));
