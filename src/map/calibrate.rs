@@ -139,25 +139,13 @@ pub fn fit_covariance(
     if samples.len() < 20 {
         return None;
     }
-    let n = samples.len() as f64;
-    let empirical: Matrix6<f64> = samples
-        .iter()
-        .map(|s| {
-            let e = local_error(&s.estimate, &s.truth);
-            e * e.transpose()
-        })
-        .sum::<Matrix6<f64>>()
-        / n;
-    let empirical = match shape {
-        Shape::Full => empirical,
-        Shape::Diagonal => Matrix6::from_diagonal(&empirical.diagonal()),
-    };
+    let empirical = second_moment(samples, shape, 1.0);
     let mut best: Option<(f64, CovarianceModel, f64, [f64; 6])> = None;
     for scale in [0.0, 1.0, 10.0, 100.0, 1000.0] {
         for k in [0.6, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.7, 2.0] {
             let model = CovarianceModel {
                 scale,
-                floor: std::array::from_fn(|i| std::array::from_fn(|j| k * empirical[(i, j)])),
+                floor: empirical.map(|row| row.map(|v| k * v)),
             };
             let (inside, z) = coverage(samples, &model);
             let loss = (inside - 0.95).abs() * 10.0

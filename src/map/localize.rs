@@ -334,18 +334,16 @@ impl Map {
             covariance,
             timings,
         };
+        // Not verified: the coarse pose and its covariance, with what was found.
+        let fallback = |status, evidence, timings| {
+            with(status, evidence, coarse.pose, coarse_covariance, timings)
+        };
         if corr.len() < MIN_MATCHES {
             let status = Status::Coarse(Coarse::TooFewMatches {
                 matches: corr.len(),
                 need: MIN_MATCHES,
             });
-            return Ok(with(
-                status,
-                evidence,
-                coarse.pose,
-                coarse_covariance,
-                timings,
-            ));
+            return Ok(fallback(status, evidence, timings));
         }
         let t = Instant::now();
         let opts = RansacOptions {
@@ -363,13 +361,7 @@ impl Map {
             Ok(e) => e,
             Err(e) => {
                 let status = Status::Coarse(Coarse::NoPose(e.to_string()));
-                return Ok(with(
-                    status,
-                    evidence,
-                    coarse.pose,
-                    coarse_covariance,
-                    timings,
-                ));
+                return Ok(fallback(status, evidence, timings));
             }
         };
         let first_pose = served(&estimate.pose)?;
@@ -502,13 +494,7 @@ impl Map {
                 inliers: estimate.num_inliers,
                 need: settings.min_inliers,
             });
-            return Ok(with(
-                status,
-                evidence,
-                coarse.pose,
-                coarse_covariance,
-                timings,
-            ));
+            return Ok(fallback(status, evidence, timings));
         }
         let (m, deg) = evidence.pass_change;
         if m > settings.max_pass_change_m || deg > settings.max_pass_change_deg {
@@ -518,23 +504,11 @@ impl Map {
                 max_m: settings.max_pass_change_m,
                 max_deg: settings.max_pass_change_deg,
             });
-            return Ok(with(
-                status,
-                evidence,
-                coarse.pose,
-                coarse_covariance,
-                timings,
-            ));
+            return Ok(fallback(status, evidence, timings));
         }
         let Some(cov) = cov else {
             let status = Status::Coarse(Coarse::NoPose("a singular covariance".into()));
-            return Ok(with(
-                status,
-                evidence,
-                coarse.pose,
-                coarse_covariance,
-                timings,
-            ));
+            return Ok(fallback(status, evidence, timings));
         };
         Ok(with(Status::Refined, evidence, pose, cov, timings))
     }
