@@ -291,10 +291,6 @@ impl Map {
             return Ok(coarse_answer(Status::Coarse(Coarse::NoKeypoints)));
         };
         let settings = query.options.settings.unwrap_or(spec.refine);
-        // A geometric pose as served: in the map's convention.
-        let served = |camera: &crate::geometry::Rigid| -> Result<Pose, MapError> {
-            Ok(points.pose_of(camera)?)
-        };
         let camera = query
             .camera
             .unwrap_or_else(|| points.camera.scaled(local.image_size.0, local.image_size.1));
@@ -364,7 +360,7 @@ impl Map {
                 return Ok(fallback(status, evidence, timings));
             }
         };
-        let first_pose = served(&estimate.pose)?;
+        let first_pose = points.pose_of(&estimate.pose)?;
         evidence.first_inliers = estimate.num_inliers;
         let mut best = Pass {
             corr,
@@ -372,8 +368,7 @@ impl Map {
             images,
         };
         evidence.passes = 1;
-        // Later passes: the map images nearest the pose so far, matched by projection.
-        // The pose of the last pass whose matches did not depend on a pose (mutual nearest
+        // Later passes against the map images nearest the pose so far. The pose of the last pass whose matches did not depend on a pose (mutual nearest
         // neighbours): passes by projection only look where that pose says, so how far they
         // move it is evidence of their own bias.
         let mut unbiased = first_pose;
@@ -384,7 +379,7 @@ impl Map {
             for pass in 1..settings.passes {
                 let mutual = pass <= settings.mutual_passes || grid.is_none();
                 let t = Instant::now();
-                let pose = served(&best.estimate.pose)?;
+                let pose = points.pose_of(&best.estimate.pose)?;
                 let k = if mutual {
                     settings.mutual_views
                 } else {
@@ -392,7 +387,7 @@ impl Map {
                 };
                 let mut images: Vec<usize> = self
                     .views()
-                    .nearest(&pose, axis, k, settings.max_view_angle_deg)
+                    .nearest(self.poses(), &pose, axis, k, settings.max_view_angle_deg)
                     .into_iter()
                     .map(|v| v.index)
                     .collect();
@@ -439,7 +434,7 @@ impl Map {
                 match next {
                     Ok(e) if e.num_inliers > best.estimate.num_inliers => {
                         if mutual {
-                            unbiased = served(&e.pose)?;
+                            unbiased = points.pose_of(&e.pose)?;
                         }
                         best = Pass {
                             corr,
@@ -460,7 +455,7 @@ impl Map {
             estimate,
             images,
         } = best;
-        let pose = served(&estimate.pose)?;
+        let pose = points.pose_of(&estimate.pose)?;
         evidence.matches = corr.len();
         evidence.images = images;
         evidence.inliers = estimate.num_inliers;
@@ -538,10 +533,13 @@ impl Map {
             let axis = self
                 .points()
                 .map_or(Vector3::z(), |p| p.camera_to_pose.r * Vector3::z());
-            for v in self
-                .views()
-                .nearest(&coarse.pose, axis, settings.pose_candidates, 180.0)
-            {
+            for v in self.views().nearest(
+                self.poses(),
+                &coarse.pose,
+                axis,
+                settings.pose_candidates,
+                180.0,
+            ) {
                 if !images.contains(&v.index) {
                     images.push(v.index);
                 }

@@ -66,11 +66,11 @@ fn build(points: &[[f64; 3]], run: &mut [u32], depth: usize) {
     build(points, &mut right[1..], depth + 1);
 }
 
-/// The training images' poses, searchable by pose.
+/// The training poses' positions in a tree, searchable by pose (the poses themselves stay
+/// with the map and are passed to each search).
 #[derive(Debug, Clone)]
 pub struct ViewIndex {
     tree: KdTree,
-    poses: Vec<Pose>,
 }
 
 /// One view found: its training index and its distance (metres + degrees / 100).
@@ -87,32 +87,32 @@ impl ViewIndex {
     pub fn new(poses: &[Pose]) -> Self {
         Self {
             tree: KdTree::new(poses.iter().map(|p| p.position).collect()),
-            poses: poses.to_vec(),
         }
     }
 
     /// Number of views.
     pub fn len(&self) -> usize {
-        self.poses.len()
+        self.tree.points.len()
     }
 
     /// True without views.
     pub fn is_empty(&self) -> bool {
-        self.poses.is_empty()
+        self.tree.points.is_empty()
     }
 
-    /// The `k` views nearest `pose` by [`pose_distance`] whose viewing directions (the pose
-    /// frame's `axis`, e.g. the camera's optical axis in that frame) are within `max_angle_deg`
-    /// of the pose's own: a view looking elsewhere shares little of the query's frustum.
-    /// Nearest first, ties by index.
+    /// Among `poses` (the ones indexed, in the same order), the `k` views nearest `pose` by
+    /// [`pose_distance`] whose viewing directions (the pose frame's `axis`, e.g. the camera's
+    /// optical axis in that frame) are within `max_angle_deg` of the pose's own: a view looking
+    /// elsewhere shares little of the query's frustum. Nearest first, ties by index.
     pub fn nearest(
         &self,
+        poses: &[Pose],
         pose: &Pose,
         axis: Vector3<f64>,
         k: usize,
         max_angle_deg: f64,
     ) -> Vec<View> {
-        if k == 0 || self.poses.is_empty() {
+        if k == 0 || self.is_empty() {
             return Vec::new();
         }
         let direction = |p: &Pose| {
@@ -129,12 +129,12 @@ impl ViewIndex {
             let mut views: Vec<View> = found
                 .iter()
                 .filter(|&&i| {
-                    let d = direction(&self.poses[i]);
+                    let d = direction(&poses[i]);
                     d.dot(&own) >= cos_max * d.norm() * own.norm()
                 })
                 .map(|&i| View {
                     index: i,
-                    distance: pose_distance(pose, &self.poses[i]),
+                    distance: pose_distance(pose, &poses[i]),
                 })
                 .collect();
             views.sort_by(|a, b| {
@@ -144,7 +144,7 @@ impl ViewIndex {
             });
             // Views beyond `radius` are at least that far by pose distance too.
             let settled = views.iter().filter(|v| v.distance <= radius).count();
-            if settled >= k || found.len() == self.poses.len() {
+            if settled >= k || found.len() == self.len() {
                 views.truncate(k);
                 return views;
             }
@@ -181,7 +181,7 @@ mod tests {
         let axis = Vector3::z();
         for (q, query) in poses.iter().take(50).enumerate() {
             for max_angle in [180.0, 60.0] {
-                let got = index.nearest(query, axis, 7, max_angle);
+                let got = index.nearest(&poses, query, axis, 7, max_angle);
                 let own = optical_axis(query);
                 let mut all: Vec<(f64, usize)> = poses
                     .iter()
