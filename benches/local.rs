@@ -1,12 +1,13 @@
 //! `cargo bench --bench local`: XFeat detect-and-compute on a real 640x480 frame (NMS, scores,
 //! top-k and descriptor sampling included), and the mutual match of two frames' 4096
-//! descriptors. Needs the shared folder (`POSEGNN_SHARED_DIR`, default `../shared`).
+//! descriptors (f32, and int8 against a map image's 1536 stored rows on each backend). Needs the shared folder (`POSEGNN_SHARED_DIR`, default `../shared`).
 
 use std::path::PathBuf;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use posegnn::image::{DecodeLimits, decode};
+use posegnn::local::matching::int8::{self, Backend, Int8Rows};
 use posegnn::local::{DetectOptions, Extractor, mutual_nearest};
 
 fn shared(relative: &str) -> Option<PathBuf> {
@@ -55,6 +56,23 @@ fn local(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(8));
     group.bench_function("4096x4096", |bench| {
         bench.iter(|| mutual_nearest(&fa.descriptors, &fb.descriptors, 64, None).expect("match"))
+    });
+    // The service's path: the query quantized once, a map image's stored int8 rows (1536 of
+    // them, as a default map keeps per image), on every backend this CPU runs.
+    let qa = Int8Rows::quantize(&fa.descriptors);
+    let qb = Int8Rows::quantize(&fb.descriptors[..1536 * 64]);
+    group.bench_function("f32 4096x1536", |bench| {
+        bench.iter(|| {
+            mutual_nearest(&fa.descriptors, &fb.descriptors[..1536 * 64], 64, None).expect("match")
+        })
+    });
+    for backend in Backend::supported() {
+        group.bench_function(format!("int8 {} 4096x1536", backend.name()), |bench| {
+            bench.iter(|| int8::mutual_nearest_with(backend, &qa, &qb, None))
+        });
+    }
+    group.bench_function("quantize 4096", |bench| {
+        bench.iter(|| Int8Rows::quantize(&fa.descriptors))
     });
     group.finish();
 }

@@ -363,6 +363,7 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "min_similarity" => s.min_similarity = v.parse()?,
             "query_keypoints" => s.query_keypoints = v.parse()?,
             "passes" => s.passes = v.parse()?,
+            "int8_matching" => s.int8_matching = v.parse()?,
             "pose_views" => s.pose_views = v.parse()?,
             "mutual_passes" => s.mutual_passes = v.parse()?,
             "mutual_views" => s.mutual_views = v.parse()?,

@@ -1,6 +1,6 @@
 //! The crate's modules depend on each other one way (ARCHITECTURE.md): this reads the sources
-//! and fails on any cycle, among the top-level modules and among the files of `src/kernels/`,
-//! naming the modules on it. Test modules are left out (they may call whatever they check).
+//! and fails on any cycle, among the top-level modules and among the files of each directory
+//! module (`src/kernels/`, `src/service/`, `src/map/` ...), naming the modules on it. Test modules are left out (they may call whatever they check).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -112,7 +112,8 @@ fn modules_depend_on_each_other_one_way() {
     let mut files = Vec::new();
     sources(&root, &mut files);
     let mut top: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    let mut kernels: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    // Per directory module, its files' references to each other.
+    let mut within: BTreeMap<String, BTreeMap<String, BTreeSet<String>>> = BTreeMap::new();
     for file in &files {
         let rel = file.strip_prefix(&root).expect("under src/");
         let parts: Vec<String> = rel
@@ -127,13 +128,14 @@ fn modules_depend_on_each_other_one_way() {
         let used = referenced(&text, "crate::");
         let entry = top.entry(module.clone()).or_default();
         entry.extend(used.iter().filter(|m| **m != module).cloned());
-        if module == "kernels" && parts.len() == 2 && parts[1] != "mod" {
-            let mut within = referenced(&text, "super::");
-            for m in referenced(&text, "crate::kernels::") {
-                within.insert(m);
-            }
-            within.remove(&parts[1]);
-            kernels.insert(parts[1].clone(), within);
+        if parts.len() == 2 && parts[1] != "mod" {
+            let mut deps = referenced(&text, "super::");
+            deps.extend(referenced(&text, &format!("crate::{module}::")));
+            deps.remove(&parts[1]);
+            within
+                .entry(module.clone())
+                .or_default()
+                .insert(parts[1].clone(), deps);
         }
     }
     assert!(top.len() > 10, "found only {:?}", top.keys());
@@ -143,16 +145,28 @@ fn modules_depend_on_each_other_one_way() {
             cycle.join(" -> ")
         );
     }
-    let kernel_files: BTreeSet<String> = kernels.keys().cloned().collect();
-    for deps in kernels.values_mut() {
-        deps.retain(|d| kernel_files.contains(d));
-    }
-    assert!(kernels.len() >= 8, "found only {:?}", kernels.keys());
-    if let Some(cycle) = find_cycle(&kernels) {
-        panic!(
-            "kernel files import each other in a circle: {}",
-            cycle.join(" -> ")
+    for module in ["kernels", "service", "map", "local", "geometry"] {
+        assert!(
+            within.contains_key(module),
+            "no files found under src/{module}/"
         );
+    }
+    assert!(
+        within["kernels"].len() >= 8,
+        "found only {:?}",
+        within["kernels"].keys()
+    );
+    for (module, files) in &mut within {
+        let names: BTreeSet<String> = files.keys().cloned().collect();
+        for deps in files.values_mut() {
+            deps.retain(|d| names.contains(d));
+        }
+        if let Some(cycle) = find_cycle(files) {
+            panic!(
+                "files of src/{module}/ import each other in a circle: {}",
+                cycle.join(" -> ")
+            );
+        }
     }
     // The shared compute depends on nothing else of the crate.
     let outside: Vec<&String> = top["kernels"].iter().filter(|m| *m != "kernels").collect();

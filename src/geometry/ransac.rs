@@ -79,6 +79,37 @@ fn score(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], t2: f64) -> (f6
     (s, n)
 }
 
+/// [`score`], abandoned as soon as the partial score reaches `bound` (the best so far): every
+/// term is non-negative, so such a hypothesis could only lose. The answer is the same as
+/// scoring every hypothesis in full; a wrong pose stops after about as many correspondences
+/// as the best one has outliers, instead of all of them.
+fn score_below(
+    pose: &Rigid,
+    corr: &[Correspondence],
+    focal: [f64; 2],
+    t2: f64,
+    bound: f64,
+) -> Option<(f64, usize)> {
+    let mut s = 0.0;
+    let mut n = 0;
+    // Checked once per chunk: the comparison per term would cost about what it saves.
+    for chunk in corr.chunks(32) {
+        for c in chunk {
+            let e = refine::squared_error(pose, c, focal);
+            if e < t2 {
+                s += e;
+                n += 1;
+            } else {
+                s += t2;
+            }
+        }
+        if s >= bound {
+            return None;
+        }
+    }
+    Some((s, n))
+}
+
 fn inliers_of(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], t2: f64) -> Vec<bool> {
     corr.iter()
         .map(|c| refine::squared_error(pose, c, focal) < t2)
@@ -170,8 +201,11 @@ pub fn estimate_pose(
             None => sample(&mut rng, corr),
         };
         for pose in hypotheses {
-            let (s, count) = score(&pose, corr, focal, t2);
-            if best.as_ref().is_some_and(|b| s >= b.1) || count < 4 {
+            let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
+            let Some((s, count)) = score_below(&pose, corr, focal, t2, bound) else {
+                continue;
+            };
+            if count < 4 {
                 continue;
             }
             // Local optimisation: the new best, refined on its inliers, scored again.

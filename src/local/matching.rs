@@ -5,6 +5,8 @@
 //! its own best per column; the columns' bests are merged at the end. PyTorch's `match` builds
 //! the full 4096 x 4096 matrix twice (both products) and reads it twice more for the maxima.
 
+pub mod int8;
+
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 

@@ -19,6 +19,7 @@ use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
 
 pub use keypoints::DetectOptions;
+pub use matching::int8::{Int8Rows, mutual_nearest_i8};
 pub use matching::{Match, mutual_nearest};
 pub use xfeat::{XFeat, XFeatOutput};
 
@@ -92,6 +93,15 @@ impl LocalFeatures {
     }
 }
 
+/// Where one extraction's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ExtractTimings {
+    /// The network (with the input's conversion and resize).
+    pub network: std::time::Duration,
+    /// Heatmap, suppression, top-k and descriptor sampling of every image.
+    pub detection: std::time::Duration,
+}
+
 /// XFeat and its detection settings: images in, [`LocalFeatures`] out.
 #[derive(Debug, Clone)]
 pub struct Extractor {
@@ -128,8 +138,16 @@ impl Extractor {
 
     /// Keypoints and descriptors of images of one size.
     pub fn extract(&self, images: &[RgbImage]) -> Result<Vec<LocalFeatures>, LocalError> {
+        Ok(self.extract_timed(images)?.0)
+    }
+
+    /// [`Extractor::extract`], with the time of the network and of the detection after it.
+    pub fn extract_timed(
+        &self,
+        images: &[RgbImage],
+    ) -> Result<(Vec<LocalFeatures>, ExtractTimings), LocalError> {
         let Some(first) = images.first() else {
-            return Ok(Vec::new());
+            return Ok((Vec::new(), ExtractTimings::default()));
         };
         let (width, height) = first.dimensions();
         if let Some(other) = images.iter().find(|i| i.dimensions() != (width, height)) {
@@ -147,13 +165,21 @@ impl Extractor {
             }
         }
         let x = Tensor::from_vec(data, (images.len(), 3, h, w), &Device::Cpu)?;
-        self.extract_tensor(&x)
+        self.extract_tensor_timed(&x)
     }
 
     /// Keypoints and descriptors of an (N, C, H, W) f32 batch in [0, 1] (C = 3 or 1) of any
     /// size of at least 32 x 32: sides that are not multiples of 32 are resized (bilinear) to
     /// the multiples below, as the original does, and the keypoints scaled back.
     pub fn extract_tensor(&self, x: &Tensor) -> Result<Vec<LocalFeatures>, LocalError> {
+        Ok(self.extract_tensor_timed(x)?.0)
+    }
+
+    fn extract_tensor_timed(
+        &self,
+        x: &Tensor,
+    ) -> Result<(Vec<LocalFeatures>, ExtractTimings), LocalError> {
+        let start = std::time::Instant::now();
         let (n, _, h, w) = x.dims4()?;
         let align = XFeat::ALIGN;
         if h < align || w < align {
@@ -170,14 +196,20 @@ impl Extractor {
             resize::bilinear(x, h32, w32)?
         };
         let out = self.net.forward(&x)?;
+        let network = start.elapsed();
         let scale = (w as f32 / w32 as f32, h as f32 / h32 as f32);
-        (0..n)
+        let features = (0..n)
             .map(|i| {
                 let mut f = detect(&out, i, (w32, h32), self.options, scale)?;
                 f.image_size = (w as u32, h as u32);
                 Ok(f)
             })
-            .collect()
+            .collect::<Result<_, LocalError>>()?;
+        let timings = ExtractTimings {
+            network,
+            detection: start.elapsed().saturating_sub(network),
+        };
+        Ok((features, timings))
     }
 }
 

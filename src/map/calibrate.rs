@@ -7,9 +7,12 @@
 
 use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 
-use super::localize::Covariance;
 use crate::geometry::covariance::{CHI2_6_95, mahalanobis2};
 use crate::pose::Pose;
+
+/// A 6x6 covariance of a camera-to-world pose in ROS's `PoseWithCovariance` order (x, y, z,
+/// rotation about the map's fixed X, Y, Z axes), m^2 and rad^2, row-major.
+pub type Covariance = [[f64; 6]; 6];
 
 fn rotation(p: &Pose) -> UnitQuaternion<f64> {
     let [w, x, y, z] = p.rotation;

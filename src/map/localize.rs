@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix6, Vector3};
 
+use super::calibrate::Covariance;
 use super::manifest::RefineSettings;
 use super::points::MapPoints;
 use super::projection::{KeypointGrid, ProjectionMatches, ProjectionOptions};
@@ -19,12 +20,8 @@ use super::{Localization, Map, MapError};
 use crate::geometry::ransac::{self, Estimate, RansacOptions};
 use crate::geometry::refine::RefineOptions;
 use crate::geometry::{Camera, Correspondence, covariance};
-use crate::local::{LocalFeatures, XFeat, mutual_nearest};
+use crate::local::{Int8Rows, LocalFeatures, XFeat, mutual_nearest, mutual_nearest_i8};
 use crate::pose::Pose;
-
-/// A 6x6 covariance of a camera-to-world pose in ROS's `PoseWithCovariance` order (x, y, z,
-/// rotation about the map's fixed X, Y, Z axes), m^2 and rad^2, row-major.
-pub type Covariance = [[f64; 6]; 6];
 
 /// What a query asks for beyond its features.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -306,8 +303,10 @@ impl Map {
             .map(|k| camera.bearing([k[0] as f64, k[1] as f64]))
             .collect();
         let mut scratch = Vec::new();
+        // Quantized once: every mutual pass matches these bytes against the map's int8 rows.
+        let query_descriptors = QueryDescriptors::new(local, &settings);
         let corr =
-            mutual_correspondences(points, local, &bearings, &images, &settings, &mut scratch)?;
+            mutual_correspondences(points, &query_descriptors, &bearings, &images, &settings)?;
         timings.matching = t.elapsed();
         let mut evidence = Evidence {
             matches: corr.len(),
@@ -411,11 +410,10 @@ impl Map {
                     }
                     _ => mutual_correspondences(
                         points,
-                        local,
+                        &query_descriptors,
                         &bearings,
                         &images,
                         &settings,
-                        &mut scratch,
                     )?,
                 };
                 timings.matching += t.elapsed();
@@ -549,32 +547,49 @@ impl Map {
     }
 }
 
+/// The query's descriptors in the form the mutual passes match: int8 (quantized once) or f32.
+enum QueryDescriptors<'a> {
+    Int8(Int8Rows),
+    F32(&'a [f32]),
+}
+
+impl<'a> QueryDescriptors<'a> {
+    fn new(local: &'a LocalFeatures, settings: &RefineSettings) -> Self {
+        if settings.int8_matching {
+            Self::Int8(Int8Rows::quantize(&local.descriptors))
+        } else {
+            Self::F32(&local.descriptors)
+        }
+    }
+}
+
 /// Mutual nearest-neighbour matches of the query against each of `images`, pooled as 2-D/3-D
 /// correspondences.
 fn mutual_correspondences(
     points: &MapPoints,
-    local: &LocalFeatures,
+    query: &QueryDescriptors,
     bearings: &[Vector3<f64>],
     images: &[usize],
     settings: &RefineSettings,
-    scratch: &mut Vec<f32>,
 ) -> Result<Vec<Correspondence>, MapError> {
     let min_similarity = (settings.min_similarity > -1.0).then_some(settings.min_similarity);
     let mut corr = Vec::new();
+    let mut scratch = Vec::new();
     for &c in images {
-        let img = points.image(c, scratch);
-        if img.points.is_empty() {
-            continue;
-        }
-        let matches = mutual_nearest(
-            &local.descriptors,
-            img.descriptors,
-            XFeat::DIM,
-            min_similarity,
-        )
-        .map_err(|e| MapError::Model(candle_core::Error::Msg(e.to_string())))?;
+        let (matches, world) = match query {
+            QueryDescriptors::Int8(q) => {
+                let (descriptors, world) = points.image_int8(c);
+                (mutual_nearest_i8(q, &descriptors, min_similarity), world)
+            }
+            QueryDescriptors::F32(q) => {
+                let img = points.image(c, &mut scratch);
+                let m = mutual_nearest(q, img.descriptors, XFeat::DIM, min_similarity)
+                    .map_err(|e| MapError::Model(candle_core::Error::Msg(e.to_string())))?;
+                (m, img.points)
+            }
+        };
         corr.extend(matches.iter().map(|m| {
-            let p = img.points[m.b as usize];
+            let p = world[m.b as usize];
             Correspondence {
                 bearing: bearings[m.a as usize],
                 point: Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),

@@ -264,6 +264,10 @@ pub struct RefineSettings {
     pub max_pass_change_m: f64,
     /// ... and degrees.
     pub max_pass_change_deg: f64,
+    /// Mutual matching on int8 descriptors (the query's quantized as the map stores them)
+    /// with integer dot products, the same on every CPU; false: f32 cosines of the map's rows
+    /// read back as f32 (the path before int8 matching, kept for comparison).
+    pub int8_matching: bool,
 }
 
 impl Default for RefineSettings {
@@ -300,6 +304,7 @@ impl Default for RefineSettings {
             ],
             max_pass_change_m: 0.01,
             max_pass_change_deg: 0.3,
+            int8_matching: true,
         }
     }
 }

@@ -25,7 +25,8 @@ pub mod projection;
 pub mod update;
 pub mod views;
 
-pub use localize::{Answer, Coarse, Covariance, Evidence, Query, QueryOptions, Status, Timings};
+pub use calibrate::Covariance;
+pub use localize::{Answer, Coarse, Evidence, Query, QueryOptions, Status, Timings};
 pub use manifest::{
     FORMAT_VERSION, GeometrySpec, GraphPoseSpec, HistoryEntry, MANIFEST_FILE, Manifest,
     OLDEST_FORMAT_VERSION, RefineSettings, TENSORS_FILE, TrainConfig, TrainingSummary,

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::depth::{Calibration, DepthImage, DepthModel};
 use crate::geometry::triangulate::{self, PointChecks, View};
 use crate::geometry::{Camera, Rigid};
-use crate::local::{LocalFeatures, XFeat, mutual_nearest};
+use crate::local::{Int8Rows, LocalFeatures, XFeat, mutual_nearest};
 use crate::pose::Pose;
 
 /// How descriptors are stored.
@@ -68,7 +68,7 @@ impl Descriptors {
             DescriptorPrecision::I8 => Self::I8(
                 values
                     .iter()
-                    .map(|&v| (v * 127.0).round().clamp(-127.0, 127.0) as i8)
+                    .map(|&v| crate::local::matching::int8::quantize(v))
                     .collect(),
             ),
         }
@@ -109,6 +109,19 @@ impl Descriptors {
         }
     }
 
+    /// Values `range` as int8 rows for the integer matching: the stored bytes themselves, or
+    /// f32 / f16 rows quantized as an int8 map stores them.
+    fn int8(&self, range: std::ops::Range<usize>) -> Int8Rows {
+        match self {
+            Self::I8(v) => Int8Rows::from_i8(v[range].to_vec()),
+            _ => {
+                let mut f = Vec::new();
+                self.read(range, &mut f);
+                Int8Rows::quantize(&f)
+            }
+        }
+    }
+
     /// The rows whose entries `rows` lists, in that order.
     fn select(&self, rows: &[std::ops::Range<usize>]) -> Self {
         fn pick<T: Copy>(v: &[T], rows: &[std::ops::Range<usize>]) -> Vec<T> {
@@ -131,7 +144,7 @@ impl Descriptors {
             Self::I8(v) => v.extend(
                 values
                     .iter()
-                    .map(|&x| (x * 127.0).round().clamp(-127.0, 127.0) as i8),
+                    .map(|&x| crate::local::matching::int8::quantize(x)),
             ),
         }
     }
@@ -271,6 +284,16 @@ impl MapPoints {
             points: &self.points[a..b],
             descriptors: scratch,
         }
+    }
+
+    /// Image `i`'s descriptors as int8 rows (see [`crate::local::mutual_nearest_i8`]) and its
+    /// world points, in the same order.
+    pub fn image_int8(&self, i: usize) -> (Int8Rows, &[[f32; 3]]) {
+        let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);
+        (
+            self.descriptors.int8(a * XFeat::DIM..b * XFeat::DIM),
+            &self.points[a..b],
+        )
     }
 
     /// Sizes and counts.

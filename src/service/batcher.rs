@@ -4,7 +4,7 @@
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::TrySendError;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
@@ -13,29 +13,9 @@ use tokio::sync::oneshot;
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
+use super::queue::{self, Answer, BatchConfig, Inbox, Next as Taken, Outbox, panic_message};
 use super::refiner::{RefineJob, Refiner};
 use crate::backbone::Backbone;
-
-/// How batches form.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct BatchConfig {
-    /// Most images per backbone pass.
-    pub max_batch: usize,
-    /// Longest a first request waits for company before its batch starts.
-    pub max_wait: Duration,
-    /// Jobs the queue holds.
-    pub capacity: usize,
-}
-
-impl Default for BatchConfig {
-    fn default() -> Self {
-        Self {
-            max_batch: 8,
-            max_wait: Duration::from_micros(1000),
-            capacity: 64,
-        }
-    }
-}
 
 /// One preprocessed image waiting for its pose.
 pub struct Job {
@@ -60,27 +40,17 @@ pub struct Job {
     pub reply: oneshot::Sender<Result<Answer, ServeError>>,
 }
 
-/// A computed pose with the time each stage took.
-#[derive(Debug, Clone)]
-pub struct Answer {
-    /// The map's answer: pose, status, coarse pose and neighbours, evidence, its own stages'
-    /// times.
-    pub answer: crate::map::Answer,
-    /// Waiting in the queue.
-    pub queue: Duration,
-    /// The backbone pass of the whole batch.
-    pub extract: Duration,
-    /// Images in the backbone pass.
-    pub batch_size: usize,
-    /// The XFeat pass of the batch the request rode in (zero when not refined).
-    pub keypoints: Duration,
-    /// Waiting in the keypoint queue.
-    pub refine_queue: Duration,
+/// A map update's image through the served backbone, at a lower priority than requests.
+pub struct FeatureJob {
+    /// The backbone input, planar CHW f32.
+    pub input: Vec<f32>,
+    /// The pooled features, or why not.
+    pub reply: std::sync::mpsc::SyncSender<Result<Vec<f32>, ServeError>>,
 }
 
 /// The sending side of one backbone's queue.
 pub struct Batcher {
-    tx: SyncSender<Job>,
+    tx: Outbox<Job, FeatureJob>,
     metrics: Arc<Metrics>,
     capacity: usize,
 }
@@ -94,7 +64,7 @@ impl Batcher {
         config: BatchConfig,
         metrics: Arc<Metrics>,
     ) -> std::io::Result<Self> {
-        let (tx, rx) = std::sync::mpsc::sync_channel(config.capacity.max(1));
+        let (tx, rx) = queue::queue(config.capacity);
         let worker_metrics = metrics.clone();
         std::thread::Builder::new()
             .name(format!("model-{name}"))
@@ -109,7 +79,7 @@ impl Batcher {
     /// Enqueues a job, or refuses it at once when the queue is full.
     pub fn submit(&self, job: Job) -> Result<(), ServeError> {
         self.metrics.queue_depth().inc();
-        match self.tx.try_send(job) {
+        match self.tx.submit(job) {
             Ok(()) => Ok(()),
             Err(e) => {
                 self.metrics.queue_depth().dec();
@@ -122,42 +92,40 @@ impl Batcher {
             }
         }
     }
-}
 
-/// A batch: `first` and whatever joins it within `max_wait`, up to `max_batch` jobs (what is
-/// already queued joins without waiting). Both model threads batch this way.
-pub(super) fn gather<T>(rx: &Receiver<T>, first: T, config: BatchConfig) -> Vec<T> {
-    let mut jobs = vec![first];
-    let until = Instant::now() + config.max_wait;
-    while jobs.len() < config.max_batch.max(1) {
-        if let Ok(j) = rx.try_recv() {
-            jobs.push(j);
-            continue;
-        }
-        let now = Instant::now();
-        if now >= until {
-            break;
-        }
-        match rx.recv_timeout(until - now) {
-            Ok(j) => jobs.push(j),
-            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
-        }
+    /// The pooled features of one preprocessed image (a map update's), computed by this
+    /// backbone's thread when no request is queued; blocks the calling (blocking-pool)
+    /// thread until then. Refused with RESOURCE_EXHAUSTED when the side slots are taken.
+    pub fn features(&self, input: Vec<f32>) -> Result<Vec<f32>, ServeError> {
+        let (reply, rx) = std::sync::mpsc::sync_channel(1);
+        self.tx.submit_side(FeatureJob { input, reply })?;
+        queue::wait_side(rx, "backbone")
     }
-    jobs
 }
 
-/// What a caught panic says.
-pub(super) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
-    panic
-        .downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| panic.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic".into())
-}
-
-fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics: &Metrics) {
-    while let Ok(first) = rx.recv() {
-        let jobs = gather(&rx, first, config);
+fn run(
+    mut rx: Inbox<Job, FeatureJob>,
+    backbone: &dyn Backbone,
+    config: BatchConfig,
+    metrics: &Metrics,
+) {
+    while let Some(next) = rx.next(config) {
+        let jobs = match next {
+            Taken::Batch(jobs) => jobs,
+            Taken::Side(side) => {
+                let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                    side_features(backbone, &side.input)
+                }))
+                .unwrap_or_else(|panic| {
+                    Err(ServeError::Internal(format!(
+                        "model panic: {}",
+                        panic_message(panic.as_ref())
+                    )))
+                });
+                let _ = side.reply.send(outcome);
+                continue;
+            }
+        };
         metrics.queue_depth().dec_by(jobs.len() as i64);
         let now = Instant::now();
         let live: Vec<Job> = jobs
@@ -207,6 +175,26 @@ fn run(rx: Receiver<Job>, backbone: &dyn Backbone, config: BatchConfig, metrics:
             }
         }
     }
+}
+
+/// One image's pooled features, batch of one.
+fn side_features(backbone: &dyn Backbone, input: &[f32]) -> Result<Vec<f32>, ServeError> {
+    let pre = backbone.preprocess();
+    let (h, w) = (pre.height as usize, pre.width as usize);
+    let internal = |e: &dyn std::fmt::Display| ServeError::Internal(e.to_string());
+    if input.len() != 3 * h * w {
+        return Err(ServeError::Internal(format!(
+            "input of {} values for a {h}x{w} backbone",
+            input.len()
+        )));
+    }
+    let x = Tensor::from_slice(input, (1, 3, h, w), &Device::Cpu).map_err(|e| internal(&e))?;
+    backbone
+        .forward(&x)
+        .map_err(|e| internal(&e))
+        .and_then(|f| {
+            (f.pooled.flatten_all().and_then(|p| p.to_vec1::<f32>())).map_err(|e| internal(&e))
+        })
 }
 
 /// What becomes of a job after the backbone pass.
@@ -358,7 +346,7 @@ fn coarse(
         queue,
         extract,
         batch_size,
-        keypoints: Duration::ZERO,
+        keypoints: crate::local::ExtractTimings::default(),
         refine_queue: Duration::ZERO,
     })
 }

@@ -19,6 +19,9 @@ pub enum ServeError {
     /// Every slot of the request queue is taken.
     #[error("the request queue is full ({0} requests in flight); retry with backoff")]
     Overloaded(usize),
+    /// Lower-priority work (a map update's images) found the model queues busy.
+    #[error("busy: {0}")]
+    Busy(String),
     /// The server is loading its maps or shutting down.
     #[error("{0}")]
     Unavailable(String),
@@ -51,7 +54,7 @@ impl ServeError {
         match self {
             Self::InvalidArgument(_) => Code::InvalidArgument,
             Self::NotFound(_) => Code::NotFound,
-            Self::Overloaded(_) => Code::ResourceExhausted,
+            Self::Overloaded(_) | Self::Busy(_) => Code::ResourceExhausted,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::PermissionDenied(_) => Code::PermissionDenied,
@@ -121,6 +124,7 @@ mod tests {
                 Code::Unauthenticated,
             ),
             (ServeError::Overloaded(3), Code::ResourceExhausted),
+            (ServeError::Busy("x".into()), Code::ResourceExhausted),
             (
                 ServeError::PermissionDenied("x".into()),
                 Code::PermissionDenied,

@@ -14,11 +14,12 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use super::batcher::{Answer, Batcher, Job};
+use super::batcher::{Batcher, Job};
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
 use super::proto;
+use super::queue::Answer;
 use super::refiner::Refiner;
 use crate::image::DecodeLimits;
 use crate::pose::Pose;
@@ -436,7 +437,9 @@ fn response(
             search_us: micros(answer.answer.timings.search),
             graph_us: micros(answer.answer.timings.graph),
             total_us: micros(total),
-            keypoints_us: micros(answer.keypoints),
+            keypoints_us: micros(answer.keypoints.network + answer.keypoints.detection),
+            xfeat_us: micros(answer.keypoints.network),
+            detection_us: micros(answer.keypoints.detection),
             matching_us: micros(answer.answer.timings.matching),
             pose_us: micros(answer.answer.timings.pose),
             refine_queue_us: micros(answer.refine_queue),

@@ -2,12 +2,14 @@
 //! health check, a batching queue per backbone on model threads, the `Relocalizer` RPCs, health,
 //! reflection, Prometheus metrics and a graceful, bounded shutdown.
 
+pub mod admin;
 pub mod auth;
 pub mod batcher;
 pub mod error;
 pub mod grpc;
 pub mod maps;
 pub mod metrics;
+pub mod queue;
 pub mod refiner;
 pub mod reload;
 pub mod tls;
@@ -23,11 +25,11 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
-pub use batcher::BatchConfig;
 pub use error::ServeError;
 pub use grpc::{Limits, Relocalizer};
 pub use maps::LoadOptions;
 pub use metrics::Metrics;
+pub use queue::BatchConfig;
 
 /// Generated protocol types, client and server.
 #[allow(missing_docs, clippy::all, clippy::pedantic)]
@@ -144,7 +146,7 @@ pub async fn serve(
     });
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let auth = auth::BearerAuth::new(config.auth_token.as_deref());
-    let admin = reload::Admin::new(reloader, config.auth_token.is_some());
+    let admin = admin::Admin::new(reloader, config.auth_token.is_some());
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = tls {
         builder = builder.tls_config(tls)?;

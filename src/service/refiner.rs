@@ -6,18 +6,18 @@
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::TrySendError;
 use std::time::{Duration, Instant};
 
 use image::RgbImage;
 use tokio::sync::oneshot;
 
-use super::batcher::{Answer, BatchConfig};
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
+use super::queue::{self, Answer, BatchConfig, Inbox, Next, Outbox, panic_message};
 use crate::geometry::Camera;
-use crate::local::{DetectOptions, Extractor};
+use crate::local::{DetectOptions, Extractor, LocalFeatures};
 use crate::map::{Query, QueryOptions};
 
 /// One query waiting for its keypoints and verified pose.
@@ -44,9 +44,19 @@ pub struct RefineJob {
     pub reply: oneshot::Sender<Result<Answer, ServeError>>,
 }
 
+/// A map update's image through the served XFeat, at a lower priority than requests.
+pub struct KeypointJob {
+    /// The image.
+    pub image: RgbImage,
+    /// Keypoints to keep (the map's per image).
+    pub top_k: usize,
+    /// Its keypoints, or why not.
+    pub reply: std::sync::mpsc::SyncSender<Result<LocalFeatures, ServeError>>,
+}
+
 /// The sending side of one XFeat instance's queue.
 pub struct Refiner {
-    tx: SyncSender<RefineJob>,
+    tx: Outbox<RefineJob, KeypointJob>,
     capacity: usize,
 }
 
@@ -58,7 +68,7 @@ impl Refiner {
         config: BatchConfig,
         metrics: Arc<Metrics>,
     ) -> std::io::Result<Self> {
-        let (tx, rx) = std::sync::mpsc::sync_channel(config.capacity.max(1));
+        let (tx, rx) = queue::queue(config.capacity);
         std::thread::Builder::new()
             .name(format!("keypoints-{name}"))
             .spawn(move || run(rx, extractor, config, &metrics))?;
@@ -70,7 +80,7 @@ impl Refiner {
 
     /// Enqueues a job, or gives it back at once when the queue is full (the caller answers it).
     pub fn submit(&self, job: RefineJob) -> Result<(), Box<(ServeError, RefineJob)>> {
-        self.tx.try_send(job).map_err(|e| {
+        self.tx.submit(job).map_err(|e| {
             Box::new(match e {
                 TrySendError::Full(j) => (ServeError::Overloaded(self.capacity), j),
                 TrySendError::Disconnected(j) => (
@@ -80,11 +90,51 @@ impl Refiner {
             })
         })
     }
+
+    /// One image's keypoints (a map update's), computed by this XFeat thread when no request
+    /// is queued; blocks the calling (blocking-pool) thread until then. Refused with
+    /// RESOURCE_EXHAUSTED when the side slots are taken.
+    pub fn keypoints(&self, image: RgbImage, top_k: usize) -> Result<LocalFeatures, ServeError> {
+        let (reply, rx) = std::sync::mpsc::sync_channel(1);
+        self.tx.submit_side(KeypointJob {
+            image,
+            top_k,
+            reply,
+        })?;
+        queue::wait_side(rx, "keypoint")
+    }
 }
 
-fn run(rx: Receiver<RefineJob>, mut extractor: Extractor, config: BatchConfig, metrics: &Metrics) {
-    while let Ok(first) = rx.recv() {
-        let jobs = super::batcher::gather(&rx, first, config);
+fn run(
+    mut rx: Inbox<RefineJob, KeypointJob>,
+    mut extractor: Extractor,
+    config: BatchConfig,
+    metrics: &Metrics,
+) {
+    while let Some(next) = rx.next(config) {
+        let jobs = match next {
+            Next::Batch(jobs) => jobs,
+            Next::Side(side) => {
+                extractor.options.top_k = side.top_k;
+                let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                    extractor
+                        .extract(std::slice::from_ref(&side.image))
+                        .map_err(|e| ServeError::InvalidArgument(e.to_string()))
+                        .and_then(|mut f| {
+                            f.pop()
+                                .ok_or_else(|| ServeError::Internal("no keypoints".into()))
+                        })
+                }))
+                .unwrap_or_else(|panic| {
+                    Err(ServeError::Internal(format!(
+                        "keypoint panic: {}",
+                        panic_message(panic.as_ref())
+                    )))
+                });
+                let _ = side.reply.send(outcome);
+                continue;
+            }
+        };
         let now = Instant::now();
         let mut live: Vec<RefineJob> = Vec::with_capacity(jobs.len());
         for j in jobs {
@@ -120,7 +170,7 @@ fn run(rx: Receiver<RefineJob>, mut extractor: Extractor, config: BatchConfig, m
                     }
                 }
                 Err(panic) => {
-                    let what = super::batcher::panic_message(panic.as_ref());
+                    let what = panic_message(panic.as_ref());
                     tracing::error!("keypoint thread caught a panic: {what}");
                     for job in group {
                         let _ = job
@@ -153,11 +203,12 @@ fn refine(
     let start = Instant::now();
     extractor.options.top_k = top_k;
     let images: Vec<RgbImage> = jobs.iter().map(|j| j.image.clone()).collect();
-    let local = extractor
-        .extract(&images)
+    let (local, split) = extractor
+        .extract_timed(&images)
         .map_err(|e| ServeError::Internal(format!("keypoints: {e}")))?;
-    let keypoints = start.elapsed();
-    metrics.stage("keypoints", keypoints);
+    metrics.stage("keypoints", start.elapsed());
+    metrics.stage("xfeat", split.network);
+    metrics.stage("detection", split.detection);
     Ok(jobs
         .iter()
         .zip(&local)
@@ -185,7 +236,7 @@ fn refine(
                 queue,
                 extract,
                 batch_size,
-                keypoints,
+                keypoints: split,
                 refine_queue,
             })
         })

@@ -1,20 +1,18 @@
 //! Loading the maps into the running service, at start and again on demand: the `Admin`
-//! service's `ReloadMaps` RPC and SIGHUP both land in [`Reloader::reload`], which builds a new
-//! set of maps beside the old and swaps it in whole.
+//! service's `ReloadMaps` RPC (`service::admin`) and SIGHUP both land in [`Reloader::reload`],
+//! which builds a new set of maps beside the old and swaps it in whole.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use tonic::{Request, Response, Status};
-
-use super::batcher::{BatchConfig, Batcher};
+use super::batcher::Batcher;
 use super::error::ServeError;
 use super::grpc::{Ready, Relocalizer};
 use super::maps::{self, LoadError, LoadOptions, Loaded, Outcome, Previous};
 use super::metrics::Metrics;
-use super::proto;
+use super::queue::BatchConfig;
 use super::refiner::Refiner;
 
 /// Loads the maps into a [`Relocalizer`]; reloads run one at a time.
@@ -151,105 +149,4 @@ fn assemble(
         batchers,
         refiners,
     })
-}
-
-/// The `posegnn.v1.Admin` service.
-#[derive(Clone)]
-pub struct Admin {
-    reloader: Arc<Reloader>,
-    enabled: bool,
-}
-
-impl Admin {
-    /// The admin service; `enabled` only when the server has an auth token.
-    pub fn new(reloader: Arc<Reloader>, enabled: bool) -> Self {
-        Self { reloader, enabled }
-    }
-}
-
-fn outcome_message(id: String, outcome: Outcome, ready: Option<&Ready>) -> proto::MapReload {
-    use proto::map_reload::Outcome as P;
-    let map_version = ready
-        .and_then(|r| r.maps.get(&id))
-        .map(|m| m.map.version().to_string())
-        .unwrap_or_default();
-    let (outcome, message, kept_previous) = match outcome {
-        Outcome::Loaded => (P::Loaded, String::new(), false),
-        Outcome::Updated => (P::Updated, String::new(), false),
-        Outcome::Unchanged => (P::Unchanged, String::new(), false),
-        Outcome::Removed => (P::Removed, String::new(), false),
-        Outcome::Failed {
-            reason,
-            kept_previous,
-        } => (P::Failed, reason, kept_previous),
-    };
-    proto::MapReload {
-        map_id: id,
-        outcome: outcome as i32,
-        message,
-        map_version,
-        kept_previous,
-    }
-}
-
-impl Admin {
-    fn allowed(&self) -> Result<(), ServeError> {
-        if self.enabled {
-            Ok(())
-        } else {
-            Err(ServeError::PermissionDenied(
-                "admin calls are off: start the server with an auth token (--auth-token-file or POSEGNN_AUTH_TOKEN) to enable them".into(),
-            ))
-        }
-    }
-}
-
-/// Who a map's history says made a change through the service: the holder of the admin
-/// token (the server knows one token, so it has one name).
-const ADMIN: &str = "admin-token";
-
-#[tonic::async_trait]
-impl proto::admin_server::Admin for Admin {
-    async fn add_images(
-        &self,
-        request: Request<tonic::Streaming<proto::AddImageRequest>>,
-    ) -> Result<Response<proto::UpdateMapResponse>, Status> {
-        self.allowed()?;
-        let limits = *self.reloader.service.limits();
-        let (map_id, items) = super::update::collect(request.into_inner(), &limits).await?;
-        Ok(Response::new(
-            self.reloader
-                .add_images(map_id, items, ADMIN.into())
-                .await?,
-        ))
-    }
-
-    async fn remove_images(
-        &self,
-        request: Request<proto::RemoveImagesRequest>,
-    ) -> Result<Response<proto::UpdateMapResponse>, Status> {
-        self.allowed()?;
-        Ok(Response::new(
-            self.reloader
-                .remove_images(request.into_inner(), ADMIN.into())
-                .await?,
-        ))
-    }
-
-    async fn reload_maps(
-        &self,
-        _request: Request<proto::ReloadMapsRequest>,
-    ) -> Result<Response<proto::ReloadMapsResponse>, Status> {
-        self.allowed()?;
-        let started = Instant::now();
-        let outcomes = self.reloader.reload().await?;
-        let ready = self.reloader.service.ready().ok();
-        Ok(Response::new(proto::ReloadMapsResponse {
-            maps: outcomes
-                .into_iter()
-                .map(|(id, o)| outcome_message(id, o, ready.as_deref()))
-                .collect(),
-            seconds: started.elapsed().as_secs_f64(),
-        }))
-    }
 }

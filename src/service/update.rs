@@ -1,19 +1,24 @@
 //! `Admin/AddImages` and `Admin/RemoveImages`: a map grown (or shrunk) while it is served. The
 //! call's images are checked whole first (all or nothing), then one blocking task loads the
-//! map from disk, computes the images' features and keypoints with networks of the map's own
-//! weights, runs `Map::add_images`, and writes the new version into the maps directory (its
+//! map from disk, computes the images' features and keypoints with the serving threads'
+//! networks (through their queues, after any queued request; RESOURCE_EXHAUSTED when those are
+//! full; the map's own weights loaded instead only where the map on disk names other weights
+//! than the served one), runs `Map::add_images`, and writes the new version into the maps directory (its
 //! manifest's rename is the commit); the reload that follows swaps it in like any other
 //! changed map, so requests in flight finish on the version they started with.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
+use super::batcher::Batcher;
 use super::error::ServeError;
 use super::grpc::{Limits, camera_of, model_input};
 use super::maps::{self, LoadOptions, Outcome};
 use super::proto;
+use super::refiner::Refiner;
 use super::reload::Reloader;
 use crate::image::DecodeLimits;
 use crate::map::{Map, NewImage, UpdateReport};
@@ -109,48 +114,56 @@ fn check(m: proto::AddImageRequest) -> Result<Checked, ServeError> {
     })
 }
 
+/// The serving threads' networks of the map being updated: the backbone queue and, for a map
+/// with geometry, the keypoint stage, with the weights' SHA-256 they were loaded for.
+pub struct Served {
+    batcher: Arc<Batcher>,
+    refiner: Option<Arc<Refiner>>,
+    weights_sha256: String,
+    xfeat_sha256: Option<String>,
+}
+
+/// Networks an update computes with.
+enum Networks {
+    /// The serving threads' (through their queues, after the requests).
+    Served(Served),
+    /// Its own, loaded for this update.
+    Own(
+        Box<dyn crate::backbone::Backbone>,
+        Option<Box<crate::local::Extractor>>,
+    ),
+}
+
+impl Networks {
+    /// The served ones when they were loaded with the weights `map` names (the map on disk may
+    /// have been replaced since it was loaded), else the map's own loaded from `load`.
+    fn for_map(map: &Map, served: Option<Served>, load: &LoadOptions) -> Result<Self, ServeError> {
+        let m = &map.manifest;
+        if let Some(s) = served {
+            let xfeat = m.geometry.as_ref().map(|g| g.xfeat_sha256.clone());
+            let keypoints_ok = xfeat.is_none() || (s.refiner.is_some() && s.xfeat_sha256 == xfeat);
+            if s.weights_sha256 == m.weights_sha256 && keypoints_ok {
+                return Ok(Self::Served(s));
+            }
+        }
+        let (net, extractor) = load_networks(map, load)?;
+        Ok(Self::Own(net, extractor.map(Box::new)))
+    }
+}
+
 /// The images through the map's networks: features, keypoints, depth, each error naming its
 /// frame.
 fn prepare(
     map: &Map,
     items: Vec<Checked>,
-    load: &LoadOptions,
+    networks: &Networks,
     limits: DecodeLimits,
 ) -> Result<Vec<NewImage>, ServeError> {
     let m = &map.manifest;
     let internal = |e: &dyn std::fmt::Display| ServeError::Internal(e.to_string());
-    let weights = maps::weights_for(load, m.backbone.into(), &m.weights_sha256)
-        .map_err(|e| internal(&e))?
-        .ok_or_else(|| {
-            ServeError::FailedPrecondition(format!(
-                "no {} weights with SHA-256 {} for this map",
-                m.backbone.name(),
-                m.weights_sha256
-            ))
-        })?;
-    let net = crate::backbone::load(m.backbone, &weights).map_err(|e| internal(&e))?;
-    let pre = net.preprocess();
-    let extractor = match &m.geometry {
-        None => None,
-        Some(g) => {
-            let file = maps::weights_for(load, crate::weights::Network::XFeat, &g.xfeat_sha256)
-                .map_err(|e| internal(&e))?
-                .ok_or_else(|| {
-                    ServeError::FailedPrecondition(format!(
-                        "no XFeat weights with SHA-256 {} for this map",
-                        g.xfeat_sha256
-                    ))
-                })?;
-            let options = crate::local::DetectOptions {
-                top_k: g.keypoints_per_image,
-                ..Default::default()
-            };
-            Some((
-                crate::local::Extractor::load(&file, options).map_err(|e| internal(&e))?,
-                g.camera,
-            ))
-        }
-    };
+    let pre = m.backbone.preprocess();
+    let keypoints_per_image = m.geometry.as_ref().map(|g| g.keypoints_per_image);
+    let map_camera = m.geometry.as_ref().map(|g| g.camera);
     let mut out = Vec::with_capacity(items.len());
     for item in items {
         let bad = |why: String| ServeError::InvalidArgument(format!("{}: {why}", item.id));
@@ -158,21 +171,28 @@ fn prepare(
             proto::localize_request::Image::Encoded(item.image),
             limits,
             pre,
-            extractor.is_some(),
+            map_camera.is_some(),
         )
         .map_err(|e| bad(e.to_string()))?;
-        let x = Tensor::from_vec(
-            input,
-            (1, 3, pre.height as usize, pre.width as usize),
-            &Device::Cpu,
-        )
-        .map_err(|e| internal(&e))?;
-        let features = net
-            .forward(&x)
-            .and_then(|f| Ok(f.pooled.flatten_all()?.to_vec1::<f32>()?))
-            .map_err(|e| internal(&e))?;
+        let features = match networks {
+            Networks::Served(s) => s.batcher.features(input)?,
+            Networks::Own(net, _) => {
+                let x = Tensor::from_vec(
+                    input,
+                    (1, 3, pre.height as usize, pre.width as usize),
+                    &Device::Cpu,
+                )
+                .map_err(|e| internal(&e))?;
+                net.forward(&x)
+                    .map_err(|e| internal(&e))?
+                    .pooled
+                    .flatten_all()
+                    .and_then(|p| p.to_vec1::<f32>())
+                    .map_err(|e| internal(&e))?
+            }
+        };
         let (mut local, mut depth) = (None, None);
-        if let (Some((extractor, map_camera)), Some(rgb)) = (&extractor, rgb) {
+        if let (Some(map_camera), Some(top_k), Some(rgb)) = (map_camera, keypoints_per_image, rgb) {
             let expected = map_camera.scaled(size.0, size.1);
             if let Some(c) = &item.camera {
                 let given = camera_of(c, size).map_err(|e| bad(e.to_string()))?;
@@ -195,10 +215,20 @@ fn prepare(
                     size.0, size.1, map_camera.width, map_camera.height
                 )));
             }
-            let mut f = extractor
-                .extract(std::slice::from_ref(&rgb))
-                .map_err(|e| bad(e.to_string()))?;
-            local = f.pop();
+            local = Some(match networks {
+                Networks::Served(Served {
+                    refiner: Some(r), ..
+                }) => r.keypoints(rgb, top_k).map_err(|e| match e {
+                    ServeError::InvalidArgument(why) => bad(why),
+                    other => other,
+                })?,
+                Networks::Own(_, Some(extractor)) => extractor
+                    .extract(std::slice::from_ref(&rgb))
+                    .map_err(|e| bad(e.to_string()))?
+                    .pop()
+                    .ok_or_else(|| internal(&"no keypoints"))?,
+                _ => return Err(internal(&"a map with geometry and no keypoint network")),
+            });
             if !item.depth_png.is_empty() {
                 let d = crate::dataset::depth::decode_depth_png(
                     &item.depth_png,
@@ -224,6 +254,52 @@ fn prepare(
         });
     }
     Ok(out)
+}
+
+/// The map's own networks, loaded from the weights it names (when the served ones cannot be
+/// borrowed).
+#[allow(clippy::type_complexity)]
+fn load_networks(
+    map: &Map,
+    load: &LoadOptions,
+) -> Result<
+    (
+        Box<dyn crate::backbone::Backbone>,
+        Option<crate::local::Extractor>,
+    ),
+    ServeError,
+> {
+    let m = &map.manifest;
+    let internal = |e: &dyn std::fmt::Display| ServeError::Internal(e.to_string());
+    let weights = maps::weights_for(load, m.backbone.into(), &m.weights_sha256)
+        .map_err(|e| internal(&e))?
+        .ok_or_else(|| {
+            ServeError::FailedPrecondition(format!(
+                "no {} weights with SHA-256 {} for this map",
+                m.backbone.name(),
+                m.weights_sha256
+            ))
+        })?;
+    let net = crate::backbone::load(m.backbone, &weights).map_err(|e| internal(&e))?;
+    let extractor = match &m.geometry {
+        None => None,
+        Some(g) => {
+            let file = maps::weights_for(load, crate::weights::Network::XFeat, &g.xfeat_sha256)
+                .map_err(|e| internal(&e))?
+                .ok_or_else(|| {
+                    ServeError::FailedPrecondition(format!(
+                        "no XFeat weights with SHA-256 {} for this map",
+                        g.xfeat_sha256
+                    ))
+                })?;
+            let options = crate::local::DetectOptions {
+                top_k: g.keypoints_per_image,
+                ..Default::default()
+            };
+            Some(crate::local::Extractor::load(&file, options).map_err(|e| internal(&e))?)
+        }
+    };
+    Ok((net, extractor))
 }
 
 /// A dataset frame as one message of an `AddImages` call: its image file, pose, and (with
@@ -276,11 +352,34 @@ impl Reloader {
             max_pixels: self.service.limits().max_pixels,
         };
         let load = self.load.clone();
+        let served = self.served_networks(&map_id);
         self.update(map_id, move |map| {
-            let images = prepare(map, checked, &load, limits)?;
+            let networks = Networks::for_map(map, served, &load)?;
+            let images = prepare(map, checked, &networks, limits)?;
             Ok(map.add_images(images, &by)?)
         })
         .await
+    }
+
+    /// The serving threads' networks of a served map, to borrow.
+    fn served_networks(&self, map_id: &str) -> Option<Served> {
+        let ready = self.service.ready().ok()?;
+        let m = super::grpc::find_map(&ready, map_id).ok()?;
+        Some(Served {
+            batcher: ready.batchers.get(&m.backbone)?.clone(),
+            refiner: m
+                .local
+                .as_ref()
+                .and_then(|k| ready.refiners.get(k))
+                .cloned(),
+            weights_sha256: m.map.manifest.weights_sha256.clone(),
+            xfeat_sha256: m
+                .map
+                .manifest
+                .geometry
+                .as_ref()
+                .map(|g| g.xfeat_sha256.clone()),
+        })
     }
 
     /// Removes frames from a map, writes the new version and serves it.
