@@ -8,6 +8,7 @@
 //! model fitted on validation). An answer is REFINED only with the evidence for it; otherwise
 //! it is the coarse pose with the reason.
 
+use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix6, Vector3};
@@ -305,8 +306,17 @@ impl Map {
         let mut scratch = Vec::new();
         // Quantized once: every mutual pass matches these bytes against the map's int8 rows.
         let query_descriptors = QueryDescriptors::new(local, &settings);
-        let corr =
-            mutual_correspondences(points, &query_descriptors, &bearings, &images, &settings)?;
+        // Each image's mutual matches, kept for the query: a later mutual pass often takes the
+        // first pass's image again (the pose came from it), and its matches are the same.
+        let mut matched = HashMap::new();
+        let corr = mutual_correspondences(
+            points,
+            &query_descriptors,
+            &bearings,
+            &images,
+            &settings,
+            &mut matched,
+        )?;
         timings.matching = t.elapsed();
         let mut evidence = Evidence {
             matches: corr.len(),
@@ -414,6 +424,7 @@ impl Map {
                         &bearings,
                         &images,
                         &settings,
+                        &mut matched,
                     )?,
                 };
                 timings.matching += t.elapsed();
@@ -564,18 +575,23 @@ impl<'a> QueryDescriptors<'a> {
 }
 
 /// Mutual nearest-neighbour matches of the query against each of `images`, pooled as 2-D/3-D
-/// correspondences.
+/// correspondences in the images' order; an image already in `matched` is not matched again.
 fn mutual_correspondences(
     points: &MapPoints,
     query: &QueryDescriptors,
     bearings: &[Vector3<f64>],
     images: &[usize],
     settings: &RefineSettings,
+    matched: &mut HashMap<usize, Vec<Correspondence>>,
 ) -> Result<Vec<Correspondence>, MapError> {
     let min_similarity = (settings.min_similarity > -1.0).then_some(settings.min_similarity);
     let mut corr = Vec::new();
     let mut scratch = Vec::new();
     for &c in images {
+        if let Some(known) = matched.get(&c) {
+            corr.extend_from_slice(known);
+            continue;
+        }
         let (matches, world) = match query {
             QueryDescriptors::Int8(q) => {
                 let (descriptors, world) = points.image_int8(c);
@@ -588,13 +604,18 @@ fn mutual_correspondences(
                 (m, img.points)
             }
         };
-        corr.extend(matches.iter().map(|m| {
-            let p = world[m.b as usize];
-            Correspondence {
-                bearing: bearings[m.a as usize],
-                point: Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),
-            }
-        }));
+        let found: Vec<Correspondence> = matches
+            .iter()
+            .map(|m| {
+                let p = world[m.b as usize];
+                Correspondence {
+                    bearing: bearings[m.a as usize],
+                    point: Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64),
+                }
+            })
+            .collect();
+        corr.extend_from_slice(&found);
+        matched.insert(c, found);
     }
     Ok(corr)
 }
