@@ -746,23 +746,36 @@ async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
         .unwrap();
     let per_request_ms = (timing.extract_us as f64 / 1e3).max(1.0);
     let busy_requests = ((800.0 / per_request_ms).ceil() as usize).clamp(10, 120);
-    let busy: Vec<_> = (0..busy_requests)
-        .map(|i| {
-            let mut c = client.clone();
-            let req = encoded(&frames[i % frames.len()].image, &i.to_string());
-            tokio::spawn(async move { c.localize(req).await.map(|_| ()) })
-        })
-        .collect();
-    tokio::time::sleep(Duration::from_millis(30)).await;
-    let mut req = tonic::Request::new(encoded(&frames[0].image, "late"));
-    req.set_timeout(Duration::from_millis(200));
-    let mut c = client.clone();
-    let err = c.localize(req).await.unwrap_err();
-    assert_eq!(err.code(), Code::DeadlineExceeded, "{err}");
-    for t in busy {
-        t.await.unwrap().unwrap();
+    // On a host loaded by the other tests the server's timer can wake later than the 20 ms it
+    // has before the client's: that round ends CANCELLED by the client's own transport timeout
+    // and is tried again. A server that ignored deadlines would give CANCELLED every time.
+    for attempt in 0..3 {
+        let busy: Vec<_> = (0..busy_requests)
+            .map(|i| {
+                let mut c = client.clone();
+                let req = encoded(&frames[i % frames.len()].image, &i.to_string());
+                tokio::spawn(async move { c.localize(req).await.map(|_| ()) })
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        let mut req = tonic::Request::new(encoded(&frames[0].image, "late"));
+        req.set_timeout(Duration::from_millis(200));
+        let mut c = client.clone();
+        let err = c.localize(req).await.unwrap_err();
+        for t in busy {
+            t.await.unwrap().unwrap();
+        }
+        let client_timer =
+            err.code() == Code::Cancelled && err.message().contains("Timeout expired");
+        if client_timer && attempt < 2 {
+            eprintln!("attempt {attempt}: the client's timer won ({err}); again");
+            continue;
+        }
+        assert_eq!(err.code(), Code::DeadlineExceeded, "{err}");
+        break;
     }
     // The server is unharmed.
+    let mut c = client.clone();
     c.localize(encoded(&frames[0].image, "after"))
         .await
         .unwrap();
