@@ -63,33 +63,18 @@ pub struct Estimate {
     pub iterations: usize,
 }
 
-/// MSAC score (lower is better) and inlier count of `pose`.
-fn score(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], t2: f64) -> (f64, usize) {
-    let mut s = 0.0;
-    let mut n = 0;
-    for c in corr {
-        let e = refine::squared_error(pose, c, focal);
-        if e < t2 {
-            s += e;
-            n += 1;
-        } else {
-            s += t2;
-        }
-    }
-    (s, n)
-}
-
-/// [`score`], abandoned as soon as the partial score reaches `bound` (the best so far): every
-/// term is non-negative, so such a hypothesis could only lose. The answer is the same as
-/// scoring every hypothesis in full; a wrong pose stops after about as many correspondences
-/// as the best one has outliers, instead of all of them.
-fn score_below(
+/// MSAC score (lower is better) and inlier count of `pose`, abandoned as soon as the partial
+/// score reaches `bound` (the best so far; infinite to score in full): every term is
+/// non-negative, so such a hypothesis could only lose, and a returned score `>= bound` means
+/// just that. A wrong pose stops after about as many correspondences as the best one has
+/// outliers, instead of all of them.
+fn score(
     pose: &Rigid,
     corr: &[Correspondence],
     focal: [f64; 2],
     t2: f64,
     bound: f64,
-) -> Option<(f64, usize)> {
+) -> (f64, usize) {
     let mut s = 0.0;
     let mut n = 0;
     // Checked once per chunk: the comparison per term would cost about what it saves.
@@ -104,10 +89,10 @@ fn score_below(
             }
         }
         if s >= bound {
-            return None;
+            break;
         }
     }
-    Some((s, n))
+    (s, n)
 }
 
 fn inliers_of(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], t2: f64) -> Vec<bool> {
@@ -202,10 +187,8 @@ pub fn estimate_pose(
         };
         for pose in hypotheses {
             let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
-            let Some((s, count)) = score_below(&pose, corr, focal, t2, bound) else {
-                continue;
-            };
-            if count < 4 {
+            let (s, count) = score(&pose, corr, focal, t2, bound);
+            if s >= bound || count < 4 {
                 continue;
             }
             // Local optimisation: the new best, refined on its inliers, scored again.
@@ -220,7 +203,7 @@ pub fn estimate_pose(
                 },
             )
             .pose;
-            let (ps, pcount) = score(&polished, corr, focal, t2);
+            let (ps, pcount) = score(&polished, corr, focal, t2, f64::INFINITY);
             let (pose, s, count) = if ps < s {
                 (polished, ps, pcount)
             } else {

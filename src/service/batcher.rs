@@ -113,15 +113,7 @@ fn run(
         let jobs = match next {
             Taken::Batch(jobs) => jobs,
             Taken::Side(side) => {
-                let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                    side_features(backbone, &side.input)
-                }))
-                .unwrap_or_else(|panic| {
-                    Err(ServeError::Internal(format!(
-                        "model panic: {}",
-                        panic_message(panic.as_ref())
-                    )))
-                });
+                let outcome = queue::guarded("model", || side_features(backbone, &side.input));
                 let _ = side.reply.send(outcome);
                 continue;
             }

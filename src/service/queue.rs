@@ -222,6 +222,20 @@ impl<J, S> Inbox<J, S> {
     }
 }
 
+/// `work` run on a model thread, a panic in it answered INTERNAL (`what` names the thread) so
+/// the thread lives on.
+pub fn guarded<T>(
+    what: &str,
+    work: impl FnOnce() -> Result<T, ServeError>,
+) -> Result<T, ServeError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)).unwrap_or_else(|panic| {
+        Err(ServeError::Internal(format!(
+            "{what} panic: {}",
+            panic_message(panic.as_ref())
+        )))
+    })
+}
+
 /// Waits (on a blocking thread) for side work's answer, bounded so a stopped thread cannot
 /// hang an update.
 pub fn wait_side<T>(

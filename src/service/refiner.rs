@@ -116,7 +116,7 @@ fn run(
             Next::Batch(jobs) => jobs,
             Next::Side(side) => {
                 extractor.options.top_k = side.top_k;
-                let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                let outcome = queue::guarded("keypoint", || {
                     extractor
                         .extract(std::slice::from_ref(&side.image))
                         .map_err(|e| ServeError::InvalidArgument(e.to_string()))
@@ -124,12 +124,6 @@ fn run(
                             f.pop()
                                 .ok_or_else(|| ServeError::Internal("no keypoints".into()))
                         })
-                }))
-                .unwrap_or_else(|panic| {
-                    Err(ServeError::Internal(format!(
-                        "keypoint panic: {}",
-                        panic_message(panic.as_ref())
-                    )))
                 });
                 let _ = side.reply.send(outcome);
                 continue;

@@ -90,11 +90,6 @@ impl Int8Rows {
     pub fn is_empty(&self) -> bool {
         self.inv_norm.is_empty()
     }
-
-    /// The int8 values, row-major.
-    pub fn values(&self) -> &[i8] {
-        &self.values
-    }
 }
 
 /// B in the kernels' layout: per group of `LANES` rows, per 4-byte run, the `LANES` rows' bytes
