@@ -74,6 +74,10 @@ pub fn table(report: &Report, model_name: &str) -> String {
             100.0 * c.coarse_inside_95,
             c.coarse
         );
+        s += &format!(
+            "geometric stage per query: matching {:.1} ms, pose {:.1} ms (mean, this machine)\n",
+            r.mean_matching_ms, r.mean_pose_ms
+        );
     }
     s
 }
@@ -560,7 +564,12 @@ pub fn refined_report(answers: &[Answer], truth: &[Pose]) -> RefinedReport {
         .filter_map(|a| a.evidence.as_ref().map(|e| e.matches as f64))
         .collect();
     let worse = e.iter().filter(|x| x.0 > 0.10 || x.1 > 5.0).count();
+    let mean_ms = |f: fn(&Answer) -> std::time::Duration| {
+        answers.iter().map(|a| f(a).as_secs_f64()).sum::<f64>() * 1e3 / answers.len().max(1) as f64
+    };
     RefinedReport {
+        mean_matching_ms: mean_ms(|a| a.timings.matching),
+        mean_pose_ms: mean_ms(|a| a.timings.pose),
         refined_worse_10cm_5deg: worse as f64 / e.len().max(1) as f64,
         covariance: covariance_report(answers, truth),
         answer: Metrics::new(&served, truth),

@@ -122,6 +122,13 @@ pub struct RefinedReport {
     /// Whether the answers' covariances describe their errors.
     #[serde(default)]
     pub covariance: CovarianceReport,
+    /// Mean time per query of the geometric stage's matching and of its pose solving (RANSAC,
+    /// every pass's refinement), milliseconds, on the machine that ran the evaluation.
+    #[serde(default)]
+    pub mean_matching_ms: f64,
+    /// See `mean_matching_ms`.
+    #[serde(default)]
+    pub mean_pose_ms: f64,
 }
 
 /// How well the answers' covariances describe their true errors: the share of errors inside

@@ -461,7 +461,7 @@ impl GeometryOptions {
             keypoints: 1536,
             descriptors: crate::map::points::DescriptorPrecision::I8,
             refine: crate::map::RefineSettings::default(),
-            query_keypoints: 4096,
+            query_keypoints: 1536,
             triangulation: Default::default(),
             camera: None,
         }

@@ -81,17 +81,19 @@ fn polish(l: &mut Vector3<f64>, a: [f64; 3], b: [f64; 3]) {
     }
 }
 
-/// The rigid motion taking three world points to three camera points, from the frames their
-/// first two difference vectors span.
+/// The rigid motion taking three world points to three camera points: the rotation between
+/// the orthonormal frames their first two difference vectors span (Gram-Schmidt), which is a
+/// rotation by construction. (Projecting `frame_cam * frame_world^-1` onto the rotations
+/// gave the same poses to ~1e-12 and was a third of the pose stage's time.)
 fn align(world: &[Vector3<f64>; 3], cam: &[Vector3<f64>; 3]) -> Option<Rigid> {
     let frame = |p: &[Vector3<f64>; 3]| {
-        let (d1, d2) = (p[1] - p[0], p[2] - p[0]);
-        Matrix3::from_columns(&[d1, d2, d1.cross(&d2)])
+        let e1 = (p[1] - p[0]).try_normalize(1e-300)?;
+        let d2 = p[2] - p[0];
+        let e2 = (d2 - e1 * e1.dot(&d2)).try_normalize(1e-300)?;
+        Some(Matrix3::from_columns(&[e1, e2, e1.cross(&e2)]))
     };
-    let (fw, fc) = (frame(world), frame(cam));
-    let r = fc * fw.try_inverse()?;
-    // Exact depths give a rotation; polished ones are orthonormal to ~1e-12, projected back.
-    let r = Rotation3::from_matrix(&r);
+    let (fw, fc) = (frame(world)?, frame(cam)?);
+    let r = Rotation3::from_matrix_unchecked(fc * fw.transpose());
     let t = cam[0] - r * world[0];
     (r.matrix().iter().all(|v| v.is_finite()) && t.iter().all(|v| v.is_finite()))
         .then_some(Rigid { r, t })

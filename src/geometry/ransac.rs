@@ -63,42 +63,244 @@ pub struct Estimate {
     pub iterations: usize,
 }
 
-/// MSAC score (lower is better) and inlier count of `pose`, abandoned as soon as the partial
-/// score reaches `bound` (the best so far; infinite to score in full): every term is
-/// non-negative, so such a hypothesis could only lose, and a returned score `>= bound` means
-/// just that. A wrong pose stops after about as many correspondences as the best one has
-/// outliers, instead of all of them.
-fn score(
-    pose: &Rigid,
-    corr: &[Correspondence],
+/// The correspondences laid out for scoring: the world points and each bearing's normalised
+/// image coordinates (x/z, y/z, divided once instead of per hypothesis) in separate arrays, so
+/// one hypothesis scores four correspondences per AVX2 instruction. Every hypothesis of
+/// [`estimate_pose`] is scored here, its inliers chosen here and its RMS measured here: one
+/// arithmetic for all three.
+struct Table {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    /// bearing.x / bearing.z; NaN for a bearing not in front (so never an inlier).
+    u: Vec<f64>,
+    v: Vec<f64>,
     focal: [f64; 2],
+    /// The squared threshold, px^2.
     t2: f64,
-    bound: f64,
-) -> (f64, usize) {
-    let mut s = 0.0;
-    let mut n = 0;
-    // Checked once per chunk: the comparison per term would cost about what it saves.
-    for chunk in corr.chunks(32) {
-        for c in chunk {
-            let e = refine::squared_error(pose, c, focal);
-            if e < t2 {
-                s += e;
-                n += 1;
-            } else {
-                s += t2;
-            }
-        }
-        if s >= bound {
-            break;
-        }
-    }
-    (s, n)
+    /// Whether this CPU runs [`Table::terms_avx2`].
+    avx2: bool,
 }
 
-fn inliers_of(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], t2: f64) -> Vec<bool> {
-    corr.iter()
-        .map(|c| refine::squared_error(pose, c, focal) < t2)
-        .collect()
+/// Correspondences scored between two checks of the bound: a check per term would cost
+/// about what it saves.
+const CHUNK: usize = 32;
+
+/// Correspondences scored side by side (one AVX2 register of f64).
+const LANES: usize = 4;
+
+impl Table {
+    fn new(corr: &[Correspondence], focal: [f64; 2], t2: f64) -> Self {
+        let column = |f: fn(&Correspondence) -> f64| corr.iter().map(f).collect::<Vec<f64>>();
+        Self {
+            x: column(|c| c.point.x),
+            y: column(|c| c.point.y),
+            z: column(|c| c.point.z),
+            u: column(|c| {
+                if c.bearing.z > 1e-12 {
+                    c.bearing.x / c.bearing.z
+                } else {
+                    f64::NAN
+                }
+            }),
+            v: column(|c| {
+                if c.bearing.z > 1e-12 {
+                    c.bearing.y / c.bearing.z
+                } else {
+                    f64::NAN
+                }
+            }),
+            focal,
+            t2,
+            avx2: crate::kernels::dispatch::isa() >= crate::kernels::dispatch::Isa::Avx2,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// Adds the squared errors of the inliers among correspondences `range` under `pose` to
+    /// `sum` and their number to `count`, writing each one's inlier flag to `mask` when given.
+    fn terms(
+        &self,
+        pose: &Rigid,
+        range: std::ops::Range<usize>,
+        sum: &mut f64,
+        count: &mut usize,
+        mask: Option<&mut [bool]>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is set only where the dispatcher saw the CPU report AVX2 and FMA.
+            unsafe { self.terms_avx2(pose, range, sum, count, mask) };
+            return;
+        }
+        self.terms_plain(pose, range, sum, count, mask);
+    }
+
+    /// The columns x, y, z, u, v of correspondences `range`.
+    fn columns(&self, range: std::ops::Range<usize>) -> [&[f64]; 5] {
+        [&self.x, &self.y, &self.z, &self.u, &self.v].map(|c| &c[range.clone()])
+    }
+
+    /// [`Table::terms_plain`] four lanes to a register: the same IEEE operations in the same
+    /// order per lane (no fused multiply-add), so both return the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn terms_avx2(
+        &self,
+        pose: &Rigid,
+        range: std::ops::Range<usize>,
+        sum: &mut f64,
+        count: &mut usize,
+        mut mask: Option<&mut [bool]>,
+    ) {
+        use std::arch::x86_64::*;
+        let m = pose.r.matrix();
+        let t = pose.t;
+        let cols = self.columns(range);
+        let [x, y, z, u, v] = cols;
+        let k = |value: f64| _mm256_set1_pd(value);
+        let r = [0, 1, 2].map(|i| [k(m[(i, 0)]), k(m[(i, 1)]), k(m[(i, 2)])]);
+        let (tx, ty, tz) = (k(t.x), k(t.y), k(t.z));
+        let (vfx, vfy, vt2, near) = (k(self.focal[0]), k(self.focal[1]), k(self.t2), k(1e-9));
+        let mut lanes = _mm256_setzero_pd();
+        let mut n = 0usize;
+        let mut i = 0;
+        while i + LANES <= x.len() {
+            // SAFETY: i + LANES <= len of every column (they are all the same length).
+            let load = |c: &[f64]| unsafe { _mm256_loadu_pd(c.as_ptr().add(i)) };
+            let (px, py, pz) = (load(x), load(y), load(z));
+            let row = |w: &[__m256d; 3], t: __m256d| {
+                let a = _mm256_add_pd(_mm256_mul_pd(w[0], px), _mm256_mul_pd(w[1], py));
+                _mm256_add_pd(_mm256_add_pd(a, _mm256_mul_pd(w[2], pz)), t)
+            };
+            let (cx, cy, cz) = (row(&r[0], tx), row(&r[1], ty), row(&r[2], tz));
+            let ex = _mm256_mul_pd(vfx, _mm256_sub_pd(_mm256_div_pd(cx, cz), load(u)));
+            let ey = _mm256_mul_pd(vfy, _mm256_sub_pd(_mm256_div_pd(cy, cz), load(v)));
+            let e = _mm256_add_pd(_mm256_mul_pd(ex, ex), _mm256_mul_pd(ey, ey));
+            let inlier = _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GT_OQ>(cz, near),
+                _mm256_cmp_pd::<_CMP_LT_OQ>(e, vt2),
+            );
+            lanes = _mm256_add_pd(lanes, _mm256_and_pd(inlier, e));
+            let bits = _mm256_movemask_pd(inlier) as u32;
+            n += bits.count_ones() as usize;
+            if let Some(mask) = mask.as_deref_mut() {
+                for l in 0..LANES {
+                    mask[i + l] = bits & (1 << l) != 0;
+                }
+            }
+            i += LANES;
+        }
+        let mut sums = [0.0f64; LANES];
+        // SAFETY: `sums` holds exactly one register of f64.
+        unsafe { _mm256_storeu_pd(sums.as_mut_ptr(), lanes) };
+        self.finish(pose, cols, i, sums, n, mask, (sum, count));
+    }
+
+    #[inline(always)]
+    fn terms_plain(
+        &self,
+        pose: &Rigid,
+        range: std::ops::Range<usize>,
+        sum: &mut f64,
+        count: &mut usize,
+        mut mask: Option<&mut [bool]>,
+    ) {
+        let cols = self.columns(range);
+        // Four running sums, one per lane, added up in a fixed order at the end: a single sum
+        // would chain every addition to the one before and keep the loop scalar.
+        let mut lanes = [0.0f64; LANES];
+        let mut n = 0usize;
+        let mut i = 0;
+        while i + LANES <= cols[0].len() {
+            for (l, lane) in lanes.iter_mut().enumerate() {
+                let (e, inlier) = self.term(pose, cols, i + l);
+                *lane += if inlier { e } else { 0.0 };
+                n += usize::from(inlier);
+                if let Some(mask) = mask.as_deref_mut() {
+                    mask[i + l] = inlier;
+                }
+            }
+            i += LANES;
+        }
+        self.finish(pose, cols, i, lanes, n, mask, (sum, count));
+    }
+
+    /// The correspondences from `start` on (fewer than [`LANES`]) one by one, each into the
+    /// lane it would have had, then the lanes summed in a fixed order into `sum` and the
+    /// inliers into `count`: the end both loops above share.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn finish(
+        &self,
+        pose: &Rigid,
+        cols: [&[f64]; 5],
+        start: usize,
+        mut lanes: [f64; LANES],
+        mut n: usize,
+        mut mask: Option<&mut [bool]>,
+        (sum, count): (&mut f64, &mut usize),
+    ) {
+        for j in start..cols[0].len() {
+            let (e, inlier) = self.term(pose, cols, j);
+            lanes[j - start] += if inlier { e } else { 0.0 };
+            n += usize::from(inlier);
+            if let Some(mask) = mask.as_deref_mut() {
+                mask[j] = inlier;
+            }
+        }
+        *sum += (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+        *count += n;
+    }
+
+    /// Correspondence `j` of `cols`: its squared pixel error under `pose` and whether it is
+    /// an inlier (in front of the camera, error below the threshold). Branch-free, so the
+    /// loop above vectorises.
+    #[inline(always)]
+    fn term(&self, pose: &Rigid, [x, y, z, u, v]: [&[f64]; 5], j: usize) -> (f64, bool) {
+        let (m, t) = (pose.r.matrix(), pose.t);
+        let (x, y, z) = (x[j], y[j], z[j]);
+        let cx = m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)] * z + t.x;
+        let cy = m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + t.y;
+        let cz = m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + t.z;
+        let ex = self.focal[0] * (cx / cz - u[j]);
+        let ey = self.focal[1] * (cy / cz - v[j]);
+        let e = ex * ex + ey * ey;
+        (e, cz > 1e-9 && e < self.t2)
+    }
+
+    /// MSAC score (lower is better) and inlier count of `pose`, abandoned as soon as the
+    /// partial score reaches `bound` (the best so far; infinite to score in full): every term
+    /// is non-negative, so such a hypothesis could only lose, and a returned score `>= bound`
+    /// means just that. A wrong pose stops after about as many correspondences as the best one
+    /// has outliers, instead of all of them.
+    fn score(&self, pose: &Rigid, bound: f64) -> (f64, usize) {
+        let (mut inlying, mut n) = (0.0, 0);
+        let mut start = 0;
+        while start < self.len() {
+            let end = (start + CHUNK).min(self.len());
+            self.terms(pose, start..end, &mut inlying, &mut n, None);
+            // Each outlier so far counts the threshold's square.
+            let s = inlying + (end - n) as f64 * self.t2;
+            if s >= bound || end == self.len() {
+                return (s, n);
+            }
+            start = end;
+        }
+        (0.0, 0)
+    }
+
+    /// Each correspondence's inlier flag under `pose`, their count and the sum of the
+    /// inliers' squared errors.
+    fn inliers(&self, pose: &Rigid) -> (Vec<bool>, usize, f64) {
+        let mut mask = vec![false; self.len()];
+        let (mut s, mut n) = (0.0, 0);
+        self.terms(pose, 0..self.len(), &mut s, &mut n, Some(&mut mask));
+        (mask, n, s)
+    }
 }
 
 fn select(corr: &[Correspondence], mask: &[bool]) -> Vec<Correspondence> {
@@ -172,6 +374,7 @@ pub fn estimate_pose(
     }
     let t2 = opts.threshold_px * opts.threshold_px;
     let n = corr.len();
+    let table = Table::new(corr, focal, t2);
     let mut rng = StdRng::seed_from_u64(opts.seed);
     let mut best: Option<(Rigid, f64, usize)> = None;
     let mut iterations = 0;
@@ -187,12 +390,12 @@ pub fn estimate_pose(
         };
         for pose in hypotheses {
             let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
-            let (s, count) = score(&pose, corr, focal, t2, bound);
+            let (s, count) = table.score(&pose, bound);
             if s >= bound || count < 4 {
                 continue;
             }
             // Local optimisation: the new best, refined on its inliers, scored again.
-            let mask = inliers_of(&pose, corr, focal, t2);
+            let (mask, _, _) = table.inliers(&pose);
             let polished = refine::refine_pose(
                 &pose,
                 &select(corr, &mask),
@@ -203,7 +406,7 @@ pub fn estimate_pose(
                 },
             )
             .pose;
-            let (ps, pcount) = score(&polished, corr, focal, t2, f64::INFINITY);
+            let (ps, pcount) = table.score(&polished, f64::INFINITY);
             let (pose, s, count) = if ps < s {
                 (polished, ps, pcount)
             } else {
@@ -216,23 +419,15 @@ pub fn estimate_pose(
     let Some((pose, _, _)) = best else {
         return Err(GeometryError::NoModel(n));
     };
-    let mask = inliers_of(&pose, corr, focal, t2);
-    let refined = refine::refine_pose(&pose, &select(corr, &mask), focal, opts.refine).pose;
+    let first = table.inliers(&pose);
+    let refined = refine::refine_pose(&pose, &select(corr, &first.0), focal, opts.refine).pose;
     // The refined pose keeps its own inliers (usually the same set, a few more or fewer).
-    let inliers = inliers_of(&refined, corr, focal, t2);
-    let num_inliers = inliers.iter().filter(|&&m| m).count();
-    let (pose, inliers, num_inliers) = if num_inliers >= 4 {
-        (refined, inliers, num_inliers)
+    let second = table.inliers(&refined);
+    let (pose, (inliers, num_inliers, sq)) = if second.1 >= 4 {
+        (refined, second)
     } else {
-        let count = mask.iter().filter(|&&m| m).count();
-        (pose, mask, count)
+        (pose, first)
     };
-    let sq: f64 = corr
-        .iter()
-        .zip(&inliers)
-        .filter(|(_, m)| **m)
-        .map(|(c, _)| refine::squared_error(&pose, c, focal))
-        .sum();
     Ok(Estimate {
         pose,
         rms_px: (sq / num_inliers.max(1) as f64).sqrt(),
@@ -278,6 +473,48 @@ mod tests {
             })
             .collect();
         (pose, corr, cam)
+    }
+
+    #[test]
+    fn the_table_scores_as_the_refinement_measures_and_alike_on_every_backend() {
+        let (truth, mut corr, cam) = scene(9, 203, 0.3, 2.0);
+        // One point behind the camera and one bearing pointing backwards: never inliers.
+        corr[0].point = truth.inverse().apply(&Vector3::new(0.1, 0.1, -2.0));
+        corr[1].bearing = Vector3::new(0.0, 0.1, -1.0).normalize();
+        let focal = [cam.fx, cam.fy];
+        let t2 = 16.0;
+        let table = Table::new(&corr, focal, t2);
+        let (mask, n, sq) = table.inliers(&truth);
+        assert!(!mask[0] && !mask[1]);
+        let want: Vec<bool> = corr
+            .iter()
+            .map(|c| refine::squared_error(&truth, c, focal) < t2)
+            .collect();
+        assert_eq!(mask, want);
+        assert_eq!(n, want.iter().filter(|&&m| m).count());
+        let want_sq: f64 = corr
+            .iter()
+            .filter(|c| refine::squared_error(&truth, c, focal) < t2)
+            .map(|c| refine::squared_error(&truth, c, focal))
+            .sum();
+        assert!((sq - want_sq).abs() <= 1e-9 * want_sq, "{sq} vs {want_sq}");
+        let (s, count) = table.score(&truth, f64::INFINITY);
+        assert_eq!(count, n);
+        assert!((s - (sq + (corr.len() - n) as f64 * t2)).abs() <= 1e-9 * s);
+        // A bound below the full score stops early with a score at or above it.
+        let (partial, _) = table.score(&truth, s / 4.0);
+        assert!(partial >= s / 4.0 && partial < s);
+        #[cfg(target_arch = "x86_64")]
+        if table.avx2 {
+            for pose in [truth, testing::pose(&mut testing::rng(3))] {
+                let (mut a, mut na, mut b, mut nb) = (0.0, 0, 0.0, 0);
+                let (mut ma, mut mb) = (vec![false; corr.len()], vec![false; corr.len()]);
+                table.terms_plain(&pose, 0..corr.len(), &mut a, &mut na, Some(&mut ma));
+                // SAFETY: `table.avx2` says the CPU has AVX2 and FMA.
+                unsafe { table.terms_avx2(&pose, 0..corr.len(), &mut b, &mut nb, Some(&mut mb)) };
+                assert_eq!((a.to_bits(), na, ma), (b.to_bits(), nb, mb));
+            }
+        }
     }
 
     #[test]

@@ -143,65 +143,48 @@ mod choice {
 #[cfg(test)]
 mod speed {
     use super::*;
-    use crate::kernels::nchwc::from_nchw;
+    use crate::kernels::nchwc::{LANES, from_nchw, pad_planar};
     use candle_core::Device;
 
-    /// ResNet50 layer shapes alone, on one thread and on the pool, in GFLOP/s. A measurement,
-    /// not a check: `cargo test --release --lib direct_conv_alone -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn direct_conv_alone() {
+    /// Each layer shape (c_in, c_out, kernel, stride, pad, input h, w) alone on the blocked
+    /// kernels (direct, and Winograd where it suits), on pools of each of `threads`, in
+    /// GFLOP/s; an input of fewer than 16 channels is read planar, as a stem's.
+    fn measure(shapes: &[(usize, usize, usize, usize, usize, usize, usize)], threads: &[usize]) {
         if crate::kernels::dispatch::products().is_none() {
             return;
         }
         let dev = Device::Cpu;
-        // (c_in, c_out, kernel, stride, pad, h)
-        for (c_in, c_out, k, s, pad, h) in [
-            (64, 64, 1, 1, 0, 56),
-            (256, 64, 1, 1, 0, 56),
-            (64, 256, 1, 1, 0, 56),
-            (64, 64, 3, 1, 1, 56),
-            (128, 128, 3, 1, 1, 28),
-            (256, 256, 3, 1, 1, 14),
-            (1024, 256, 1, 1, 0, 14),
-            (512, 512, 3, 1, 1, 7),
-            (64, 64, 3, 1, 1, 7),
-            (128, 128, 3, 1, 1, 7),
-            (512, 512, 3, 1, 1, 14),
-            (512, 64, 3, 1, 1, 7),
-            (2048, 512, 1, 1, 0, 7),
-            (512, 2048, 1, 1, 0, 7),
-        ] {
+        for &(c_in, c_out, k, s, pad, h, w) in shapes {
+            let planar = !c_in.is_multiple_of(LANES);
             let g = Geometry {
                 c_in,
                 c_out,
                 kernel: k,
                 stride: s,
                 pad,
-                planar: false,
+                planar,
                 out_border: 0,
             };
-            let w = vec![0.01f32; c_out * c_in * k * k];
-            let x = from_nchw(
-                &Tensor::ones((1, c_in, h, h), candle_core::DType::F32, &dev).unwrap(),
-                pad,
-            )
-            .unwrap();
-            let (d, x) = (
-                x.dims5().unwrap(),
-                x.flatten_all().unwrap().to_vec1().unwrap(),
-            );
-            let dims = (d.0, d.1, d.2, d.3);
-            let flops = 2.0 * (c_out * c_in * k * k * h * h / (s * s)) as f64;
+            let wt = vec![0.01f32; c_out * c_in * k * k];
+            let ones = Tensor::ones((1, c_in, h, w), candle_core::DType::F32, &dev).unwrap();
+            let x = if planar {
+                pad_planar(&ones, pad).unwrap()
+            } else {
+                from_nchw(&ones, pad).unwrap()
+            };
+            let d = x.dims();
+            let dims = (d[0], d[1], d[2], d[3]);
+            let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+            let flops = 2.0 * (c_out * c_in * k * k * (h / s) * (w / s)) as f64;
             for winograd in [false, true] {
-                let conv = Conv::new(g, &w, vec![0.0; c_out], winograd).unwrap();
+                let conv = Conv::new(g, &wt, vec![0.0; c_out], winograd).unwrap();
                 if winograd && matches!(conv, Conv::Direct(_)) {
                     continue;
                 }
                 let kind = if winograd { "winograd" } else { "direct" };
-                let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{h} {kind}:");
+                let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{w} {kind}:");
                 let buffers = Buffers::default();
-                for threads in [1, 2] {
+                for &threads in threads {
                     let pool = rayon::ThreadPoolBuilder::new()
                         .num_threads(threads)
                         .build()
@@ -227,5 +210,52 @@ mod speed {
                 println!("{line}");
             }
         }
+    }
+
+    /// ResNet50 layer shapes alone, on one thread and on two. A measurement, not a check:
+    /// `cargo test --release --lib direct_conv_alone -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn direct_conv_alone() {
+        let square = |(c_in, c_out, k, s, pad, h)| (c_in, c_out, k, s, pad, h, h);
+        let shapes = [
+            (64, 64, 1, 1, 0, 56),
+            (256, 64, 1, 1, 0, 56),
+            (64, 256, 1, 1, 0, 56),
+            (64, 64, 3, 1, 1, 56),
+            (128, 128, 3, 1, 1, 28),
+            (256, 256, 3, 1, 1, 14),
+            (1024, 256, 1, 1, 0, 14),
+            (512, 512, 3, 1, 1, 7),
+            (64, 64, 3, 1, 1, 7),
+            (128, 128, 3, 1, 1, 7),
+            (512, 512, 3, 1, 1, 14),
+            (512, 64, 3, 1, 1, 7),
+            (2048, 512, 1, 1, 0, 7),
+            (512, 2048, 1, 1, 0, 7),
+        ]
+        .map(square);
+        measure(&shapes, &[1, 2]);
+    }
+
+    /// XFeat's layers of 64 and more output channels (at 640x480) on the blocked kernels, on
+    /// two threads, to set beside `planar_against_im2col`: `cargo test --release --lib
+    /// xfeat_layers_blocked -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn xfeat_layers_blocked() {
+        measure(
+            &[
+                (24, 64, 3, 2, 1, 120, 160),
+                (64, 64, 3, 1, 1, 60, 80),
+                (64, 64, 1, 1, 0, 60, 80),
+                (64, 64, 3, 2, 1, 60, 80),
+                (64, 64, 3, 1, 1, 30, 40),
+                (64, 128, 3, 2, 1, 30, 40),
+                (128, 128, 3, 1, 1, 15, 20),
+                (128, 64, 1, 1, 0, 15, 20),
+            ],
+            &[2],
+        );
     }
 }

@@ -143,6 +143,23 @@ pub const PLANAR_MIN_WIDTH: usize = 40;
 /// Largest input depth (C_in x k x k) packed for the [`planar`] kernel.
 pub const PLANAR_MAX_DEPTH: usize = 576;
 
+/// The weight and bias of a batch norm without affine parameters (running statistics only)
+/// folded in: w' = w / sqrt(var + eps), b' = -mean / sqrt(var + eps).
+fn fold_stats(
+    spec: ConvSpec,
+    eps: f64,
+    conv: VarBuilder,
+    bn: VarBuilder,
+) -> Result<(Tensor, Tensor)> {
+    let c = spec.c_out;
+    let weight = conv.get(weight_shape(spec), "weight")?;
+    let mean = bn.get(c, "running_mean")?;
+    let scale = (bn.get(c, "running_var")? + eps)?.sqrt()?.recip()?;
+    let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
+    let bias = mean.mul(&scale)?.neg()?.reshape((1, c, 1, 1))?;
+    Ok((weight, bias))
+}
+
 /// The (C_out, C_in / groups, k, k) weight with the batch norm folded in, and the (1, C, 1, 1)
 /// bias: w' = w * gamma / sqrt(var + eps), b' = beta - mean * gamma / sqrt(var + eps).
 fn fold(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<(Tensor, Tensor)> {
@@ -224,13 +241,21 @@ impl ConvBn {
     /// Like [`ConvBn::new`] for a batch norm without affine parameters (PyTorch's
     /// `affine=False`: only `running_mean` and `running_var` under `bn`), as XFeat has.
     pub fn with_stats(spec: ConvSpec, eps: f64, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
-        let c = spec.c_out;
-        let weight = conv.get(weight_shape(spec), "weight")?;
-        let mean = bn.get(c, "running_mean")?;
-        let scale = (bn.get(c, "running_var")? + eps)?.sqrt()?.recip()?;
-        let weight = weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
-        let bias = mean.mul(&scale)?.neg()?.reshape((1, c, 1, 1))?;
+        let (weight, bias) = fold_stats(spec, eps, conv, bn)?;
         Self::from_folded(spec, weight, bias)
+    }
+
+    /// [`ConvBn::with_stats`] on the blocked layout, as [`ConvBn::nchwc`] is for
+    /// [`ConvBn::new`].
+    pub fn with_stats_nchwc(
+        spec: ConvSpec,
+        eps: f64,
+        conv: VarBuilder,
+        bn: VarBuilder,
+        out_border: usize,
+    ) -> Result<Self> {
+        let (weight, bias) = fold_stats(spec, eps, conv, bn)?;
+        Self::blocked_from_folded(spec, weight, bias, out_border)
     }
 
     /// A plain convolution with its own bias (`{conv}.weight`, `{conv}.bias`), no norm.
@@ -318,13 +343,23 @@ impl ConvBn {
         bn: VarBuilder,
         out_border: usize,
     ) -> Result<Self> {
+        let (weight, bias) = fold(spec, eps, conv, bn)?;
+        Self::blocked_from_folded(spec, weight, bias, out_border)
+    }
+
+    /// The blocked layer of a folded weight and bias (see [`ConvBn::nchwc`]).
+    fn blocked_from_folded(
+        spec: ConvSpec,
+        weight: Tensor,
+        bias: Tensor,
+        out_border: usize,
+    ) -> Result<Self> {
         let Padding::Symmetric(pad) = spec.padding else {
             candle_core::bail!("nchwc: only symmetric padding is implemented");
         };
         if spec.depthwise || !dispatch::nchwc_enabled() {
             candle_core::bail!("nchwc: no blocked kernel for {spec:?} here");
         }
-        let (weight, bias) = fold(spec, eps, conv, bn)?;
         let g = nchwc::Geometry {
             c_in: spec.c_in,
             c_out: spec.c_out,

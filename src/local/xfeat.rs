@@ -11,7 +11,7 @@ use candle_nn::VarBuilder;
 
 use crate::kernels::base::{Act, Padding};
 use crate::kernels::conv::{ConvBn, ConvSpec};
-use crate::kernels::{resize, units};
+use crate::kernels::{dispatch, nchwc, resize, units};
 
 /// Batch-norm epsilon of the original layers (PyTorch's default).
 const BN_EPS: f64 = 1e-5;
@@ -40,6 +40,21 @@ impl BasicLayer {
         })
     }
 
+    /// The same on the blocked layout ([`ConvBn::with_stats_nchwc`]): it reads NCHWc values
+    /// whose zero border is its padding (planar ones when `c_in` is no multiple of 16) and
+    /// writes `out_border` zeros around its output.
+    pub fn new_blocked(
+        vb: VarBuilder,
+        (c_in, c_out, kernel, stride): (usize, usize, usize, usize),
+        out_border: usize,
+    ) -> Result<Self> {
+        let spec = ConvSpec::dense(c_in, c_out, kernel, stride, Padding::Symmetric(kernel / 2));
+        let vb = vb.pp("layer");
+        Ok(Self {
+            conv: ConvBn::with_stats_nchwc(spec, BN_EPS, vb.pp("0"), vb.pp("1"), out_border)?,
+        })
+    }
+
     /// relu(bn(conv(x))), the norm folded into the convolution.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.conv.forward_act(x, Act::Relu)
@@ -52,6 +67,21 @@ fn layers(vb: &VarBuilder, specs: &[(usize, usize, usize, usize)]) -> Result<Vec
         .iter()
         .enumerate()
         .map(|(i, &(c_in, c_out, k, s))| BasicLayer::new(vb.pp(i.to_string()), c_in, c_out, k, s))
+        .collect()
+}
+
+/// [`layers`] on the blocked layout, each writing the border the next one reads: `borders[i]`
+/// around layer `i`'s output.
+fn layers_blocked(
+    vb: &VarBuilder,
+    specs: &[(usize, usize, usize, usize)],
+    borders: &[usize],
+) -> Result<Vec<BasicLayer>> {
+    specs
+        .iter()
+        .zip(borders)
+        .enumerate()
+        .map(|(i, (&spec, &border))| BasicLayer::new_blocked(vb.pp(i.to_string()), spec, border))
         .collect()
 }
 
@@ -97,6 +127,10 @@ pub struct XFeat {
     keypoint_head: Vec<BasicLayer>,
     /// `keypoint_head.3`: 64 -> 65 logits.
     keypoint_out: ConvBn,
+    /// `block3` to `block5` and `block_fusion` run on the blocked layout ([`nchwc`]; where
+    /// the CPU has its kernels): their 64 and 128 channels suit its 16-channel blocks and
+    /// Winograd, 2.5-5x the planar kernel's speed on those layers (`xfeat_layers_blocked`).
+    blocked: bool,
 }
 
 impl XFeat {
@@ -111,6 +145,15 @@ impl XFeat {
     pub fn new(vb: VarBuilder) -> Result<Self> {
         let block =
             |name: &str, specs: &[(usize, usize, usize, usize)]| layers(&vb.pp(name), specs);
+        let blocked = dispatch::nchwc_enabled();
+        // The deep blocks, on the blocked layout with the borders their readers need.
+        let deep = |name: &str, specs: &[(usize, usize, usize, usize)], borders: &[usize]| {
+            if blocked {
+                layers_blocked(&vb.pp(name), specs, borders)
+            } else {
+                layers(&vb.pp(name), specs)
+            }
+        };
         let fusion = vb.pp("block_fusion");
         let heat = vb.pp("heatmap_head");
         let kp = vb.pp("keypoint_head");
@@ -124,9 +167,17 @@ impl XFeat {
                 &[(1, 4, 3, 1), (4, 8, 3, 2), (8, 8, 3, 1), (8, 24, 3, 2)],
             )?,
             block2: block("block2", &[(24, 24, 3, 1), (24, 24, 3, 1)])?,
-            block3: block("block3", &[(24, 64, 3, 2), (64, 64, 3, 1), (64, 64, 1, 1)])?,
-            block4: block("block4", &[(64, 64, 3, 2), (64, 64, 3, 1), (64, 64, 3, 1)])?,
-            block5: block(
+            block3: deep(
+                "block3",
+                &[(24, 64, 3, 2), (64, 64, 3, 1), (64, 64, 1, 1)],
+                &[1, 0, 1],
+            )?,
+            block4: deep(
+                "block4",
+                &[(64, 64, 3, 2), (64, 64, 3, 1), (64, 64, 3, 1)],
+                &[1, 1, 1],
+            )?,
+            block5: deep(
                 "block5",
                 &[
                     (64, 128, 3, 2),
@@ -134,13 +185,15 @@ impl XFeat {
                     (128, 128, 3, 1),
                     (128, 64, 1, 1),
                 ],
+                &[1, 1, 0, 0],
             )?,
-            block_fusion: layers(&fusion, &[(64, 64, 3, 1), (64, 64, 3, 1)])?,
+            block_fusion: deep("block_fusion", &[(64, 64, 3, 1), (64, 64, 3, 1)], &[1, 0])?,
             fusion_out: head(&fusion, 2, 64, 64)?,
             heatmap_head: layers(&heat, &[(64, 64, 1, 1), (64, 64, 1, 1)])?,
             heatmap_out: head(&heat, 2, 64, 1)?,
             keypoint_head: layers(&kp, &[(64, 64, 1, 1), (64, 64, 1, 1), (64, 64, 1, 1)])?,
             keypoint_out: head(&kp, 3, 64, 65)?,
+            blocked,
         })
     }
 
@@ -164,16 +217,19 @@ impl XFeat {
         let x1 = forward_all(&self.block1, &x)?;
         let skip = self.skip1.forward(&x.avg_pool2d(4)?)?;
         let x2 = forward_all(&self.block2, &(x1 + skip)?)?;
-        let x3 = forward_all(&self.block3, &x2)?;
-        let x4 = forward_all(&self.block4, &x3)?;
-        let x5 = forward_all(&self.block5, &x4)?;
-        let (_, _, h3, w3) = x3.dims4()?;
-        let x4 = resize::bilinear(&x4, h3, w3)?;
-        let x5 = resize::bilinear(&x5, h3, w3)?;
-        let fused = ((x3 + x4)? + x5)?;
-        let feats = self
-            .fusion_out
-            .forward(&forward_all(&self.block_fusion, &fused)?)?;
+        let fused = if self.blocked {
+            self.deep_blocked(&x2)?
+        } else {
+            let x3 = forward_all(&self.block3, &x2)?;
+            let x4 = forward_all(&self.block4, &x3)?;
+            let x5 = forward_all(&self.block5, &x4)?;
+            let (_, _, h3, w3) = x3.dims4()?;
+            let x4 = resize::bilinear(&x4, h3, w3)?;
+            let x5 = resize::bilinear(&x5, h3, w3)?;
+            let fused = ((x3 + x4)? + x5)?;
+            forward_all(&self.block_fusion, &fused)?
+        };
+        let feats = self.fusion_out.forward(&fused)?;
         let heatmap = candle_nn::ops::sigmoid(
             &self
                 .heatmap_out
@@ -188,6 +244,18 @@ impl XFeat {
             keypoint_logits,
             heatmap,
         })
+    }
+
+    /// `block3` to `block_fusion` on the blocked layout, from `block2`'s planar output to the
+    /// fusion's planar output. Each layer writes the zero border its reader pads with, and the
+    /// three scales are added without leaving the layout.
+    fn deep_blocked(&self, x2: &Tensor) -> Result<Tensor> {
+        // block3's first layer reads 24 planar channels, padded like the blocked stems.
+        let x3 = forward_all(&self.block3, &nchwc::pad_planar(x2, 1)?)?;
+        let x4 = forward_all(&self.block4, &x3)?;
+        let x5 = forward_all(&self.block5, &x4)?;
+        let fused = resize::add_upsampled_blocked(&x3, 1, &[(&x4, 1), (&x5, 0)])?;
+        nchwc::to_nchw(&forward_all(&self.block_fusion, &fused)?)
     }
 }
 

@@ -285,7 +285,7 @@ impl Default for RefineSettings {
             min_similarity: -1.0,
             threshold_px: 6.0,
             min_inliers: 150,
-            query_keypoints: 4096,
+            query_keypoints: 1536,
             passes: 3,
             mutual_passes: 1,
             mutual_views: 2,
