@@ -20,8 +20,13 @@ pub enum LogFormat {
 
 /// Logs to stderr in `format` at `info` unless `RUST_LOG` says otherwise.
 pub fn init_logging_as(format: LogFormat) {
+    init_logging_filtered(format, "info");
+}
+
+/// Logs to stderr in `format` with `default` as the filter unless `RUST_LOG` says otherwise.
+pub fn init_logging_filtered(format: LogFormat, default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr);

@@ -21,6 +21,7 @@ pub mod metrics;
 pub mod model;
 pub mod pose;
 pub mod progress;
+pub mod ros2;
 pub mod service;
 pub mod train;
 pub mod weights;

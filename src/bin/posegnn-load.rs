@@ -13,27 +13,11 @@ use clap::Parser;
 use hdrhistogram::Histogram;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::pose::Pose;
-use posegnn::service::proto::relocalizer_client::RelocalizerClient;
 
-/// The client every task uses: each call carries the bearer token, if one was given.
-type Client = RelocalizerClient<tonic::service::interceptor::InterceptedService<Channel, Token>>;
-
-/// Adds `authorization: Bearer <token>` to every call.
-#[derive(Clone)]
-struct Token(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
-
-impl tonic::service::Interceptor for Token {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = &self.0 {
-            req.metadata_mut().insert("authorization", t.clone());
-        }
-        Ok(req)
-    }
-}
+use posegnn::service::client::{Client, Token};
 use posegnn::service::proto::{LocalizeRequest, LocalizeResponse, localize_request::Image};
 use serde::Serialize;
 use tokio::sync::Mutex;
-use tonic::transport::Channel;
 
 /// Load-test a posegnn server with real images.
 #[derive(Parser)]
@@ -286,15 +270,8 @@ async fn main() -> Result<()> {
         .connect()
         .await
         .with_context(|| format!("connecting to {}", a.target))?;
-    let token = a
-        .token
-        .as_deref()
-        .map(|t| format!("Bearer {t}").parse())
-        .transpose()
-        .context("the token is not valid in a gRPC header")?;
-    let client = RelocalizerClient::with_interceptor(channel, Token(token))
-        .max_decoding_message_size(64 << 20)
-        .max_encoding_message_size(64 << 20);
+    let token = Token::new(a.token.as_deref())?;
+    let client = posegnn::service::client::with_token(channel, token);
     let timeout = Duration::from_millis(a.timeout_ms);
     let start = Instant::now();
     let budget = Arc::new(Budget {

@@ -544,6 +544,7 @@ pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
     let man = &m.map.manifest;
     let t = &man.training;
     let geo = man.geometry.as_ref();
+    let camera_to_pose = geo.map_or(IDENTITY, |g| g.camera_to_pose);
     proto::MapInfo {
         map_id: m.id.clone(),
         map_version: m.map.version().to_string(),
@@ -590,8 +591,22 @@ pub fn map_info(m: &LoadedMap) -> proto::MapInfo {
             .as_ref()
             .and_then(|v| v.refined.as_ref())
             .map(|r| metrics_of(&r.answer)),
+        camera_to_pose: camera_to_pose.iter().flatten().copied().collect(),
+        pose_frame: if camera_to_pose == IDENTITY {
+            "image camera"
+        } else {
+            "another camera rigidly attached to the image camera (camera_to_pose)"
+        }
+        .to_string(),
     }
 }
+
+const IDENTITY: [[f64; 4]; 4] = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
 
 /// The call's deadline from its `grpc-timeout` header (`<digits><H|M|S|m|u|n>`), moved a tenth
 /// of the timeout (at most 25 ms) earlier: tonic's own timeout layer answers CANCELLED at the

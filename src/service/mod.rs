@@ -5,6 +5,7 @@
 pub mod admin;
 pub mod auth;
 pub mod batcher;
+pub mod client;
 pub mod error;
 pub mod grpc;
 pub mod maps;

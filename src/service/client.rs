@@ -1,0 +1,61 @@
+//! The client side the tools share (`posegnn-load`, `posegnn-ros2`): a relocalizer client over
+//! an endpoint from the TLS flags, with the bearer token on every call.
+
+use super::proto::relocalizer_client::RelocalizerClient;
+use super::tls::{ClientTls, TlsError};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+/// A relocalizer client whose calls carry the token, if one was given.
+pub type Client = RelocalizerClient<InterceptedService<Channel, Token>>;
+
+/// Adds `authorization: Bearer <token>` to every call.
+#[derive(Clone)]
+pub struct Token(Option<MetadataValue<Ascii>>);
+
+impl Token {
+    /// The interceptor for `token` (None: calls go without one); refused when the token cannot
+    /// be a gRPC header value.
+    pub fn new(token: Option<&str>) -> Result<Token, ClientError> {
+        token
+            .map(|t| format!("Bearer {t}").parse())
+            .transpose()
+            .map(Token)
+            .map_err(|_| ClientError::Token)
+    }
+}
+
+impl tonic::service::Interceptor for Token {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(t) = &self.0 {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// Why a client could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The TLS flags.
+    #[error(transparent)]
+    Tls(#[from] TlsError),
+    /// A token with bytes a header cannot carry.
+    #[error("the token is not valid in a gRPC header")]
+    Token,
+}
+
+/// A client of `target` whose connection is made on the first call and remade after a failure,
+/// so a server that is down at start or restarts later is reached when it is back.
+pub fn lazy(target: &str, tls: &ClientTls, token: Option<&str>) -> Result<Client, ClientError> {
+    let channel = tls.endpoint(target)?.connect_lazy();
+    Ok(with_token(channel, Token::new(token)?))
+}
+
+/// A client over `channel` with the tools' message size limits.
+pub fn with_token(channel: Channel, token: Token) -> Client {
+    RelocalizerClient::with_interceptor(channel, token)
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20)
+}
