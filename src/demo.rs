@@ -250,6 +250,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
         auth_token: Some(DEMO_TOKEN.into()),
         tls: None,
         reload_on_sighup: false,
+        fleet: Default::default(),
     };
     let Served {
         before,

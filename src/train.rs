@@ -974,6 +974,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         tensors_sha256: None,
         geometry: None,
         tensors_file: None,
+        previous_tensors_files: Vec::new(),
         history: Vec::new(),
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();

@@ -122,6 +122,7 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
         tensors_sha256: None,
         geometry: None,
         tensors_file: None,
+        previous_tensors_files: Vec::new(),
         history: Vec::new(),
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();

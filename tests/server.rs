@@ -2075,7 +2075,11 @@ async fn a_server_killed_mid_update_restarts_on_the_previous_version() {
     let (mut server, dir) = growing_server(
         g,
         "grow-killed",
-        &[("POSEGNN_TEST_PAUSE_BEFORE_COMMIT_MS", "60000")],
+        &[
+            ("POSEGNN_TEST_PAUSE_BEFORE_COMMIT_MS", "60000"),
+            // The killed writer's lease lapses before the restarted server updates.
+            ("POSEGNN_WRITER_LEASE_SECONDS", "1"),
+        ],
     );
     let channel = server.channel().await;
     let mut admin = AdminClient::new(channel.clone());
@@ -2133,14 +2137,220 @@ async fn a_server_killed_mid_update_restarts_on_the_previous_version() {
         (n0, v0.as_str())
     );
     let mut admin = AdminClient::new(channel);
-    let done = add(&mut admin, frames[..2].iter().map(add_request).collect())
-        .await
-        .unwrap();
+    // The killed writer's lease (1 s) may outlive it briefly: ABORTED until it lapses.
+    let start = Instant::now();
+    let done = loop {
+        match add(&mut admin, frames[..2].iter().map(add_request).collect()).await {
+            Ok(r) => break r,
+            Err(e) => {
+                assert_eq!(e.code(), Code::Aborted, "{}", e.message());
+                assert!(start.elapsed() < Duration::from_secs(10), "{}", e.message());
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        }
+    };
     assert_eq!(done.images as usize, n0 + 2);
-    let tensors: Vec<String> = std::fs::read_dir(&dir)
+    // Tidied: the new version's tensors and the previous committed version's (kept for
+    // replicas still reading it); the killed save's uncommitted file and partials are gone.
+    let mut tensors: Vec<String> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
         .filter(|n| n.ends_with(".safetensors") || n.starts_with('.'))
         .collect();
-    assert_eq!(tensors.len(), 1, "{tensors:?}");
+    tensors.sort();
+    let now = posegnn::map::Map::read_manifest(&dir).unwrap();
+    let mut want = vec![now.tensors_file.clone().unwrap()];
+    want.extend(now.previous_tensors_files.clone());
+    want.sort();
+    assert_eq!(tensors, want);
+    assert_eq!(now.previous_tensors_files.len(), 1, "{now:?}");
+}
+
+/// The map's version as a server serves it.
+async fn served_version(channel: Channel) -> (usize, String) {
+    let m = RelocalizerClient::new(channel)
+        .get_map(with_token(proto::GetMapRequest {
+            map_id: "kitchen".into(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    (m.n_training_images as usize, m.map_version)
+}
+
+/// Polls until `channel` serves `version`; returns how long it took.
+async fn until_served(channel: Channel, version: &str, limit: Duration) -> Duration {
+    let start = Instant::now();
+    loop {
+        if served_version(channel.clone()).await.1 == version {
+            return start.elapsed();
+        }
+        assert!(
+            start.elapsed() < limit,
+            "version {version} not served within {limit:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_servers_on_one_maps_directory_follow_one_writer() {
+    let Some(g) = geo_fixture() else { return };
+    let dir = common::scratch("fleet");
+    let maps = dir.join("maps");
+    copy_map(&g.maps.join("kitchen"), &maps.join("kitchen"));
+    let token = dir.join("token");
+    std::fs::write(&token, TOKEN).unwrap();
+    let watch = ("POSEGNN_WATCH_INTERVAL_SECONDS", "0.5");
+    let lease = ("POSEGNN_WRITER_LEASE_SECONDS", "2");
+    // A's updates pause 3 s before their commit, so a test can act while one is under way.
+    let pause = ("POSEGNN_TEST_PAUSE_BEFORE_COMMIT_MS", "3000");
+    let mut a = serve_growing(
+        g,
+        &maps,
+        &token,
+        &[watch, lease, pause, ("POSEGNN_INSTANCE", "pod-a")],
+    );
+    let b = serve_growing(
+        g,
+        &maps,
+        &token,
+        &[watch, lease, ("POSEGNN_INSTANCE", "pod-b")],
+    );
+    let (ca, cb) = (a.channel().await, b.channel().await);
+    let (n0, v0) = served_version(cb.clone()).await;
+    let frames = test_frames(g.base);
+
+    // An update on A is served by B within the watch interval (and a reload).
+    let mut admin_a = AdminClient::new(ca.clone());
+    let v1 = add(&mut admin_a, frames[..2].iter().map(add_request).collect())
+        .await
+        .unwrap();
+    assert_eq!(v1.images as usize, n0 + 2);
+    let took = until_served(cb.clone(), &v1.map_version, Duration::from_secs(30)).await;
+    // From the commit (the manifest's rename, which sets its inode's change time) to B
+    // serving, at most.
+    let committed = {
+        use std::os::unix::fs::MetadataExt;
+        let m = std::fs::metadata(maps.join("kitchen").join(posegnn::map::MANIFEST_FILE)).unwrap();
+        m.ctime() as f64 + m.ctime_nsec() as f64 * 1e-9
+    };
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    eprintln!(
+        "A answered -> served by B: {:.2} s; commit -> served by B: <= {:.2} s",
+        took.as_secs_f64(),
+        now - committed
+    );
+    assert_eq!(served_version(ca.clone()).await.1, v1.map_version);
+
+    // While A updates again, B's update is refused, naming A.
+    let mut admin_b = AdminClient::new(cb.clone());
+    let busy = {
+        let items: Vec<_> = frames[2..4].iter().map(add_request).collect();
+        let mut admin = admin_a.clone();
+        tokio::spawn(async move { add(&mut admin, items).await })
+    };
+    let lease_file = maps.join("kitchen").join(posegnn::map::lease::LEASE_FILE);
+    let start = Instant::now();
+    while !lease_file.exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "A never took the lease"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let refused = match add(&mut admin_b, frames[4..5].iter().map(add_request).collect()).await {
+        Err(e) => e,
+        Ok(r) => panic!(
+            "B updated while A held the lease: {r:?}; A's update: {:?}",
+            busy.await
+        ),
+    };
+    assert_eq!(refused.code(), Code::Aborted, "{}", refused.message());
+    assert!(refused.message().contains("pod-a"), "{}", refused.message());
+
+    // A is killed mid-update: B keeps serving the previous version, and once the dead
+    // writer's lease lapses B's own update goes through; A restarted serves the same.
+    a.child.kill().unwrap();
+    a.child.wait().unwrap();
+    assert!(busy.await.unwrap().is_err());
+    assert_eq!(served_version(cb.clone()).await.1, v1.map_version);
+    let start = Instant::now();
+    let v2 = loop {
+        match add(&mut admin_b, frames[4..5].iter().map(add_request).collect()).await {
+            Ok(r) => break r,
+            Err(e) => {
+                assert_eq!(e.code(), Code::Aborted, "{}", e.message());
+                assert!(
+                    start.elapsed() < Duration::from_secs(20),
+                    "the lease never lapsed"
+                );
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        }
+    };
+    eprintln!(
+        "the killed writer's lease lapsed after {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+    assert_eq!(v2.previous_version, v1.map_version);
+    assert_eq!(v2.images as usize, n0 + 3);
+    let a = serve_growing(g, &maps, &token, &[watch, ("POSEGNN_INSTANCE", "pod-a")]);
+    let ca = a.channel().await;
+    assert_eq!(served_version(ca).await.1, v2.map_version);
+    assert_ne!(v0, v2.map_version);
+    // Kept: the new version's tensors and the two before it, for replicas still reading them.
+    let kept = posegnn::map::Map::read_manifest(&maps.join("kitchen")).unwrap();
+    assert_eq!(kept.previous_tensors_files.len(), 2, "{kept:?}");
+    for f in kept
+        .previous_tensors_files
+        .iter()
+        .chain(kept.tensors_file.iter())
+    {
+        assert!(maps.join("kitchen").join(f).is_file(), "{f}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_routing_header_must_agree_with_the_body() {
+    let Some(f) = fixture() else { return };
+    let server = Server::start(f, &[]);
+    let mut client = RelocalizerClient::new(server.channel().await);
+    let image = std::fs::read(test_frames(f)[0].image.clone()).unwrap();
+    let request = |map: &str, header: Option<&str>| {
+        let mut r = tonic::Request::new(proto::LocalizeRequest {
+            map_id: map.into(),
+            image: Some(proto::localize_request::Image::Encoded(image.clone())),
+            ..Default::default()
+        });
+        if let Some(h) = header {
+            r.metadata_mut()
+                .insert(posegnn::service::grpc::MAP_HEADER, h.parse().unwrap());
+        }
+        r
+    };
+    // Agreeing, or naming the map the body leaves empty: answered by that map.
+    for (body, header) in [("kitchen", Some("kitchen")), ("", Some("kitchen"))] {
+        let r = client.localize(request(body, header)).await.unwrap();
+        assert_eq!(r.into_inner().map_id, "kitchen");
+    }
+    // Disagreeing: refused, naming both.
+    let err = client
+        .localize(request("kitchen", Some("lobby")))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("lobby") && err.message().contains("kitchen"));
+    let mut get = tonic::Request::new(proto::GetMapRequest {
+        map_id: "kitchen".into(),
+    });
+    get.metadata_mut()
+        .insert(posegnn::service::grpc::MAP_HEADER, "lobby".parse().unwrap());
+    assert_eq!(
+        client.get_map(get).await.unwrap_err().code(),
+        Code::InvalidArgument
+    );
 }

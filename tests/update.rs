@@ -104,6 +104,7 @@ fn trained(features: &[f32], frames: &[Frame]) -> Map {
         tensors_sha256: None,
         geometry: None,
         tensors_file: None,
+        previous_tensors_files: Vec::new(),
         history: Vec::new(),
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
@@ -244,13 +245,33 @@ fn images_added_one_by_one_give_the_map_of_the_union() {
         1e-9,
         "loaded",
     );
-    // One tensor file, the one the manifest names.
-    let files: Vec<String> = std::fs::read_dir(dir.join("m"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
-        .filter(|f| f.ends_with(".safetensors"))
-        .collect();
-    assert_eq!(files, vec![loaded.manifest.tensors_file.clone().unwrap()]);
+    // The tensor file the manifest names and the previous version's, which the manifest lists
+    // as kept (a replica that read the previous manifest can still load it)...
+    let files = |d: &std::path::Path| -> Vec<String> {
+        let mut f: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .filter(|f| f.ends_with(".safetensors"))
+            .collect();
+        f.sort();
+        f
+    };
+    let mut want = vec![loaded.manifest.tensors_file.clone().unwrap()];
+    want.extend(loaded.manifest.previous_tensors_files.clone());
+    want.sort();
+    assert_eq!(
+        loaded.manifest.previous_tensors_files,
+        vec!["map.safetensors"]
+    );
+    assert_eq!(files(&dir.join("m")), want);
+    // ...and keeping one version leaves the committed file alone.
+    loaded.save_keeping(&dir.join("m"), 1).unwrap();
+    let again = Map::load(&dir.join("m"), None).unwrap();
+    assert!(again.manifest.previous_tensors_files.is_empty());
+    assert_eq!(
+        files(&dir.join("m")),
+        vec![again.manifest.tensors_file.clone().unwrap()]
+    );
 }
 
 #[test]

@@ -70,7 +70,10 @@ def main():
             fx, fy, cx, cy = (float(v) for v in args.camera.split(","))
             request.camera.CopyFrom(pb.CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy))
         try:
-            r = stub.Localize(request, timeout=args.timeout)
+            # x-posegnn-map: the header a gateway routes on (deploy/README.md); the server
+            # refuses one that names another map than the request.
+            metadata = [("x-posegnn-map", args.map_id)] if args.map_id else []
+            r = stub.Localize(request, timeout=args.timeout, metadata=metadata)
         except grpc.RpcError as e:
             sys.exit(f"Localize failed: {e.code().name}: {e.details()}")
     p, q = r.pose.position, r.pose.orientation

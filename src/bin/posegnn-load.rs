@@ -270,7 +270,7 @@ async fn main() -> Result<()> {
         .connect()
         .await
         .with_context(|| format!("connecting to {}", a.target))?;
-    let token = Token::new(a.token.as_deref())?;
+    let token = Token::new(a.token.as_deref())?.with_map(&a.map)?;
     let client = posegnn::service::client::with_token(channel, token);
     let timeout = Duration::from_millis(a.timeout_ms);
     let start = Instant::now();

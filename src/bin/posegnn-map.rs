@@ -111,6 +111,11 @@ async fn push(
             "authorization",
             format!("Bearer {token}").parse().context("the token")?,
         );
+        // The routing header, so a gateway sends the update to the map's writer.
+        request.metadata_mut().insert(
+            posegnn::service::grpc::MAP_HEADER,
+            map_id.parse().context("the map id in a header")?,
+        );
         let sent = Instant::now();
         let r = admin
             .add_images(request)
@@ -128,6 +133,14 @@ async fn push(
         );
     }
     Ok(())
+}
+
+/// The map's writer lease for this tool (30 s, renewed while it works); refused, naming the
+/// holder, while a server or another tool changes the map.
+fn writer_lease(dir: &std::path::Path) -> Result<posegnn::map::lease::RenewedLease> {
+    let holder = format!("posegnn-map@{}", posegnn::service::default_instance());
+    posegnn::map::lease::RenewedLease::acquire(dir, &holder, std::time::Duration::from_secs(30))
+        .with_context(|| format!("taking the writer lease on {}", dir.display()))
 }
 
 fn main() -> Result<()> {
@@ -161,6 +174,8 @@ fn main() -> Result<()> {
             quiet,
         } => {
             let start = Instant::now();
+            // One writer per map across a fleet (servers on the same volume included).
+            let lease = writer_lease(&dir)?;
             let map = Map::load(&dir, None)?;
             let frames = match frames {
                 Some(file) => frames_from_stems(&dataset, &file)?,
@@ -195,6 +210,7 @@ fn main() -> Result<()> {
             let features_s = t.elapsed().as_secs_f64();
             let (grown, report) = map.add_images(images, "cli")?;
             let t = Instant::now();
+            lease.check()?;
             grown
                 .save(&dir)
                 .with_context(|| format!("writing {}", dir.display()))?;
@@ -223,6 +239,7 @@ fn main() -> Result<()> {
             );
         }
         Cmd::Remove { map: dir, frames } => {
+            let lease = writer_lease(&dir)?;
             let map = Map::load(&dir, None)?;
             let text = std::fs::read_to_string(&frames)
                 .with_context(|| format!("reading {}", frames.display()))?;
@@ -233,6 +250,7 @@ fn main() -> Result<()> {
                 .map(str::to_string)
                 .collect();
             let (smaller, report) = map.remove_images(&ids, "cli")?;
+            lease.check()?;
             smaller
                 .save(&dir)
                 .with_context(|| format!("writing {}", dir.display()))?;

@@ -162,7 +162,7 @@ fn main() -> Result<()> {
             MappingArg::Cyclone => ros2_client::ServiceMapping::Cyclone,
             MappingArg::Basic => ros2_client::ServiceMapping::Basic,
         },
-        map_id: a.map,
+        map_id: a.map.clone(),
         image_topic: a.image_topic,
         transport: match a.image_transport {
             TransportArg::Raw => Transport::Raw,
@@ -193,8 +193,10 @@ fn main() -> Result<()> {
         .enable_all()
         .worker_threads(2)
         .build()?;
+    let map = a.map;
     runtime.block_on(async move {
-        let client = posegnn::service::client::lazy(&a.target, &a.tls.tls(), a.token.as_deref())?;
+        let client =
+            posegnn::service::client::lazy(&a.target, &a.tls.tls(), a.token.as_deref(), &map)?;
         node::run(config, client, shutdown()).await?;
         Ok(())
     })

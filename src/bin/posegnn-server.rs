@@ -9,7 +9,7 @@ use clap::Parser;
 use posegnn::cli::LogFormat;
 use posegnn::index::{HnswParams, Precision};
 use posegnn::service::tls::ServerTls;
-use posegnn::service::{BatchConfig, Limits, LoadOptions, ServerConfig, serve};
+use posegnn::service::{BatchConfig, FleetConfig, Limits, LoadOptions, ServerConfig, serve};
 use posegnn::weights;
 use tokio::net::TcpListener;
 
@@ -87,6 +87,21 @@ struct Args {
     /// Log format.
     #[arg(long, env = "POSEGNN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Plain)]
     log_format: LogFormat,
+    /// Look for newly committed map versions (another server's AddImages) this often, seconds,
+    /// and serve them; 0 turns it off (ReloadMaps and SIGHUP still reload).
+    #[arg(long, env = "POSEGNN_WATCH_INTERVAL_SECONDS", default_value_t = 10.0)]
+    watch_interval_seconds: f64,
+    /// Length of the writer lease an update takes on its map, seconds: a second writer is
+    /// refused (ABORTED) while it is held; a writer that dies frees it after this long.
+    #[arg(long, env = "POSEGNN_WRITER_LEASE_SECONDS", default_value_t = 30.0)]
+    writer_lease_seconds: f64,
+    /// This server's name in writer leases (default host:pid; on Kubernetes the pod's name).
+    #[arg(long, env = "POSEGNN_INSTANCE")]
+    instance: Option<String>,
+    /// Versions of a map's tensors kept on disk after an update, the new one included (a
+    /// replica still reading an older one keeps finding it).
+    #[arg(long, env = "POSEGNN_KEEP_VERSIONS", default_value_t = posegnn::map::KEEP_VERSIONS)]
+    keep_versions: usize,
 }
 
 /// The token from the file, else from POSEGNN_AUTH_TOKEN, trimmed; an empty one is an error
@@ -166,6 +181,15 @@ async fn main() -> Result<()> {
             _ => None,
         },
         reload_on_sighup: true,
+        fleet: FleetConfig {
+            watch_interval: (a.watch_interval_seconds > 0.0)
+                .then(|| Duration::from_secs_f64(a.watch_interval_seconds)),
+            writer_lease: Duration::from_secs_f64(a.writer_lease_seconds),
+            instance: a
+                .instance
+                .unwrap_or_else(posegnn::service::default_instance),
+            keep_versions: a.keep_versions,
+        },
     };
     let listener = TcpListener::bind(a.listen)
         .await

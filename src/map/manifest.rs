@@ -169,6 +169,10 @@ pub struct Manifest {
     /// rename is the one step that commits a new version.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tensors_file: Option<String>,
+    /// Tensor files of earlier committed versions still kept in the directory, newest first
+    /// (`Map::save_keeping`): a replica that read an earlier manifest can still load them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub previous_tensors_files: Vec<String>,
     /// The images added to or removed from the map since it was trained, oldest first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub history: Vec<HistoryEntry>,

@@ -18,12 +18,17 @@ use crate::model::{GraphPose, GraphPoseConfig, LayerKind, NodePose, NodePoseConf
 use crate::pose::{Pose, PoseError};
 
 pub mod calibrate;
+pub mod lease;
 pub mod localize;
 pub mod manifest;
 pub mod points;
 pub mod projection;
 pub mod update;
 pub mod views;
+
+/// Versions of a map's tensors kept on disk after a save over it (the newest included): a
+/// replica that read the previous manifest still finds its tensors for two more commits.
+pub const KEEP_VERSIONS: usize = 3;
 
 pub use calibrate::Covariance;
 pub use localize::{Answer, Coarse, Evidence, Query, QueryOptions, Status, Timings};
@@ -488,8 +493,16 @@ impl Map {
         &self.version
     }
 
-    /// Writes the map into `dir` atomically: a sibling temporary directory, then a rename.
+    /// Writes the map into `dir` atomically: a sibling temporary directory, then a rename;
+    /// over an existing map, [`KEEP_VERSIONS`] versions' tensors are kept.
     pub fn save(&self, dir: &Path) -> Result<(), MapError> {
+        self.save_keeping(dir, KEEP_VERSIONS)
+    }
+
+    /// [`Map::save`] keeping the tensors of the `keep` most recent versions (the new one
+    /// included) when saving over an existing map: a replica still loading or reading an
+    /// earlier version finds its file for `keep - 1` more commits.
+    pub fn save_keeping(&self, dir: &Path, keep: usize) -> Result<(), MapError> {
         let io = |path: &Path| {
             let path = path.to_path_buf();
             move |source| MapError::Io { path, source }
@@ -572,7 +585,7 @@ impl Map {
         );
         if dir.join(MANIFEST_FILE).is_file() {
             let _ = std::fs::remove_dir_all(&tmp);
-            return self.save_over(dir, &tensors);
+            return self.save_over(dir, &tensors, keep);
         }
         let tensor_path = tmp.join(TENSORS_FILE);
         candle_core::safetensors::save(&tensors, &tensor_path).map_err(|source| {
@@ -585,6 +598,8 @@ impl Map {
         let written = std::fs::read(&tensor_path).map_err(io(&tensor_path))?;
         let manifest = Manifest {
             tensors_sha256: Some(sha256_hex(&written)),
+            tensors_file: None,
+            previous_tensors_files: Vec::new(),
             ..self.manifest.clone()
         };
         drop(written);
@@ -611,7 +626,12 @@ impl Map {
     /// the manifest by a rename, the one step that commits the new version; the previous
     /// tensors are deleted after it. A crash before the rename leaves the previous version
     /// whole and served (and a stray file the next save removes).
-    fn save_over(&self, dir: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), MapError> {
+    fn save_over(
+        &self,
+        dir: &Path,
+        tensors: &HashMap<String, Tensor>,
+        keep: usize,
+    ) -> Result<(), MapError> {
         let io = |path: &Path| {
             let path = path.to_path_buf();
             move |source| MapError::Io { path, source }
@@ -628,9 +648,24 @@ impl Map {
         let name = format!("map-{}.safetensors", &sha[..16]);
         let final_path = dir.join(&name);
         std::fs::rename(&partial, &final_path).map_err(io(&final_path))?;
+        // The versions kept: what the committed manifest names now and kept before it, newest
+        // first, `keep - 1` of them (a file written by a save that died before its commit was
+        // never named, so it is not kept).
+        let committed = Self::read_manifest(dir).ok();
+        let mut previous: Vec<String> = committed
+            .map(|m| {
+                std::iter::once(m.tensors_file.unwrap_or_else(|| TENSORS_FILE.to_string()))
+                    .chain(m.previous_tensors_files)
+                    .collect()
+            })
+            .unwrap_or_default();
+        previous.retain(|f| *f != name);
+        previous.dedup();
+        previous.truncate(keep.saturating_sub(1));
         let manifest = Manifest {
             tensors_sha256: Some(sha),
             tensors_file: Some(name.clone()),
+            previous_tensors_files: previous.clone(),
             ..self.manifest.clone()
         };
         let manifest_tmp = dir.join(format!(".manifest.partial-{}", std::process::id()));
@@ -654,14 +689,16 @@ impl Map {
         if let Ok(d) = std::fs::File::open(dir) {
             let _ = d.sync_all();
         }
-        // What the committed manifest no longer names: the previous tensors, and leftovers of
-        // saves that died before their commit.
+        // Retention: the committed tensors and the kept previous ones stay; older versions and
+        // leftovers of saves that died before their commit go (one writer holds the map's lease,
+        // map::lease, so nothing else is being written here).
         if let Ok(entries) = std::fs::read_dir(dir) {
             for e in entries.flatten() {
                 let file = e.file_name().to_string_lossy().to_string();
-                let stale = (file.ends_with(".safetensors") && file != name)
-                    || file.starts_with(".tensors.partial-")
-                    || file.starts_with(".manifest.partial-");
+                let stale =
+                    (file.ends_with(".safetensors") && file != name && !previous.contains(&file))
+                        || file.starts_with(".tensors.partial-")
+                        || file.starts_with(".manifest.partial-");
                 if stale {
                     let _ = std::fs::remove_file(e.path());
                 }

@@ -77,7 +77,9 @@ impl proto::admin_server::Admin for Admin {
     ) -> Result<Response<proto::UpdateMapResponse>, Status> {
         self.allowed()?;
         let limits = *self.reloader.service.limits();
-        let (map_id, items) = super::update::collect(request.into_inner(), &limits).await?;
+        let (metadata, _, stream) = request.into_parts();
+        let (map_id, items) = super::update::collect(stream, &limits).await?;
+        let map_id = super::grpc::routed_map_id(&metadata, &map_id)?;
         Ok(Response::new(
             self.reloader
                 .add_images(map_id, items, ADMIN.into())
@@ -90,10 +92,10 @@ impl proto::admin_server::Admin for Admin {
         request: Request<proto::RemoveImagesRequest>,
     ) -> Result<Response<proto::UpdateMapResponse>, Status> {
         self.allowed()?;
+        let (metadata, _, mut body) = request.into_parts();
+        body.map_id = super::grpc::routed_map_id(&metadata, &body.map_id)?;
         Ok(Response::new(
-            self.reloader
-                .remove_images(request.into_inner(), ADMIN.into())
-                .await?,
+            self.reloader.remove_images(body, ADMIN.into()).await?,
         ))
     }
 

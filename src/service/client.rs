@@ -10,26 +10,43 @@ use tonic::transport::Channel;
 /// A relocalizer client whose calls carry the token, if one was given.
 pub type Client = RelocalizerClient<InterceptedService<Channel, Token>>;
 
-/// Adds `authorization: Bearer <token>` to every call.
+/// Adds `authorization: Bearer <token>` and the routing header `x-posegnn-map` to every call.
 #[derive(Clone)]
-pub struct Token(Option<MetadataValue<Ascii>>);
+pub struct Token {
+    token: Option<MetadataValue<Ascii>>,
+    map: Option<MetadataValue<Ascii>>,
+}
 
 impl Token {
     /// The interceptor for `token` (None: calls go without one); refused when the token cannot
     /// be a gRPC header value.
     pub fn new(token: Option<&str>) -> Result<Token, ClientError> {
-        token
+        let token = token
             .map(|t| format!("Bearer {t}").parse())
             .transpose()
-            .map(Token)
-            .map_err(|_| ClientError::Token)
+            .map_err(|_| ClientError::Token)?;
+        Ok(Token { token, map: None })
+    }
+
+    /// Also names `map` in the routing header (a gateway routes the call to the pods serving
+    /// it); an empty id sends no header.
+    pub fn with_map(mut self, map: &str) -> Result<Token, ClientError> {
+        self.map = (!map.is_empty())
+            .then(|| map.parse())
+            .transpose()
+            .map_err(|_| ClientError::MapId(map.to_string()))?;
+        Ok(self)
     }
 }
 
 impl tonic::service::Interceptor for Token {
     fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = &self.0 {
+        if let Some(t) = &self.token {
             req.metadata_mut().insert("authorization", t.clone());
+        }
+        if let Some(m) = &self.map {
+            req.metadata_mut()
+                .insert(super::grpc::MAP_HEADER, m.clone());
         }
         Ok(req)
     }
@@ -44,13 +61,21 @@ pub enum ClientError {
     /// A token with bytes a header cannot carry.
     #[error("the token is not valid in a gRPC header")]
     Token,
+    /// A map id a header cannot carry.
+    #[error("the map id {0:?} is not valid in a gRPC header")]
+    MapId(String),
 }
 
 /// A client of `target` whose connection is made on the first call and remade after a failure,
 /// so a server that is down at start or restarts later is reached when it is back.
-pub fn lazy(target: &str, tls: &ClientTls, token: Option<&str>) -> Result<Client, ClientError> {
+pub fn lazy(
+    target: &str,
+    tls: &ClientTls,
+    token: Option<&str>,
+    map: &str,
+) -> Result<Client, ClientError> {
     let channel = tls.endpoint(target)?.connect_lazy();
-    Ok(with_token(channel, Token::new(token)?))
+    Ok(with_token(channel, Token::new(token)?.with_map(map)?))
 }
 
 /// A client over `channel` with the tools' message size limits.

@@ -40,6 +40,9 @@ pub enum ServeError {
     /// The request is valid but the map's state refuses it (removing too many images).
     #[error("{0}")]
     FailedPrecondition(String),
+    /// Another process holds the map's writer lease (`map::lease`): the message names it.
+    #[error("aborted: {0}")]
+    Aborted(String),
     /// The client's deadline passed before the pose was computed.
     #[error("the deadline passed before the pose was computed")]
     DeadlineExceeded,
@@ -60,6 +63,7 @@ impl ServeError {
             Self::PermissionDenied(_) => Code::PermissionDenied,
             Self::ReloadFailed(_) | Self::FailedPrecondition(_) => Code::FailedPrecondition,
             Self::TooLarge(_) => Code::ResourceExhausted,
+            Self::Aborted(_) => Code::Aborted,
             Self::DeadlineExceeded => Code::DeadlineExceeded,
             Self::Internal(_) => Code::Internal,
         }
@@ -69,6 +73,16 @@ impl ServeError {
 impl From<ServeError> for Status {
     fn from(e: ServeError) -> Self {
         Status::new(e.code(), e.to_string())
+    }
+}
+
+impl From<crate::map::lease::LeaseError> for ServeError {
+    fn from(e: crate::map::lease::LeaseError) -> Self {
+        use crate::map::lease::LeaseError;
+        match e {
+            LeaseError::Held { .. } | LeaseError::Lost(_) => Self::Aborted(e.to_string()),
+            LeaseError::Io { .. } => Self::Internal(e.to_string()),
+        }
     }
 }
 

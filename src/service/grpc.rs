@@ -280,6 +280,32 @@ impl Relocalizer {
 }
 
 /// The map a request names in `ready`; an empty id means the only map, if there is one.
+/// The header a gateway routes on (deploy/: one GRPCRoute per map group): the map a call is
+/// for. The tools send it; the server checks it against the body.
+pub const MAP_HEADER: &str = "x-posegnn-map";
+
+/// The map a call is for: the body's `map_id`, or the routing header's when the body leaves
+/// it empty; a header that names another map than the body is refused (INVALID_ARGUMENT),
+/// since the gateway routed the call by the header.
+pub fn routed_map_id(
+    metadata: &tonic::metadata::MetadataMap,
+    body: &str,
+) -> Result<String, ServeError> {
+    let Some(value) = metadata.get(MAP_HEADER) else {
+        return Ok(body.to_string());
+    };
+    let header = value
+        .to_str()
+        .map_err(|_| ServeError::InvalidArgument(format!("the {MAP_HEADER} header is not text")))?;
+    if body.is_empty() || body == header {
+        Ok(header.to_string())
+    } else {
+        Err(ServeError::InvalidArgument(format!(
+            "the {MAP_HEADER} header names map {header:?} but the request names {body:?}"
+        )))
+    }
+}
+
 pub(super) fn find_map(ready: &Ready, id: &str) -> Result<Arc<LoadedMap>, ServeError> {
     if id.is_empty() {
         // "The only map" only when no other map was meant to be there: with one failed,
@@ -642,7 +668,9 @@ impl proto::relocalizer_server::Relocalizer for Relocalizer {
         request: Request<proto::LocalizeRequest>,
     ) -> Result<Response<proto::LocalizeResponse>, Status> {
         let deadline = deadline_of(&request);
-        self.localize_counted(request.into_inner(), deadline)
+        let (metadata, _, mut body) = request.into_parts();
+        body.map_id = routed_map_id(&metadata, &body.map_id)?;
+        self.localize_counted(body, deadline)
             .await
             .map(Response::new)
     }
@@ -654,7 +682,7 @@ impl proto::relocalizer_server::Relocalizer for Relocalizer {
         request: Request<Streaming<proto::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
         let deadline = deadline_of(&request);
-        let mut incoming = request.into_inner();
+        let (metadata, _, mut incoming) = request.into_parts();
         // Frames are localized concurrently (so they can share batches) but answered in order:
         // the reader queues each frame's task, the writer awaits them first to last.
         let (task_tx, mut task_rx) = mpsc::channel(STREAM_PIPELINE);
@@ -663,12 +691,16 @@ impl proto::relocalizer_server::Relocalizer for Relocalizer {
         tokio::spawn(async move {
             loop {
                 let next = match incoming.message().await {
-                    Ok(Some(req)) => {
-                        let s = service.clone();
-                        Ok(tokio::spawn(async move {
-                            s.localize_counted(req, deadline).await
-                        }))
-                    }
+                    Ok(Some(mut req)) => match routed_map_id(&metadata, &req.map_id) {
+                        Ok(id) => {
+                            req.map_id = id;
+                            let s = service.clone();
+                            Ok(tokio::spawn(async move {
+                                s.localize_counted(req, deadline).await
+                            }))
+                        }
+                        Err(e) => Err(Status::from(e)),
+                    },
                     Ok(None) => break,
                     Err(status) => Err(status),
                 };
@@ -709,7 +741,7 @@ impl proto::relocalizer_server::Relocalizer for Relocalizer {
         &self,
         request: Request<proto::GetMapRequest>,
     ) -> Result<Response<proto::MapInfo>, Status> {
-        let id = request.into_inner().map_id;
+        let id = routed_map_id(request.metadata(), &request.get_ref().map_id)?;
         if id.is_empty() {
             return Err(ServeError::InvalidArgument("map_id is empty".into()).into());
         }

@@ -15,6 +15,7 @@ pub mod refiner;
 pub mod reload;
 pub mod tls;
 pub mod update;
+pub mod watch;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -65,6 +66,41 @@ pub struct ServerConfig {
     pub tls: Option<tls::ServerTls>,
     /// Reload the maps on SIGHUP (the server binary; not for a server inside another program).
     pub reload_on_sighup: bool,
+    /// Several servers on one maps directory.
+    pub fleet: FleetConfig,
+}
+
+/// How a server shares its maps directory with others (a fleet of replicas, one writer).
+#[derive(Debug, Clone)]
+pub struct FleetConfig {
+    /// How often to look for a newly committed version of any map and swap it in (None:
+    /// only on ReloadMaps or SIGHUP).
+    pub watch_interval: Option<Duration>,
+    /// The writer lease an update holds on its map (`map::lease`), renewed while it runs.
+    pub writer_lease: Duration,
+    /// This server's name in a lease (a pod's name; default host:pid).
+    pub instance: String,
+    /// Versions of a map's tensors kept after an update (the new one included).
+    pub keep_versions: usize,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        FleetConfig {
+            watch_interval: None,
+            writer_lease: Duration::from_secs(30),
+            instance: default_instance(),
+            keep_versions: crate::map::KEEP_VERSIONS,
+        }
+    }
+}
+
+/// `<host>:<pid>`: unique on a host, and says where the holder runs.
+pub fn default_instance() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_else(|_| "localhost".into());
+    format!("{host}:{}", std::process::id())
 }
 
 /// Why the server stopped with an error.
@@ -127,7 +163,13 @@ pub async fn serve(
         config.batch,
         metrics.clone(),
         service.clone(),
+        config.fleet.clone(),
     ));
+    // Fingerprinted before the first load, so a version committed while it runs is noticed.
+    let watch_task = config
+        .fleet
+        .watch_interval
+        .map(|every| tokio::spawn(watch::watch(reloader.clone(), every)));
     let load = {
         let reloader = reloader.clone();
         tokio::spawn(async move { reloader.load_initial().await })
@@ -222,6 +264,9 @@ pub async fn serve(
         t.abort();
     }
     if let Some(t) = sighup_task {
+        t.abort();
+    }
+    if let Some(t) = watch_task {
         t.abort();
     }
     result

@@ -25,6 +25,8 @@ pub struct Reloader {
     one_at_a_time: tokio::sync::Mutex<()>,
     /// Map updates (`service::update`) run one at a time.
     pub(super) updates: tokio::sync::Mutex<()>,
+    /// The lease, instance name and retention of updates.
+    pub(super) fleet: super::FleetConfig,
 }
 
 impl Reloader {
@@ -35,6 +37,7 @@ impl Reloader {
         batch: BatchConfig,
         metrics: Arc<Metrics>,
         service: Relocalizer,
+        fleet: super::FleetConfig,
     ) -> Self {
         Self {
             maps,
@@ -44,6 +47,7 @@ impl Reloader {
             service,
             one_at_a_time: tokio::sync::Mutex::new(()),
             updates: tokio::sync::Mutex::new(()),
+            fleet,
         }
     }
 

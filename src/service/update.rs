@@ -406,12 +406,28 @@ impl Reloader {
         let map_id = served.id.clone();
         let dir = map_dir(&self.maps, &map_id)?;
         let started = Instant::now();
+        let fleet = self.fleet.clone();
         let (report, previous) = tokio::task::spawn_blocking(move || {
-            let map = Map::load(&dir, None)?;
-            let previous = map.version().to_string();
-            let (changed, report) = change(&map)?;
-            changed.save(&dir)?;
-            Ok::<_, ServeError>((report, previous))
+            // One writer across the fleet: the lease is held from reading the map to the
+            // commit, so no other writer's version is lost under ours.
+            let mut out = None;
+            crate::map::lease::with_lease(
+                &dir,
+                &fleet.instance,
+                fleet.writer_lease,
+                || {
+                    let map = Map::load(&dir, None)?;
+                    let previous = map.version().to_string();
+                    let (changed, report) = change(&map)?;
+                    Ok::<_, ServeError>((changed, report, previous))
+                },
+                |(changed, report, previous)| {
+                    changed.save_keeping(&dir, fleet.keep_versions)?;
+                    out = Some((report, previous));
+                    Ok(())
+                },
+            )?;
+            out.ok_or_else(|| ServeError::Internal("the update committed nothing".into()))
         })
         .await
         .map_err(|e| ServeError::Internal(format!("update task: {e}")))??;
