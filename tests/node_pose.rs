@@ -278,6 +278,11 @@ fn map_round_trips_through_disk_and_refuses_mismatches() {
     without.tensors_sha256 = None;
     let tensors_file = without.tensors_file.take().unwrap();
     assert!(tensors_file.starts_with("map-") && tensors_file.ends_with(".safetensors"));
+    // The first save's tensors are kept for replicas still reading that version.
+    assert_eq!(
+        std::mem::take(&mut without.previous_tensors_files),
+        vec![posegnn::map::TENSORS_FILE.to_string()]
+    );
     assert_eq!(without, map.manifest);
     assert_eq!(loaded.frame_ids(), map.frame_ids());
     let a: Vec<Pose> = poses_of(&map, &queries);

@@ -223,11 +223,7 @@ fn ros2_node_against_cyclone_dds() {
         ],
     );
     drop(node);
-    assert_eq!(
-        run["violations"].as_array().unwrap().len(),
-        0,
-        "nav2 rules: {run}"
-    );
+    passes_nav2(&run);
     let replies = run["trigger_replies"].as_array().unwrap();
     assert_eq!(replies.len(), 3, "{run}");
     let poses = run["poses"].as_array().unwrap();
@@ -332,11 +328,7 @@ fn ros2_node_against_cyclone_dds() {
         &["--encoding", "bgr8", "--rate", "30", "--duration", "8"],
     );
     drop(node);
-    assert_eq!(
-        run["violations"].as_array().unwrap().len(),
-        0,
-        "nav2 rules: {run}"
-    );
+    passes_nav2(&run);
     let poses = run["poses"].as_array().unwrap();
     let sent = run["published"].as_array().unwrap().len();
     assert!(!poses.is_empty(), "continuous mode publishes: {run}");
@@ -359,11 +351,7 @@ fn ros2_node_against_cyclone_dds() {
     let node = t.node(&["--mode", "on-demand", "--trigger-timeout", "15"]);
     let run = t.peer("empty", &["--empty-triggers", "2", "--duration", "12"]);
     drop(node);
-    assert_eq!(
-        run["violations"].as_array().unwrap().len(),
-        0,
-        "nav2 rules: {run}"
-    );
+    passes_nav2(&run);
     let poses = run["poses"].as_array().unwrap();
     assert_eq!(poses.len(), 2, "one pose per trigger: {run}");
     assert_ne!(poses[0]["stamp"], poses[1]["stamp"]);
@@ -433,6 +421,12 @@ impl Test {
         );
         serde_json::from_str(&std::fs::read_to_string(&out_file).unwrap()).unwrap()
     }
+}
+
+/// Every pose the peer received passed nav2's message checks (the peer lists violations).
+fn passes_nav2(run: &Value) {
+    let violations = run["violations"].as_array().unwrap();
+    assert!(violations.is_empty(), "nav2 rules: {violations:?}");
 }
 
 fn diagnostics(run: &Value) -> Vec<Value> {

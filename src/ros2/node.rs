@@ -118,6 +118,49 @@ fn name(config: &Config, topic: &str) -> Result<Name, NodeError> {
     })
 }
 
+/// Makes the node's topics, subscriptions and publishers by ROS name and message type.
+struct Ends<'a> {
+    node: &'a mut ros2_client::Node,
+    config: &'a Config,
+}
+
+impl Ends<'_> {
+    fn topic(
+        &self,
+        topic: &str,
+        (package, ty): (&str, &str),
+        qos: &QosProfile,
+    ) -> Result<ros2_client::dds::rustdds::Topic, NodeError> {
+        self.node
+            .create_topic(
+                &name(self.config, topic)?,
+                MessageTypeName::new(package, ty),
+                qos,
+            )
+            .map_err(dds)
+    }
+
+    fn subscribe<T: 'static>(
+        &mut self,
+        topic: &str,
+        ty: (&str, &str),
+        qos: &QosProfile,
+    ) -> Result<ros2_client::Subscription<T>, NodeError> {
+        let t = self.topic(topic, ty, qos)?;
+        self.node.create_subscription::<T>(&t, None).map_err(dds)
+    }
+
+    fn publisher<T: serde::Serialize>(
+        &mut self,
+        topic: &str,
+        ty: (&str, &str),
+        qos: &QosProfile,
+    ) -> Result<ros2_client::Publisher<T>, NodeError> {
+        let t = self.topic(topic, ty, qos)?;
+        self.node.create_publisher::<T>(&t, None).map_err(dds)
+    }
+}
+
 const SENSOR_QOS: QosProfile =
     QosProfile::subscription_default().history(History::KeepLast { depth: 5 });
 const RELIABLE_QOS: QosProfile = QosProfile::publisher_default()
@@ -195,90 +238,43 @@ pub async fn run(
     let spinner = node.spinner().map_err(dds)?;
     tokio::spawn(spinner.spin());
 
-    let ty = |(p, t): (&str, &str)| MessageTypeName::new(p, t);
     let tf_static_qos = QosProfile::publisher_default()
         .durability(Durability::TransientLocal)
         .history(History::KeepLast { depth: 100 });
     let tf_in_qos = QosProfile::subscription_default().history(History::KeepLast { depth: 100 });
+    let mut ends = Ends {
+        node: &mut node,
+        config: &config,
+    };
 
     // Inputs.
     let (raw_sub, compressed_sub) = match config.transport {
-        Transport::Raw => {
-            let topic = node
-                .create_topic(
-                    &name(&config, &config.image_topic)?,
-                    ty(msg::names::IMAGE),
-                    &SENSOR_QOS,
-                )
-                .map_err(dds)?;
-            (
-                Some(
-                    node.create_subscription::<Image>(&topic, None)
-                        .map_err(dds)?,
-                ),
-                None,
-            )
-        }
+        Transport::Raw => (
+            Some(ends.subscribe::<Image>(&config.image_topic, msg::names::IMAGE, &SENSOR_QOS)?),
+            None,
+        ),
         Transport::Compressed => {
-            let topic_name = format!("{}/compressed", config.image_topic.trim_end_matches('/'));
-            let topic = node
-                .create_topic(
-                    &name(&config, &topic_name)?,
-                    ty(msg::names::COMPRESSED_IMAGE),
-                    &SENSOR_QOS,
-                )
-                .map_err(dds)?;
-            (
-                None,
-                Some(
-                    node.create_subscription::<CompressedImage>(&topic, None)
-                        .map_err(dds)?,
-                ),
-            )
+            let topic = format!("{}/compressed", config.image_topic.trim_end_matches('/'));
+            let sub = ends.subscribe::<CompressedImage>(
+                &topic,
+                msg::names::COMPRESSED_IMAGE,
+                &SENSOR_QOS,
+            )?;
+            (None, Some(sub))
         }
     };
-    let info_topic = node
-        .create_topic(
-            &name(&config, &config.camera_info_topic)?,
-            ty(msg::names::CAMERA_INFO),
-            &SENSOR_QOS,
-        )
-        .map_err(dds)?;
-    let info_sub = node
-        .create_subscription::<CameraInfo>(&info_topic, None)
-        .map_err(dds)?;
-    let trigger_topic = node
-        .create_topic(
-            &name(&config, "~/trigger")?,
-            ty(msg::names::EMPTY),
-            &RELIABLE_QOS,
-        )
-        .map_err(dds)?;
-    let trigger_sub = node
-        .create_subscription::<Empty>(&trigger_topic, None)
-        .map_err(dds)?;
-    let tf_static_topic = node
-        .create_topic(
-            &name(&config, "/tf_static")?,
-            ty(msg::names::TF_MESSAGE),
-            &tf_static_qos,
-        )
-        .map_err(dds)?;
-    let tf_static_sub = node
-        .create_subscription::<TfMessage>(&tf_static_topic, None)
-        .map_err(dds)?;
-    let tf_topic = node
-        .create_topic(
-            &name(&config, "/tf")?,
-            ty(msg::names::TF_MESSAGE),
-            &tf_in_qos,
-        )
-        .map_err(dds)?;
-    let tf_sub = node
-        .create_subscription::<TfMessage>(&tf_topic, None)
-        .map_err(dds)?;
+    let info_sub = ends.subscribe::<CameraInfo>(
+        &config.camera_info_topic,
+        msg::names::CAMERA_INFO,
+        &SENSOR_QOS,
+    )?;
+    let trigger_sub = ends.subscribe::<Empty>("~/trigger", msg::names::EMPTY, &RELIABLE_QOS)?;
+    let tf_static_sub =
+        ends.subscribe::<TfMessage>("/tf_static", msg::names::TF_MESSAGE, &tf_static_qos)?;
+    let tf_sub = ends.subscribe::<TfMessage>("/tf", msg::names::TF_MESSAGE, &tf_in_qos)?;
     let (srv_pkg, srv_ty) = msg::names::TRIGGER;
-    let server = node
+    let server = ends
+        .node
         .create_server::<TriggerRequest, TriggerResponse>(
             config.service_mapping,
             &name(&config, "~/relocalize")?,
@@ -289,50 +285,21 @@ pub async fn run(
         .map_err(dds)?;
 
     // Outputs.
-    let pose_topic = node
-        .create_topic(
-            &name(&config, "~/pose")?,
-            ty(msg::names::POSE_WITH_COVARIANCE_STAMPED),
-            &RELIABLE_QOS,
-        )
-        .map_err(dds)?;
-    let pose_pub = node
-        .create_publisher::<PoseWithCovarianceStamped>(&pose_topic, None)
-        .map_err(dds)?;
+    let pose = msg::names::POSE_WITH_COVARIANCE_STAMPED;
+    let pose_pub = ends.publisher::<PoseWithCovarianceStamped>("~/pose", pose, &RELIABLE_QOS)?;
     let initial_pub = if config.publish.initialpose {
-        let topic = node
-            .create_topic(
-                &name(&config, "/initialpose")?,
-                ty(msg::names::POSE_WITH_COVARIANCE_STAMPED),
-                &RELIABLE_QOS,
-            )
-            .map_err(dds)?;
-        Some(
-            node.create_publisher::<PoseWithCovarianceStamped>(&topic, None)
-                .map_err(dds)?,
-        )
+        Some(ends.publisher::<PoseWithCovarianceStamped>("/initialpose", pose, &RELIABLE_QOS)?)
     } else {
         None
     };
-    let diag_topic = node
-        .create_topic(
-            &name(&config, "/diagnostics")?,
-            ty(msg::names::DIAGNOSTIC_ARRAY),
-            &RELIABLE_QOS,
-        )
-        .map_err(dds)?;
-    let diag_pub = node
-        .create_publisher::<DiagnosticArray>(&diag_topic, None)
-        .map_err(dds)?;
+    let diag_pub = ends.publisher::<DiagnosticArray>(
+        "/diagnostics",
+        msg::names::DIAGNOSTIC_ARRAY,
+        &RELIABLE_QOS,
+    )?;
     let tf_pub = if config.broadcast_map_odom {
         let qos = RELIABLE_QOS.history(History::KeepLast { depth: 100 });
-        let topic = node
-            .create_topic(&name(&config, "/tf")?, ty(msg::names::TF_MESSAGE), &qos)
-            .map_err(dds)?;
-        Some(
-            node.create_publisher::<TfMessage>(&topic, None)
-                .map_err(dds)?,
-        )
+        Some(ends.publisher::<TfMessage>("/tf", msg::names::TF_MESSAGE, &qos)?)
     } else {
         None
     };
