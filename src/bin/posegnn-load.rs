@@ -14,7 +14,7 @@ use hdrhistogram::Histogram;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::pose::Pose;
 
-use posegnn::service::client::{Client, Token};
+use posegnn::service::client::{Client, Headers};
 use posegnn::service::proto::{LocalizeRequest, LocalizeResponse, localize_request::Image};
 use serde::Serialize;
 use tokio::sync::Mutex;
@@ -270,8 +270,8 @@ async fn main() -> Result<()> {
         .connect()
         .await
         .with_context(|| format!("connecting to {}", a.target))?;
-    let token = Token::new(a.token.as_deref())?.with_map(&a.map)?;
-    let client = posegnn::service::client::with_token(channel, token);
+    let headers = Headers::new(a.token.as_deref())?.with_map(&a.map)?;
+    let client = posegnn::service::client::with_headers(channel, headers);
     let timeout = Duration::from_millis(a.timeout_ms);
     let start = Instant::now();
     let budget = Arc::new(Budget {

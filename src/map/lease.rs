@@ -259,13 +259,13 @@ impl Drop for RenewedLease {
 /// Runs `work` and then `commit` (what makes the change visible) holding the lease on `dir`,
 /// renewed until both are done (writing a large map's tensors can take longer than the lease),
 /// and checks it is still held before the commit.
-pub fn with_lease<T, E: From<LeaseError>>(
+pub fn with_lease<T, R, E: From<LeaseError>>(
     dir: &Path,
     holder: &str,
     ttl: Duration,
     work: impl FnOnce() -> Result<T, E>,
-    commit: impl FnOnce(T) -> Result<(), E>,
-) -> Result<(), E> {
+    commit: impl FnOnce(T) -> Result<R, E>,
+) -> Result<R, E> {
     let lease = RenewedLease::acquire(dir, holder, ttl)?;
     let value = work()?;
     lease.check()?;
@@ -333,7 +333,7 @@ mod tests {
     fn with_lease_renews_during_long_work_and_commits() {
         let d = dir("with");
         let committed = std::cell::Cell::new(false);
-        with_lease::<_, LeaseError>(
+        with_lease::<_, _, LeaseError>(
             &d,
             "pod-a",
             Duration::from_millis(150),

@@ -6,7 +6,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use nalgebra::{Isometry3, Matrix3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Quaternion, Translation3, UnitQuaternion};
 
 /// A rigid transform `T_parent<-child` (maps child coordinates to parent coordinates).
 pub type Transform = Isometry3<f64>;
@@ -268,14 +268,14 @@ pub fn resolve_name(name: &str, namespace: &str, node: &str) -> String {
     }
 }
 
-/// A position as nalgebra's vector.
-pub fn vector(p: [f64; 3]) -> Vector3<f64> {
-    Vector3::new(p[0], p[1], p[2])
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
+
+    fn vector(p: [f64; 3]) -> Vector3<f64> {
+        Vector3::new(p[0], p[1], p[2])
+    }
 
     fn rot(axis: [f64; 3], angle: f64) -> UnitQuaternion<f64> {
         UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(vector(axis)), angle)

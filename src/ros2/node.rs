@@ -757,18 +757,18 @@ impl State<'_> {
         let now = Instant::now();
         let timeout = self.config.trigger_timeout.as_secs_f64();
         let mut out = Vec::new();
-        let (busy, waiting) = (self.busy, &mut self.waiting);
-        for list in [waiting, &mut self.in_call] {
+        // A trigger still waiting saw no image taken for it; one in the call waits on the server.
+        let lists = [
+            (&mut self.waiting, "no image arrived"),
+            (&mut self.in_call, "waiting for the server"),
+        ];
+        for (list, why) in lists {
             list.retain(|t| {
                 if t.deadline > now {
                     return true;
                 }
                 if let Some(id) = t.request {
-                    let message = if busy {
-                        format!("timed out after {timeout:.1} s waiting for the server")
-                    } else {
-                        format!("timed out after {timeout:.1} s: no image arrived")
-                    };
+                    let message = format!("timed out after {timeout:.1} s: {why}");
                     out.push((
                         id,
                         TriggerResponse {

@@ -8,29 +8,29 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 /// A relocalizer client whose calls carry the token, if one was given.
-pub type Client = RelocalizerClient<InterceptedService<Channel, Token>>;
+pub type Client = RelocalizerClient<InterceptedService<Channel, Headers>>;
 
 /// Adds `authorization: Bearer <token>` and the routing header `x-posegnn-map` to every call.
 #[derive(Clone)]
-pub struct Token {
+pub struct Headers {
     token: Option<MetadataValue<Ascii>>,
     map: Option<MetadataValue<Ascii>>,
 }
 
-impl Token {
+impl Headers {
     /// The interceptor for `token` (None: calls go without one); refused when the token cannot
     /// be a gRPC header value.
-    pub fn new(token: Option<&str>) -> Result<Token, ClientError> {
+    pub fn new(token: Option<&str>) -> Result<Headers, ClientError> {
         let token = token
             .map(|t| format!("Bearer {t}").parse())
             .transpose()
             .map_err(|_| ClientError::Token)?;
-        Ok(Token { token, map: None })
+        Ok(Headers { token, map: None })
     }
 
     /// Also names `map` in the routing header (a gateway routes the call to the pods serving
     /// it); an empty id sends no header.
-    pub fn with_map(mut self, map: &str) -> Result<Token, ClientError> {
+    pub fn with_map(mut self, map: &str) -> Result<Headers, ClientError> {
         self.map = (!map.is_empty())
             .then(|| map.parse())
             .transpose()
@@ -39,7 +39,7 @@ impl Token {
     }
 }
 
-impl tonic::service::Interceptor for Token {
+impl tonic::service::Interceptor for Headers {
     fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
         if let Some(t) = &self.token {
             req.metadata_mut().insert("authorization", t.clone());
@@ -75,12 +75,12 @@ pub fn lazy(
     map: &str,
 ) -> Result<Client, ClientError> {
     let channel = tls.endpoint(target)?.connect_lazy();
-    Ok(with_token(channel, Token::new(token)?.with_map(map)?))
+    Ok(with_headers(channel, Headers::new(token)?.with_map(map)?))
 }
 
-/// A client over `channel` with the tools' message size limits.
-pub fn with_token(channel: Channel, token: Token) -> Client {
-    RelocalizerClient::with_interceptor(channel, token)
+/// A client over `channel` with `headers` on every call and the tools' message size limits.
+pub fn with_headers(channel: Channel, headers: Headers) -> Client {
+    RelocalizerClient::with_interceptor(channel, headers)
         .max_decoding_message_size(64 << 20)
         .max_encoding_message_size(64 << 20)
 }

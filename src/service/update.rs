@@ -410,7 +410,6 @@ impl Reloader {
         let (report, previous) = tokio::task::spawn_blocking(move || {
             // One writer across the fleet: the lease is held from reading the map to the
             // commit, so no other writer's version is lost under ours.
-            let mut out = None;
             crate::map::lease::with_lease(
                 &dir,
                 &fleet.instance,
@@ -423,11 +422,9 @@ impl Reloader {
                 },
                 |(changed, report, previous)| {
                     changed.save_keeping(&dir, fleet.keep_versions)?;
-                    out = Some((report, previous));
-                    Ok(())
+                    Ok((report, previous))
                 },
-            )?;
-            out.ok_or_else(|| ServeError::Internal("the update committed nothing".into()))
+            )
         })
         .await
         .map_err(|e| ServeError::Internal(format!("update task: {e}")))??;
