@@ -1,17 +1,23 @@
+# The readers: every replica serves Localize, ListMaps, GetMap and ReloadMaps from the maps volume
+# mounted read-only, follows the writer's commits by itself (POSEGNN_WATCH_INTERVAL_SECONDS) and
+# refuses AddImages / RemoveImages (POSEGNN_READ_ONLY=true in server.env): those go to the one
+# writer (writer-deployment.yaml), which the route sends every Admin call to.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: posegnn
   labels:
     app.kubernetes.io/name: posegnn
-    app.kubernetes.io/component: server
+    app.kubernetes.io/component: reader
 spec:
   # No spec.replicas: the HorizontalPodAutoscaler owns it (an applied replicas field would
   # reset a scaled-out Deployment on every apply).
   revisionHistoryLimit: 5
+  # The component keeps the writer's pod out of this Deployment, its Service, budget and spread.
   selector:
     matchLabels:
       app.kubernetes.io/name: posegnn
+      app.kubernetes.io/component: reader
   strategy:
     type: RollingUpdate
     rollingUpdate:
@@ -22,7 +28,7 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: posegnn
-        app.kubernetes.io/component: server
+        app.kubernetes.io/component: reader
       annotations:
         prometheus.io/scrape: "true"
         prometheus.io/port: "9090"
@@ -47,6 +53,7 @@ spec:
           labelSelector:
             matchLabels:
               app.kubernetes.io/name: posegnn
+              app.kubernetes.io/component: reader
       containers:
         - name: server
           image: posegnn
@@ -102,6 +109,8 @@ spec:
             readOnlyRootFilesystem: true
             capabilities:
               drop: ["ALL"]
+          # Read-only twice over (here and on the claim below): a reader never writes the maps
+          # directory, whatever its flags say.
           volumeMounts:
             - name: models
               mountPath: /models

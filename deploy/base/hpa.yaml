@@ -1,9 +1,11 @@
+# Scales the readers; the writer stays at one replica.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
   name: posegnn
   labels:
     app.kubernetes.io/name: posegnn
+    app.kubernetes.io/component: reader
 spec:
   scaleTargetRef:
     apiVersion: apps/v1

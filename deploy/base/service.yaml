@@ -1,3 +1,4 @@
+# The readers (component reader: not the writer, which has its own Service).
 # Headless: DNS answers with every ready pod's address, so a gRPC client with the round_robin
 # policy (target dns:///posegnn.<namespace>.svc:50051) spreads requests over the pods. A
 # ClusterIP Service would balance connections only, and gRPC keeps one connection per client.
@@ -9,10 +10,12 @@ metadata:
   name: posegnn
   labels:
     app.kubernetes.io/name: posegnn
+    app.kubernetes.io/component: reader
 spec:
   clusterIP: None
   selector:
     app.kubernetes.io/name: posegnn
+    app.kubernetes.io/component: reader
   ports:
     - name: grpc
       port: 50051

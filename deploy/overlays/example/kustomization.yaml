@@ -1,7 +1,9 @@
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
-# One map group ("group-a": the maps under maps/group-a/ on the volume) as its own Deployment,
-# Service, autoscaler, budget and claim, all named *-group-a. Copy this directory per group.
+# One map group ("group-a": the maps under maps/group-a/ on the volume) as its own readers
+# (Deployment, Service, autoscaler, budget), writer (Deployment, Service), claim and GRPCRoute,
+# all named *-group-a. Copy this directory per group, with the group's map ids in
+# grpcroute-maps.yaml (check-deploy refuses a map id routed by two groups).
 # The namespace is not created here (deleting one group must not delete it):
 #   kubectl create namespace posegnn
 namespace: posegnn
@@ -9,7 +11,7 @@ nameSuffix: -group-a
 resources:
   - ../../base
 # Groups share a namespace, so each needs a selector label of its own: without it one group's
-# Service, budget and spread constraints would count the other groups' pods.
+# Services, budget and spread constraints would count the other groups' pods.
 labels:
   - pairs:
       app.kubernetes.io/instance: group-a
@@ -29,5 +31,7 @@ configMapGenerator:
 # spec.replicas, and a fixed value would reset a scaled-out group on every apply.
 patches:
   - path: deployment-resources.yaml
+  - path: writer-resources.yaml
   - path: hpa-replicas.yaml
   - path: pvc-storage.yaml
+  - path: grpcroute-maps.yaml

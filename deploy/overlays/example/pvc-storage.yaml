@@ -1,12 +1,14 @@
 # A pre-populated PersistentVolume holding maps/group-a/ and weights/ (created by the cluster
-# admin), bound by name; or set storageClassName to a class that provisions ReadOnlyMany.
+# admin, on a file system offering ReadWriteMany: NFS, CephFS, a cloud file share), bound by
+# name; or set storageClassName to a class that provisions ReadWriteMany. maps/group-a/ must be
+# writable by uid 10001 (the writer's), everything readable by it.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
   name: posegnn-models
 spec:
   accessModes:
-    - ReadOnlyMany
+    - ReadWriteMany
   storageClassName: ""
   volumeName: posegnn-models-group-a
   resources:
