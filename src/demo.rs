@@ -238,6 +238,7 @@ pub fn run(opts: &DemoOptions) -> Result<DemoReport, DemoError> {
             hnsw_threshold: 20_000,
             hnsw: HnswParams::default(),
             precision: Precision::F32,
+            residency: Default::default(),
         },
         batch: BatchConfig {
             max_batch: 8,

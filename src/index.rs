@@ -43,6 +43,9 @@ pub enum IndexError {
     /// A value is NaN or infinite.
     #[error("feature vector has a non-finite value")]
     NotFinite,
+    /// A stored HNSW graph could not be read, or is not a graph over these rows.
+    #[error("stored HNSW graph: {0}")]
+    Stored(String),
 }
 
 /// One search result.
@@ -273,7 +276,7 @@ impl ExactIndex {
 }
 
 /// HNSW build and search parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct HnswParams {
     /// Candidate list size while building (quality of the graph).
     pub ef_construction: usize,
@@ -301,6 +304,38 @@ enum Feature {
     Query(Vec<f32>),
 }
 
+thread_local! {
+    /// The rows a stored graph's points are read against ([`HnswIndex::from_bytes`]): a point
+    /// is stored as its row number, and serde gives `Deserialize` no other way to reach them.
+    static STORED_ROWS: std::cell::RefCell<Option<Arc<ExactIndex>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+impl serde::Serialize for Feature {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Feature::Row(_, i) => s.serialize_u32(*i as u32),
+            Feature::Query(_) => Err(serde::ser::Error::custom("a query is not stored")),
+        }
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Feature {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let i = <u32 as serde::Deserialize>::deserialize(d)? as usize;
+        let rows = STORED_ROWS
+            .with(|r| r.borrow().clone())
+            .ok_or_else(|| serde::de::Error::custom("no rows to read a stored graph against"))?;
+        if i >= rows.len() {
+            return Err(serde::de::Error::custom(format!(
+                "row {i} of a graph over {} rows",
+                rows.len()
+            )));
+        }
+        Ok(Feature::Row(rows, i))
+    }
+}
+
 impl instant_distance::Point for Feature {
     fn distance(&self, other: &Self) -> f32 {
         match (self, other) {
@@ -317,7 +352,7 @@ pub struct HnswIndex {
     map: instant_distance::HnswMap<Feature, usize>,
     dim: usize,
     len: usize,
-    ef_search: usize,
+    params: HnswParams,
 }
 
 impl HnswIndex {
@@ -336,8 +371,52 @@ impl HnswIndex {
             map,
             dim: exact.dim(),
             len: exact.len(),
-            ef_search: params.ef_search,
+            params,
         }
+    }
+
+    /// The graph as bytes, for a map to store: its rows by number (not their values) and its
+    /// links, so loading it costs a read instead of a build.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, IndexError> {
+        postcard::to_stdvec(&self.map).map_err(|e| IndexError::Stored(e.to_string()))
+    }
+
+    /// A graph written by [`HnswIndex::to_bytes`] over the rows of `exact`, searched with the
+    /// parameters it was built with, `params` (instant-distance stores `ef_search` in the graph:
+    /// the caller checks they are the ones it wants).
+    pub fn from_bytes(
+        bytes: &[u8],
+        exact: &Arc<ExactIndex>,
+        params: HnswParams,
+    ) -> Result<Self, IndexError> {
+        struct Clear;
+        impl Drop for Clear {
+            fn drop(&mut self) {
+                STORED_ROWS.with(|r| r.borrow_mut().take());
+            }
+        }
+        STORED_ROWS.with(|r| *r.borrow_mut() = Some(Arc::clone(exact)));
+        let _clear = Clear;
+        let map: instant_distance::HnswMap<Feature, usize> =
+            postcard::from_bytes(bytes).map_err(|e| IndexError::Stored(e.to_string()))?;
+        let points = map.iter().count();
+        if points != exact.len() || map.values.iter().any(|&v| v >= exact.len()) {
+            return Err(IndexError::Stored(format!(
+                "{points} points for {} rows",
+                exact.len()
+            )));
+        }
+        Ok(Self {
+            map,
+            dim: exact.dim(),
+            len: exact.len(),
+            params,
+        })
+    }
+
+    /// The parameters it was built with.
+    pub fn params(&self) -> HnswParams {
+        self.params
     }
 
     /// Number of indexed rows.
@@ -353,10 +432,10 @@ impl HnswIndex {
     /// Up to the `k` nearest rows found, closest first.
     pub fn search(&self, query: &[f32], k: usize) -> Result<Vec<Neighbor>, IndexError> {
         check_query(query, self.dim)?;
-        if k > self.len.min(self.ef_search) {
+        if k > self.len.min(self.params.ef_search) {
             return Err(IndexError::TooFewCandidates {
                 k,
-                available: self.len.min(self.ef_search),
+                available: self.len.min(self.params.ef_search),
             });
         }
         let mut search = instant_distance::Search::default();
@@ -497,6 +576,36 @@ mod tests {
         assert!(recall > 0.9, "recall@10 {recall}");
         assert!(hnsw.search(&[0.0; 3], 1).is_err());
         assert!(hnsw.search(&exact.row(0), 101).is_err());
+    }
+
+    #[test]
+    fn a_stored_graph_searches_as_the_built_one() {
+        let data: Vec<f32> = (0..500 * 8)
+            .map(|i| ((i * 37 % 101) as f32 / 10.0).sin())
+            .collect();
+        let exact = Arc::new(ExactIndex::new(data, 8).unwrap());
+        let params = HnswParams {
+            ef_search: 40,
+            ..HnswParams::default()
+        };
+        let built = HnswIndex::build(&exact, params);
+        let bytes = built.to_bytes().unwrap();
+        let loaded = HnswIndex::from_bytes(&bytes, &exact, params).unwrap();
+        for q in (0..500).step_by(13) {
+            assert_eq!(
+                built.search(&exact.row(q), 10).unwrap(),
+                loaded.search(&exact.row(q), 10).unwrap()
+            );
+        }
+        // Over other rows, or damaged: refused, never a graph pointing past the rows.
+        let fewer = Arc::new(ExactIndex::new(vec![0.0; 100 * 8], 8).unwrap());
+        assert!(matches!(
+            HnswIndex::from_bytes(&bytes, &fewer, params),
+            Err(IndexError::Stored(_))
+        ));
+        assert!(HnswIndex::from_bytes(&bytes[..bytes.len() / 2], &exact, params).is_err());
+        // The rows a load reads against are not left behind for the next one.
+        assert!(STORED_ROWS.with(|r| r.borrow().is_none()));
     }
 
     #[test]

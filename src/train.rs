@@ -975,6 +975,7 @@ pub fn build_map_from_features(opts: &MapOptions, x: Extracted<'_>) -> Result<Bu
         geometry: None,
         tensors_file: None,
         previous_tensors_files: Vec::new(),
+        hnsw: None,
         history: Vec::new(),
     };
     let ids = train_frames.iter().map(|f| f.id.clone()).collect();

@@ -123,6 +123,7 @@ fn synthetic_map(kind: LayerKind) -> (Map, Vec<f32>) {
         geometry: None,
         tensors_file: None,
         previous_tensors_files: Vec::new(),
+        hnsw: None,
         history: Vec::new(),
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();

@@ -1153,7 +1153,11 @@ async fn maps_reload_under_load_without_a_failed_request() {
     let mut bad = good.clone();
     let end = bad.len() - 1;
     bad[end] ^= 0x40;
-    std::fs::write(&tensors, &bad).unwrap();
+    // As a new file renamed over the old one, as maps are replaced: the served version's file
+    // may be memory-mapped, and is never rewritten in place (map::storage).
+    let staged = kitchen.join(".map.safetensors.new");
+    std::fs::write(&staged, &bad).unwrap();
+    std::fs::rename(&staged, &tensors).unwrap();
     std::fs::remove_dir_all(maps.join("annex")).unwrap();
     let r = reload(&mut admin).await.unwrap();
     assert_eq!(
@@ -1175,7 +1179,8 @@ async fn maps_reload_under_load_without_a_failed_request() {
     assert_eq!(threshold_now().await, 22.0);
 
     // 5. SIGHUP reloads too: the repaired map comes in.
-    std::fs::write(&tensors, &good).unwrap();
+    std::fs::write(&staged, &good).unwrap();
+    std::fs::rename(&staged, &tensors).unwrap();
     set_threshold(&kitchen, 44.0);
     let pid = server.child.id().to_string();
     assert!(
@@ -2298,9 +2303,38 @@ async fn two_servers_on_one_maps_directory_follow_one_writer() {
     );
     assert_eq!(v2.previous_version, v1.map_version);
     assert_eq!(v2.images as usize, n0 + 3);
-    let a = serve_growing(g, &maps, &token, &[watch, ("POSEGNN_INSTANCE", "pod-a")]);
+    // Restarted as a reader (the fleet's read-only replicas): it serves the new version and
+    // refuses updates without touching the maps directory.
+    let a = serve_growing(
+        g,
+        &maps,
+        &token,
+        &[
+            watch,
+            ("POSEGNN_INSTANCE", "pod-a"),
+            ("POSEGNN_READ_ONLY", "true"),
+        ],
+    );
     let ca = a.channel().await;
-    assert_eq!(served_version(ca).await.1, v2.map_version);
+    assert_eq!(served_version(ca.clone()).await.1, v2.map_version);
+    let refused = add(
+        &mut AdminClient::new(ca),
+        frames[5..6].iter().map(add_request).collect(),
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(
+        refused.code(),
+        Code::FailedPrecondition,
+        "{}",
+        refused.message()
+    );
+    assert!(
+        refused.message().contains("read-only"),
+        "{}",
+        refused.message()
+    );
+    assert!(!lease_file.exists());
     assert_ne!(v0, v2.map_version);
     // Kept: the new version's tensors and the two before it, for replicas still reading them.
     let kept = posegnn::map::Map::read_manifest(&maps.join("kitchen")).unwrap();

@@ -15,7 +15,7 @@ use posegnn::local::LocalFeatures;
 use posegnn::map::points::{DescriptorPrecision, MapPoints, PointSource, PointStats};
 use posegnn::map::update::UpdateError;
 use posegnn::map::{
-    FORMAT_VERSION, GeometrySpec, Manifest, Map, NewImage, RefineSettings, TrainConfig,
+    FORMAT_VERSION, GeometrySpec, Manifest, Map, NewImage, RefineSettings, Residency, TrainConfig,
     TrainingSummary,
 };
 use posegnn::model::{Aggregation, HIDDEN, LayerKind};
@@ -105,6 +105,7 @@ fn trained(features: &[f32], frames: &[Frame]) -> Map {
         geometry: None,
         tensors_file: None,
         previous_tensors_files: Vec::new(),
+        hnsw: None,
         history: Vec::new(),
     };
     let ids = frames.iter().map(|f| f.id.clone()).collect();
@@ -434,4 +435,57 @@ fn added_images_bring_their_points_from_depth() {
         p.len(),
         total - points.image(25, &mut scratch).keypoints.len()
     );
+
+    // Saved, then loaded mapped (the default) and read into memory: the same geometry, only
+    // the mapped one borrowing from the file; growing a mapped map copies its arrays out and
+    // gives what growing the read-in one gives.
+    let dir = common::scratch("update-mapped");
+    map.save(&dir.join("m")).unwrap();
+    let mapped = Map::load(&dir.join("m"), None).unwrap();
+    let read_in = Map::load_with(&dir.join("m"), None, Residency::Memory).unwrap();
+    let (pm, pr) = (mapped.points().unwrap(), read_in.points().unwrap());
+    assert!(pm.is_mapped() && !pr.is_mapped());
+    assert_eq!(pm, points);
+    assert_eq!(pr, points);
+    let grow = |m: &Map| {
+        m.remove_images(&[frames[26].id.clone()], "test")
+            .unwrap()
+            .0
+            .points()
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(grow(&mapped), grow(&read_in));
+
+    // A search graph saved with the map is loaded, not rebuilt, by a server asking for the
+    // same parameters, and searches as the one built; other parameters rebuild it.
+    let params = posegnn::index::HnswParams {
+        ef_search: 20,
+        ..Default::default()
+    };
+    let mut with_graph = map;
+    assert!(!with_graph.use_hnsw(params));
+    with_graph.save(&dir.join("g")).unwrap();
+    let queries = &features[..6 * DIM];
+    let mut loaded = Map::load(&dir.join("g"), None).unwrap();
+    assert_eq!(loaded.manifest.hnsw, Some(params));
+    assert!(loaded.use_hnsw(params));
+    assert_eq!(loaded.search_kind(), "hnsw");
+    assert_same_answers(
+        &answers(&loaded, queries),
+        &answers(&with_graph, queries),
+        1e-12,
+        "stored graph",
+    );
+    let mut other = Map::load(&dir.join("g"), None).unwrap();
+    assert!(!other.use_hnsw(posegnn::index::HnswParams {
+        ef_search: 21,
+        ..params
+    }));
+    // A changed map drops the graph of the version it came from.
+    let (changed, _) = loaded
+        .remove_images(&[frames[3].id.clone()], "test")
+        .unwrap();
+    changed.save(&dir.join("g")).unwrap();
+    assert_eq!(Map::load(&dir.join("g"), None).unwrap().manifest.hnsw, None);
 }

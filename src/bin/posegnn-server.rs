@@ -68,6 +68,11 @@ struct Args {
     /// How training features are kept in memory: f32, or f16 (half the memory, see BENCHMARKS.md).
     #[arg(long, env = "POSEGNN_INDEX_PRECISION", default_value = "f32")]
     index_precision: Precision,
+    /// Where a map's geometry (keypoints, points, descriptors) lives: `mapped` from its tensor
+    /// file (resident memory is what queries touch; the file must never be overwritten in
+    /// place) or `memory` (read in at load).
+    #[arg(long, env = "POSEGNN_MAP_RESIDENCY", default_value = "mapped")]
+    map_residency: posegnn::map::Residency,
     /// After SIGINT/SIGTERM, how long in-flight requests may take to finish, milliseconds.
     #[arg(long, env = "POSEGNN_SHUTDOWN_GRACE_MS", default_value_t = 10_000)]
     shutdown_grace_ms: u64,
@@ -102,6 +107,11 @@ struct Args {
     /// replica still reading an older one keeps finding it).
     #[arg(long, env = "POSEGNN_KEEP_VERSIONS", default_value_t = posegnn::map::KEEP_VERSIONS)]
     keep_versions: usize,
+    /// A reader replica (POSEGNN_READ_ONLY=true): AddImages and RemoveImages are refused with
+    /// FAILED_PRECONDITION and nothing is written under --maps; it still follows the writer's
+    /// versions (--watch-interval-seconds) and answers ReloadMaps.
+    #[arg(long, env = "POSEGNN_READ_ONLY")]
+    read_only: bool,
 }
 
 /// The token from the file, else from POSEGNN_AUTH_TOKEN, trimmed; an empty one is an error
@@ -156,6 +166,7 @@ async fn main() -> Result<()> {
                 seed: 0,
             },
             precision: a.index_precision,
+            residency: a.map_residency,
         },
         batch: BatchConfig {
             max_batch: a.max_batch,
@@ -189,6 +200,7 @@ async fn main() -> Result<()> {
                 .instance
                 .unwrap_or_else(posegnn::service::default_instance),
             keep_versions: a.keep_versions,
+            read_only: a.read_only,
         },
     };
     let listener = TcpListener::bind(a.listen)

@@ -173,6 +173,11 @@ pub struct Manifest {
     /// (`Map::save_keeping`): a replica that read an earlier manifest can still load them.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub previous_tensors_files: Vec<String>,
+    /// The parameters of the HNSW search graph stored with the map (`search.hnsw` in its
+    /// tensors), when one is: a server searching with HNSW and the same parameters loads it
+    /// instead of building it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hnsw: Option<crate::index::HnswParams>,
     /// The images added to or removed from the map since it was trained, oldest first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub history: Vec<HistoryEntry>,

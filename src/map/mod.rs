@@ -23,6 +23,7 @@ pub mod localize;
 pub mod manifest;
 pub mod points;
 pub mod projection;
+pub mod storage;
 pub mod update;
 pub mod views;
 
@@ -37,6 +38,7 @@ pub use manifest::{
     OLDEST_FORMAT_VERSION, RefineSettings, TENSORS_FILE, TrainConfig, TrainingSummary,
 };
 pub use points::MapPoints;
+pub use storage::Residency;
 pub use update::{NewImage, UpdateReport};
 
 /// One network's parameters by checkpoint name (`layers.0.lin_rel.weight` ...).
@@ -186,6 +188,8 @@ pub struct Map {
     neighbors: Vec<u32>,
     standardize: Option<crate::model::Standardize>,
     hnsw: Option<crate::index::HnswIndex>,
+    /// The stored search graph read at load (`search.hnsw`), until [`Map::use_hnsw`] takes it.
+    stored_hnsw: Option<Vec<u8>>,
     version: String,
     /// The geometric map, when the map has one.
     points: Option<MapPoints>,
@@ -204,9 +208,21 @@ fn sync_file(path: &Path) -> Result<(), MapError> {
         })
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
+/// SHA-256 of a file, read a block at a time.
+fn sha256_file(path: &Path) -> std::io::Result<String> {
     use sha2::Digest;
-    format!("{:x}", sha2::Sha256::digest(bytes))
+    use std::io::Read;
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(format!("{:x}", hasher.finalize()))
 }
 
 fn model_from(
@@ -387,6 +403,7 @@ impl Map {
             neighbors,
             standardize,
             hnsw: None,
+            stored_hnsw: None,
             version: "unsaved".into(),
             points: None,
         })
@@ -477,9 +494,29 @@ impl Map {
         Arc::make_mut(&mut self.index).set_precision(precision);
     }
 
-    /// Switches this map's search to an HNSW graph built over its training features.
-    pub fn use_hnsw(&mut self, params: crate::index::HnswParams) {
+    /// Switches this map's search to an HNSW graph over its training features: the one stored
+    /// with the map when it was built with `params`, else one built now (minutes at 10^5
+    /// images). True when the stored graph was used.
+    pub fn use_hnsw(&mut self, params: crate::index::HnswParams) -> bool {
+        if let Some(bytes) = self.stored_hnsw.take() {
+            if self.manifest.hnsw == Some(params) {
+                match crate::index::HnswIndex::from_bytes(&bytes, &self.index, params) {
+                    Ok(graph) => {
+                        self.hnsw = Some(graph);
+                        return true;
+                    }
+                    Err(e) => tracing::warn!("rebuilding the search graph: {e}"),
+                }
+            } else {
+                tracing::warn!(
+                    stored = ?self.manifest.hnsw,
+                    asked = ?params,
+                    "the map's stored search graph was built with other parameters: rebuilding"
+                );
+            }
+        }
         self.hnsw = Some(crate::index::HnswIndex::build(&self.index, params));
+        false
     }
 
     /// The search in use: `exact` or `hnsw`.
@@ -574,35 +611,49 @@ impl Map {
             "train.neighbors".into(),
             Tensor::from_slice(&self.neighbors, self.neighbors.len(), &dev)?,
         );
-        if let Some(points) = &self.points {
-            points.to_tensors(&mut tensors)?;
-        }
         let ids = self.frame_ids.join("\n").into_bytes();
         let ids_len = ids.len();
         tensors.insert(
             "train.frame_ids".into(),
             Tensor::from_vec(ids, ids_len, &dev)?,
         );
+        // The search graph goes with the version it indexes: a replica loads it instead of
+        // building it (minutes at 10^5 images).
+        let graph = match (&self.hnsw, &self.stored_hnsw) {
+            (Some(g), _) => Some((g.params(), g.to_bytes()?)),
+            (None, Some(bytes)) => self.manifest.hnsw.map(|p| (p, bytes.clone())),
+            (None, None) => None,
+        };
+        let hnsw = graph.as_ref().map(|(p, _)| *p);
+        if let Some((_, bytes)) = graph {
+            let len = bytes.len();
+            tensors.insert("search.hnsw".into(), Tensor::from_vec(bytes, len, &dev)?);
+        }
+        let mut tensors: Vec<(String, storage::Stored<'_>)> = tensors
+            .into_iter()
+            .map(|(k, t)| (k, storage::Stored::Tensor(t)))
+            .collect();
+        if let Some(points) = &self.points {
+            tensors.extend(points.stored()?);
+        }
         if dir.join(MANIFEST_FILE).is_file() {
             let _ = std::fs::remove_dir_all(&tmp);
-            return self.save_over(dir, &tensors, keep);
+            return self.save_over(dir, &tensors, keep, hnsw);
         }
         let tensor_path = tmp.join(TENSORS_FILE);
-        candle_core::safetensors::save(&tensors, &tensor_path).map_err(|source| {
-            MapError::Tensors {
-                path: tensor_path.clone(),
-                source,
-            }
+        storage::write(&tensors, &tensor_path).map_err(|source| MapError::Tensors {
+            path: tensor_path.clone(),
+            source,
         })?;
         // The checksum of the bytes as written, so `load` can tell a damaged file from this one.
-        let written = std::fs::read(&tensor_path).map_err(io(&tensor_path))?;
+        let written = sha256_file(&tensor_path).map_err(io(&tensor_path))?;
         let manifest = Manifest {
-            tensors_sha256: Some(sha256_hex(&written)),
+            tensors_sha256: Some(written),
             tensors_file: None,
             previous_tensors_files: Vec::new(),
+            hnsw,
             ..self.manifest.clone()
         };
-        drop(written);
         let manifest_path = tmp.join(MANIFEST_FILE);
         let json =
             serde_json::to_string_pretty(&manifest).map_err(|source| MapError::Manifest {
@@ -629,21 +680,20 @@ impl Map {
     fn save_over(
         &self,
         dir: &Path,
-        tensors: &HashMap<String, Tensor>,
+        tensors: &[(String, storage::Stored<'_>)],
         keep: usize,
+        hnsw: Option<crate::index::HnswParams>,
     ) -> Result<(), MapError> {
         let io = |path: &Path| {
             let path = path.to_path_buf();
             move |source| MapError::Io { path, source }
         };
         let partial = dir.join(format!(".tensors.partial-{}", std::process::id()));
-        candle_core::safetensors::save(tensors, &partial).map_err(|source| MapError::Tensors {
+        storage::write(tensors, &partial).map_err(|source| MapError::Tensors {
             path: partial.clone(),
             source,
         })?;
-        let written = std::fs::read(&partial).map_err(io(&partial))?;
-        let sha = sha256_hex(&written);
-        drop(written);
+        let sha = sha256_file(&partial).map_err(io(&partial))?;
         sync_file(&partial)?;
         let name = format!("map-{}.safetensors", &sha[..16]);
         let final_path = dir.join(&name);
@@ -666,6 +716,7 @@ impl Map {
             tensors_sha256: Some(sha),
             tensors_file: Some(name.clone()),
             previous_tensors_files: previous.clone(),
+            hnsw,
             ..self.manifest.clone()
         };
         let manifest_tmp = dir.join(format!(".manifest.partial-{}", std::process::id()));
@@ -736,7 +787,17 @@ impl Map {
     }
 
     /// Loads a map; with `weights_sha256`, refuses a map built with other backbone weights.
+    /// Its geometry's big arrays stay in the memory-mapped tensor file ([`Residency::Mapped`]).
     pub fn load(dir: &Path, weights_sha256: Option<&str>) -> Result<Self, MapError> {
+        Self::load_with(dir, weights_sha256, Residency::Mapped)
+    }
+
+    /// [`Map::load`], with the geometry's big arrays where `residency` says.
+    pub fn load_with(
+        dir: &Path,
+        weights_sha256: Option<&str>,
+        residency: Residency,
+    ) -> Result<Self, MapError> {
         let manifest = Self::read_manifest(dir)?;
         if let Some(given) = weights_sha256
             && given != manifest.weights_sha256
@@ -753,25 +814,73 @@ impl Map {
             path: path.clone(),
             source,
         };
-        // Read once: the same bytes give the tensors and the map's content version.
-        let bytes = std::fs::read(&path).map_err(|source| MapError::Io {
+        let io_err = |source| MapError::Io {
             path: path.clone(),
             source,
-        })?;
-        let digest = sha256_hex(&bytes);
-        if let Some(expected) = &manifest.tensors_sha256
-            && *expected != digest
-        {
-            return Err(MapError::Corrupt {
-                path,
-                expected: expected.clone(),
-                found: digest,
-            });
-        }
+        };
+        let file = storage::MappedFile::open(&path).map_err(io_err)?;
+        // The checksum through read(), not the mapping: the pages it reads go to the page
+        // cache without becoming this process's resident memory. It reads every byte: ~1 s per
+        // GB on a Zen 3 core (10.5 GB at 10^5 images: ~10 s of a 23 s load).
+        let started = std::time::Instant::now();
+        let digest = sha256_file(&path).map_err(io_err)?;
+        tracing::debug!(
+            path = %path.display(),
+            mib = file.bytes().len() >> 20,
+            seconds = started.elapsed().as_secs_f64(),
+            "tensor file checksum"
+        );
+        let verified = match &manifest.tensors_sha256 {
+            Some(expected) if *expected != digest => {
+                return Err(MapError::Corrupt {
+                    path,
+                    expected: expected.clone(),
+                    found: digest,
+                });
+            }
+            Some(_) => true,
+            None => false,
+        };
         let version: String = digest.chars().take(16).collect();
-        let mut tensors =
-            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(bad)?;
-        drop(bytes);
+        let parsed = safetensors::SafeTensors::deserialize(file.bytes())
+            .map_err(|e| bad(candle_core::Error::Msg(format!("safetensors: {e}"))))?;
+        let base = file.bytes().as_ptr() as usize;
+        let mut tensors = HashMap::new();
+        let mut mapped = HashMap::new();
+        for (name, view) in parsed.iter() {
+            let dtype = match view.dtype() {
+                safetensors::Dtype::F32 => Some(DType::F32),
+                safetensors::Dtype::F16 => Some(DType::F16),
+                safetensors::Dtype::U8 => Some(DType::U8),
+                _ => None,
+            };
+            match dtype {
+                Some(dtype)
+                    if residency == Residency::Mapped && points::MAPPED_TENSORS.contains(&name) =>
+                {
+                    let start = view.data().as_ptr() as usize - base;
+                    mapped.insert(
+                        name.to_string(),
+                        points::MappedTensor {
+                            range: start..start + view.data().len(),
+                            dtype,
+                            shape: view.shape().to_vec(),
+                        },
+                    );
+                }
+                _ => {
+                    use candle_core::safetensors::Load;
+                    tensors.insert(name.to_string(), view.load(&Device::Cpu).map_err(bad)?);
+                }
+            }
+        }
+        drop(parsed);
+        // What was read through the mapping is copied now: not this process's memory any more.
+        file.release_pages().map_err(io_err)?;
+        let stored_hnsw = match tensors.remove("search.hnsw") {
+            Some(t) if manifest.hnsw.is_some() => Some(t.to_vec1::<u8>().map_err(bad)?),
+            _ => None,
+        };
         let mut take = |name: &str| {
             tensors
                 .remove(name)
@@ -861,12 +970,17 @@ impl Map {
         let n_images = features.len() / manifest.input_dim.max(1);
         let points = geometry
             .map(|g| {
-                MapPoints::from_tensors(
+                MapPoints::from_parts(
                     &mut tensors,
-                    n_images,
-                    g.camera,
-                    crate::geometry::Rigid::from_matrix(&g.camera_to_pose),
-                    g.descriptors,
+                    &mut mapped,
+                    &file,
+                    verified,
+                    points::PointsSpec {
+                        images: n_images,
+                        camera: g.camera,
+                        camera_to_pose: crate::geometry::Rigid::from_matrix(&g.camera_to_pose),
+                        precision: g.descriptors,
+                    },
                 )
                 .map_err(|source| MapError::Points {
                     path: path.clone(),
@@ -892,6 +1006,7 @@ impl Map {
         })?;
         map.version = version;
         map.points = points;
+        map.stored_hnsw = stored_hnsw;
         Ok(map)
     }
 

@@ -11,6 +11,7 @@
 //! within 4 px of every observation). Keypoints without a point are not stored.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use half::f16;
@@ -23,6 +24,8 @@ use crate::geometry::triangulate::{self, PointChecks, View};
 use crate::geometry::{Camera, Rigid};
 use crate::local::{Int8Rows, LocalFeatures, XFeat, mutual_nearest};
 use crate::pose::Pose;
+
+use super::storage::{MappedFile, Rows, Stored};
 
 /// How descriptors are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -53,23 +56,28 @@ impl std::str::FromStr for DescriptorPrecision {
 /// Stored descriptors, row-major, [`XFeat::DIM`] values each.
 #[derive(Debug, Clone, PartialEq)]
 enum Descriptors {
-    F32(Vec<f32>),
-    F16(Vec<f16>),
-    I8(Vec<i8>),
+    F32(Rows<f32>),
+    F16(Rows<f16>),
+    I8(Rows<i8>),
 }
 
 impl Descriptors {
     fn new(values: &[f32], precision: DescriptorPrecision) -> Self {
         match precision {
-            DescriptorPrecision::F32 => Self::F32(values.to_vec()),
-            DescriptorPrecision::F16 => {
-                Self::F16(values.iter().map(|&v| f16::from_f32(v)).collect())
-            }
+            DescriptorPrecision::F32 => Self::F32(values.to_vec().into()),
+            DescriptorPrecision::F16 => Self::F16(
+                values
+                    .iter()
+                    .map(|&v| f16::from_f32(v))
+                    .collect::<Vec<_>>()
+                    .into(),
+            ),
             DescriptorPrecision::I8 => Self::I8(
                 values
                     .iter()
                     .map(|&v| crate::local::matching::int8::quantize(v))
-                    .collect(),
+                    .collect::<Vec<_>>()
+                    .into(),
             ),
         }
     }
@@ -131,17 +139,17 @@ impl Descriptors {
                 .collect()
         }
         match self {
-            Self::F32(v) => Self::F32(pick(v, rows)),
-            Self::F16(v) => Self::F16(pick(v, rows)),
-            Self::I8(v) => Self::I8(pick(v, rows)),
+            Self::F32(v) => Self::F32(pick(v, rows).into()),
+            Self::F16(v) => Self::F16(pick(v, rows).into()),
+            Self::I8(v) => Self::I8(pick(v, rows).into()),
         }
     }
 
     fn extend(&mut self, values: &[f32]) {
         match self {
-            Self::F32(v) => v.extend_from_slice(values),
-            Self::F16(v) => v.extend(values.iter().map(|&x| f16::from_f32(x))),
-            Self::I8(v) => v.extend(
+            Self::F32(v) => v.to_mut().extend_from_slice(values),
+            Self::F16(v) => v.to_mut().extend(values.iter().map(|&x| f16::from_f32(x))),
+            Self::I8(v) => v.to_mut().extend(
                 values
                     .iter()
                     .map(|&x| crate::local::matching::int8::quantize(x)),
@@ -192,9 +200,9 @@ pub struct MapPoints {
     /// Image i's entries are `offsets[i]..offsets[i + 1]`.
     offsets: Vec<u32>,
     /// Keypoints, pixels of the image as taken.
-    keypoints: Vec<[f32; 2]>,
+    keypoints: Rows<[f32; 2]>,
     /// World points.
-    points: Vec<[f32; 3]>,
+    points: Rows<[f32; 3]>,
     descriptors: Descriptors,
     /// The camera of the map's images (the one keypoints were detected in).
     pub camera: Camera,
@@ -251,8 +259,8 @@ impl MapPoints {
     ) -> Self {
         Self {
             offsets: vec![0; images + 1],
-            keypoints: Vec::new(),
-            points: Vec::new(),
+            keypoints: Vec::new().into(),
+            points: Vec::new().into(),
             descriptors: Descriptors::new(&[], precision),
             camera,
             camera_to_pose,
@@ -327,8 +335,8 @@ impl MapPoints {
 
     /// Appends one image's entries (`keypoints`, `points`, descriptors row-major).
     fn push_image(&mut self, keypoints: &[[f32; 2]], points: &[[f32; 3]], descriptors: &[f32]) {
-        self.keypoints.extend_from_slice(keypoints);
-        self.points.extend_from_slice(points);
+        self.keypoints.to_mut().extend_from_slice(keypoints);
+        self.points.to_mut().extend_from_slice(points);
         self.descriptors.extend(descriptors);
         let last = *self.offsets.last().unwrap_or(&0);
         // The empty map starts with images + 1 zero offsets; building replaces them in order.
@@ -444,12 +452,14 @@ impl MapPoints {
             offsets,
             keypoints: rows
                 .iter()
-                .flat_map(|r| self.keypoints[r.clone()].to_vec())
-                .collect(),
+                .flat_map(|r| self.keypoints[r.clone()].iter().copied())
+                .collect::<Vec<_>>()
+                .into(),
             points: rows
                 .iter()
-                .flat_map(|r| self.points[r.clone()].to_vec())
-                .collect(),
+                .flat_map(|r| self.points[r.clone()].iter().copied())
+                .collect::<Vec<_>>()
+                .into(),
             descriptors: self.descriptors.select(&rows),
             camera: self.camera,
             camera_to_pose: self.camera_to_pose,
@@ -615,51 +625,167 @@ impl MapPoints {
         Ok((out, stats))
     }
 
-    /// Writes the tensors under `geo.` into `tensors`.
-    pub fn to_tensors(&self, tensors: &mut HashMap<String, Tensor>) -> candle_core::Result<()> {
-        let dev = Device::Cpu;
+    /// The tensors under `geo.`, the big arrays borrowed rather than copied.
+    pub fn stored(&self) -> candle_core::Result<Vec<(String, Stored<'_>)>> {
+        use safetensors::Dtype;
         let n = self.len();
-        tensors.insert(
-            "geo.offsets".into(),
-            Tensor::from_slice(&self.offsets, self.offsets.len(), &dev)?,
-        );
-        let kp: Vec<f32> = self.keypoints.iter().flatten().copied().collect();
-        tensors.insert("geo.keypoints".into(), Tensor::from_vec(kp, (n, 2), &dev)?);
-        let pts: Vec<f32> = self.points.iter().flatten().copied().collect();
-        tensors.insert("geo.points".into(), Tensor::from_vec(pts, (n, 3), &dev)?);
-        let desc = match &self.descriptors {
-            Descriptors::F32(v) => Tensor::from_slice(v, (n, XFeat::DIM), &dev)?,
-            Descriptors::F16(v) => Tensor::from_slice(v, (n, XFeat::DIM), &dev)?,
+        let d = XFeat::DIM;
+        let (dtype, bytes) = match &self.descriptors {
+            Descriptors::F32(v) => (Dtype::F32, v.le_bytes()),
+            Descriptors::F16(v) => (Dtype::F16, v.le_bytes()),
             // Two's complement bytes (safetensors' U8).
-            Descriptors::I8(v) => Tensor::from_vec(
-                v.iter().map(|&x| x as u8).collect::<Vec<u8>>(),
-                (n, XFeat::DIM),
-                &dev,
-            )?,
+            Descriptors::I8(v) => (Dtype::U8, v.le_bytes()),
         };
-        tensors.insert("geo.descriptors".into(), desc);
-        Ok(())
+        Ok(vec![
+            (
+                "geo.offsets".into(),
+                Stored::Tensor(Tensor::from_slice(
+                    &self.offsets,
+                    self.offsets.len(),
+                    &Device::Cpu,
+                )?),
+            ),
+            (
+                "geo.keypoints".into(),
+                Stored::Bytes {
+                    dtype: Dtype::F32,
+                    shape: vec![n, 2],
+                    bytes: self.keypoints.le_bytes(),
+                },
+            ),
+            (
+                "geo.points".into(),
+                Stored::Bytes {
+                    dtype: Dtype::F32,
+                    shape: vec![n, 3],
+                    bytes: self.points.le_bytes(),
+                },
+            ),
+            (
+                "geo.descriptors".into(),
+                Stored::Bytes {
+                    dtype,
+                    shape: vec![n, d],
+                    bytes,
+                },
+            ),
+        ])
     }
 
-    /// Reads the `geo.` tensors written by [`MapPoints::to_tensors`].
-    pub fn from_tensors(
-        tensors: &mut HashMap<String, Tensor>,
-        images: usize,
-        camera: Camera,
-        camera_to_pose: Rigid,
-        precision: DescriptorPrecision,
-    ) -> Result<Self, PointsError> {
-        let mut take = |name: &str| {
-            tensors
-                .remove(name)
-                .ok_or_else(|| candle_core::Error::Msg(format!("missing tensor {name}")))
+    /// This map's images repeated once per rigid motion in `moves`, their world points moved by
+    /// it (e.g. one floor of identical rooms): a large geometric map from a real one, for
+    /// measuring at size.
+    pub fn tiled(&self, moves: &[Rigid]) -> Self {
+        let n = self.len();
+        let mut offsets = Vec::with_capacity(self.images() * moves.len() + 1);
+        offsets.push(0u32);
+        let mut keypoints = Vec::with_capacity(n * moves.len());
+        let mut points = Vec::with_capacity(n * moves.len());
+        for (c, m) in moves.iter().enumerate() {
+            let base = (c * n) as u32;
+            offsets.extend(self.offsets[1..].iter().map(|o| base + o));
+            keypoints.extend_from_slice(&self.keypoints);
+            points.extend(self.points.iter().map(|p| {
+                let q = m.apply(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                [q.x as f32, q.y as f32, q.z as f32]
+            }));
+        }
+        fn repeat<T: super::storage::Plain>(v: &[T], times: usize) -> Rows<T> {
+            let mut out = Vec::with_capacity(v.len() * times);
+            for _ in 0..times {
+                out.extend_from_slice(v);
+            }
+            out.into()
+        }
+        let descriptors = match &self.descriptors {
+            Descriptors::F32(v) => Descriptors::F32(repeat(v, moves.len())),
+            Descriptors::F16(v) => Descriptors::F16(repeat(v, moves.len())),
+            Descriptors::I8(v) => Descriptors::I8(repeat(v, moves.len())),
         };
-        let offsets = take("geo.offsets")?.to_vec1::<u32>()?;
-        let keypoints = take("geo.keypoints")?.flatten_all()?.to_vec1::<f32>()?;
-        let points = take("geo.points")?.flatten_all()?.to_vec1::<f32>()?;
-        let desc = take("geo.descriptors")?;
-        let n = points.len() / 3;
+        Self {
+            offsets,
+            keypoints: keypoints.into(),
+            points: points.into(),
+            descriptors,
+            camera: self.camera,
+            camera_to_pose: self.camera_to_pose,
+        }
+    }
+
+    /// Reads the `geo.` tensors written by [`MapPoints::to_tensors`]: the small ones from
+    /// `tensors`, the big ones (keypoints, points, descriptors) from `mapped`, borrowed from the
+    /// mapped `file` where they are listed there, else from `tensors`. `verified` (the file's
+    /// checksum matched the one its writer recorded) skips the finiteness check of mapped
+    /// values, which would read every page of them.
+    pub fn from_parts(
+        tensors: &mut HashMap<String, Tensor>,
+        mapped: &mut HashMap<String, MappedTensor>,
+        file: &Arc<MappedFile>,
+        verified: bool,
+        spec: PointsSpec,
+    ) -> Result<Self, PointsError> {
+        let PointsSpec {
+            images,
+            camera,
+            camera_to_pose,
+            precision,
+        } = spec;
         let bad = |m: String| PointsError::Mismatch(m);
+        let offsets = tensors
+            .remove("geo.offsets")
+            .ok_or_else(|| candle_core::Error::Msg("missing tensor geo.offsets".into()))?
+            .to_vec1::<u32>()?;
+        let keypoints: Rows<[f32; 2]> =
+            big(tensors, mapped, file, "geo.keypoints", DType::F32, |t| {
+                Ok(t.flatten_all()?
+                    .to_vec1::<f32>()?
+                    .chunks_exact(2)
+                    .map(|c| [c[0], c[1]])
+                    .collect())
+            })?;
+        let points: Rows<[f32; 3]> = big(tensors, mapped, file, "geo.points", DType::F32, |t| {
+            Ok(t.flatten_all()?
+                .to_vec1::<f32>()?
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect())
+        })?;
+        let name = "geo.descriptors";
+        let dtype = match (tensors.get(name), mapped.get(name)) {
+            (Some(t), _) => t.dtype(),
+            (None, Some(m)) => m.dtype,
+            (None, None) => {
+                return Err(candle_core::Error::Msg(format!("missing tensor {name}")).into());
+            }
+        };
+        let descriptors = match (precision, dtype) {
+            (DescriptorPrecision::F32, DType::F32) => {
+                Descriptors::F32(big(tensors, mapped, file, name, DType::F32, |t| {
+                    t.flatten_all()?.to_vec1()
+                })?)
+            }
+            (DescriptorPrecision::F16, DType::F16) => {
+                Descriptors::F16(big(tensors, mapped, file, name, DType::F16, |t| {
+                    t.flatten_all()?.to_vec1()
+                })?)
+            }
+            // Two's complement bytes (safetensors' U8).
+            (DescriptorPrecision::I8, DType::U8) => {
+                Descriptors::I8(big(tensors, mapped, file, name, DType::U8, |t| {
+                    Ok(t.flatten_all()?
+                        .to_vec1::<u8>()?
+                        .into_iter()
+                        .map(|x| x as i8)
+                        .collect())
+                })?)
+            }
+            (p, d) => {
+                return Err(bad(format!(
+                    "descriptors stored as {d:?}, the manifest says {p:?}"
+                )));
+            }
+        };
+        let n = points.len();
         if offsets.len() != images + 1
             || offsets.first() != Some(&0)
             || offsets.windows(2).any(|w| w[0] > w[1])
@@ -670,47 +796,104 @@ impl MapPoints {
                 offsets.len()
             )));
         }
-        if keypoints.len() != 2 * n || points.len() != 3 * n || desc.elem_count() != n * XFeat::DIM
-        {
+        let descriptor_values = match &descriptors {
+            Descriptors::F32(v) => v.len(),
+            Descriptors::F16(v) => v.len(),
+            Descriptors::I8(v) => v.len(),
+        };
+        if keypoints.len() != n || descriptor_values != n * XFeat::DIM {
             return Err(bad(format!(
-                "{} keypoint, {} point and {} descriptor values for {n} entries",
+                "{} keypoints and {descriptor_values} descriptor values for {n} points",
                 keypoints.len(),
-                points.len(),
-                desc.elem_count()
             )));
         }
-        let descriptors = match (precision, desc.dtype()) {
-            (DescriptorPrecision::F32, DType::F32) => {
-                Descriptors::F32(desc.flatten_all()?.to_vec1()?)
-            }
-            (DescriptorPrecision::F16, DType::F16) => {
-                Descriptors::F16(desc.flatten_all()?.to_vec1()?)
-            }
-            (DescriptorPrecision::I8, DType::U8) => Descriptors::I8(
-                desc.flatten_all()?
-                    .to_vec1::<u8>()?
-                    .into_iter()
-                    .map(|x| x as i8)
-                    .collect(),
-            ),
-            (p, d) => {
-                return Err(bad(format!(
-                    "descriptors stored as {d:?}, the manifest says {p:?}"
-                )));
-            }
-        };
-        if points.iter().chain(&keypoints).any(|v| !v.is_finite()) {
+        let check = !(verified && points.is_mapped() && keypoints.is_mapped());
+        if check
+            && points
+                .iter()
+                .flatten()
+                .chain(keypoints.iter().flatten())
+                .any(|v| !v.is_finite())
+        {
             return Err(bad("non-finite keypoint or point".into()));
         }
         Ok(Self {
             offsets,
-            keypoints: keypoints.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
-            points: points.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            keypoints,
+            points,
             descriptors,
             camera,
             camera_to_pose,
         })
     }
+
+    /// True when the big arrays are borrowed from a mapped file.
+    pub fn is_mapped(&self) -> bool {
+        self.points.is_mapped()
+    }
+}
+
+/// What a stored geometric map's arrays are checked against.
+#[derive(Debug, Clone, Copy)]
+pub struct PointsSpec {
+    /// Training images.
+    pub images: usize,
+    /// The images' camera.
+    pub camera: Camera,
+    /// Image-camera to pose-frame coordinates.
+    pub camera_to_pose: Rigid,
+    /// How the descriptors are stored.
+    pub precision: DescriptorPrecision,
+}
+
+/// One tensor of a mapped file, not read: its bytes' place, element type and shape.
+#[derive(Debug, Clone)]
+pub struct MappedTensor {
+    /// Bytes of the file.
+    pub range: std::ops::Range<usize>,
+    /// Element type.
+    pub dtype: DType,
+    /// Shape.
+    pub shape: Vec<usize>,
+}
+
+/// The tensors a mapped map borrows rather than reads.
+pub const MAPPED_TENSORS: [&str; 3] = ["geo.keypoints", "geo.points", "geo.descriptors"];
+
+/// A big array: borrowed from the mapped file when `mapped` lists it (of element type
+/// `dtype`), else read from `tensors` by `read`.
+fn big<T: super::storage::Plain>(
+    tensors: &mut HashMap<String, Tensor>,
+    mapped: &mut HashMap<String, MappedTensor>,
+    file: &Arc<MappedFile>,
+    name: &str,
+    dtype: DType,
+    read: impl FnOnce(&Tensor) -> candle_core::Result<Vec<T>>,
+) -> Result<Rows<T>, PointsError> {
+    if let Some(m) = mapped.remove(name) {
+        if m.dtype != dtype {
+            return Err(PointsError::Mismatch(format!(
+                "{name} stored as {:?}, expected {dtype:?}",
+                m.dtype
+            )));
+        }
+        return Rows::mapped(file, m.range.clone()).ok_or_else(|| {
+            PointsError::Mismatch(format!(
+                "{name}: bytes {:?} of shape {:?} are not whole values",
+                m.range, m.shape
+            ))
+        });
+    }
+    let t = tensors
+        .remove(name)
+        .ok_or_else(|| candle_core::Error::Msg(format!("missing tensor {name}")))?;
+    if t.dtype() != dtype {
+        return Err(PointsError::Mismatch(format!(
+            "{name} stored as {:?}, expected {dtype:?}",
+            t.dtype()
+        )));
+    }
+    Ok(read(&t)?.into())
 }
 
 /// How points are triangulated.

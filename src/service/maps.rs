@@ -42,6 +42,8 @@ pub struct LoadOptions {
     pub hnsw: HnswParams,
     /// How training features are kept in memory (f16 halves them, see BENCHMARKS.md).
     pub precision: Precision,
+    /// Where the geometry's big arrays live: memory-mapped (the default) or read in.
+    pub residency: crate::map::Residency,
 }
 
 /// One distinct backbone and the weights it was loaded from.
@@ -353,16 +355,17 @@ pub fn load(
                     Some(key)
                 }
             };
-            let mut map = Map::load(path, Some(&manifest.weights_sha256)).map_err(wrap)?;
+            let mut map = Map::load_with(path, Some(&manifest.weights_sha256), opts.residency)
+                .map_err(wrap)?;
             map.store_features(opts.precision);
-            if map.len() > opts.hnsw_threshold {
-                map.use_hnsw(opts.hnsw);
-            }
+            let stored_graph = map.len() > opts.hnsw_threshold && map.use_hnsw(opts.hnsw);
             warm_up_map(&map).map_err(wrap)?;
             tracing::info!(
                 map = %id,
                 images = map.len(),
                 search = map.search_kind(),
+                stored_graph,
+                mapped = map.points().is_some_and(|p| p.is_mapped()),
                 feature_mib = map.index().bytes() as f64 / (1 << 20) as f64,
                 version = map.version(),
                 "loaded map"

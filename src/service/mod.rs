@@ -82,6 +82,9 @@ pub struct FleetConfig {
     pub instance: String,
     /// Versions of a map's tensors kept after an update (the new one included).
     pub keep_versions: usize,
+    /// A reader replica: updates are refused (FAILED_PRECONDITION) and nothing is written into
+    /// the maps directory, so it runs on a read-only mount beside the group's one writer.
+    pub read_only: bool,
 }
 
 impl Default for FleetConfig {
@@ -91,6 +94,7 @@ impl Default for FleetConfig {
             writer_lease: Duration::from_secs(30),
             instance: default_instance(),
             keep_versions: crate::map::KEEP_VERSIONS,
+            read_only: false,
         }
     }
 }

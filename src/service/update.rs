@@ -400,6 +400,12 @@ impl Reloader {
         map_id: String,
         change: impl FnOnce(&Map) -> Result<(Map, UpdateReport), ServeError> + Send + 'static,
     ) -> Result<proto::UpdateMapResponse, ServeError> {
+        if self.fleet.read_only {
+            return Err(ServeError::FailedPrecondition(format!(
+                "this replica ({}) is read-only (--read-only); send map updates to the group's writer",
+                self.fleet.instance
+            )));
+        }
         let _one = self.updates.lock().await;
         let ready = self.service.ready()?;
         let served = super::grpc::find_map(&ready, &map_id)?;
@@ -407,6 +413,7 @@ impl Reloader {
         let dir = map_dir(&self.maps, &map_id)?;
         let started = Instant::now();
         let fleet = self.fleet.clone();
+        let search = (self.load.hnsw_threshold, self.load.hnsw);
         let (report, previous) = tokio::task::spawn_blocking(move || {
             // One writer across the fleet: the lease is held from reading the map to the
             // commit, so no other writer's version is lost under ours.
@@ -417,7 +424,12 @@ impl Reloader {
                 || {
                     let map = Map::load(&dir, None)?;
                     let previous = map.version().to_string();
-                    let (changed, report) = change(&map)?;
+                    let (mut changed, report) = change(&map)?;
+                    // The writer builds the new version's search graph once and stores it:
+                    // every replica then loads it instead of building it.
+                    if changed.len() > search.0 {
+                        changed.use_hnsw(search.1);
+                    }
                     Ok::<_, ServeError>((changed, report, previous))
                 },
                 |(changed, report, previous)| {
