@@ -2388,3 +2388,23 @@ async fn the_routing_header_must_agree_with_the_body() {
         Code::InvalidArgument
     );
 }
+
+#[test]
+fn map_info_says_what_a_map_holds_and_costs() {
+    let Some(g) = geo_fixture() else { return };
+    let out = Command::new(env!("CARGO_BIN_EXE_posegnn-map"))
+        .args(["info", "--json"])
+        .arg(g.maps.join("kitchen"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["images"].as_u64().unwrap() > 0, "{v}");
+    assert!(v["geometry"]["points"].as_u64().unwrap() > 0, "{v}");
+    // A small map keeps no search graph (the server searches it exactly).
+    assert!(v["search_graph"].is_null(), "{v}");
+    let resident = &v["resident_after_load"];
+    if !resident.is_null() {
+        assert!(resident["anonymous_bytes"].as_u64().unwrap() > 0, "{v}");
+    }
+}

@@ -268,6 +268,9 @@ fn main() -> Result<()> {
         }
         Cmd::Info { map: dir, json } => {
             let map = Map::load(&dir, None)?;
+            // Nothing else is loaded here: close to what the map costs a server beside its
+            // networks.
+            let resident = posegnn::map::storage::resident();
             let m = &map.manifest;
             let tensors = dir.join(
                 m.tensors_file
@@ -291,6 +294,11 @@ fn main() -> Result<()> {
                     "tensor_file_bytes": bytes,
                     "geometry": geometry,
                     "low_confidence_distance": m.training.low_confidence_distance,
+                    "search_graph": m.hnsw,
+                    "resident_after_load": resident.map(|r| serde_json::json!({
+                        "anonymous_bytes": r.anonymous,
+                        "file_bytes": r.file,
+                    })),
                     "history": m.history,
                 });
                 println!("{}", serde_json::to_string_pretty(&v)?);
@@ -325,6 +333,25 @@ fn main() -> Result<()> {
                 "  low-confidence distance {:.3}",
                 m.training.low_confidence_distance
             );
+            match m.hnsw {
+                Some(p) => println!(
+                    "  search graph stored (HNSW, ef_construction {}, ef_search {}): loaded, not built, by a server with these parameters",
+                    p.ef_construction, p.ef_search
+                ),
+                None => println!("  no stored search graph"),
+            }
+            if let Some(r) = resident {
+                println!(
+                    "  resident after loading it (this process, no networks): {:.1} MiB anonymous, {:.1} MiB file-backed{}",
+                    r.anonymous as f64 / (1024.0 * 1024.0),
+                    r.file as f64 / (1024.0 * 1024.0),
+                    if geometry.is_some() {
+                        " (the geometry stays memory-mapped)"
+                    } else {
+                        ""
+                    }
+                );
+            }
             for h in &m.history {
                 println!(
                     "  {} {} images by {} at {} (unix), {} after, from version {}",
