@@ -114,17 +114,7 @@ fn main() -> Result<()> {
         };
         let full_rows: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
         let full = ExactIndex::new(full_rows, dim)?;
-        let truth: Vec<Vec<usize>> = set
-            .queries
-            .iter()
-            .map(|(q, _)| {
-                Ok(full
-                    .search(q, a.k, |_| false)?
-                    .iter()
-                    .map(|n| n.index)
-                    .collect())
-            })
-            .collect::<Result<_>>()?;
+        let truth = nearest(&full, set.queries.iter().map(|(q, _)| q.clone()), a.k)?;
         let nn_error = |found: &[Vec<usize>]| -> (f64, f64) {
             let mut e: Vec<f64> = found
                 .iter()
@@ -152,17 +142,7 @@ fn main() -> Result<()> {
         for &d in &a.dims {
             let reduced: Vec<f32> = rows.iter().flat_map(|r| project(r, d)).collect();
             let index = ExactIndex::new(reduced, d)?;
-            let found: Vec<Vec<usize>> = set
-                .queries
-                .iter()
-                .map(|(q, _)| {
-                    Ok(index
-                        .search(&project(q, d), a.k, |_| false)?
-                        .iter()
-                        .map(|n| n.index)
-                        .collect())
-                })
-                .collect::<Result<_>>()?;
+            let found = nearest(&index, set.queries.iter().map(|(q, _)| project(q, d)), a.k)?;
             let recall = found
                 .iter()
                 .zip(&truth)
@@ -188,4 +168,21 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Each query's `k` nearest rows of `index`, closest first.
+fn nearest(
+    index: &ExactIndex,
+    queries: impl Iterator<Item = Vec<f32>>,
+    k: usize,
+) -> Result<Vec<Vec<usize>>> {
+    queries
+        .map(|q| {
+            Ok(index
+                .search(&q, k, |_| false)?
+                .iter()
+                .map(|n| n.index)
+                .collect())
+        })
+        .collect()
 }

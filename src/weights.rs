@@ -532,8 +532,13 @@ fn copy_atomic(src: &Path, dest: &Path) -> Result<(), WeightsError> {
 
 /// SHA-256 of a file, hex: identifies the exact weights a map was built with.
 pub fn sha256_file(path: &Path) -> Result<String, WeightsError> {
-    let mut file = std::fs::File::open(path).map_err(io_err(path))?;
+    file_sha256(path).map_err(io_err(path))
+}
+
+/// SHA-256 of a file, hex, streamed (a map's tensor file is gigabytes at 10^5 images).
+pub fn file_sha256(path: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(path)?;
     let mut hasher = Sha256::new();
-    std::io::copy(&mut file, &mut hasher).map_err(io_err(path))?;
+    std::io::copy(&mut file, &mut hasher)?;
     Ok(format!("{:x}", hasher.finalize()))
 }

@@ -208,23 +208,6 @@ fn sync_file(path: &Path) -> Result<(), MapError> {
         })
 }
 
-/// SHA-256 of a file, read a block at a time.
-fn sha256_file(path: &Path) -> std::io::Result<String> {
-    use sha2::Digest;
-    use std::io::Read;
-    let mut file = std::fs::File::open(path)?;
-    let mut hasher = sha2::Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = file.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(format!("{:x}", hasher.finalize()))
-}
-
 fn model_from(
     tensors: &HashMap<String, Tensor>,
     config: NodePoseConfig,
@@ -646,7 +629,7 @@ impl Map {
             source,
         })?;
         // The checksum of the bytes as written, so `load` can tell a damaged file from this one.
-        let written = sha256_file(&tensor_path).map_err(io(&tensor_path))?;
+        let written = crate::weights::file_sha256(&tensor_path).map_err(io(&tensor_path))?;
         let manifest = Manifest {
             tensors_sha256: Some(written),
             tensors_file: None,
@@ -693,7 +676,7 @@ impl Map {
             path: partial.clone(),
             source,
         })?;
-        let sha = sha256_file(&partial).map_err(io(&partial))?;
+        let sha = crate::weights::file_sha256(&partial).map_err(io(&partial))?;
         sync_file(&partial)?;
         let name = format!("map-{}.safetensors", &sha[..16]);
         let final_path = dir.join(&name);
@@ -823,7 +806,7 @@ impl Map {
         // cache without becoming this process's resident memory. It reads every byte: ~1 s per
         // GB on a Zen 3 core (10.5 GB at 10^5 images: ~10 s of a 23 s load).
         let started = std::time::Instant::now();
-        let digest = sha256_file(&path).map_err(io_err)?;
+        let digest = crate::weights::file_sha256(&path).map_err(io_err)?;
         tracing::debug!(
             path = %path.display(),
             mib = file.bytes().len() >> 20,

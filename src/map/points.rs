@@ -90,6 +90,15 @@ impl Descriptors {
         }
     }
 
+    /// Values stored (rows x [`XFeat::DIM`]).
+    fn len(&self) -> usize {
+        match self {
+            Self::F32(v) => v.len(),
+            Self::F16(v) => v.len(),
+            Self::I8(v) => v.len(),
+        }
+    }
+
     fn bytes(&self) -> usize {
         match self {
             Self::F32(v) => 4 * v.len(),
@@ -796,11 +805,7 @@ impl MapPoints {
                 offsets.len()
             )));
         }
-        let descriptor_values = match &descriptors {
-            Descriptors::F32(v) => v.len(),
-            Descriptors::F16(v) => v.len(),
-            Descriptors::I8(v) => v.len(),
-        };
+        let descriptor_values = descriptors.len();
         if keypoints.len() != n || descriptor_values != n * XFeat::DIM {
             return Err(bad(format!(
                 "{} keypoints and {descriptor_values} descriptor values for {n} points",
