@@ -65,6 +65,16 @@ struct Args {
     /// frames, to 0.33 m; the test split's is 0.35 m).
     #[arg(long, default_value_t = 0.0)]
     hard_validation: f64,
+    /// The threshold part (the REFINED rule and the covariance) on this many validation
+    /// blocks: the training split cut into contiguous blocks, each localized against a map of
+    /// the others (less those within `--hard-validation` of it), the model chosen by leaving
+    /// one block out. One block (the default) is the last fifth, as the other parts use.
+    #[arg(long, default_value_t = 1)]
+    folds: usize,
+    /// The maps' points: `depth` (calibrated, or the store part's models) or `triangulate`
+    /// (from the training poses, as `posegnn-train --geometry triangulate` builds them).
+    #[arg(long, default_value = "depth")]
+    geometry: String,
 }
 
 /// One evaluated configuration.
@@ -126,6 +136,8 @@ struct Block {
     query_features: Vec<f32>,
     train_local: Vec<LocalFeatures>,
     query_local: Vec<LocalFeatures>,
+    /// Points triangulated instead of read from depth (`--geometry triangulate`).
+    triangulate: bool,
 }
 
 fn truncated(f: &[LocalFeatures], n: usize) -> Vec<LocalFeatures> {
@@ -151,6 +163,19 @@ fn points(
 ) -> Result<MapPoints> {
     let local = truncated(&b.train_local, n);
     let poses: Vec<Pose> = b.train.iter().map(|f| f.pose).collect();
+    if b.triangulate {
+        let (p, stats) = MapPoints::triangulated(
+            &local,
+            &poses,
+            calib.color,
+            calib.color_to_pose_frame(),
+            &Default::default(),
+            precision,
+        )
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        tracing::info!(?stats, "triangulated");
+        return Ok(p);
+    }
     let mut depth = |i: usize| {
         b.train[i]
             .depth
@@ -167,12 +192,12 @@ fn attach(
     p: MapPoints,
     n: usize,
     precision: DescriptorPrecision,
-    model: DepthModel,
+    source: PointSource,
     xfeat_sha: &str,
 ) -> Result<f64> {
     let stats = p.stats();
     let spec = GeometrySpec {
-        source: PointSource::Depth { model },
+        source,
         keypoints_per_image: n,
         descriptors: precision,
         xfeat_sha256: xfeat_sha.to_string(),
@@ -209,6 +234,8 @@ fn run(b: &Block, s: RefineSettings) -> Result<(RefinedReport, f64, Vec<posegnn:
 #[derive(Debug, Clone, Serialize)]
 struct Case {
     kind: &'static str,
+    /// The validation block it came from (`--folds`; 0 for the test split).
+    fold: usize,
     inliers: usize,
     first_inliers: usize,
     matches: usize,
@@ -217,7 +244,7 @@ struct Case {
     passes: usize,
     change_m: f64,
     change_deg: f64,
-    /// sqrt of the trace of the position block of the uncalibrated covariance, metres.
+    /// The normal equations' position standard deviation (`Evidence::position_sigma_m`).
     sigma_m: f64,
     t: f64,
     r: f64,
@@ -237,6 +264,7 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
     let p = ev.pose?;
     Some(Case {
         kind,
+        fold: 0,
         inliers: ev.inliers,
         first_inliers: ev.first_inliers,
         matches: ev.matches,
@@ -245,9 +273,7 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
         passes: ev.passes,
         change_m: ev.pass_change.0,
         change_deg: ev.pass_change.1,
-        sigma_m: ev
-            .covariance
-            .map_or(f64::NAN, |c| (c[0][0] + c[1][1] + c[2][2]).sqrt()),
+        sigma_m: ev.position_sigma_m,
         t: p.translation_error(truth),
         r: p.rotation_error_deg(truth),
         cov: ev.covariance,
@@ -360,6 +386,8 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "pose_candidates" => s.pose_candidates = v.parse()?,
             "threshold_px" => s.threshold_px = v.parse()?,
             "min_inliers" => s.min_inliers = v.parse()?,
+            "min_first_inliers" => s.min_first_inliers = v.parse()?,
+            "max_position_sigma_m" => s.max_position_sigma_m = v.parse()?,
             "min_similarity" => s.min_similarity = v.parse()?,
             "query_keypoints" => s.query_keypoints = v.parse()?,
             "passes" => s.passes = v.parse()?,
@@ -383,26 +411,41 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
     Ok(s)
 }
 
-fn block(args: &Args, validation: bool, xfeat: &Extractor) -> Result<Block> {
+/// Validation block `fold` of `folds` (contiguous in the training split; `(folds - 1,
+/// 5)` is the last fifth the other parts use) against a map of the rest, or the test split
+/// against all training frames (`None`).
+fn block(args: &Args, fold: Option<(usize, usize)>, xfeat: &Extractor) -> Result<Block> {
+    let validation = fold.is_some();
     let full = posegnn::dataset::load(&args.dataset, &SplitFiles::default())?;
-    let n_val = (full.train.len() as f64 * 0.2).round() as usize;
-    // The harder validation's map: the training frames far from every validation camera.
-    let (split, fraction) = if validation && args.hard_validation > 0.0 {
-        let (train, val) = full.train.split_at(full.train.len() - n_val);
+    let (split, fraction) = if let Some((i, folds)) = fold {
+        let n = full.train.len();
+        let (lo, hi) = (i * n / folds, (i + 1) * n / folds);
+        let val = &full.train[lo..hi];
+        // The harder validation's map: the training frames far from every validation camera.
         let far = |f: &&posegnn::dataset::Frame| {
             val.iter()
                 .all(|v| v.pose.translation_error(&f.pose) > args.hard_validation)
         };
-        let kept: Vec<&posegnn::dataset::Frame> = train.iter().filter(far).collect();
+        let kept: Vec<&posegnn::dataset::Frame> = full.train[..lo]
+            .iter()
+            .chain(&full.train[hi..])
+            .filter(far)
+            .collect();
         let list: String = kept
             .iter()
-            .chain(val.iter().collect::<Vec<_>>().iter())
+            .copied()
+            .chain(val)
             .map(|f| format!("{}\n", f.id))
             .collect();
-        let file = args.out.join("split-train-hard.txt");
+        let file = args.out.join(format!("split-train-fold{i}of{folds}.txt"));
         std::fs::write(&file, list)?;
-        tracing::info!(kept = kept.len(), of = train.len(), "harder validation map");
-        let fraction = n_val as f64 / (kept.len() + n_val) as f64;
+        tracing::info!(
+            fold = i,
+            kept = kept.len(),
+            of = n - val.len(),
+            "validation map"
+        );
+        let fraction = val.len() as f64 / (kept.len() + val.len()) as f64;
         (
             SplitFiles {
                 train: Some(file),
@@ -411,7 +454,7 @@ fn block(args: &Args, validation: bool, xfeat: &Extractor) -> Result<Block> {
             fraction,
         )
     } else {
-        (SplitFiles::default(), if validation { 0.2 } else { 0.0 })
+        (SplitFiles::default(), 0.0)
     };
     let opts = MapOptions {
         family: Family::NodePose,
@@ -457,7 +500,19 @@ fn block(args: &Args, validation: bool, xfeat: &Extractor) -> Result<Block> {
         query_features,
         train_local,
         query_local,
+        triangulate: args.geometry == "triangulate",
     })
+}
+
+impl Block {
+    /// What the map's points are made from, for its spec.
+    fn source(&self, model: DepthModel) -> PointSource {
+        if self.triangulate {
+            PointSource::Triangulated
+        } else {
+            PointSource::Depth { model }
+        }
+    }
 }
 
 fn main() -> Result<()> {
@@ -491,9 +546,18 @@ fn main() -> Result<()> {
             .map_err(anyhow::Error::msg)?,
         DepthModel::Calibrated,
     );
+    anyhow::ensure!(
+        ["depth", "triangulate"].contains(&args.geometry.as_str()),
+        "--geometry: depth or triangulate, not {}",
+        args.geometry
+    );
+    anyhow::ensure!(
+        args.geometry == "depth" || !part("store"),
+        "the store part compares depth models: run it with --geometry depth"
+    );
     if part("store") || part("candidates") || part("threshold") {
         let t = Instant::now();
-        let mut b = block(&args, true, &xfeat)?;
+        let mut b = block(&args, Some((4, 5)), &xfeat)?;
         tracing::info!(
             seconds = t.elapsed().as_secs_f64(),
             "validation block ready"
@@ -517,7 +581,7 @@ fn main() -> Result<()> {
                     p,
                     4096,
                     DescriptorPrecision::F32,
-                    model,
+                    PointSource::Depth { model },
                     &xfeat_sha,
                 )?;
                 let (r, ms, _) = run(&b, base)?;
@@ -547,7 +611,9 @@ fn main() -> Result<()> {
                         p,
                         n,
                         precision,
-                        DepthModel::Calibrated,
+                        PointSource::Depth {
+                            model: DepthModel::Calibrated,
+                        },
                         &xfeat_sha,
                     )?;
                     let (r, ms, _) = run(&b, base)?;
@@ -566,7 +632,8 @@ fn main() -> Result<()> {
         }
         let (n, precision, model) = store;
         let p = points(&b, n, precision, model, &calib)?;
-        let bytes = attach(&mut b.map, p, n, precision, model, &xfeat_sha)?;
+        let source = b.source(model);
+        let bytes = attach(&mut b.map, p, n, precision, source, &xfeat_sha)?;
         if part("candidates") {
             let mut best: Option<(f64, RefineSettings)> = None;
             let grid: Vec<(&str, RefineSettings)> = vec![
@@ -678,8 +745,33 @@ fn main() -> Result<()> {
             // cases (each query seeded with training images far from it); then the share and
             // the errors of those above each threshold.
             let given = |key: &str| args.settings.as_ref().is_some_and(|s| s.contains(key));
-            let val = cases(&b, &chosen, "validation")?;
-            let hard = hard_cases(&b, &chosen, 3)?;
+            let (val, hard, n_queries) = if args.folds > 1 {
+                let (mut val, mut hard, mut n_queries) = (Vec::new(), Vec::new(), 0);
+                for i in 0..args.folds {
+                    // The last of five blocks is the one built above.
+                    let built;
+                    let f = if (i, args.folds) == (4, 5) {
+                        &b
+                    } else {
+                        let mut f = block(&args, Some((i, args.folds)), &xfeat)?;
+                        let p = points(&f, n, precision, model, &calib)?;
+                        let source = f.source(model);
+                        attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
+                        built = f;
+                        &built
+                    };
+                    n_queries += f.queries.len();
+                    let tag = |c: Case| Case { fold: i, ..c };
+                    val.extend(cases(f, &chosen, "validation")?.into_iter().map(tag));
+                    hard.extend(hard_cases(f, &chosen, 3)?.into_iter().map(tag));
+                    tracing::info!(fold = i, cases = val.len(), hard = hard.len(), "fold done");
+                }
+                (val, hard, n_queries)
+            } else {
+                let val = cases(&b, &chosen, "validation")?;
+                let hard = hard_cases(&b, &chosen, 3)?;
+                (val, hard, b.queries.len())
+            };
             report_bias(&val);
             std::fs::write(
                 args.out.join("validation-cases.json"),
@@ -688,110 +780,212 @@ fn main() -> Result<()> {
             let bad = |c: &Case| c.t > 0.10 || c.r > 5.0;
             println!("\nREFINED rule on validation + hard cases (settings {chosen:?}):\n");
             println!(
-                "| min inliers | max change by projection | validation REFINED % | their median cm | p95 cm | worse than 10 cm / 5 deg | hard cases passing (of {}) | of which worse | pooled: worse % |",
+                "| min inliers | min first-pass inliers | max position sigma | max change by projection | validation REFINED % | their median cm | p95 cm | worse than 10 cm / 5 deg | hard cases passing (of {}) | of which worse | pooled: worse % |",
                 hard.len()
             );
-            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-            // The rule kept: among those whose pooled worse share is at most 2 % (the
-            // issue's bound), the smallest inlier threshold (queries far from the map's views
-            // have less support than this block's), then the most validation REFINED and hard
-            // cases passing.
-            let mut picked: Option<(usize, f64, f64, usize, usize)> = None;
-            for (cm, deg) in [
-                (1e9, 1e9),
-                (0.03, 1.0),
-                (0.02, 1.0),
-                (0.02, 0.5),
-                (0.015, 0.5),
-                (0.01, 0.3),
-            ] {
-                for t in [0usize, 50, 100, 150, 200, 300, 400] {
-                    let ok = |c: &&Case| c.inliers >= t && c.change_m <= cm && c.change_deg <= deg;
-                    let pass: Vec<&Case> = val.iter().filter(ok).collect();
-                    let hard_pass: Vec<&Case> = hard.iter().filter(ok).collect();
-                    let share = pass.len() as f64 / b.queries.len() as f64;
-                    let vbad = pass.iter().filter(|c| bad(c)).count();
-                    let hbad = hard_pass.iter().filter(|c| bad(c)).count();
-                    let pooled =
-                        (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
-                    let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
-                    let line = serde_json::json!({
-                        "min_inliers": t, "max_change_m": if cm < 1e8 { serde_json::json!(cm) } else { serde_json::Value::Null },
-                        "max_change_deg": if deg < 1e8 { serde_json::json!(deg) } else { serde_json::Value::Null },
-                        "share": share,
-                        "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
-                        "worse_than_10cm_5deg": vbad, "refined": pass.len(),
-                        "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
-                        "pooled_worse": pooled,
-                    });
-                    let key = (std::cmp::Reverse(t), pass.len(), hard_pass.len());
-                    if pooled <= 0.02
-                        && picked.is_none_or(|p| key > (std::cmp::Reverse(p.0), p.3, p.4))
-                    {
-                        picked = Some((t, cm, deg, pass.len(), hard_pass.len()));
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            // The rule kept: among those whose share worse than 10 cm / 5 deg is at most 2 %
+            // (the bound) both on validation alone and pooled with the hard cases, the
+            // one that passes the most validation queries, then the most hard cases, then the
+            // smallest inlier threshold.
+            #[derive(Clone, Copy, Debug)]
+            struct Rule {
+                inliers: usize,
+                first: usize,
+                sigma_m: f64,
+                change_m: f64,
+                change_deg: f64,
+            }
+            let mut picked: Option<(Rule, usize, usize)> = None;
+            let none = f64::MAX;
+            for (cm, deg) in [(none, none), (0.02, 0.5), (0.01, 0.3)] {
+                for sigma_m in [none, 0.01, 0.007, 0.005, 0.004, 0.003] {
+                    for first in [0usize, 50, 100] {
+                        for t in [0usize, 100, 150, 200, 300, 400] {
+                            let rule = Rule {
+                                inliers: t,
+                                first,
+                                sigma_m,
+                                change_m: cm,
+                                change_deg: deg,
+                            };
+                            let ok = |c: &&Case| {
+                                c.inliers >= t
+                                    && c.first_inliers >= first
+                                    && c.sigma_m <= sigma_m
+                                    && c.change_m <= cm
+                                    && c.change_deg <= deg
+                            };
+                            let pass: Vec<&Case> = val.iter().filter(ok).collect();
+                            let hard_pass: Vec<&Case> = hard.iter().filter(ok).collect();
+                            let share = pass.len() as f64 / n_queries as f64;
+                            let vbad = pass.iter().filter(|c| bad(c)).count();
+                            let hbad = hard_pass.iter().filter(|c| bad(c)).count();
+                            let pooled =
+                                (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
+                            let val_worse = vbad as f64 / pass.len().max(1) as f64;
+                            let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
+                            let bound = |v: f64| {
+                                if v < f64::MAX {
+                                    serde_json::json!(v)
+                                } else {
+                                    serde_json::Value::Null
+                                }
+                            };
+                            let line = serde_json::json!({
+                                "min_inliers": t, "min_first_inliers": first,
+                                "max_position_sigma_m": bound(sigma_m),
+                                "max_change_m": bound(cm), "max_change_deg": bound(deg),
+                                "share": share,
+                                "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
+                                "worse_than_10cm_5deg": vbad, "refined": pass.len(),
+                                "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
+                                "pooled_worse": pooled,
+                            });
+                            let key = (pass.len(), hard_pass.len(), std::cmp::Reverse(t));
+                            if pooled <= 0.02
+                                && val_worse <= 0.02
+                                && picked.is_none_or(|(p, n, h)| {
+                                    key > (n, h, std::cmp::Reverse(p.inliers))
+                                })
+                            {
+                                picked = Some((rule, pass.len(), hard_pass.len()));
+                            }
+                            let show = |v: f64, unit: f64, name: &str| {
+                                if v < f64::MAX {
+                                    format!("{:.1} {name}", unit * v)
+                                } else {
+                                    "none".into()
+                                }
+                            };
+                            let change = if cm < f64::MAX {
+                                format!("{:.1} cm / {deg} deg", 100.0 * cm)
+                            } else {
+                                "none".into()
+                            };
+                            println!(
+                                "| {t} | {first} | {} | {change} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
+                                show(sigma_m, 1e3, "mm"),
+                                100.0 * share,
+                                100.0
+                                    * quantile(
+                                        &mut pass.iter().map(|c| c.t).collect::<Vec<_>>(),
+                                        0.5
+                                    ),
+                                100.0
+                                    * quantile(
+                                        &mut pass.iter().map(|c| c.t).collect::<Vec<_>>(),
+                                        0.95
+                                    ),
+                                pass.len(),
+                                hard_pass.len(),
+                                100.0 * pooled
+                            );
+                            threshold_rows.push(line);
+                        }
                     }
-                    let change = if cm < 1e8 {
-                        format!("{:.1} cm / {deg} deg", 100.0 * cm)
-                    } else {
-                        "none".into()
-                    };
-                    println!(
-                        "| {t} | {change} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
-                        100.0 * share,
-                        100.0 * line["median_m"].as_f64().unwrap_or(f64::NAN),
-                        100.0 * line["p95_m"].as_f64().unwrap_or(f64::NAN),
-                        pass.len(),
-                        hard_pass.len(),
-                        100.0 * pooled
-                    );
-                    threshold_rows.push(line);
                 }
             }
             println!("picked: {picked:?}");
-            if let Some((t, cm, deg, _, _)) = picked.filter(|_| !given("min_inliers")) {
-                chosen.min_inliers = t;
-                chosen.max_pass_change_m = cm;
-                chosen.max_pass_change_deg = deg;
+            let rule_given =
+                given("min_inliers") || given("min_first_inliers") || given("max_position_sigma_m");
+            if let Some((r, _, _)) = picked.filter(|_| !rule_given) {
+                chosen.min_inliers = r.inliers;
+                chosen.min_first_inliers = r.first;
+                chosen.max_position_sigma_m = r.sigma_m;
+                chosen.max_pass_change_m = r.change_m;
+                chosen.max_pass_change_deg = r.change_deg;
             }
             // The covariance model (map::calibrate::fit_covariance), fitted on the validation
             // answers the rule passes.
-            let samples: Vec<posegnn::map::calibrate::Sample> = val
+            let tagged: Vec<(usize, posegnn::map::calibrate::Sample)> = val
                 .iter()
                 .filter(|c| {
                     c.inliers >= chosen.min_inliers
+                        && c.first_inliers >= chosen.min_first_inliers
+                        && c.sigma_m <= chosen.max_position_sigma_m
                         && c.change_m <= chosen.max_pass_change_m
                         && c.change_deg <= chosen.max_pass_change_deg
                 })
                 .filter_map(|c| {
-                    Some(posegnn::map::calibrate::Sample {
-                        estimate: c.estimate,
-                        truth: c.truth,
-                        normal: c.cov?,
-                    })
+                    Some((
+                        c.fold,
+                        posegnn::map::calibrate::Sample {
+                            estimate: c.estimate,
+                            truth: c.truth,
+                            normal: c.cov?,
+                        },
+                    ))
                 })
                 .collect();
-            // The model must hold on images it was not fitted on: each candidate (floor shape,
-            // size k, scale of the normal equations) is fitted on one half of the block (by
-            // frame order) and checked on the other, both ways; kept: the one whose checked
-            // coverages are nearest 95 %, then refitted on the whole block.
+            let samples: Vec<posegnn::map::calibrate::Sample> =
+                tagged.iter().map(|(_, s)| *s).collect();
+            // The model must hold on images it was not fitted on. With one block: each
+            // candidate (floor shape, size k, scale of the normal equations) is fitted on one
+            // half of the block (by frame order) and checked on the other, both ways; kept: the
+            // one whose checked coverages are nearest 95 %. With several blocks: fitted on all
+            // blocks but one and checked on that one, for each; kept: the one whose held-out
+            // answers, pooled, lie inside their ellipsoids nearest 95 % of the time (the
+            // blocks lie on different stretches of the trajectory, as the test frames do, so
+            // this measures how the model carries to a new stretch). Then refitted on all.
             use posegnn::map::calibrate::{CovarianceModel, Shape, coverage, second_moment};
-            let (first, second) = samples.split_at(samples.len() / 2);
+            let splits: Vec<(
+                Vec<posegnn::map::calibrate::Sample>,
+                Vec<posegnn::map::calibrate::Sample>,
+            )> = if args.folds > 1 {
+                (0..args.folds)
+                    .map(|i| {
+                        let part = |keep: bool| {
+                            tagged
+                                .iter()
+                                .filter(|(f, _)| (*f == i) != keep)
+                                .map(|(_, s)| *s)
+                                .collect::<Vec<_>>()
+                        };
+                        (part(true), part(false))
+                    })
+                    .collect()
+            } else {
+                let (first, second) = samples.split_at(samples.len() / 2);
+                vec![
+                    (first.to_vec(), second.to_vec()),
+                    (second.to_vec(), first.to_vec()),
+                ]
+            };
             let mut best: Option<(f64, Shape, f64, f64)> = None;
-            for shape in [Shape::Full, Shape::Diagonal] {
+            let mut covariance_rows = Vec::new();
+            for shape in [Shape::Full, Shape::Diagonal, Shape::Isotropic] {
                 for scale in [0.0, 1.0, 10.0, 100.0] {
-                    for k in [1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0] {
+                    for k in [1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0] {
                         let mut cross = Vec::new();
-                        for (fit, check) in [(first, second), (second, first)] {
+                        let mut inside = 0.0;
+                        let mut checked = 0usize;
+                        for (fit, check) in &splits {
+                            if fit.is_empty() || check.is_empty() {
+                                continue;
+                            }
                             let m = CovarianceModel {
                                 scale,
                                 floor: second_moment(fit, shape, k),
                             };
-                            cross.push(coverage(check, &m).0);
+                            let c = coverage(check, &m).0;
+                            cross.push(c);
+                            inside += c * check.len() as f64;
+                            checked += check.len();
                         }
-                        let miss = cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>();
+                        let pooled = inside / checked.max(1) as f64;
+                        let miss = if args.folds > 1 {
+                            (pooled - 0.95).abs()
+                        } else {
+                            cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>()
+                        };
+                        covariance_rows.push(serde_json::json!({
+                            "shape": format!("{shape:?}"), "scale": scale, "k": k,
+                            "held_out_coverage": cross, "pooled": pooled,
+                        }));
                         if k == 1.0 || best.is_none_or(|b| miss < b.0) {
                             println!(
-                                "covariance {shape:?} scale {scale} k {k}: the other half's coverage {cross:.3?}"
+                                "covariance {shape:?} scale {scale} k {k}: held-out coverage {cross:.3?}, pooled {pooled:.3}"
                             );
                         }
                         if best.is_none_or(|b| miss < b.0) {
@@ -800,6 +994,10 @@ fn main() -> Result<()> {
                     }
                 }
             }
+            std::fs::write(
+                args.out.join("covariance-models.json"),
+                serde_json::to_string_pretty(&covariance_rows)?,
+            )?;
             if let (Some((_, shape, scale, k)), false) = (best, given("covariance_")) {
                 let model = CovarianceModel {
                     scale,
@@ -840,10 +1038,11 @@ fn main() -> Result<()> {
         store = (n, precision, model);
     }
     if part("final") {
-        let mut b = block(&args, false, &xfeat)?;
+        let mut b = block(&args, None, &xfeat)?;
         let (n, precision, model) = store;
         let p = points(&b, n, precision, model, &calib)?;
-        let bytes = attach(&mut b.map, p, n, precision, model, &xfeat_sha)?;
+        let source = b.source(model);
+        let bytes = attach(&mut b.map, p, n, precision, source, &xfeat_sha)?;
         let (r, ms, answers) = run(&b, chosen)?;
         // Every test answer's evidence, to report (never to choose) how the REFINED rule
         // chosen on validation behaves here.

@@ -111,6 +111,12 @@ pub struct RefineArgs {
     /// Inliers an answer needs to be REFINED.
     #[arg(long)]
     pub min_inliers: Option<usize>,
+    /// Inliers the first pass (against the retrieved images) needs for REFINED.
+    #[arg(long)]
+    pub min_first_inliers: Option<usize>,
+    /// The normal equations' position standard deviation REFINED allows, metres.
+    #[arg(long)]
+    pub max_position_sigma_m: Option<f64>,
     /// Mutual matches below this cosine similarity are dropped (-1: none).
     #[arg(long)]
     pub min_similarity: Option<f32>,
@@ -138,6 +144,10 @@ impl RefineArgs {
             pose_candidates: self.pose_candidates.unwrap_or(base.pose_candidates),
             threshold_px: self.threshold_px.unwrap_or(base.threshold_px),
             min_inliers: self.min_inliers.unwrap_or(base.min_inliers),
+            min_first_inliers: self.min_first_inliers.unwrap_or(base.min_first_inliers),
+            max_position_sigma_m: self
+                .max_position_sigma_m
+                .unwrap_or(base.max_position_sigma_m),
             min_similarity: self.min_similarity.unwrap_or(base.min_similarity),
             query_keypoints: self.query_keypoints.unwrap_or(base.query_keypoints),
             passes: self.passes.unwrap_or(base.passes),

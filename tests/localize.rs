@@ -143,4 +143,89 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
             assert!(a.evidence.as_ref().unwrap().inliers >= settings.min_inliers);
         }
     }
+
+    // The REFINED rule's bounds on the first pass and on the normal equations' position
+    // sigma: each, set at the median of what the answers show, turns exactly the answers
+    // beyond it coarse with its own reason, and changes nothing else.
+    let open = RefineSettings {
+        min_inliers: 0,
+        min_first_inliers: 0,
+        max_position_sigma_m: f64::MAX,
+        max_pass_change_m: f64::MAX,
+        max_pass_change_deg: f64::MAX,
+        ..settings
+    };
+    let all = run(open);
+    let evidence: Vec<&posegnn::map::Evidence> = all
+        .answers
+        .iter()
+        .filter_map(|a| a.evidence.as_ref().filter(|e| e.covariance.is_some()))
+        .collect();
+    assert!(evidence.len() * 2 >= split.test.len(), "{}", evidence.len());
+    for (a, e) in all
+        .answers
+        .iter()
+        .zip(all.answers.iter().map(|a| &a.evidence))
+    {
+        if e.as_ref().is_some_and(|e| e.covariance.is_some()) {
+            assert!(a.status.is_refined(), "{:?}", a.status);
+            let sigma = e.as_ref().unwrap().position_sigma_m;
+            assert!(sigma.is_finite() && sigma > 0.0, "{sigma}");
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let sigma = median(evidence.iter().map(|e| e.position_sigma_m).collect());
+    let first = median(evidence.iter().map(|e| e.first_inliers as f64).collect()) as usize;
+    for (bounded, reason) in [
+        (
+            RefineSettings {
+                max_position_sigma_m: sigma,
+                ..open
+            },
+            "uncertain",
+        ),
+        (
+            RefineSettings {
+                min_first_inliers: first,
+                ..open
+            },
+            "weak-first-pass",
+        ),
+    ] {
+        let out = run(bounded);
+        let mut turned = 0;
+        for (a, b) in all.answers.iter().zip(&out.answers) {
+            assert_eq!(
+                a.evidence.as_ref().map(|e| e.inliers),
+                b.evidence.as_ref().map(|e| e.inliers)
+            );
+            if !a.status.is_refined() {
+                assert_eq!(a.status, b.status);
+                continue;
+            }
+            let e = a.evidence.as_ref().unwrap();
+            let beyond = match reason {
+                "uncertain" => e.position_sigma_m > sigma,
+                _ => e.first_inliers < first,
+            };
+            if beyond {
+                turned += 1;
+                assert_eq!(b.status.name(), reason);
+                assert_eq!(
+                    b.pose, b.coarse.pose,
+                    "a coarse answer serves the coarse pose"
+                );
+            } else {
+                assert!(b.status.is_refined(), "{:?}", b.status);
+                assert_eq!(a.pose, b.pose);
+            }
+        }
+        assert!(
+            turned > 0 || reason == "weak-first-pass",
+            "{reason}: none beyond {sigma}"
+        );
+    }
 }

@@ -1839,7 +1839,16 @@ async fn the_python_client_prints_the_refinement() {
     let rf = &v["refinement"];
     let status = rf["status"].as_str().unwrap();
     assert!(
-        ["REFINED", "TOO_FEW_INLIERS", "TOO_FEW_MATCHES", "NO_POSE"].contains(&status),
+        [
+            "REFINED",
+            "TOO_FEW_INLIERS",
+            "TOO_FEW_MATCHES",
+            "NO_POSE",
+            "PASSES_DISAGREE",
+            "WEAK_FIRST_PASS",
+            "UNCERTAIN",
+        ]
+        .contains(&status),
         "{v}"
     );
     assert!(rf["matches"].as_u64().unwrap() > 0, "{v}");

@@ -111,6 +111,9 @@ pub enum Shape {
     Full,
     /// Its diagonal: each axis's mean squared error, no correlation.
     Diagonal,
+    /// One variance for the position axes and one for the rotation axes (the means of the
+    /// diagonal's halves): no axis preferred, so no block's direction of bias is carried.
+    Isotropic,
 }
 
 /// `k` times the second moment of `samples`' local errors, in `shape`.
@@ -127,6 +130,12 @@ pub fn second_moment(samples: &[Sample], shape: Shape, k: f64) -> Covariance {
     let m = match shape {
         Shape::Full => m,
         Shape::Diagonal => Matrix6::from_diagonal(&m.diagonal()),
+        Shape::Isotropic => {
+            let d = m.diagonal();
+            let p = (d[0] + d[1] + d[2]) / 3.0;
+            let r = (d[3] + d[4] + d[5]) / 3.0;
+            Matrix6::from_diagonal(&Vector6::new(p, p, p, r, r, r))
+        }
     };
     std::array::from_fn(|i| std::array::from_fn(|j| k * m[(i, j)]))
 }
@@ -206,6 +215,34 @@ mod tests {
         for i in 0..6 {
             assert!((measured[i] - bias[i]).abs() < 1e-9, "{i}: {measured:?}");
         }
+    }
+
+    #[test]
+    fn the_isotropic_floor_spreads_each_half_of_the_diagonal_evenly() {
+        // Errors only along the local x axis (1 cm) and about the local y axis (0.01 rad):
+        // the diagonal keeps them there, the isotropic floor shares each over three axes.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let samples: Vec<Sample> = (0..10)
+            .map(|_| {
+                let truth = random_pose(&mut rng);
+                let q = rotation(&truth) * UnitQuaternion::from_scaled_axis(Vector3::y() * 0.01);
+                let p = Vector3::from(truth.position) + q * Vector3::x() * 0.01;
+                Sample {
+                    estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
+                    truth,
+                    normal: [[0.0; 6]; 6],
+                }
+            })
+            .collect();
+        let d = second_moment(&samples, Shape::Diagonal, 1.0);
+        let i = second_moment(&samples, Shape::Isotropic, 2.0);
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1e-12);
+        assert!(close(d[0][0], 1e-4) && d[1][1].abs() < 1e-12 && close(d[4][4], 1e-4));
+        for k in 0..3 {
+            assert!(close(i[k][k], 2.0 * 1e-4 / 3.0), "{i:?}");
+            assert!(close(i[k + 3][k + 3], 2.0 * 1e-4 / 3.0), "{i:?}");
+        }
+        assert!(i[0][1] == 0.0 && i[0][3] == 0.0);
     }
 
     #[test]

@@ -83,6 +83,22 @@ pub enum Coarse {
         /// Needed.
         need: usize,
     },
+    /// The first pass, against the images found by global features, had too little support
+    /// to trust the later passes that looked where its pose said.
+    WeakFirstPass {
+        /// The first pass's inliers.
+        inliers: usize,
+        /// Needed.
+        need: usize,
+    },
+    /// The inliers hold the pose's position too loosely (the normal equations' position
+    /// standard deviation).
+    Uncertain {
+        /// Its standard deviation, metres.
+        sigma_m: f64,
+        /// Allowed, metres.
+        max_m: f64,
+    },
     /// No pose explains the correspondences.
     NoPose(String),
     /// The passes by projection moved the pose further from the mutual matches' pose than
@@ -124,6 +140,8 @@ impl Status {
                 Coarse::NoKeypoints => "no-keypoints",
                 Coarse::TooFewMatches { .. } => "too-few-matches",
                 Coarse::TooFewInliers { .. } => "too-few-inliers",
+                Coarse::WeakFirstPass { .. } => "weak-first-pass",
+                Coarse::Uncertain { .. } => "uncertain",
                 Coarse::NoPose(_) => "no-pose",
                 Coarse::PassesDisagree { .. } => "passes-disagree",
             },
@@ -157,6 +175,9 @@ pub struct Evidence {
     pub pass_change: (f64, f64),
     /// The covariance of `pose` (calibrated by the map's model), when it has one.
     pub covariance: Option<Covariance>,
+    /// The normal equations' standard deviation of the position (sqrt of the trace of their
+    /// position block, map axes, before the map's model), metres; NaN without a covariance.
+    pub position_sigma_m: f64,
 }
 
 /// Time per stage of [`Map::localize`].
@@ -330,6 +351,7 @@ impl Map {
             first_inliers: 0,
             pass_change: (0.0, 0.0),
             covariance: None,
+            position_sigma_m: f64::NAN,
         };
         let with = |status, evidence, pose, covariance, timings| Answer {
             pose,
@@ -482,21 +504,30 @@ impl Map {
             .filter(|(_, m)| **m)
             .map(|(c, _)| *c)
             .collect();
-        let cov =
-            covariance::perturbation_covariance(&estimate.pose, &inliers, focal).map(|(c, _)| {
-                let world = covariance::to_world(&estimate.pose, &points.camera_to_pose, &c);
-                let model = super::calibrate::CovarianceModel {
-                    scale: settings.covariance_scale,
-                    floor: settings.covariance_floor,
-                };
-                let m = model.apply(&pose, &world);
-                to_array(&m)
-            });
+        let normal = covariance::perturbation_covariance(&estimate.pose, &inliers, focal)
+            .map(|(c, _)| covariance::to_world(&estimate.pose, &points.camera_to_pose, &c));
+        evidence.position_sigma_m = normal.map_or(f64::NAN, |w| {
+            (w[(0, 0)] + w[(1, 1)] + w[(2, 2)]).max(0.0).sqrt()
+        });
+        let cov = normal.map(|world| {
+            let model = super::calibrate::CovarianceModel {
+                scale: settings.covariance_scale,
+                floor: settings.covariance_floor,
+            };
+            to_array(&model.apply(&pose, &world))
+        });
         evidence.covariance = cov;
         if estimate.num_inliers < settings.min_inliers {
             let status = Status::Coarse(Coarse::TooFewInliers {
                 inliers: estimate.num_inliers,
                 need: settings.min_inliers,
+            });
+            return Ok(fallback(status, evidence, timings));
+        }
+        if evidence.first_inliers < settings.min_first_inliers {
+            let status = Status::Coarse(Coarse::WeakFirstPass {
+                inliers: evidence.first_inliers,
+                need: settings.min_first_inliers,
             });
             return Ok(fallback(status, evidence, timings));
         }
@@ -514,6 +545,15 @@ impl Map {
             let status = Status::Coarse(Coarse::NoPose("a singular covariance".into()));
             return Ok(fallback(status, evidence, timings));
         };
+        if evidence.position_sigma_m.is_nan()
+            || evidence.position_sigma_m > settings.max_position_sigma_m
+        {
+            let status = Status::Coarse(Coarse::Uncertain {
+                sigma_m: evidence.position_sigma_m,
+                max_m: settings.max_position_sigma_m,
+            });
+            return Ok(fallback(status, evidence, timings));
+        }
         Ok(with(Status::Refined, evidence, pose, cov, timings))
     }
 

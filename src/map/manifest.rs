@@ -239,8 +239,17 @@ pub struct RefineSettings {
     pub min_similarity: f32,
     /// RANSAC inlier threshold, pixels of the query image.
     pub threshold_px: f64,
-    /// An answer is REFINED when its pose has at least this many inliers.
+    /// An answer is REFINED when its pose has at least this many inliers ...
     pub min_inliers: usize,
+    /// ... its first pass (against the images found by global features) at least this many:
+    /// later passes look where the first pose says, so a first pose from a wrong image can
+    /// gather hundreds of inliers around itself ...
+    pub min_first_inliers: usize,
+    /// ... and its inliers pin its position down: the normal equations' standard deviation
+    /// of the position (sqrt of the trace of their position block, uncalibrated) is at most
+    /// this, metres. Many inliers in a small patch of the image, or all far away, leave a
+    /// pose loosely held however many there are.
+    pub max_position_sigma_m: f64,
     /// XFeat keypoints per query.
     pub query_keypoints: usize,
     /// Passes of the geometric stage: the first against the candidates above, each later one
@@ -280,20 +289,26 @@ pub struct RefineSettings {
 }
 
 impl Default for RefineSettings {
-    /// The settings chosen on the redkitchen validation block (docs/refine-study.md,
+    /// The settings chosen on the redkitchen validation blocks (docs/refine-study.md,
     /// docs/refine-study/chosen.json): the top-1 image by global features, then one pass of
     /// mutual matches against the two map images nearest that pose and one by projection
-    /// (4.0 px) over the three nearest the next; 6.0 px; REFINED from 150 inliers when the
-    /// projection pass moved the pose at most 1 cm / 0.3 deg; the covariance
-    /// model whose 95 % ellipsoids, fitted on one half of the block, held closest to 95 % of the
-    /// other half's errors.
+    /// (4.0 px) over the three nearest the next; 6.0 px; REFINED when the first pass has 50
+    /// inliers, the inliers hold the position to 7 mm (normal equations) and the projection
+    /// pass moved the pose at most 2 cm / 0.5 deg (the rule that passes the most of five
+    /// validation blocks' queries with at most 2 % of them, and of the hard cases, worse than
+    /// 10 cm / 5 deg); the covariance model whose 95 % ellipsoids, fitted on four blocks,
+    /// held closest to 95 % of the fifth's errors, each block in turn.
     fn default() -> Self {
         Self {
             candidates: 1,
             pose_candidates: 0,
             min_similarity: -1.0,
             threshold_px: 6.0,
-            min_inliers: 150,
+            // Equivalent to 0 with the first pass's bound (a pass is kept only when it
+            // raises the inliers); stated so that `min_inliers` reads as what it is.
+            min_inliers: 50,
+            min_first_inliers: 50,
+            max_position_sigma_m: 0.007,
             query_keypoints: 1536,
             passes: 3,
             mutual_passes: 1,
@@ -302,18 +317,97 @@ impl Default for RefineSettings {
             max_view_angle_deg: 60.0,
             projection_px: 4.0,
             projection_min_similarity: 0.7,
-            covariance_scale: 0.0,
+            covariance_scale: 10.0,
             covariance_floor: [
-                [0.003561935655677734, 0.0, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0009539450907169583, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0004749812517923996, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0004663766938139905, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0015560198565548644, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 6.454476500209953e-05],
+                [
+                    0.006201925657820042,
+                    -0.0005107833032276379,
+                    0.0003704588632832686,
+                    4.908265620346988e-05,
+                    -0.003264196838777299,
+                    0.0006718222474416697,
+                ],
+                [
+                    -0.0005107833032276379,
+                    0.0014119267539738868,
+                    0.0006896362814016108,
+                    0.0009135874243501256,
+                    0.00012313536147987627,
+                    0.00013387659453897082,
+                ],
+                [
+                    0.0003704588632832686,
+                    0.0006896362814016108,
+                    0.00121429854469637,
+                    0.0005305690628978245,
+                    -0.00044600883670124964,
+                    0.00032349942373645146,
+                ],
+                [
+                    4.908265620346988e-05,
+                    0.0009135874243501256,
+                    0.0005305690628978245,
+                    0.0006837695470593663,
+                    -0.00016747261058025422,
+                    0.00012560427835101902,
+                ],
+                [
+                    -0.003264196838777299,
+                    0.00012313536147987627,
+                    -0.00044600883670124964,
+                    -0.00016747261058025422,
+                    0.0019981636694436033,
+                    -0.0004073908892837404,
+                ],
+                [
+                    0.0006718222474416697,
+                    0.00013387659453897082,
+                    0.00032349942373645146,
+                    0.00012560427835101902,
+                    -0.0004073908892837404,
+                    0.00028829601502072046,
+                ],
             ],
-            max_pass_change_m: 0.01,
-            max_pass_change_deg: 0.3,
+            max_pass_change_m: 0.02,
+            max_pass_change_deg: 0.5,
             int8_matching: true,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RefineSettings;
+
+    #[test]
+    fn the_default_refine_settings_are_the_study_s_chosen_ones() {
+        // posegnn-train writes the defaults; the study writes chosen.json: one must not drift
+        // from the other.
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/refine-study/chosen.json");
+        let text = std::fs::read_to_string(path).expect("docs/refine-study/chosen.json");
+        let chosen: RefineSettings = serde_json::from_str(&text).expect("chosen.json parses");
+        // Numbers to 1e-12 relative: a JSON parser need not round to the nearest double.
+        fn close(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+            use serde_json::Value as V;
+            match (a, b) {
+                (V::Number(x), V::Number(y)) => {
+                    let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+                    (x - y).abs() <= 1e-12 * x.abs().max(y.abs())
+                }
+                (V::Array(x), V::Array(y)) => {
+                    x.len() == y.len() && x.iter().zip(y).all(|(x, y)| close(x, y))
+                }
+                (V::Object(x), V::Object(y)) => {
+                    x.len() == y.len()
+                        && x.iter().all(|(k, v)| y.get(k).is_some_and(|w| close(v, w)))
+                }
+                _ => a == b,
+            }
+        }
+        let (c, d) = (
+            serde_json::to_value(chosen).unwrap(),
+            serde_json::to_value(RefineSettings::default()).unwrap(),
+        );
+        assert!(close(&c, &d), "chosen.json {c}\ndefaults {d}");
     }
 }

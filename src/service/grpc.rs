@@ -502,6 +502,20 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
                 P::TooFewInliers,
                 format!("the pose found has {inliers} inliers, {need} needed"),
             ),
+            Coarse::WeakFirstPass { inliers, need } => (
+                P::WeakFirstPass,
+                format!(
+                    "the first pass (against the images found by global features) has {inliers} inliers, {need} needed"
+                ),
+            ),
+            Coarse::Uncertain { sigma_m, max_m } => (
+                P::Uncertain,
+                format!(
+                    "the inliers hold the position to {:.1} mm (normal equations), at most {:.1} mm allowed",
+                    1e3 * sigma_m,
+                    1e3 * max_m
+                ),
+            ),
             Coarse::NoPose(why) => (P::NoPose, why.clone()),
             Coarse::PassesDisagree {
                 m,
@@ -542,13 +556,23 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
             .as_ref()
             .map_or(0, |g| g.refine.min_inliers as u32),
         unverified_pose: match (&a.status, ev.and_then(|e| e.pose)) {
-            (S::Coarse(Coarse::TooFewInliers { .. } | Coarse::PassesDisagree { .. }), Some(p)) => {
-                Some(pose(&p))
-            }
+            (
+                S::Coarse(
+                    Coarse::TooFewInliers { .. }
+                    | Coarse::PassesDisagree { .. }
+                    | Coarse::WeakFirstPass { .. }
+                    | Coarse::Uncertain { .. },
+                ),
+                Some(p),
+            ) => Some(pose(&p)),
             _ => None,
         },
         passes: ev.map_or(0, |e| e.passes as u32),
         first_pass_inliers: ev.map_or(0, |e| e.first_inliers as u32),
+        position_sigma_m: ev
+            .map(|e| e.position_sigma_m)
+            .filter(|s| s.is_finite())
+            .unwrap_or(0.0),
     }
 }
 
