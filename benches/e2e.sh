@@ -27,27 +27,8 @@ if [[ ! -f "$fixture/kitchen/manifest.json" ]]; then
         --k 5 --epochs 150 --ensemble 2 --quiet --cache-dir "$out/cache" >/dev/null
 fi
 
-pid=""
-start_server() { # maps dir, extra flags...
-    "$bin/posegnn-server" --maps "$1" --weights "$weights" --listen 127.0.0.1:0 \
-        --metrics-listen 127.0.0.1:0 "${@:2}" >"$out/server.out" 2>"$out/server.err" &
-    pid=$!
-    addr=""
-    for _ in $(seq 600); do
-        addr="$(sed -n 's/^listening on //p' "$out/server.out")"
-        [[ -n "$addr" ]] && break
-        sleep 0.1
-    done
-    [[ -n "$addr" ]] || { cat "$out/server.err" >&2; exit 1; }
-    until "$bin/posegnn-health" --addr "$addr" >/dev/null 2>&1; do
-        kill -0 "$pid" 2>/dev/null || { cat "$out/server.err" >&2; exit 1; }
-        sleep 0.2
-    done
-}
-stop_server() {
-    kill -TERM "$pid"
-    wait "$pid" || true
-}
+# shellcheck source=benches/server.sh
+source benches/server.sh
 mib() { awk -v k="$1" '$1 == k":" {printf "%.0f", $2 / 1024}' "/proc/$pid/status"; }
 load() { # name, flags...
     "$bin/posegnn-load" --target "http://$addr" --images "$frames" --json "$out/$1.json" \
@@ -64,7 +45,7 @@ if [[ " $steps " == *" backbone "* ]]; then
 fi
 
 if [[ " $steps " == *" overhead "* ]]; then
-    start_server "$fixture" --max-batch 1
+    start_server --maps "$fixture" --weights "$weights" --max-batch 1
     load warm --requests 20
     load overhead --concurrency 1 --duration "$((seconds * 2))"
     stop_server
@@ -74,7 +55,7 @@ fi
 if [[ " $steps " == *" throughput "* ]]; then
     echo "| concurrency | batching | answers/s | p50 ms | p99 ms | errors |"
     for batch in 8 1; do
-        start_server "$fixture" --max-batch "$batch" --queue-capacity 128
+        start_server --maps "$fixture" --weights "$weights" --max-batch "$batch" --queue-capacity 128
         load warm --requests 20
         for c in 1 4 16 64; do
             load "c$c-b$batch" --concurrency "$c" --duration "$seconds"
@@ -99,7 +80,7 @@ if [[ " $steps " == *" memory "* ]]; then
         fi
         # Exact search for all sizes (HNSW's build at 10^5 takes ~10 min; its memory is in the
         # index table).
-        start_server "$maps" --hnsw-threshold 1000000
+        start_server --maps "$maps" --weights "$weights" --hnsw-threshold 1000000
         serving="$(mib VmRSS)"
         load mem --concurrency 8 --requests 64
         echo "| $images | $(awk -v n="$images" 'BEGIN {printf "%.1f", n * 1280 * 4 / 1048576}') | $(du -sm "$maps" | cut -f1) | $serving | $(mib VmHWM) |"

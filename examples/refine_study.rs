@@ -515,6 +515,73 @@ impl Block {
     }
 }
 
+/// A REFINED rule of the study's grid: the bounds an answer's evidence must meet.
+#[derive(Clone, Copy, Debug)]
+struct Rule {
+    inliers: usize,
+    first: usize,
+    sigma_m: f64,
+    change_m: f64,
+    change_deg: f64,
+}
+
+impl Rule {
+    fn passes(&self, c: &Case) -> bool {
+        c.inliers >= self.inliers
+            && c.first_inliers >= self.first
+            && c.sigma_m <= self.sigma_m
+            && c.change_m <= self.change_m
+            && c.change_deg <= self.change_deg
+    }
+}
+
+/// The grid: min inliers x min first-pass inliers x max position sigma x max move by
+/// projection (`f64::MAX`: no bound).
+fn rule_grid() -> Vec<Rule> {
+    let none = f64::MAX;
+    let mut out = Vec::new();
+    for (change_m, change_deg) in [(none, none), (0.02, 0.5), (0.01, 0.3)] {
+        for sigma_m in [none, 0.01, 0.007, 0.005, 0.004, 0.003] {
+            for first in [0usize, 50, 100] {
+                for inliers in [0usize, 100, 150, 200, 300, 400] {
+                    out.push(Rule {
+                        inliers,
+                        first,
+                        sigma_m,
+                        change_m,
+                        change_deg,
+                    });
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The rule kept: among those whose share worse than 10 cm / 5 deg is at most 2 % (the
+/// issue's bound) both on the validation answers alone and pooled with the hard cases, the one
+/// that passes the most validation answers, then the most hard cases, then the smallest inlier
+/// threshold. None when no rule is eligible.
+fn pick_rule(val: &[&Case], hard: &[&Case]) -> Option<Rule> {
+    let bad = |c: &&&&Case| c.t > 0.10 || c.r > 5.0;
+    // (validation passing, hard cases passing, smaller inlier threshold first)
+    type Key = (usize, usize, std::cmp::Reverse<usize>);
+    let mut best: Option<(Rule, Key)> = None;
+    for rule in rule_grid() {
+        let pass: Vec<&&Case> = val.iter().filter(|c| rule.passes(c)).collect();
+        let hard_pass: Vec<&&Case> = hard.iter().filter(|c| rule.passes(c)).collect();
+        let vbad = pass.iter().filter(bad).count();
+        let hbad = hard_pass.iter().filter(bad).count();
+        let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
+        let val_worse = vbad as f64 / pass.len().max(1) as f64;
+        let key = (pass.len(), hard_pass.len(), std::cmp::Reverse(rule.inliers));
+        if pooled <= 0.02 && val_worse <= 0.02 && best.is_none_or(|(_, k)| key > k) {
+            best = Some((rule, key));
+        }
+    }
+    best.map(|(r, _)| r)
+}
+
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
     let args = Args::parse();
@@ -784,112 +851,101 @@ fn main() -> Result<()> {
                 hard.len()
             );
             println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-            // The rule kept: among those whose share worse than 10 cm / 5 deg is at most 2 %
-            // (the bound) both on validation alone and pooled with the hard cases, the
-            // one that passes the most validation queries, then the most hard cases, then the
-            // smallest inlier threshold.
-            #[derive(Clone, Copy, Debug)]
-            struct Rule {
-                inliers: usize,
-                first: usize,
-                sigma_m: f64,
-                change_m: f64,
-                change_deg: f64,
-            }
-            let mut picked: Option<(Rule, usize, usize)> = None;
-            let none = f64::MAX;
-            for (cm, deg) in [(none, none), (0.02, 0.5), (0.01, 0.3)] {
-                for sigma_m in [none, 0.01, 0.007, 0.005, 0.004, 0.003] {
-                    for first in [0usize, 50, 100] {
-                        for t in [0usize, 100, 150, 200, 300, 400] {
-                            let rule = Rule {
-                                inliers: t,
-                                first,
-                                sigma_m,
-                                change_m: cm,
-                                change_deg: deg,
-                            };
-                            let ok = |c: &&Case| {
-                                c.inliers >= t
-                                    && c.first_inliers >= first
-                                    && c.sigma_m <= sigma_m
-                                    && c.change_m <= cm
-                                    && c.change_deg <= deg
-                            };
-                            let pass: Vec<&Case> = val.iter().filter(ok).collect();
-                            let hard_pass: Vec<&Case> = hard.iter().filter(ok).collect();
-                            let share = pass.len() as f64 / n_queries as f64;
-                            let vbad = pass.iter().filter(|c| bad(c)).count();
-                            let hbad = hard_pass.iter().filter(|c| bad(c)).count();
-                            let pooled =
-                                (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
-                            let val_worse = vbad as f64 / pass.len().max(1) as f64;
-                            let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
-                            let bound = |v: f64| {
-                                if v < f64::MAX {
-                                    serde_json::json!(v)
-                                } else {
-                                    serde_json::Value::Null
-                                }
-                            };
-                            let line = serde_json::json!({
-                                "min_inliers": t, "min_first_inliers": first,
-                                "max_position_sigma_m": bound(sigma_m),
-                                "max_change_m": bound(cm), "max_change_deg": bound(deg),
-                                "share": share,
-                                "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
-                                "worse_than_10cm_5deg": vbad, "refined": pass.len(),
-                                "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
-                                "pooled_worse": pooled,
-                            });
-                            let key = (pass.len(), hard_pass.len(), std::cmp::Reverse(t));
-                            if pooled <= 0.02
-                                && val_worse <= 0.02
-                                && picked.is_none_or(|(p, n, h)| {
-                                    key > (n, h, std::cmp::Reverse(p.inliers))
-                                })
-                            {
-                                picked = Some((rule, pass.len(), hard_pass.len()));
-                            }
-                            let show = |v: f64, unit: f64, name: &str| {
-                                if v < f64::MAX {
-                                    format!("{:.1} {name}", unit * v)
-                                } else {
-                                    "none".into()
-                                }
-                            };
-                            let change = if cm < f64::MAX {
-                                format!("{:.1} cm / {deg} deg", 100.0 * cm)
-                            } else {
-                                "none".into()
-                            };
-                            println!(
-                                "| {t} | {first} | {} | {change} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
-                                show(sigma_m, 1e3, "mm"),
-                                100.0 * share,
-                                100.0
-                                    * quantile(
-                                        &mut pass.iter().map(|c| c.t).collect::<Vec<_>>(),
-                                        0.5
-                                    ),
-                                100.0
-                                    * quantile(
-                                        &mut pass.iter().map(|c| c.t).collect::<Vec<_>>(),
-                                        0.95
-                                    ),
-                                pass.len(),
-                                hard_pass.len(),
-                                100.0 * pooled
-                            );
-                            threshold_rows.push(line);
-                        }
+            // Every rule of the grid; then the one `pick_rule` keeps.
+            for rule in rule_grid() {
+                let Rule {
+                    inliers: t,
+                    first,
+                    sigma_m,
+                    change_m: cm,
+                    change_deg: deg,
+                } = rule;
+                let ok = |c: &&Case| rule.passes(c);
+                let pass: Vec<&Case> = val.iter().filter(ok).collect();
+                let hard_pass: Vec<&Case> = hard.iter().filter(ok).collect();
+                let share = pass.len() as f64 / n_queries as f64;
+                let vbad = pass.iter().filter(|c| bad(c)).count();
+                let hbad = hard_pass.iter().filter(|c| bad(c)).count();
+                let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
+                let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
+                let bound = |v: f64| {
+                    if v < f64::MAX {
+                        serde_json::json!(v)
+                    } else {
+                        serde_json::Value::Null
                     }
-                }
+                };
+                let line = serde_json::json!({
+                    "min_inliers": t, "min_first_inliers": first,
+                    "max_position_sigma_m": bound(sigma_m),
+                    "max_change_m": bound(cm), "max_change_deg": bound(deg),
+                    "share": share,
+                    "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
+                    "worse_than_10cm_5deg": vbad, "refined": pass.len(),
+                    "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
+                    "pooled_worse": pooled,
+                });
+                let show = |v: f64, unit: f64, name: &str| {
+                    if v < f64::MAX {
+                        format!("{:.1} {name}", unit * v)
+                    } else {
+                        "none".into()
+                    }
+                };
+                let change = if cm < f64::MAX {
+                    format!("{:.1} cm / {deg} deg", 100.0 * cm)
+                } else {
+                    "none".into()
+                };
+                println!(
+                    "| {t} | {first} | {} | {change} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
+                    show(sigma_m, 1e3, "mm"),
+                    100.0 * share,
+                    100.0 * quantile(&mut pass.iter().map(|c| c.t).collect::<Vec<_>>(), 0.5),
+                    100.0 * quantile(&mut pass.iter().map(|c| c.t).collect::<Vec<_>>(), 0.95),
+                    pass.len(),
+                    hard_pass.len(),
+                    100.0 * pooled
+                );
+                threshold_rows.push(line);
             }
+            let all_val: Vec<&Case> = val.iter().collect();
+            let all_hard: Vec<&Case> = hard.iter().collect();
+            let picked = pick_rule(&all_val, &all_hard);
             println!("picked: {picked:?}");
+            if args.folds > 1 {
+                // How the choice carries to a stretch it did not see: the rule chosen the same
+                // way on all blocks but one, applied to that one, for each block.
+                let (mut refined, mut worse) = (0usize, 0usize);
+                for i in 0..args.folds {
+                    fn part(cases: &[Case], i: usize, held: bool) -> Vec<&Case> {
+                        cases.iter().filter(|c| (c.fold == i) == held).collect()
+                    }
+                    let Some(rule) = pick_rule(&part(&val, i, false), &part(&hard, i, false))
+                    else {
+                        println!("block {i} held out: no eligible rule on the others");
+                        continue;
+                    };
+                    let held = part(&val, i, true);
+                    let pass: Vec<&&Case> = held.iter().filter(|c| rule.passes(c)).collect();
+                    let w = pass.iter().filter(|c| bad(c)).count();
+                    println!(
+                        "block {i} held out: {rule:?} passes {} of {}, {w} worse than 10 cm / 5 deg",
+                        pass.len(),
+                        held.len()
+                    );
+                    refined += pass.len();
+                    worse += w;
+                }
+                println!(
+                    "held out, pooled: {:.1} % REFINED, {:.1} % of them worse than 10 cm / 5 deg",
+                    100.0 * refined as f64 / n_queries as f64,
+                    100.0 * worse as f64 / refined.max(1) as f64
+                );
+            }
             let rule_given =
                 given("min_inliers") || given("min_first_inliers") || given("max_position_sigma_m");
-            if let Some((r, _, _)) = picked.filter(|_| !rule_given) {
+            if let Some(r) = picked.filter(|_| !rule_given) {
                 chosen.min_inliers = r.inliers;
                 chosen.min_first_inliers = r.first;
                 chosen.max_position_sigma_m = r.sigma_m;

@@ -65,6 +65,7 @@ impl Batcher {
         metrics: Arc<Metrics>,
     ) -> std::io::Result<Self> {
         let (tx, rx) = queue::queue(config.capacity);
+        let rx = rx.with_company(metrics.in_flight().clone());
         let worker_metrics = metrics.clone();
         std::thread::Builder::new()
             .name(format!("model-{name}"))

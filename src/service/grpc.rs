@@ -77,6 +77,23 @@ struct Inner {
     limits: Limits,
 }
 
+/// One admitted request on the in-flight gauge, for as long as it lives.
+struct InFlight(prometheus_client::metrics::gauge::Gauge);
+
+impl InFlight {
+    fn new(metrics: &Metrics) -> Self {
+        let g = metrics.in_flight().clone();
+        g.inc();
+        Self(g)
+    }
+}
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        self.0.dec();
+    }
+}
+
 /// The gRPC service; cheap to clone.
 #[derive(Clone)]
 pub struct Relocalizer {
@@ -183,6 +200,7 @@ impl Relocalizer {
             .clone()
             .try_acquire_owned()
             .map_err(|_| ServeError::Overloaded(self.inner.limits.max_in_flight))?;
+        let _in_flight = InFlight::new(&self.inner.metrics);
 
         let limits = DecodeLimits {
             max_pixels: self.inner.limits.max_pixels,

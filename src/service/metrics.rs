@@ -50,6 +50,7 @@ pub struct Metrics {
     stages: Family<StageLabel, Histogram>,
     batch_size: Histogram,
     queue_depth: Gauge,
+    in_flight: Gauge,
     requests: Family<RequestLabels, Counter>,
 }
 
@@ -88,6 +89,12 @@ impl Metrics {
             "Requests waiting for a backbone pass",
             queue_depth.clone(),
         );
+        let in_flight = Gauge::default();
+        registry.register(
+            "in_flight",
+            "Localize requests admitted and not yet answered",
+            in_flight.clone(),
+        );
         let requests = Family::<RequestLabels, Counter>::default();
         registry.register(
             "requests",
@@ -110,6 +117,7 @@ impl Metrics {
             stages,
             batch_size,
             queue_depth,
+            in_flight,
             requests,
         }
     }
@@ -131,6 +139,12 @@ impl Metrics {
     /// The queue-depth gauge (the batcher moves it).
     pub fn queue_depth(&self) -> &Gauge {
         &self.queue_depth
+    }
+
+    /// The gauge of requests in flight (admission moves it; the model queues read it to
+    /// decide whether waiting for company can pay).
+    pub fn in_flight(&self) -> &Gauge {
+        &self.in_flight
     }
 
     /// Counts one finished request.

@@ -115,6 +115,9 @@ pub struct Inbox<J, S> {
     rx: Receiver<Work<J, S>>,
     deferred: VecDeque<S>,
     side: Arc<AtomicUsize>,
+    /// Requests in flight in the whole service, when known: a batch waits for company only
+    /// while more are in flight than it holds (see [`Inbox::with_company`]).
+    in_flight: Option<prometheus_client::metrics::gauge::Gauge>,
 }
 
 /// A queue for `capacity` requests and [`SIDE_SLOTS`] pieces of side work.
@@ -131,6 +134,7 @@ pub fn queue<J, S>(capacity: usize) -> (Outbox<J, S>, Inbox<J, S>) {
             rx,
             deferred: VecDeque::new(),
             side,
+            in_flight: None,
         },
     )
 }
@@ -171,6 +175,22 @@ impl<J, S> Outbox<J, S> {
 }
 
 impl<J, S> Inbox<J, S> {
+    /// Batches wait for company only while `in_flight` (requests admitted and not yet
+    /// answered) exceeds what the batch holds. With nobody else in flight no request can
+    /// join, so a lone request starts at once instead of waiting out `max_wait` at every
+    /// queue (1 ms each, two queues, at concurrency 1); under load the window is as before.
+    pub fn with_company(mut self, in_flight: prometheus_client::metrics::gauge::Gauge) -> Self {
+        self.in_flight = Some(in_flight);
+        self
+    }
+
+    /// True when no other request in flight could join a batch of `held`.
+    fn alone(&self, held: usize) -> bool {
+        self.in_flight
+            .as_ref()
+            .is_some_and(|g| g.get() <= i64::try_from(held).unwrap_or(i64::MAX))
+    }
+
     /// The next batch of requests (`gather`ed as `config` says), or side work when no request
     /// is queued; None when every sender is gone and nothing is left.
     pub fn next(&mut self, config: BatchConfig) -> Option<Next<J, S>> {
@@ -204,7 +224,7 @@ impl<J, S> Inbox<J, S> {
                 Err(TryRecvError::Disconnected) => break,
                 Err(TryRecvError::Empty) => {
                     let now = Instant::now();
-                    if now >= until {
+                    if now >= until || self.alone(jobs.len()) {
                         break;
                     }
                     match self.rx.recv_timeout(until - now) {
@@ -282,5 +302,33 @@ mod tests {
         drop(out);
         assert!(matches!(inbox.next(config), Some(Next::Side("d"))));
         assert!(inbox.next(config).is_none());
+    }
+
+    #[test]
+    fn a_batch_waits_for_company_only_while_others_are_in_flight() {
+        let in_flight = prometheus_client::metrics::gauge::Gauge::<i64>::default();
+        let (out, inbox) = queue::<u32, ()>(4);
+        let mut inbox = inbox.with_company(in_flight.clone());
+        let config = BatchConfig {
+            max_batch: 8,
+            max_wait: Duration::from_secs(5),
+            capacity: 4,
+        };
+        // Alone in flight: the batch starts at once, not after the 5 s window.
+        in_flight.set(1);
+        out.submit(1).unwrap();
+        let t = Instant::now();
+        assert!(matches!(inbox.next(config), Some(Next::Batch(b)) if b == vec![1]));
+        assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+        // Two in flight: the first waits for the second, which comes 50 ms later.
+        in_flight.set(2);
+        out.submit(2).unwrap();
+        let late = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            out.submit(3).unwrap();
+            out
+        });
+        assert!(matches!(inbox.next(config), Some(Next::Batch(b)) if b == vec![2, 3]));
+        drop(late.join().unwrap());
     }
 }

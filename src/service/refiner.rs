@@ -69,6 +69,7 @@ impl Refiner {
         metrics: Arc<Metrics>,
     ) -> std::io::Result<Self> {
         let (tx, rx) = queue::queue(config.capacity);
+        let rx = rx.with_company(metrics.in_flight().clone());
         std::thread::Builder::new()
             .name(format!("keypoints-{name}"))
             .spawn(move || run(rx, extractor, config, &metrics))?;
