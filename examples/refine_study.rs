@@ -515,6 +515,42 @@ impl Block {
     }
 }
 
+impl Case {
+    /// Worse than 10 cm / 5 deg: the precision threshold.
+    fn worse(&self) -> bool {
+        self.t > 0.10 || self.r > 5.0
+    }
+}
+
+/// What a rule passes of the validation answers and of the hard cases, and how many of each
+/// are worse than 10 cm / 5 deg.
+struct Tally<'a> {
+    pass: Vec<&'a Case>,
+    hard_pass: Vec<&'a Case>,
+    vbad: usize,
+    hbad: usize,
+}
+
+impl<'a> Tally<'a> {
+    fn new(rule: &Rule, val: &[&'a Case], hard: &[&'a Case]) -> Self {
+        let pass: Vec<&Case> = val.iter().copied().filter(|c| rule.passes(c)).collect();
+        let hard_pass: Vec<&Case> = hard.iter().copied().filter(|c| rule.passes(c)).collect();
+        let vbad = pass.iter().filter(|c| c.worse()).count();
+        let hbad = hard_pass.iter().filter(|c| c.worse()).count();
+        Self {
+            pass,
+            hard_pass,
+            vbad,
+            hbad,
+        }
+    }
+
+    /// The share worse, validation and hard cases pooled.
+    fn pooled(&self) -> f64 {
+        (self.vbad + self.hbad) as f64 / (self.pass.len() + self.hard_pass.len()).max(1) as f64
+    }
+}
+
 /// A REFINED rule of the study's grid: the bounds an answer's evidence must meet.
 #[derive(Clone, Copy, Debug)]
 struct Rule {
@@ -563,19 +599,18 @@ fn rule_grid() -> Vec<Rule> {
 /// that passes the most validation answers, then the most hard cases, then the smallest inlier
 /// threshold. None when no rule is eligible.
 fn pick_rule(val: &[&Case], hard: &[&Case]) -> Option<Rule> {
-    let bad = |c: &&&&Case| c.t > 0.10 || c.r > 5.0;
     // (validation passing, hard cases passing, smaller inlier threshold first)
     type Key = (usize, usize, std::cmp::Reverse<usize>);
     let mut best: Option<(Rule, Key)> = None;
     for rule in rule_grid() {
-        let pass: Vec<&&Case> = val.iter().filter(|c| rule.passes(c)).collect();
-        let hard_pass: Vec<&&Case> = hard.iter().filter(|c| rule.passes(c)).collect();
-        let vbad = pass.iter().filter(bad).count();
-        let hbad = hard_pass.iter().filter(bad).count();
-        let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
-        let val_worse = vbad as f64 / pass.len().max(1) as f64;
-        let key = (pass.len(), hard_pass.len(), std::cmp::Reverse(rule.inliers));
-        if pooled <= 0.02 && val_worse <= 0.02 && best.is_none_or(|(_, k)| key > k) {
+        let t = Tally::new(&rule, val, hard);
+        let val_worse = t.vbad as f64 / t.pass.len().max(1) as f64;
+        let key = (
+            t.pass.len(),
+            t.hard_pass.len(),
+            std::cmp::Reverse(rule.inliers),
+        );
+        if t.pooled() <= 0.02 && val_worse <= 0.02 && best.is_none_or(|(_, k)| key > k) {
             best = Some((rule, key));
         }
     }
@@ -844,7 +879,8 @@ fn main() -> Result<()> {
                 args.out.join("validation-cases.json"),
                 serde_json::to_string(&val.iter().chain(&hard).collect::<Vec<_>>())?,
             )?;
-            let bad = |c: &Case| c.t > 0.10 || c.r > 5.0;
+            let all_val: Vec<&Case> = val.iter().collect();
+            let all_hard: Vec<&Case> = hard.iter().collect();
             println!("\nREFINED rule on validation + hard cases (settings {chosen:?}):\n");
             println!(
                 "| min inliers | min first-pass inliers | max position sigma | max change by projection | validation REFINED % | their median cm | p95 cm | worse than 10 cm / 5 deg | hard cases passing (of {}) | of which worse | pooled: worse % |",
@@ -860,14 +896,17 @@ fn main() -> Result<()> {
                     change_m: cm,
                     change_deg: deg,
                 } = rule;
-                let ok = |c: &&Case| rule.passes(c);
-                let pass: Vec<&Case> = val.iter().filter(ok).collect();
-                let hard_pass: Vec<&Case> = hard.iter().filter(ok).collect();
+                let tally = Tally::new(&rule, &all_val, &all_hard);
+                let Tally {
+                    pass,
+                    hard_pass,
+                    vbad,
+                    hbad,
+                } = &tally;
                 let share = pass.len() as f64 / n_queries as f64;
-                let vbad = pass.iter().filter(|c| bad(c)).count();
-                let hbad = hard_pass.iter().filter(|c| bad(c)).count();
-                let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass.len()).max(1) as f64;
+                let pooled = tally.pooled();
                 let mut tr: Vec<f64> = pass.iter().map(|c| c.t).collect();
+                let (median, p95) = (quantile(&mut tr.clone(), 0.5), quantile(&mut tr, 0.95));
                 let bound = |v: f64| {
                     if v < f64::MAX {
                         serde_json::json!(v)
@@ -880,7 +919,7 @@ fn main() -> Result<()> {
                     "max_position_sigma_m": bound(sigma_m),
                     "max_change_m": bound(cm), "max_change_deg": bound(deg),
                     "share": share,
-                    "median_m": quantile(&mut tr.clone(), 0.5), "p95_m": quantile(&mut tr, 0.95),
+                    "median_m": median, "p95_m": p95,
                     "worse_than_10cm_5deg": vbad, "refined": pass.len(),
                     "hard_passing": hard_pass.len(), "hard_passing_worse_than_10cm_5deg": hbad, "hard_tries": hard.len(),
                     "pooled_worse": pooled,
@@ -901,16 +940,14 @@ fn main() -> Result<()> {
                     "| {t} | {first} | {} | {change} | {:.1} | {:.1} | {:.1} | {vbad} of {} | {} | {hbad} | {:.1} |",
                     show(sigma_m, 1e3, "mm"),
                     100.0 * share,
-                    100.0 * quantile(&mut pass.iter().map(|c| c.t).collect::<Vec<_>>(), 0.5),
-                    100.0 * quantile(&mut pass.iter().map(|c| c.t).collect::<Vec<_>>(), 0.95),
+                    100.0 * median,
+                    100.0 * p95,
                     pass.len(),
                     hard_pass.len(),
                     100.0 * pooled
                 );
                 threshold_rows.push(line);
             }
-            let all_val: Vec<&Case> = val.iter().collect();
-            let all_hard: Vec<&Case> = hard.iter().collect();
             let picked = pick_rule(&all_val, &all_hard);
             println!("picked: {picked:?}");
             if args.folds > 1 {
@@ -928,7 +965,7 @@ fn main() -> Result<()> {
                     };
                     let held = part(&val, i, true);
                     let pass: Vec<&&Case> = held.iter().filter(|c| rule.passes(c)).collect();
-                    let w = pass.iter().filter(|c| bad(c)).count();
+                    let w = pass.iter().filter(|c| c.worse()).count();
                     println!(
                         "block {i} held out: {rule:?} passes {} of {}, {w} worse than 10 cm / 5 deg",
                         pass.len(),

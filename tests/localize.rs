@@ -162,14 +162,10 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         .filter_map(|a| a.evidence.as_ref().filter(|e| e.covariance.is_some()))
         .collect();
     assert!(evidence.len() * 2 >= split.test.len(), "{}", evidence.len());
-    for (a, e) in all
-        .answers
-        .iter()
-        .zip(all.answers.iter().map(|a| &a.evidence))
-    {
-        if e.as_ref().is_some_and(|e| e.covariance.is_some()) {
+    for a in &all.answers {
+        if let Some(e) = a.evidence.as_ref().filter(|e| e.covariance.is_some()) {
             assert!(a.status.is_refined(), "{:?}", a.status);
-            let sigma = e.as_ref().unwrap().position_sigma_m;
+            let sigma = e.position_sigma_m;
             assert!(sigma.is_finite() && sigma > 0.0, "{sigma}");
         }
     }
