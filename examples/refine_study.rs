@@ -248,6 +248,10 @@ struct Case {
     sigma_m: f64,
     t: f64,
     r: f64,
+    /// The coarse (graph network) pose's errors, m and deg: what the query is served when
+    /// its geometric pose is not.
+    coarse_t: f64,
+    coarse_r: f64,
     /// The uncalibrated covariance (scale 1, no floor) and the error, to fit the model.
     #[serde(skip)]
     cov: Option<posegnn::map::Covariance>,
@@ -276,6 +280,8 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
         sigma_m: ev.position_sigma_m,
         t: p.translation_error(truth),
         r: p.rotation_error_deg(truth),
+        coarse_t: a.coarse.pose.translation_error(truth),
+        coarse_r: a.coarse.pose.rotation_error_deg(truth),
         cov: ev.covariance,
         local: {
             let e = posegnn::map::calibrate::local_error(&p, truth);
@@ -286,8 +292,12 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
     })
 }
 
-/// Every query's case under `s` (REFINED rule off, raw covariance).
-fn cases(b: &Block, s: &RefineSettings, kind: &'static str) -> Result<Vec<Case>> {
+/// Position and rotation errors, m and deg.
+type Errors = (f64, f64);
+
+/// Every query's case under `s` (REFINED rule off, raw covariance), and the coarse pose's
+/// errors of the queries that found no geometric pose.
+fn cases(b: &Block, s: &RefineSettings, kind: &'static str) -> Result<(Vec<Case>, Vec<Errors>)> {
     let raw = RefineSettings {
         min_inliers: 0,
         covariance_scale: 1.0,
@@ -295,11 +305,17 @@ fn cases(b: &Block, s: &RefineSettings, kind: &'static str) -> Result<Vec<Case>>
         ..*s
     };
     let (_, _, answers) = run(b, raw)?;
-    Ok(answers
-        .iter()
-        .zip(&b.queries)
-        .filter_map(|(a, q)| case(kind, a, &q.pose))
-        .collect())
+    let mut out = (Vec::new(), Vec::new());
+    for (a, q) in answers.iter().zip(&b.queries) {
+        match case(kind, a, &q.pose) {
+            Some(c) => out.0.push(c),
+            None => out.1.push((
+                a.coarse.pose.translation_error(&q.pose),
+                a.coarse.pose.rotation_error_deg(&q.pose),
+            )),
+        }
+    }
+    Ok(out)
 }
 
 /// The whole geometric stage for each query seeded with `per_query` training images far from
@@ -392,6 +408,9 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "query_keypoints" => s.query_keypoints = v.parse()?,
             "passes" => s.passes = v.parse()?,
             "int8_matching" => s.int8_matching = v.parse()?,
+            "serve_unverified_min_inliers" => {
+                s.serve_unverified_min_inliers = (v != "none").then(|| v.parse()).transpose()?
+            }
             "pose_views" => s.pose_views = v.parse()?,
             "mutual_passes" => s.mutual_passes = v.parse()?,
             "mutual_views" => s.mutual_views = v.parse()?,
@@ -615,6 +634,204 @@ fn pick_rule(val: &[&Case], hard: &[&Case]) -> Option<Rule> {
         }
     }
     best.map(|(r, _)| r)
+}
+
+/// What a validation query is served (errors: m, deg) under `rule` when the answers it does
+/// not pass are served their unverified geometric pose if it has at least `min` inliers
+/// (`None`: never, the coarse pose as before), else the coarse pose.
+fn served(c: &Case, rule: &Rule, min: Option<usize>) -> (f64, f64) {
+    if rule.passes(c) || min.is_some_and(|m| c.inliers >= m) {
+        (c.t, c.r)
+    } else {
+        (c.coarse_t, c.coarse_r)
+    }
+}
+
+/// Median position and rotation errors (cm, deg), the shares within 5 cm / 5 deg and
+/// 10 cm / 10 deg (%) and the mean position error (cm) of served answers.
+fn summary(errors: &[(f64, f64)]) -> (f64, f64, f64, f64, f64) {
+    let mut t: Vec<f64> = errors.iter().map(|e| e.0).collect();
+    let mut r: Vec<f64> = errors.iter().map(|e| e.1).collect();
+    let n = errors.len().max(1) as f64;
+    let within = |m: f64, deg: f64| errors.iter().filter(|e| e.0 <= m && e.1 <= deg).count();
+    (
+        100.0 * quantile(&mut t, 0.5),
+        quantile(&mut r, 0.5),
+        100.0 * within(0.05, 5.0) as f64 / n,
+        100.0 * within(0.10, 10.0) as f64 / n,
+        100.0 * t.iter().sum::<f64>() / n,
+    )
+}
+
+/// The fallbacks compared: the coarse pose, or the unverified pose from this many inliers.
+const FALLBACKS: [Option<usize>; 9] = [
+    None,
+    Some(12),
+    Some(20),
+    Some(30),
+    Some(50),
+    Some(60),
+    Some(80),
+    Some(100),
+    Some(150),
+];
+
+/// The fallback kept for the answers the REFINED rule does not pass: the one whose served
+/// answers are most often within 10 cm / 10 deg on validation, then within 5 cm / 5 deg (the
+/// issue's served measures), then with the smallest mean position error (an unverified pose
+/// metres off is worse than a coarse one decimetres off, though both miss 10 cm); the first
+/// of the list on a tie. Prints the table, and with several blocks how the choice carries to
+/// a block left out of it.
+fn pick_fallback(
+    val: &[Case],
+    bare: &[(usize, f64, f64)],
+    rule: &Rule,
+    folds: usize,
+) -> Option<usize> {
+    let errors = |min: Option<usize>, keep: &dyn Fn(usize) -> bool| -> Vec<(f64, f64)> {
+        val.iter()
+            .filter(|c| keep(c.fold))
+            .map(|c| served(c, rule, min))
+            .chain(bare.iter().filter(|b| keep(b.0)).map(|b| (b.1, b.2)))
+            .collect()
+    };
+    let best = |keep: &dyn Fn(usize) -> bool| {
+        let mut best: Option<(Option<usize>, (f64, f64, f64))> = None;
+        for min in FALLBACKS {
+            let (_, _, p5, p10, mean) = summary(&errors(min, keep));
+            if best.is_none_or(|(_, k)| (p10, p5, -mean) > k) {
+                best = Some((min, (p10, p5, -mean)));
+            }
+        }
+        best.and_then(|b| b.0)
+    };
+    println!("\nServed answers on validation by fallback for answers not REFINED:\n");
+    println!(
+        "| fallback | median cm | median deg | 5 cm / 5 deg % | 10 cm / 10 deg % | mean cm | per block 10 cm / 10 deg % |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    for min in FALLBACKS {
+        let (t, r, p5, p10, mean) = summary(&errors(min, &|_| true));
+        let blocks: Vec<String> = (0..folds)
+            .map(|i| format!("{:.1}", summary(&errors(min, &|f| f == i)).3))
+            .collect();
+        let label = min.map_or("coarse pose".to_string(), |m| {
+            format!("unverified pose from {m} inliers")
+        });
+        println!(
+            "| {label} | {t:.1} | {r:.2} | {p5:.1} | {p10:.1} | {mean:.1} | {} |",
+            blocks.join(" / ")
+        );
+    }
+    let picked = best(&|_| true);
+    println!("fallback picked: {picked:?}");
+    if folds > 1 {
+        let (mut p5, mut p10, mut n) = (0.0, 0.0, 0.0);
+        for i in 0..folds {
+            let min = best(&|f| f != i);
+            let held = errors(min, &|f| f == i);
+            let (_, _, a, b, _) = summary(&held);
+            println!(
+                "block {i} held out: fallback {min:?}: {a:.1} % within 5 cm / 5 deg, {b:.1} % within 10 cm / 10 deg"
+            );
+            p5 += a * held.len() as f64;
+            p10 += b * held.len() as f64;
+            n += held.len() as f64;
+        }
+        println!(
+            "held out, pooled: {:.1} % within 5 cm / 5 deg, {:.1} % within 10 cm / 10 deg",
+            p5 / n.max(1.0),
+            p10 / n.max(1.0)
+        );
+    }
+    picked
+}
+
+/// The covariance served with an unverified pose: the second moment of those answers' errors
+/// in their own axes (`Shape` and size chosen as the REFINED model's are: nearest 95 % inside
+/// the 95 % ellipsoid on blocks left out of the fit), no normal equations (their inliers do
+/// not bound these errors).
+fn fit_unverified_covariance(
+    val: &[Case],
+    rule: &Rule,
+    min: usize,
+    folds: usize,
+) -> posegnn::map::Covariance {
+    use posegnn::map::calibrate::{CovarianceModel, Sample, Shape, coverage, second_moment};
+    let tagged: Vec<(usize, Sample)> = val
+        .iter()
+        .filter(|c| !rule.passes(c) && c.inliers >= min)
+        .map(|c| {
+            (
+                c.fold,
+                Sample {
+                    estimate: c.estimate,
+                    truth: c.truth,
+                    normal: [[0.0; 6]; 6],
+                },
+            )
+        })
+        .collect();
+    let all: Vec<Sample> = tagged.iter().map(|t| t.1).collect();
+    let mut best: Option<(f64, Shape, f64, f64)> = None;
+    for shape in [Shape::Full, Shape::Diagonal, Shape::Isotropic] {
+        // Up to 64: a block whose unverified poses are a tail of metre errors is not
+        // covered by a fit to blocks without one unless the sizes reach that far.
+        for k in [
+            0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0,
+            32.0, 48.0, 64.0,
+        ] {
+            let (mut inside, mut n) = (0.0, 0usize);
+            for i in 0..folds.max(2) {
+                // One block: its halves by frame order, each checked on a fit to the other.
+                let held = |j: usize, f: usize| {
+                    if folds > 1 {
+                        f == i
+                    } else {
+                        (j < tagged.len() / 2) == (i == 0)
+                    }
+                };
+                let part = |h: bool| -> Vec<Sample> {
+                    tagged
+                        .iter()
+                        .enumerate()
+                        .filter(|(j, t)| held(*j, t.0) == h)
+                        .map(|(_, t)| t.1)
+                        .collect()
+                };
+                let (fit, check) = (part(false), part(true));
+                if fit.is_empty() || check.is_empty() {
+                    continue;
+                }
+                let model = CovarianceModel {
+                    scale: 0.0,
+                    floor: second_moment(&fit, shape, k),
+                };
+                inside += coverage(&check, &model).0 * check.len() as f64;
+                n += check.len();
+            }
+            let pooled = inside / n.max(1) as f64;
+            if best.is_none_or(|b| (pooled - 0.95).abs() < b.0) {
+                best = Some(((pooled - 0.95).abs(), shape, k, pooled));
+            }
+        }
+    }
+    let Some((_, shape, k, pooled)) = best else {
+        return [[0.0; 6]; 6];
+    };
+    let floor = second_moment(&all, shape, k);
+    println!(
+        "unverified covariance ({shape:?}, k {k}) on {} answers: held-out pooled coverage {:.1} %, sigma {:.1} / {:.1} / {:.1} cm, {:.2} / {:.2} / {:.2} deg",
+        all.len(),
+        100.0 * pooled,
+        100.0 * floor[0][0].sqrt(),
+        100.0 * floor[1][1].sqrt(),
+        100.0 * floor[2][2].sqrt(),
+        floor[3][3].sqrt().to_degrees(),
+        floor[4][4].sqrt().to_degrees(),
+        floor[5][5].sqrt().to_degrees()
+    );
+    floor
 }
 
 fn main() -> Result<()> {
@@ -847,8 +1064,9 @@ fn main() -> Result<()> {
             // cases (each query seeded with training images far from it); then the share and
             // the errors of those above each threshold.
             let given = |key: &str| args.settings.as_ref().is_some_and(|s| s.contains(key));
-            let (val, hard, n_queries) = if args.folds > 1 {
-                let (mut val, mut hard, mut n_queries) = (Vec::new(), Vec::new(), 0);
+            let (val, hard, bare, n_queries) = if args.folds > 1 {
+                let (mut val, mut hard, mut bare, mut n_queries) =
+                    (Vec::new(), Vec::new(), Vec::new(), 0);
                 for i in 0..args.folds {
                     // The last of five blocks is the one built above.
                     let built;
@@ -864,15 +1082,18 @@ fn main() -> Result<()> {
                     };
                     n_queries += f.queries.len();
                     let tag = |c: Case| Case { fold: i, ..c };
-                    val.extend(cases(f, &chosen, "validation")?.into_iter().map(tag));
+                    let (c, no_pose) = cases(f, &chosen, "validation")?;
+                    val.extend(c.into_iter().map(tag));
+                    bare.extend(no_pose.into_iter().map(|(t, r)| (i, t, r)));
                     hard.extend(hard_cases(f, &chosen, 3)?.into_iter().map(tag));
                     tracing::info!(fold = i, cases = val.len(), hard = hard.len(), "fold done");
                 }
-                (val, hard, n_queries)
+                (val, hard, bare, n_queries)
             } else {
-                let val = cases(&b, &chosen, "validation")?;
+                let (val, no_pose) = cases(&b, &chosen, "validation")?;
                 let hard = hard_cases(&b, &chosen, 3)?;
-                (val, hard, b.queries.len())
+                let bare = no_pose.into_iter().map(|(t, r)| (0, t, r)).collect();
+                (val, hard, bare, b.queries.len())
             };
             report_bias(&val);
             std::fs::write(
@@ -988,6 +1209,22 @@ fn main() -> Result<()> {
                 chosen.max_position_sigma_m = r.sigma_m;
                 chosen.max_pass_change_m = r.change_m;
                 chosen.max_pass_change_deg = r.change_deg;
+            }
+            let rule = Rule {
+                inliers: chosen.min_inliers,
+                first: chosen.min_first_inliers,
+                sigma_m: chosen.max_position_sigma_m,
+                change_m: chosen.max_pass_change_m,
+                change_deg: chosen.max_pass_change_deg,
+            };
+            if !given("serve_unverified_min_inliers") {
+                chosen.serve_unverified_min_inliers = pick_fallback(&val, &bare, &rule, args.folds);
+            }
+            if let Some(min) = chosen.serve_unverified_min_inliers
+                && !given("unverified_covariance")
+            {
+                chosen.unverified_covariance =
+                    fit_unverified_covariance(&val, &rule, min, args.folds);
             }
             // The covariance model (map::calibrate::fit_covariance), fitted on the validation
             // answers the rule passes.

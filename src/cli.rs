@@ -134,6 +134,26 @@ pub struct RefineArgs {
     /// neighbours against the pose-nearest images).
     #[arg(long)]
     pub projection_px: Option<f64>,
+    /// Answers not REFINED are served their unverified pose when it has at least this many
+    /// inliers; `none`: always the coarse pose.
+    #[arg(long)]
+    pub serve_unverified_min_inliers: Option<MinInliers>,
+}
+
+/// An inlier count or `none` (`--serve-unverified-min-inliers`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MinInliers(pub Option<usize>);
+
+impl std::str::FromStr for MinInliers {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "none" {
+            return Ok(Self(None));
+        }
+        s.parse()
+            .map(|n| Self(Some(n)))
+            .map_err(|_| format!("{s}: an inlier count or `none`"))
+    }
 }
 
 impl RefineArgs {
@@ -153,7 +173,23 @@ impl RefineArgs {
             passes: self.passes.unwrap_or(base.passes),
             pose_views: self.pose_views.unwrap_or(base.pose_views),
             projection_px: self.projection_px.unwrap_or(base.projection_px),
+            serve_unverified_min_inliers: self
+                .serve_unverified_min_inliers
+                .map_or(base.serve_unverified_min_inliers, |m| m.0),
             ..base
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MinInliers;
+
+    #[test]
+    fn min_inliers_reads_a_count_or_none() {
+        assert_eq!("12".parse::<MinInliers>(), Ok(MinInliers(Some(12))));
+        assert_eq!("none".parse::<MinInliers>(), Ok(MinInliers(None)));
+        assert!("-3".parse::<MinInliers>().is_err());
+        assert!("twelve".parse::<MinInliers>().is_err());
     }
 }

@@ -26,7 +26,7 @@ pub fn table(report: &Report, model_name: &str) -> String {
     );
     let mut rows: Vec<(String, &Metrics)> = Vec::new();
     if let Some(r) = &report.refined {
-        rows.push(("answer (refined+coarse)".into(), &r.answer));
+        rows.push(("answer as served".into(), &r.answer));
         rows.push((
             format!("refined only ({:.0} %)", 100.0 * r.share_refined),
             &r.refined_only,
@@ -62,7 +62,7 @@ pub fn table(report: &Report, model_name: &str) -> String {
         );
         let c = &r.covariance;
         s += &format!(
-            "REFINED worse than 10 cm / 5 deg: {:.1} %; covariance: {:.1} % of {} REFINED errors inside their 95 % ellipsoid (z RMS {}), {:.1} % of {} coarse\n",
+            "REFINED worse than 10 cm / 5 deg: {:.1} %; covariance: {:.1} % of {} REFINED errors inside their 95 % ellipsoid (z RMS {}), {:.1} % of {} unverified served, {:.1} % of {} coarse\n",
             100.0 * r.refined_worse_10cm_5deg,
             100.0 * c.refined_inside_95,
             c.refined,
@@ -71,6 +71,8 @@ pub fn table(report: &Report, model_name: &str) -> String {
                 .map(|v| format!("{v:.2}"))
                 .collect::<Vec<_>>()
                 .join(" "),
+            100.0 * c.unverified_inside_95,
+            c.unverified,
             100.0 * c.coarse_inside_95,
             c.coarse
         );
@@ -589,6 +591,7 @@ pub fn covariance_report(answers: &[Answer], truth: &[Pose]) -> CovarianceReport
     let matrix = |c: &crate::map::Covariance| nalgebra::Matrix6::from_fn(|i, j| c[i][j]);
     let mut z: Vec<[f64; 6]> = Vec::new();
     let (mut inside, mut coarse, mut coarse_inside) = (0usize, 0usize, 0usize);
+    let (mut unverified, mut unverified_inside) = (0usize, 0usize);
     for (a, t) in answers.iter().zip(truth) {
         let e = pose_error(&a.pose, t);
         let m = matrix(&a.covariance);
@@ -596,6 +599,9 @@ pub fn covariance_report(answers: &[Answer], truth: &[Pose]) -> CovarianceReport
         if a.status.is_refined() {
             z.push(std::array::from_fn(|i| e[i] / m[(i, i)].sqrt()));
             inside += usize::from(d2.is_some_and(|d| d < CHI2_6_95));
+        } else if a.unverified_served() {
+            unverified += 1;
+            unverified_inside += usize::from(d2.is_some_and(|d| d < CHI2_6_95));
         } else {
             coarse += 1;
             coarse_inside += usize::from(d2.is_some_and(|d| d < CHI2_6_95));
@@ -614,6 +620,8 @@ pub fn covariance_report(answers: &[Answer], truth: &[Pose]) -> CovarianceReport
         }),
         coarse,
         coarse_inside_95: coarse_inside as f64 / coarse.max(1) as f64,
+        unverified,
+        unverified_inside_95: unverified_inside as f64 / unverified.max(1) as f64,
     }
 }
 

@@ -144,10 +144,16 @@ pub struct CovarianceReport {
     pub refined_z_rms: [f64; 6],
     /// Median |z| per axis (calibrated Gaussian: 0.674).
     pub refined_z_median_abs: [f64; 6],
-    /// Coarse answers.
+    /// Answers served the coarse pose.
     pub coarse: usize,
     /// Share of them inside their 95 % ellipsoid.
     pub coarse_inside_95: f64,
+    /// Answers served their unverified geometric pose (`Answer::unverified_served`).
+    #[serde(default)]
+    pub unverified: usize,
+    /// Share of them inside their 95 % ellipsoid.
+    #[serde(default)]
+    pub unverified_inside_95: f64,
 }
 
 /// The `q`-quantile (0..1, nearest rank) of `v`; NaN when empty.

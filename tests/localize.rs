@@ -108,10 +108,14 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
     );
     for a in &many.answers {
         assert!(positive_definite(&a.covariance), "{:?}", a.covariance);
+        let served_unverified = settings
+            .serve_unverified_min_inliers
+            .zip(a.evidence.as_ref().filter(|e| e.pose.is_some()))
+            .is_some_and(|(min, e)| e.inliers >= min);
         if a.status.is_refined() {
             // A verified pose is far more certain than the coarse one.
             assert!(a.covariance[0][0] < coarse[0][0] / 10.0);
-        } else {
+        } else if !served_unverified {
             assert_eq!(a.covariance, coarse);
         }
     }
@@ -153,6 +157,7 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         max_position_sigma_m: f64::MAX,
         max_pass_change_m: f64::MAX,
         max_pass_change_deg: f64::MAX,
+        serve_unverified_min_inliers: None,
         ..settings
     };
     let all = run(open);
@@ -192,6 +197,43 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         ),
     ] {
         let out = run(bounded);
+        // The same rule with unverified poses served: the same statuses, and where the
+        // first run served the coarse pose this one serves the stage's own pose with the
+        // map's unverified covariance rotated into the map frame.
+        let floor = [
+            [0.04, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.09, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.16, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.01, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.02, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.03],
+        ];
+        let unverified = run(RefineSettings {
+            serve_unverified_min_inliers: Some(0),
+            unverified_covariance: floor,
+            ..bounded
+        });
+        for (b, u) in out.answers.iter().zip(&unverified.answers) {
+            assert_eq!(b.status, u.status);
+            assert_eq!(b.coarse.pose, u.coarse.pose);
+            let pose = u.evidence.as_ref().and_then(|e| e.pose);
+            match pose.filter(|_| !u.status.is_refined()) {
+                Some(p) => {
+                    assert_eq!(u.pose, p, "an unverified answer serves its own pose");
+                    let model = posegnn::map::calibrate::CovarianceModel { scale: 0.0, floor };
+                    let want = model.apply(&p, &nalgebra::Matrix6::zeros());
+                    let got = nalgebra::Matrix6::from_fn(|i, j| u.covariance[i][j]);
+                    assert!((got - want).norm() < 1e-12, "{got} vs {want}");
+                    // The trace is the floor's: a rotation keeps it.
+                    assert!((got.trace() - 0.35).abs() < 1e-12);
+                    assert!(positive_definite(&u.covariance));
+                }
+                None => {
+                    assert_eq!(b.pose, u.pose);
+                    assert_eq!(b.covariance, u.covariance);
+                }
+            }
+        }
         let mut turned = 0;
         for (a, b) in all.answers.iter().zip(&out.answers) {
             assert_eq!(

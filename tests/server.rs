@@ -1647,7 +1647,14 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
             posegnn::map::Status::Coarse(_) => {
                 assert_ne!(rf.status, proto::refinement::Status::Refined as i32);
                 assert!(!rf.message.is_empty());
-                assert_close(pose_of(&r), &want.coarse.pose, 1e-5, "a coarse answer");
+                // The map's own pose when it serves unverified ones, else the coarse pose.
+                assert_eq!(rf.unverified_served, want.unverified_served());
+                if rf.unverified_served {
+                    assert_eq!(rf.unverified_pose.as_ref(), r.pose.as_ref());
+                    assert_close(pose_of(&r), &ev.pose.unwrap(), 1e-5, "an unverified answer");
+                } else {
+                    assert_close(pose_of(&r), &want.coarse.pose, 1e-5, "a coarse answer");
+                }
             }
         }
         let t = r.timing.unwrap();

@@ -197,7 +197,8 @@ pub struct Timings {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Answer {
     /// The pose (camera-to-world in the map's convention): the verified one if
-    /// [`Status::Refined`], else the coarse one.
+    /// [`Status::Refined`]; else the unverified geometric one where the map's
+    /// `serve_unverified_min_inliers` allows it, else the coarse one.
     pub pose: Pose,
     /// Which one it is.
     pub status: Status,
@@ -210,6 +211,19 @@ pub struct Answer {
     pub covariance: Covariance,
     /// Time per stage.
     pub timings: Timings,
+}
+
+impl Answer {
+    /// Whether `pose` is the geometric stage's unverified pose (the map serves those in place
+    /// of the coarse pose, `RefineSettings::serve_unverified_min_inliers`).
+    pub fn unverified_served(&self) -> bool {
+        !self.status.is_refined()
+            && self
+                .evidence
+                .as_ref()
+                .and_then(|e| e.pose)
+                .is_some_and(|p| p == self.pose)
+    }
 }
 
 /// Correspondences below this number are not worth a RANSAC.
@@ -361,9 +375,21 @@ impl Map {
             covariance,
             timings,
         };
-        // Not verified: the coarse pose and its covariance, with what was found.
-        let fallback = |status, evidence, timings| {
-            with(status, evidence, coarse.pose, coarse_covariance, timings)
+        // Not verified: the coarse pose and its covariance, with what was found; or, where
+        // the map's validation chose it, the unverified pose with its own wide covariance.
+        let fallback = |status, evidence: Evidence, timings| match (
+            evidence.pose,
+            settings.serve_unverified_min_inliers,
+        ) {
+            (Some(pose), Some(min)) if evidence.inliers >= min => {
+                let model = super::calibrate::CovarianceModel {
+                    scale: 0.0,
+                    floor: settings.unverified_covariance,
+                };
+                let cov = to_array(&model.apply(&pose, &Matrix6::zeros()));
+                with(status, evidence, pose, cov, timings)
+            }
+            _ => with(status, evidence, coarse.pose, coarse_covariance, timings),
         };
         if corr.len() < MIN_MATCHES {
             let status = Status::Coarse(Coarse::TooFewMatches {

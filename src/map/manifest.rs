@@ -286,6 +286,15 @@ pub struct RefineSettings {
     /// with integer dot products, the same on every CPU; false: f32 cosines of the map's rows
     /// read back as f32 (the path before int8 matching, kept for comparison).
     pub int8_matching: bool,
+    /// An answer not REFINED whose pose has at least this many inliers is served that
+    /// unverified pose (its status still says why it is not REFINED) instead of the coarse
+    /// one; `None`: always the coarse pose. Chosen on validation: the fallback whose served
+    /// answers are most often within 10 cm / 10 deg.
+    pub serve_unverified_min_inliers: Option<usize>,
+    /// The covariance served with an unverified pose, in its own axes (as
+    /// `covariance_floor`), from the validation errors of the unverified poses served:
+    /// wider than a REFINED answer's, as their errors are.
+    pub unverified_covariance: [[f64; 6]; 6],
 }
 
 impl Default for RefineSettings {
@@ -297,7 +306,11 @@ impl Default for RefineSettings {
     /// pass moved the pose at most 2 cm / 0.5 deg (the rule that passes the most of five
     /// validation blocks' queries with at most 2 % of them, and of the hard cases, worse than
     /// 10 cm / 5 deg); the covariance model whose 95 % ellipsoids, fitted on four blocks,
-    /// held closest to 95 % of the fifth's errors, each block in turn.
+    /// held closest to 95 % of the fifth's errors, each block in turn; an answer not REFINED
+    /// whose pose has 60 inliers is served that pose (on those blocks it put 88.5 % of the
+    /// served answers within 10 cm / 10 deg, against 83.7 % with the coarse pose), with a
+    /// diagonal covariance of 3x its errors' second moment (sigma 23 / 16 / 17 cm,
+    /// 5.9 / 5.5 / 5.5 deg; 94.5 % of held-out blocks' errors inside the 95 % ellipsoid).
     fn default() -> Self {
         Self {
             candidates: 1,
@@ -371,6 +384,15 @@ impl Default for RefineSettings {
             max_pass_change_m: 0.02,
             max_pass_change_deg: 0.5,
             int8_matching: true,
+            serve_unverified_min_inliers: Some(60),
+            unverified_covariance: [
+                [0.05482619385664461, 0.0, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.026760072624236693, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.027367392334485895, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.010501509300516656, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.009063540680007844, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 0.009104417500832955],
+            ],
         }
     }
 }

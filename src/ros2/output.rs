@@ -34,7 +34,8 @@ pub struct PublishOptions {
     pub map_frame: String,
     /// The odometry frame, for `map -> odom`.
     pub odom_frame: String,
-    /// Publish coarse answers on `~/pose` too (with their wide covariance).
+    /// Publish answers that are not REFINED on `~/pose` too: the map's unverified pose or the
+    /// coarse one, with its wide covariance.
     pub publish_coarse: bool,
     /// Also publish REFINED answers on `/initialpose`.
     pub initialpose: bool,
@@ -43,7 +44,7 @@ pub struct PublishOptions {
 /// The messages for one answer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Outgoing {
-    /// For `~/pose`: REFINED answers, and coarse ones when asked for.
+    /// For `~/pose`: REFINED answers, and the others (unverified or coarse) when asked for.
     pub pose: Option<PoseWithCovarianceStamped>,
     /// For `/initialpose`: REFINED answers when asked for, the diagonal only.
     pub initialpose: Option<PoseWithCovarianceStamped>,

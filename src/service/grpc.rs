@@ -591,6 +591,7 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
             .map(|e| e.position_sigma_m)
             .filter(|s| s.is_finite())
             .unwrap_or(0.0),
+        unverified_served: a.unverified_served(),
     }
 }
 
