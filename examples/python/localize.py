@@ -98,6 +98,8 @@ def main():
             "reprojection_rms_px": f.reprojection_rms_px,
             "images_matched": list(f.images_matched),
             "passes": f.passes,
+            # True when `position` is the unverified geometric pose, not the coarse one.
+            "unverified_served": f.unverified_served,
         },
         # Row-major 6x6, ROS PoseWithCovariance order: x, y, z, rotation about X, Y, Z.
         "pose_covariance": list(r.pose_covariance),
