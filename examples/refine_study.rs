@@ -252,6 +252,9 @@ struct Case {
     /// its geometric pose is not.
     coarse_t: f64,
     coarse_r: f64,
+    /// How far the geometric pose lies from the coarse one, m and deg.
+    gap_m: f64,
+    gap_deg: f64,
     /// The uncalibrated covariance (scale 1, no floor) and the error, to fit the model.
     #[serde(skip)]
     cov: Option<posegnn::map::Covariance>,
@@ -282,6 +285,8 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
         r: p.rotation_error_deg(truth),
         coarse_t: a.coarse.pose.translation_error(truth),
         coarse_r: a.coarse.pose.rotation_error_deg(truth),
+        gap_m: p.translation_error(&a.coarse.pose),
+        gap_deg: p.rotation_error_deg(&a.coarse.pose),
         cov: ev.covariance,
         local: {
             let e = posegnn::map::calibrate::local_error(&p, truth);
