@@ -22,6 +22,7 @@ use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::eval::{EvalQueries, evaluate};
 use posegnn::local::{DetectOptions, Extractor, LocalFeatures};
 use posegnn::map::points::{DescriptorPrecision, MapPoints, PointSource};
+use posegnn::map::verdict::{FEATURES, Inputs, Verdict};
 use posegnn::map::{GeometrySpec, Map, RefineSettings, TrainConfig};
 use posegnn::metrics::{Metrics, RefinedReport, quantile};
 use posegnn::pose::Pose;
@@ -575,7 +576,8 @@ impl<'a> Tally<'a> {
     }
 }
 
-/// A REFINED rule of the study's grid: the bounds an answer's evidence must meet.
+/// A REFINED rule: the bounds an answer's evidence must meet (the study's grid), and the
+/// verdict model's score when there is one.
 #[derive(Clone, Copy, Debug)]
 struct Rule {
     inliers: usize,
@@ -583,6 +585,7 @@ struct Rule {
     sigma_m: f64,
     change_m: f64,
     change_deg: f64,
+    verdict: Option<Verdict>,
 }
 
 impl Rule {
@@ -592,7 +595,141 @@ impl Rule {
             && c.sigma_m <= self.sigma_m
             && c.change_m <= self.change_m
             && c.change_deg <= self.change_deg
+            && self.verdict.is_none_or(|v| v.judge(&c.inputs()).0)
     }
+
+    /// No bound: the verdict alone.
+    fn only(verdict: Verdict) -> Self {
+        Rule {
+            inliers: 0,
+            first: 0,
+            sigma_m: f64::MAX,
+            change_m: f64::MAX,
+            change_deg: f64::MAX,
+            verdict: Some(verdict),
+        }
+    }
+}
+
+impl Case {
+    fn inputs(&self) -> Inputs {
+        Inputs {
+            inliers: self.inliers,
+            first_inliers: self.first_inliers,
+            sigma_m: self.sigma_m,
+            change_m: self.change_m,
+            change_deg: self.change_deg,
+            ratio: self.ratio,
+            rms_px: self.rms,
+        }
+    }
+}
+
+/// The shares of worse answers a verdict's threshold may let through on the answers it is
+/// fitted to (validation alone, and pooled with the hard cases). Only those up to the issue's
+/// 2 % are eligible; the others are shown for the trade.
+const VERDICT_BOUNDS: [f64; 5] = [0.01, 0.02, 0.03, 0.04, 0.05];
+
+/// A verdict fitted on `val` and `hard` (labelled within 10 cm / 5 deg), its threshold the
+/// lowest score at which at most `bound` of the validation answers passing, and of those
+/// pooled with the hard cases passing, are worse. None when none is.
+fn fit_verdict(val: &[&Case], hard: &[&Case], bound: f64) -> Option<Verdict> {
+    let usable: Vec<(&Case, [f64; FEATURES])> = val
+        .iter()
+        .chain(hard)
+        .filter_map(|c| c.inputs().features().map(|x| (*c, x)))
+        .collect();
+    let x: Vec<[f64; FEATURES]> = usable.iter().map(|u| u.1).collect();
+    let good: Vec<bool> = usable.iter().map(|u| !u.0.worse()).collect();
+    let mut v = Verdict::fit(&x, &good)?;
+    let score = |c: &Case| {
+        c.inputs()
+            .features()
+            .map_or(f64::NEG_INFINITY, |x| v.score(&x))
+    };
+    let mut thresholds: Vec<f64> = val
+        .iter()
+        .map(|c| score(c))
+        .filter(|s| s.is_finite())
+        .collect();
+    thresholds.sort_by(f64::total_cmp);
+    for t in thresholds {
+        let pass: Vec<&&Case> = val.iter().filter(|c| score(c) >= t).collect();
+        let hard_pass = hard.iter().filter(|c| score(c) >= t).count();
+        let vbad = pass.iter().filter(|c| c.worse()).count();
+        let hbad = hard.iter().filter(|c| score(c) >= t && c.worse()).count();
+        let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass).max(1) as f64;
+        if !pass.is_empty() && vbad as f64 / pass.len() as f64 <= bound && pooled <= bound {
+            v.threshold = t;
+            return Some(v);
+        }
+    }
+    None
+}
+
+/// The verdict against the grid's rule, each chosen on all blocks but one and applied to that
+/// one, in turn (`held_out`: the grid rule's pooled REFINED share and share worse there).
+/// Kept: among the bounds of at most 2 % (the grid rule's eligibility), the one whose
+/// held-out answers are most often REFINED with at most 2 % of them worse than
+/// 10 cm / 5 deg, when it passes more held-out answers than the grid rule does or the grid
+/// rule's exceed 2 %; then fitted on every block with that bound. None: the grid rule.
+fn pick_verdict(
+    val: &[Case],
+    hard: &[Case],
+    folds: usize,
+    held_out: (f64, f64),
+) -> Option<(Verdict, f64)> {
+    fn part(cases: &[Case], i: usize, held: bool) -> Vec<&Case> {
+        cases.iter().filter(|c| (c.fold == i) == held).collect()
+    }
+    println!(
+        "\nA verdict model (logistic regression over the evidence) against the grid rule, blocks held out in turn:\n"
+    );
+    println!(
+        "| threshold: worse at most, on the blocks it is fitted to | held-out REFINED % | held-out worse than 10 cm / 5 deg % |"
+    );
+    println!("| --- | --- | --- |");
+    println!(
+        "| the grid rule (above) | {:.1} | {:.1} |",
+        100.0 * held_out.0,
+        100.0 * held_out.1
+    );
+    let mut best: Option<(f64, f64)> = None;
+    for bound in VERDICT_BOUNDS {
+        let (mut refined, mut worse, mut n) = (0usize, 0usize, 0usize);
+        for i in 0..folds.max(1) {
+            let held = part(val, i, true);
+            n += held.len();
+            let Some(v) = fit_verdict(&part(val, i, false), &part(hard, i, false), bound) else {
+                continue;
+            };
+            let rule = Rule::only(v);
+            let pass: Vec<&&Case> = held.iter().filter(|c| rule.passes(c)).collect();
+            refined += pass.len();
+            worse += pass.iter().filter(|c| c.worse()).count();
+        }
+        let share = refined as f64 / n.max(1) as f64;
+        let w = worse as f64 / refined.max(1) as f64;
+        println!(
+            "| {:.0} % | {:.1} | {:.1} |",
+            100.0 * bound,
+            100.0 * share,
+            100.0 * w
+        );
+        if bound <= 0.02 && w <= 0.02 && best.is_none_or(|b| share > b.1) {
+            best = Some((bound, share));
+        }
+    }
+    let (bound, share) = best?;
+    if share <= held_out.0 && held_out.1 <= 0.02 {
+        println!("verdict not kept: the grid rule passes as many held-out answers within 2 %");
+        return None;
+    }
+    let all_val: Vec<&Case> = val.iter().collect();
+    let all_hard: Vec<&Case> = hard.iter().collect();
+    let v = fit_verdict(&all_val, &all_hard, bound)?;
+    println!("verdict kept: bound {:.0} %, {v:?}", 100.0 * bound);
+    Some((v, bound))
 }
 
 /// The grid: min inliers x min first-pass inliers x max position sigma x max move by
@@ -610,6 +747,7 @@ fn rule_grid() -> Vec<Rule> {
                         sigma_m,
                         change_m,
                         change_deg,
+                        verdict: None,
                     });
                 }
             }
@@ -1121,6 +1259,7 @@ fn main() -> Result<()> {
                     sigma_m,
                     change_m: cm,
                     change_deg: deg,
+                    ..
                 } = rule;
                 let tally = Tally::new(&rule, &all_val, &all_hard);
                 let Tally {
@@ -1176,6 +1315,7 @@ fn main() -> Result<()> {
             }
             let picked = pick_rule(&all_val, &all_hard);
             println!("picked: {picked:?}");
+            let mut grid_held_out = None;
             if args.folds > 1 {
                 // How the choice carries to a stretch it did not see: the rule chosen the same
                 // way on all blocks but one, applied to that one, for each block.
@@ -1205,6 +1345,10 @@ fn main() -> Result<()> {
                     100.0 * refined as f64 / n_queries as f64,
                     100.0 * worse as f64 / refined.max(1) as f64
                 );
+                grid_held_out = Some((
+                    refined as f64 / n_queries as f64,
+                    worse as f64 / refined.max(1) as f64,
+                ));
             }
             let rule_given =
                 given("min_inliers") || given("min_first_inliers") || given("max_position_sigma_m");
@@ -1215,12 +1359,25 @@ fn main() -> Result<()> {
                 chosen.max_pass_change_m = r.change_m;
                 chosen.max_pass_change_deg = r.change_deg;
             }
+            if let (Some(held_out), false) = (grid_held_out, given("verdict")) {
+                chosen.verdict = None;
+                if let Some((v, _)) = pick_verdict(&val, &hard, args.folds, held_out) {
+                    let open = Rule::only(v);
+                    chosen.verdict = Some(v);
+                    chosen.min_inliers = open.inliers;
+                    chosen.min_first_inliers = open.first;
+                    chosen.max_position_sigma_m = open.sigma_m;
+                    chosen.max_pass_change_m = open.change_m;
+                    chosen.max_pass_change_deg = open.change_deg;
+                }
+            }
             let rule = Rule {
                 inliers: chosen.min_inliers,
                 first: chosen.min_first_inliers,
                 sigma_m: chosen.max_position_sigma_m,
                 change_m: chosen.max_pass_change_m,
                 change_deg: chosen.max_pass_change_deg,
+                verdict: chosen.verdict,
             };
             if !given("serve_unverified_min_inliers") {
                 chosen.serve_unverified_min_inliers = pick_fallback(&val, &bare, &rule, args.folds);
@@ -1235,13 +1392,7 @@ fn main() -> Result<()> {
             // answers the rule passes.
             let tagged: Vec<(usize, posegnn::map::calibrate::Sample)> = val
                 .iter()
-                .filter(|c| {
-                    c.inliers >= chosen.min_inliers
-                        && c.first_inliers >= chosen.min_first_inliers
-                        && c.sigma_m <= chosen.max_position_sigma_m
-                        && c.change_m <= chosen.max_pass_change_m
-                        && c.change_deg <= chosen.max_pass_change_deg
-                })
+                .filter(|c| rule.passes(c))
                 .filter_map(|c| {
                     Some((
                         c.fold,

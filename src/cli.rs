@@ -138,6 +138,9 @@ pub struct RefineArgs {
     /// inliers; `none`: always the coarse pose.
     #[arg(long)]
     pub serve_unverified_min_inliers: Option<MinInliers>,
+    /// Drop the map's verdict model: REFINED by its bounds alone.
+    #[arg(long)]
+    pub no_verdict: bool,
 }
 
 /// An inlier count or `none` (`--serve-unverified-min-inliers`).
@@ -176,6 +179,7 @@ impl RefineArgs {
             serve_unverified_min_inliers: self
                 .serve_unverified_min_inliers
                 .map_or(base.serve_unverified_min_inliers, |m| m.0),
+            verdict: base.verdict.filter(|_| !self.no_verdict),
             ..base
         }
     }

@@ -158,6 +158,7 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         max_pass_change_m: f64::MAX,
         max_pass_change_deg: f64::MAX,
         serve_unverified_min_inliers: None,
+        verdict: None,
         ..settings
     };
     let all = run(open);
@@ -172,6 +173,32 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
             assert!(a.status.is_refined(), "{:?}", a.status);
             let sigma = e.position_sigma_m;
             assert!(sigma.is_finite() && sigma > 0.0, "{sigma}");
+        }
+    }
+    // A verdict model decides after the bounds: a constant score (zero weights) below its
+    // threshold turns every answer with evidence `unlikely`, one at it changes nothing.
+    let constant = |threshold: f64| posegnn::map::verdict::Verdict {
+        weights: [0.0; posegnn::map::verdict::FEATURES],
+        mean: [0.0; posegnn::map::verdict::FEATURES],
+        scale: [1.0; posegnn::map::verdict::FEATURES],
+        threshold,
+    };
+    let none = run(RefineSettings {
+        verdict: Some(constant(1.0)),
+        ..open
+    });
+    let every = run(RefineSettings {
+        verdict: Some(constant(0.0)),
+        ..open
+    });
+    for ((a, n), e) in all.answers.iter().zip(&none.answers).zip(&every.answers) {
+        assert_eq!(a.status, e.status);
+        assert_eq!(a.pose, e.pose);
+        if a.status.is_refined() {
+            assert_eq!(n.status.name(), "unlikely");
+            assert_eq!(n.pose, n.coarse.pose, "not served unverified in `open`");
+        } else {
+            assert_eq!(a.status, n.status);
         }
     }
     let median = |mut v: Vec<f64>| {

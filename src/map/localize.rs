@@ -101,6 +101,14 @@ pub enum Coarse {
     },
     /// No pose explains the correspondences.
     NoPose(String),
+    /// The map's verdict model (`RefineSettings::verdict`) scores the evidence below its
+    /// threshold.
+    Unlikely {
+        /// The score (log-odds of being within 10 cm / 5 deg).
+        score: f64,
+        /// Needed.
+        threshold: f64,
+    },
     /// The passes by projection moved the pose further from the mutual matches' pose than
     /// the map allows (their matches may follow a wrong pose).
     PassesDisagree {
@@ -142,6 +150,7 @@ impl Status {
                 Coarse::TooFewInliers { .. } => "too-few-inliers",
                 Coarse::WeakFirstPass { .. } => "weak-first-pass",
                 Coarse::Uncertain { .. } => "uncertain",
+                Coarse::Unlikely { .. } => "unlikely",
                 Coarse::NoPose(_) => "no-pose",
                 Coarse::PassesDisagree { .. } => "passes-disagree",
             },
@@ -211,6 +220,21 @@ pub struct Answer {
     pub covariance: Covariance,
     /// Time per stage.
     pub timings: Timings,
+}
+
+impl Evidence {
+    /// What `RefineSettings::verdict` reads of this evidence.
+    pub fn verdict_inputs(&self) -> super::verdict::Inputs {
+        super::verdict::Inputs {
+            inliers: self.inliers,
+            first_inliers: self.first_inliers,
+            sigma_m: self.position_sigma_m,
+            change_m: self.pass_change.0,
+            change_deg: self.pass_change.1,
+            ratio: self.inlier_ratio,
+            rms_px: self.rms_px,
+        }
+    }
 }
 
 impl Answer {
@@ -579,6 +603,16 @@ impl Map {
                 max_m: settings.max_position_sigma_m,
             });
             return Ok(fallback(status, evidence, timings));
+        }
+        if let Some(verdict) = &settings.verdict {
+            let (pass, score) = verdict.judge(&evidence.verdict_inputs());
+            if !pass {
+                let status = Status::Coarse(Coarse::Unlikely {
+                    score,
+                    threshold: verdict.threshold,
+                });
+                return Ok(fallback(status, evidence, timings));
+            }
         }
         Ok(with(Status::Refined, evidence, pose, cov, timings))
     }

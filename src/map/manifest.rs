@@ -295,33 +295,34 @@ pub struct RefineSettings {
     /// `covariance_floor`), from the validation errors of the unverified poses served:
     /// wider than a REFINED answer's, as their errors are.
     pub unverified_covariance: [[f64; 6]; 6],
+    /// When set, REFINED also needs this model's score of the evidence (inliers, first-pass
+    /// inliers, position sigma, move by projection, inlier ratio, RMS) at its threshold
+    /// (`map::verdict`; status `UNLIKELY` otherwise); the bounds above still apply.
+    pub verdict: Option<super::verdict::Verdict>,
 }
 
 impl Default for RefineSettings {
     /// The settings chosen on the redkitchen validation blocks (docs/refine-study.md,
     /// docs/refine-study/chosen.json): the top-1 image by global features, then one pass of
     /// mutual matches against the two map images nearest that pose and one by projection
-    /// (4.0 px) over the three nearest the next; 6.0 px; REFINED when the first pass has 50
-    /// inliers, the inliers hold the position to 7 mm (normal equations) and the projection
-    /// pass moved the pose at most 2 cm / 0.5 deg (the rule that passes the most of five
-    /// validation blocks' queries with at most 2 % of them, and of the hard cases, worse than
-    /// 10 cm / 5 deg); the covariance model whose 95 % ellipsoids, fitted on four blocks,
-    /// held closest to 95 % of the fifth's errors, each block in turn; an answer not REFINED
-    /// whose pose has 60 inliers is served that pose (on those blocks it put 88.5 % of the
-    /// served answers within 10 cm / 10 deg, against 83.7 % with the coarse pose), with a
-    /// diagonal covariance of 3x its errors' second moment (sigma 23 / 16 / 17 cm,
-    /// 5.9 / 5.5 / 5.5 deg; 94.5 % of held-out blocks' errors inside the 95 % ellipsoid).
+    /// (4.0 px) over the three nearest the next; 6.0 px; REFINED by the verdict model alone,
+    /// no bounds (a logistic regression over the evidence whose threshold lets at most 2 % of
+    /// the validation answers, and of those pooled with the hard cases, be worse than
+    /// 10 cm / 5 deg; held out block by block it passed 81.8 % with 0.8 % worse, where the
+    /// best grid of bounds passed 83.5 % with 2.2 %); the covariance model whose 95 %
+    /// ellipsoids, fitted on four blocks, held closest to 95 % of the fifth's errors, each
+    /// block in turn; an answer not REFINED whose pose has 60 inliers is served that pose
+    /// (88.5 % of the served validation answers within 10 cm / 10 deg, against 81.0 % with the
+    /// coarse pose) with its own covariance, fitted the same way.
     fn default() -> Self {
         Self {
             candidates: 1,
             pose_candidates: 0,
             min_similarity: -1.0,
             threshold_px: 6.0,
-            // Equivalent to 0 with the first pass's bound (a pass is kept only when it
-            // raises the inliers); stated so that `min_inliers` reads as what it is.
-            min_inliers: 50,
-            min_first_inliers: 50,
-            max_position_sigma_m: 0.007,
+            min_inliers: 0,
+            min_first_inliers: 0,
+            max_position_sigma_m: f64::MAX,
             query_keypoints: 1536,
             passes: 3,
             mutual_passes: 1,
@@ -330,69 +331,144 @@ impl Default for RefineSettings {
             max_view_angle_deg: 60.0,
             projection_px: 4.0,
             projection_min_similarity: 0.7,
-            covariance_scale: 10.0,
+            covariance_scale: 0.0,
             covariance_floor: [
                 [
-                    0.006201925657820042,
-                    -0.0005107833032276379,
-                    0.0003704588632832686,
-                    4.908265620346988e-05,
-                    -0.003264196838777299,
-                    0.0006718222474416697,
+                    0.007545034956227009,
+                    -0.0005925828626842505,
+                    0.0007391578116477359,
+                    6.717309599171241e-5,
+                    -0.0039582557892014845,
+                    0.0008019233179012888,
                 ],
                 [
-                    -0.0005107833032276379,
-                    0.0014119267539738868,
-                    0.0006896362814016108,
-                    0.0009135874243501256,
-                    0.00012313536147987627,
-                    0.00013387659453897082,
+                    -0.0005925828626842505,
+                    0.001913275230450504,
+                    0.0008529915782416622,
+                    0.0012114432486686289,
+                    0.00010966041323534544,
+                    0.00014472698931157604,
                 ],
                 [
-                    0.0003704588632832686,
-                    0.0006896362814016108,
-                    0.00121429854469637,
-                    0.0005305690628978245,
-                    -0.00044600883670124964,
-                    0.00032349942373645146,
+                    0.0007391578116477359,
+                    0.0008529915782416622,
+                    0.0013398824356977343,
+                    0.0006428957956796462,
+                    -0.0007086144399838355,
+                    0.00035547193695952765,
                 ],
                 [
-                    4.908265620346988e-05,
-                    0.0009135874243501256,
-                    0.0005305690628978245,
-                    0.0006837695470593663,
-                    -0.00016747261058025422,
-                    0.00012560427835101902,
+                    6.717309599171241e-5,
+                    0.0012114432486686289,
+                    0.0006428957956796462,
+                    0.000886562751423063,
+                    -0.00023638922067853408,
+                    0.0001252212005237511,
                 ],
                 [
-                    -0.003264196838777299,
-                    0.00012313536147987627,
-                    -0.00044600883670124964,
-                    -0.00016747261058025422,
-                    0.0019981636694436033,
-                    -0.0004073908892837404,
+                    -0.0039582557892014845,
+                    0.00010966041323534544,
+                    -0.0007086144399838355,
+                    -0.00023638922067853408,
+                    0.002425203036214665,
+                    -0.00047783990275731983,
                 ],
                 [
-                    0.0006718222474416697,
-                    0.00013387659453897082,
-                    0.00032349942373645146,
-                    0.00012560427835101902,
-                    -0.0004073908892837404,
-                    0.00028829601502072046,
+                    0.0008019233179012888,
+                    0.00014472698931157604,
+                    0.00035547193695952765,
+                    0.0001252212005237511,
+                    -0.00047783990275731983,
+                    0.0003350949957669313,
                 ],
             ],
-            max_pass_change_m: 0.02,
-            max_pass_change_deg: 0.5,
+            max_pass_change_m: f64::MAX,
+            max_pass_change_deg: f64::MAX,
             int8_matching: true,
             serve_unverified_min_inliers: Some(60),
             unverified_covariance: [
-                [0.05482619385664461, 0.0, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.026760072624236693, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.027367392334485895, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.010501509300516656, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.009063540680007844, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 0.009104417500832955],
+                [
+                    0.09273468930369451,
+                    0.005474940891220947,
+                    -0.029623439562534784,
+                    0.006273010273811538,
+                    -0.01796502843763565,
+                    0.013685019763284581,
+                ],
+                [
+                    0.005474940891220947,
+                    0.04154238215607048,
+                    -0.011883888459172182,
+                    0.024673328067248763,
+                    -0.003932768095075327,
+                    0.00532669187031422,
+                ],
+                [
+                    -0.029623439562534784,
+                    -0.011883888459172182,
+                    0.04478176210911777,
+                    -0.00955598863521033,
+                    0.0035732470645868757,
+                    -0.014297559460200343,
+                ],
+                [
+                    0.006273010273811538,
+                    0.024673328067248763,
+                    -0.00955598863521033,
+                    0.016650281597560747,
+                    -0.003315608964923513,
+                    0.005876190185121313,
+                ],
+                [
+                    -0.01796502843763565,
+                    -0.003932768095075327,
+                    0.0035732470645868757,
+                    -0.003315608964923513,
+                    0.016703919001827525,
+                    0.00340252021702833,
+                ],
+                [
+                    0.013685019763284581,
+                    0.00532669187031422,
+                    -0.014297559460200343,
+                    0.005876190185121313,
+                    0.00340252021702833,
+                    0.014507002659096147,
+                ],
             ],
+            verdict: Some(super::verdict::Verdict {
+                weights: [
+                    1.3320181308926597,
+                    1.7469678278280703,
+                    0.7776122200360097,
+                    -2.162424903782468,
+                    -0.7645726090357642,
+                    -0.6181396104423433,
+                    0.44409883682362455,
+                    -0.47586626453682307,
+                ],
+                mean: [
+                    0.0,
+                    5.617741400513977,
+                    3.9021782856400757,
+                    -5.595481568716911,
+                    -6.603588004485895,
+                    -3.716413291212206,
+                    0.8632208304131912,
+                    2.714214033441074,
+                ],
+                scale: [
+                    1.0,
+                    1.2606137595209215,
+                    1.3004143260498857,
+                    1.0576672431064515,
+                    2.248201522407768,
+                    2.6952344586235704,
+                    0.20300718428583564,
+                    0.27514825456609243,
+                ],
+                threshold: 1.5623491456496614,
+            }),
         }
     }
 }

@@ -25,6 +25,7 @@ pub mod points;
 pub mod projection;
 pub mod storage;
 pub mod update;
+pub mod verdict;
 pub mod views;
 
 /// Versions of a map's tensors kept on disk after a save over it (the newest included): a

@@ -534,6 +534,12 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
                     1e3 * max_m
                 ),
             ),
+            Coarse::Unlikely { score, threshold } => (
+                P::Unlikely,
+                format!(
+                    "the map's verdict model scores the evidence {score:.2}, at least {threshold:.2} needed"
+                ),
+            ),
             Coarse::NoPose(why) => (P::NoPose, why.clone()),
             Coarse::PassesDisagree {
                 m,
@@ -579,7 +585,8 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
                     Coarse::TooFewInliers { .. }
                     | Coarse::PassesDisagree { .. }
                     | Coarse::WeakFirstPass { .. }
-                    | Coarse::Uncertain { .. },
+                    | Coarse::Uncertain { .. }
+                    | Coarse::Unlikely { .. },
                 ),
                 Some(p),
             ) => Some(pose(&p)),
