@@ -138,7 +138,8 @@ pub struct RefineArgs {
     /// inliers; `none`: always the coarse pose.
     #[arg(long)]
     pub serve_unverified_min_inliers: Option<MinInliers>,
-    /// Drop the map's verdict model: REFINED by its bounds alone.
+    /// Drop the map's verdict model: REFINED by its bounds alone (maps of today's defaults
+    /// carry none, so every pose found is then REFINED; add `--min-first-inliers` etc.).
     #[arg(long)]
     pub no_verdict: bool,
 }
