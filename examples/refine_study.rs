@@ -256,6 +256,9 @@ struct Case {
     /// How far the geometric pose lies from the coarse one, m and deg.
     gap_m: f64,
     gap_deg: f64,
+    /// The evidence as the verdict model reads it (`Evidence::verdict_inputs`).
+    #[serde(skip)]
+    inputs: Inputs,
     /// The uncalibrated covariance (scale 1, no floor) and the error, to fit the model.
     #[serde(skip)]
     cov: Option<posegnn::map::Covariance>,
@@ -288,6 +291,7 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
         coarse_r: a.coarse.pose.rotation_error_deg(truth),
         gap_m: p.translation_error(&a.coarse.pose),
         gap_deg: p.rotation_error_deg(&a.coarse.pose),
+        inputs: ev.verdict_inputs(),
         cov: ev.covariance,
         local: {
             let e = posegnn::map::calibrate::local_error(&p, truth);
@@ -595,7 +599,7 @@ impl Rule {
             && c.sigma_m <= self.sigma_m
             && c.change_m <= self.change_m
             && c.change_deg <= self.change_deg
-            && self.verdict.is_none_or(|v| v.judge(&c.inputs()).0)
+            && self.verdict.is_none_or(|v| v.judge(&c.inputs).0)
     }
 
     /// No bound: the verdict alone.
@@ -607,20 +611,6 @@ impl Rule {
             change_m: f64::MAX,
             change_deg: f64::MAX,
             verdict: Some(verdict),
-        }
-    }
-}
-
-impl Case {
-    fn inputs(&self) -> Inputs {
-        Inputs {
-            inliers: self.inliers,
-            first_inliers: self.first_inliers,
-            sigma_m: self.sigma_m,
-            change_m: self.change_m,
-            change_deg: self.change_deg,
-            ratio: self.ratio,
-            rms_px: self.rms,
         }
     }
 }
@@ -637,29 +627,40 @@ fn fit_verdict(val: &[&Case], hard: &[&Case], bound: f64) -> Option<Verdict> {
     let usable: Vec<(&Case, [f64; FEATURES])> = val
         .iter()
         .chain(hard)
-        .filter_map(|c| c.inputs().features().map(|x| (*c, x)))
+        .filter_map(|c| c.inputs.features().map(|x| (*c, x)))
         .collect();
     let x: Vec<[f64; FEATURES]> = usable.iter().map(|u| u.1).collect();
     let good: Vec<bool> = usable.iter().map(|u| !u.0.worse()).collect();
     let mut v = Verdict::fit(&x, &good)?;
-    let score = |c: &Case| {
-        c.inputs()
-            .features()
-            .map_or(f64::NEG_INFINITY, |x| v.score(&x))
+    // Each case's score and whether it is worse, once; then every threshold counts them.
+    let scored = |cases: &[&Case]| -> Vec<(f64, bool)> {
+        cases
+            .iter()
+            .map(|c| {
+                let s = c
+                    .inputs
+                    .features()
+                    .map_or(f64::NEG_INFINITY, |x| v.score(&x));
+                (s, c.worse())
+            })
+            .collect()
     };
-    let mut thresholds: Vec<f64> = val
+    let (val_scores, hard_scores) = (scored(val), scored(hard));
+    let above = |scores: &[(f64, bool)], t: f64| {
+        let pass = scores.iter().filter(|s| s.0 >= t);
+        (pass.clone().count(), pass.filter(|s| s.1).count())
+    };
+    let mut thresholds: Vec<f64> = val_scores
         .iter()
-        .map(|c| score(c))
+        .map(|s| s.0)
         .filter(|s| s.is_finite())
         .collect();
     thresholds.sort_by(f64::total_cmp);
     for t in thresholds {
-        let pass: Vec<&&Case> = val.iter().filter(|c| score(c) >= t).collect();
-        let hard_pass = hard.iter().filter(|c| score(c) >= t).count();
-        let vbad = pass.iter().filter(|c| c.worse()).count();
-        let hbad = hard.iter().filter(|c| score(c) >= t && c.worse()).count();
-        let pooled = (vbad + hbad) as f64 / (pass.len() + hard_pass).max(1) as f64;
-        if !pass.is_empty() && vbad as f64 / pass.len() as f64 <= bound && pooled <= bound {
+        let (pass, vbad) = above(&val_scores, t);
+        let (hard_pass, hbad) = above(&hard_scores, t);
+        let pooled = (vbad + hbad) as f64 / (pass + hard_pass).max(1) as f64;
+        if pass > 0 && vbad as f64 / pass as f64 <= bound && pooled <= bound {
             v.threshold = t;
             return Some(v);
         }
