@@ -3,9 +3,12 @@
 # a fresh `posegnn-server` on MAP_DIR with the arm's flags, 20 warm-up requests, then refined
 # Localize at concurrency 1 (C1_REQUESTS) and 4 (C4_REQUESTS) from `posegnn-load` on the same
 # machine, and the mean of every `posegnn_stage_seconds` stage over each run from /metrics.
-# Arms alternate within each round. Needs built binaries (cargo build --release --bins).
+# Arms alternate within each round. Needs built binaries (cargo build --release --bins); to
+# set two builds side by side, BIN_A and BIN_B name each arm's binaries' directory (default
+# target/release: the same build, two sets of flags).
 #   bash benches/serve_ab.sh MAP_DIR OUT_DIR "A flags" "B flags" [rounds]
 #   e.g. bash benches/serve_ab.sh /tmp/maps target/ab "--max-wait-us 1000" "--max-wait-us 0" 2
+#   BIN_A=/tmp/before bash benches/serve_ab.sh /tmp/maps target/ab "" "" 2
 set -euo pipefail
 cd "$(dirname "$0")/.."
 maps="$1"
@@ -17,7 +20,7 @@ dataset="${DATASET:-$shared/data/7scenes/redkitchen}"
 weights="$shared/weights/efficientnet_lite0.safetensors"
 c1="${C1_REQUESTS:-120}"
 c4="${C4_REQUESTS:-200}"
-bin=target/release
+bins=("${BIN_A:-target/release}" "${BIN_B:-target/release}")
 mkdir -p "$out"
 
 # shellcheck source=benches/server.sh
@@ -38,10 +41,12 @@ load() { # name, flags...
 }
 
 date -u +"sitting: %Y-%m-%d %H:%M UTC" | tee "$out/summary.txt"
+echo "binaries: arm0 ${bins[0]}, arm1 ${bins[1]}" | tee -a "$out/summary.txt"
 grep -m1 "model name" /proc/cpuinfo | sed 's/.*: /cpu: /' | tee -a "$out/summary.txt"
 for r in $(seq "$rounds"); do
     for a in 0 1; do
         name="arm$a"
+        bin="${bins[$a]}"
         # shellcheck disable=SC2086
         start_server --maps "$maps" --weights "$weights" --weights-dir "$shared/weights" ${arms[$a]}
         load "$name-warmup-r$r" --requests 20 >/dev/null

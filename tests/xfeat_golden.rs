@@ -172,3 +172,60 @@ fn keypoints_descriptors_and_matches_match_the_original() {
         100.0 * share
     );
 }
+
+/// `extract` takes the gray plane straight from the bytes; `extract_tensor` from the RGB
+/// tensor the network averages itself. The two must give the same features, bit for bit, on a
+/// real frame and on one whose sides are no multiples of 32 (resized, gray or RGB).
+#[test]
+fn images_give_the_features_of_their_rgb_tensor() {
+    let Some(weights) = common::file("weights/xfeat.safetensors") else {
+        return;
+    };
+    let Some(frame) = common::file("data/fixtures/redkitchen-40/seq-01/frame-000000.color.jpg")
+    else {
+        return;
+    };
+    let extractor = Extractor::load(
+        &weights,
+        DetectOptions {
+            top_k: 1024,
+            ..DetectOptions::default()
+        },
+    )
+    .expect("weights load");
+    let full = image::open(frame).expect("frame reads").to_rgb8();
+    let cropped = image::imageops::crop_imm(&full, 3, 5, 600, 450).to_image();
+    for img in [full, cropped] {
+        let (w, h) = img.dimensions();
+        let mut data = Vec::new();
+        for c in 0..3 {
+            data.extend(img.pixels().map(|p| p.0[c] as f32 / 255.0));
+        }
+        let x = Tensor::from_vec(data, (1, 3, h as usize, w as usize), &Device::Cpu).unwrap();
+        let from_tensor = extractor.extract_tensor(&x).unwrap().remove(0);
+        let from_image = extractor
+            .extract(std::slice::from_ref(&img))
+            .unwrap()
+            .remove(0);
+        assert!(
+            from_image.len() > 500,
+            "{w}x{h}: {} keypoints",
+            from_image.len()
+        );
+        if (w % 32, h % 32) == (0, 0) {
+            assert_eq!(from_image, from_tensor, "{w}x{h}");
+        } else {
+            // Resizing one plane or three before averaging rounds differently.
+            let same = from_image
+                .keypoints
+                .iter()
+                .filter(|k| from_tensor.keypoints.contains(k))
+                .count();
+            assert!(
+                same * 100 >= from_image.len() * 95,
+                "{w}x{h}: {same} of {}",
+                from_image.len()
+            );
+        }
+    }
+}

@@ -14,6 +14,8 @@
 //! The loops are plain Rust that the compiler vectorises; [`dispatch`] picks the instance
 //! compiled for the CPU (AVX-512 or AVX2 with fused multiply-adds, else baseline SSE2).
 
+use std::mem::MaybeUninit;
+
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 use super::base::Act;
@@ -131,12 +133,21 @@ impl PlanarConv {
         }
         let (oh, ow) = g.out_size(h, w);
         let bands = oh.div_ceil(BAND);
-        let mut out = vec![0f32; n * g.c_out * oh * ow];
+        let len = n * g.c_out * oh * ow;
+        // Not zeroed first (as `sgemm`'s outputs): every element is written by one unit below,
+        // and zeroing on this thread made it own every line the other core then writes (the
+        // 1 -> 4 layer's 4.9 MB at 640x480).
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let spare = &mut out.spare_capacity_mut()[..len];
+        // Under test an element no unit writes reads as NaN, which the tests against candle
+        // catch.
+        #[cfg(test)]
+        spare.fill(MaybeUninit::new(f32::NAN));
         // One unit per (image, band): every output channel's rows of that band.
-        let mut units: Vec<Vec<&mut [f32]>> = (0..n * bands)
+        let mut units: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..n * bands)
             .map(|_| Vec::with_capacity(g.c_out))
             .collect();
-        for (p, plane) in out.chunks_exact_mut(oh * ow).enumerate() {
+        for (p, plane) in spare.chunks_exact_mut(oh * ow).enumerate() {
             let image = p / g.c_out;
             for (b, rows) in plane.chunks_mut(BAND * ow).enumerate() {
                 units[image * bands + b].push(rows);
@@ -167,6 +178,10 @@ impl PlanarConv {
                 &mut unit[0],
             );
         });
+        // SAFETY: the units cover every (image, band), and `band` stores every element of its
+        // rows: each block of `CO` channels below `c_out`, each row `oy0..oy1`, each strip of
+        // `0..ow` (the last one cut to the row's end).
+        unsafe { out.set_len(len) };
         Ok((out, (oh, ow)))
     }
 
@@ -224,6 +239,25 @@ impl Band {
                     row[pad..pad + w].copy_from_slice(line);
                     continue;
                 }
+                if s == 2 {
+                    // Input column c is padded column c + pad: even columns go to one phase
+                    // and odd ones to the other. Pairs, not a step of two, so the compiler
+                    // splits them with shuffles (the copy was a third of the 4 -> 8 layer).
+                    let (p0, p1) = row.split_at_mut(phase_len);
+                    let (even, odd) = if pad % 2 == 0 { (p0, p1) } else { (p1, p0) };
+                    let even = &mut even[pad / 2..];
+                    let odd = &mut odd[pad.div_ceil(2)..];
+                    let pairs = line.chunks_exact(2);
+                    if let (Some(&last), Some(d)) = (pairs.remainder().first(), even.get_mut(w / 2))
+                    {
+                        *d = last;
+                    }
+                    for ((pair, e), o) in pairs.zip(even.iter_mut()).zip(odd.iter_mut()) {
+                        *e = pair[0];
+                        *o = pair[1];
+                    }
+                    continue;
+                }
                 for (phase_index, phase) in row.chunks_exact_mut(phase_len).enumerate() {
                     // Padded column phase_index + s * j is input column phase_index + s * j - pad.
                     let j0 = pad.saturating_sub(phase_index).div_ceil(s);
@@ -248,7 +282,7 @@ fn run_band(
     weights: &[[f32; CO]],
     bias: &[f32],
     act: Act,
-    out: &mut [&mut [f32]],
+    out: &mut [&mut [MaybeUninit<f32>]],
 ) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -277,7 +311,7 @@ mod wide {
         weights: &[[f32; CO]],
         bias: &[f32],
         act: Act,
-        out: &mut [&mut [f32]],
+        out: &mut [&mut [MaybeUninit<f32>]],
     ) {
         band::<Fused>(b, layout, padded, weights, bias, act, out)
     }
@@ -290,7 +324,7 @@ mod wide {
         weights: &[[f32; CO]],
         bias: &[f32],
         act: Act,
-        out: &mut [&mut [f32]],
+        out: &mut [&mut [MaybeUninit<f32>]],
     ) {
         band::<Fused>(b, layout, padded, weights, bias, act, out)
     }
@@ -328,7 +362,7 @@ fn band<M: MulAdd>(
     weights: &[[f32; CO]],
     bias: &[f32],
     act: Act,
-    out: &mut [&mut [f32]],
+    out: &mut [&mut [MaybeUninit<f32>]],
 ) {
     let Geometry {
         c_in,
@@ -361,7 +395,7 @@ fn band<M: MulAdd>(
                     }
                     let dst = &mut out[co][local..local + n];
                     for (d, &v) in dst.iter_mut().zip(a) {
-                        *d = act.apply(v + bias[co]);
+                        d.write(act.apply(v + bias[co]));
                     }
                 }
             }

@@ -59,7 +59,8 @@ impl Map2<'_> {
 /// The keypoint heatmap at full resolution (8h x 8w) from (65, h, w) logits: a softmax over
 /// each cell's 65 logits, the 64 position scores laid back into the cell (channel ky*8+kx is
 /// pixel (8*cy + ky, 8*cx + kx)), the 65th ("no keypoint") dropped. Rows of cells run on the
-/// kernels' threads.
+/// kernels' threads, each a channel at a time across the row so that the exponentials
+/// ([`exp_nonpositive`]) run side by side.
 pub fn keypoint_heatmap(logits: &[f32], h: usize, w: usize) -> Vec<f32> {
     let plane = h * w;
     assert_eq!(
@@ -72,26 +73,58 @@ pub fn keypoint_heatmap(logits: &[f32], h: usize, w: usize) -> Vec<f32> {
     units::for_chunks_mut(
         &mut out,
         8 * fw,
-        || [0f32; 65],
-        |cell, cy, rows| {
-            for cx in 0..w {
-                let at = cy * w + cx;
-                for (c, v) in cell.iter_mut().enumerate() {
-                    *v = logits[c * plane + at];
+        || (vec![0f32; 65 * w], vec![0f32; w], vec![0f32; w]),
+        |(cells, max, sum), cy, rows| {
+            max.fill(f32::NEG_INFINITY);
+            for (c, run) in cells.chunks_exact_mut(w).enumerate() {
+                run.copy_from_slice(&logits[c * plane + cy * w..c * plane + (cy + 1) * w]);
+                for (m, &v) in max.iter_mut().zip(run.iter()) {
+                    *m = m.max(v);
                 }
-                let max = cell.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0f32;
-                for v in cell.iter_mut() {
-                    *v = (*v - max).exp();
-                    sum += *v;
+            }
+            sum.fill(0.0);
+            for run in cells.chunks_exact_mut(w) {
+                for ((v, &m), s) in run.iter_mut().zip(max.iter()).zip(sum.iter_mut()) {
+                    *v = exp_nonpositive(*v - m);
+                    *s += *v;
                 }
-                for (k, &v) in cell[..64].iter().enumerate() {
-                    rows[(k / 8) * fw + cx * 8 + k % 8] = v / sum;
+            }
+            for (k, run) in cells.chunks_exact(w).take(64).enumerate() {
+                let row = &mut rows[(k / 8) * fw..(k / 8 + 1) * fw];
+                for (cx, (&v, &s)) in run.iter().zip(sum.iter()).enumerate() {
+                    row[cx * 8 + k % 8] = v / s;
                 }
             }
         },
     );
     out
+}
+
+/// e^x for x <= 0 (a softmax's shifted logits), within 2 ulp of `f32::exp` where the result
+/// is a normal number and 0 below e^-87. Plain multiplies and adds, so every CPU gets the same
+/// bits and the compiler runs eight at once; `f32::exp` is a library call per value, and the
+/// heatmap's 312 thousand of them were a third of the detection's time.
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    // e^x = 2^n e^r, n = round(x / ln 2), |r| <= ln 2 / 2; ln 2 in two parts so r is exact.
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Adding 1.5 * 2^23 rounds to an integer (to even) for |v| < 2^22.
+    const ROUND: f32 = 12_582_912.0;
+    // Branch-free, so that a run of them vectorises: clamped here, zeroed at the end.
+    let (low, x) = (x < -87.0, x.max(-87.0));
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    // Cephes' expf polynomial for e^r - 1 - r over r^2.
+    let p = ((((1.987_569_2e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let y = p * (r * r) + r + 1.0;
+    // n in [-126, 0]: 2^n is a normal number.
+    let e = y * f32::from_bits(((n as i32 + 127) << 23) as u32);
+    if low { 0.0 } else { e }
 }
 
 /// Pixels that are the maximum of their `window` x `window` neighbourhood (ties included, the
@@ -231,8 +264,14 @@ pub fn normalize(v: &mut [f32]) {
 /// order. Returns the indices of the `top_k` best whose score is positive.
 pub fn top_k(scores: &[f32], top_k: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..scores.len()).collect();
-    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
-    order.truncate(top_k);
+    // Best first, equal scores by index: the order a stable sort gives, and a total one, so
+    // the best `top_k` can be selected first and only they sorted.
+    let better = |a: &usize, b: &usize| scores[*b].total_cmp(&scores[*a]).then(a.cmp(b));
+    if top_k < order.len() {
+        order.select_nth_unstable_by(top_k, better);
+        order.truncate(top_k);
+    }
+    order.sort_unstable_by(better);
     order.retain(|&i| scores[i] > 0.0);
     order
 }
@@ -287,6 +326,20 @@ mod tests {
         assert_eq!(top_k(&s, 0), Vec::<usize>::new());
         // Fewer candidates than top_k: all the positive ones.
         assert_eq!(top_k(&[0.2], 4096), vec![0]);
+    }
+
+    #[test]
+    fn exp_is_within_two_ulp_of_the_library() {
+        let mut worst = 0f32;
+        for i in 0..=870_000 {
+            let x = -(i as f32) * 1e-4;
+            let (ours, lib) = (exp_nonpositive(x), x.exp());
+            worst = worst.max(((ours - lib) / lib).abs() / f32::EPSILON);
+        }
+        assert!(worst <= 2.0, "{worst} ulp");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert_eq!(exp_nonpositive(-100.0), 0.0);
+        assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
     }
 
     #[test]

@@ -146,6 +146,7 @@ impl Extractor {
         &self,
         images: &[RgbImage],
     ) -> Result<(Vec<LocalFeatures>, ExtractTimings), LocalError> {
+        let start = std::time::Instant::now();
         let Some(first) = images.first() else {
             return Ok((Vec::new(), ExtractTimings::default()));
         };
@@ -157,29 +158,40 @@ impl Extractor {
             });
         }
         let (w, h) = (width as usize, height as usize);
-        let mut data = Vec::with_capacity(images.len() * 3 * w * h);
-        for img in images {
-            let raw = img.as_raw();
-            for c in 0..3 {
-                data.extend(raw.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0));
-            }
-        }
-        let x = Tensor::from_vec(data, (images.len(), 3, h, w), &Device::Cpu)?;
-        self.extract_tensor_timed(&x)
+        // The network's first step is the channels' mean: taken here from the bytes, in the
+        // order and float arithmetic that step uses, so the network reads one plane instead
+        // of three (the same values; the RGB copy alone cost a millisecond).
+        let mut data = vec![0f32; images.len() * w * h];
+        units::for_chunks_mut(
+            &mut data,
+            w,
+            || (),
+            |_, row, dst| {
+                let (image, y) = (row / h, row % h);
+                let src = &images[image].as_raw()[y * 3 * w..(y + 1) * 3 * w];
+                for (d, px) in dst.iter_mut().zip(src.chunks_exact(3)) {
+                    let [r, g, b] = [px[0], px[1], px[2]].map(|v| v as f32 / 255.0);
+                    *d = (r + g + b) / 3.0;
+                }
+            },
+        );
+        let x = Tensor::from_vec(data, (images.len(), 1, h, w), &Device::Cpu)?;
+        self.extract_tensor_timed(&x, start)
     }
 
     /// Keypoints and descriptors of an (N, C, H, W) f32 batch in [0, 1] (C = 3 or 1) of any
     /// size of at least 32 x 32: sides that are not multiples of 32 are resized (bilinear) to
     /// the multiples below, as the original does, and the keypoints scaled back.
     pub fn extract_tensor(&self, x: &Tensor) -> Result<Vec<LocalFeatures>, LocalError> {
-        Ok(self.extract_tensor_timed(x)?.0)
+        Ok(self.extract_tensor_timed(x, std::time::Instant::now())?.0)
     }
 
+    /// `start`: when the caller began preparing `x`, which the network's time includes.
     fn extract_tensor_timed(
         &self,
         x: &Tensor,
+        start: std::time::Instant,
     ) -> Result<(Vec<LocalFeatures>, ExtractTimings), LocalError> {
-        let start = std::time::Instant::now();
         let (n, _, h, w) = x.dims4()?;
         let align = XFeat::ALIGN;
         if h < align || w < align {
@@ -213,6 +225,9 @@ impl Extractor {
     }
 }
 
+/// Candidates scored per unit of work (thousands per image, each two samples).
+const SCORE_RUN: usize = 512;
+
 /// Image `i` of the network's output: keypoints (scaled by `scale` into the given image's
 /// pixels) and descriptors, for an input of `size` (width, height) pixels.
 pub fn detect(
@@ -239,17 +254,24 @@ pub fn detect(
     };
     let candidates =
         keypoints::non_maximum_suppression(heat, options.threshold, options.nms_window);
-    let scores: Vec<f32> = candidates
-        .iter()
-        .map(|&p| {
-            // The original marks its padding rows, (0, 0), with -1; a real keypoint there goes too.
-            if p == [0, 0] {
-                return -1.0;
+    let mut scores = vec![0f32; candidates.len()];
+    units::for_chunks_mut(
+        &mut scores,
+        SCORE_RUN,
+        || (),
+        |_, run, out| {
+            for (s, &p) in out.iter_mut().zip(&candidates[run * SCORE_RUN..]) {
+                // The original marks its padding rows, (0, 0), with -1; a real keypoint there
+                // goes too.
+                *s = if p == [0, 0] {
+                    -1.0
+                } else {
+                    keypoints::sample_nearest(heat, p, w, h)
+                        * keypoints::sample_bilinear(reliability, p, w, h)
+                };
             }
-            keypoints::sample_nearest(heat, p, w, h)
-                * keypoints::sample_bilinear(reliability, p, w, h)
-        })
-        .collect();
+        },
+    );
     let kept = keypoints::top_k(&scores, options.top_k);
     // The dense map channel-last, each pixel's descriptor normalised, then sampled and
     // normalised again.

@@ -89,6 +89,83 @@ fn forward_all(layers: &[BasicLayer], x: &Tensor) -> Result<Tensor> {
     layers.iter().try_fold(x.clone(), |x, l| l.forward(&x))
 }
 
+/// `skip1`: a 4x4 average pool of the normalised gray image, a 1 -> 24 1x1 convolution with
+/// bias, added to `block1`'s output. One pass instead of a pool, a convolution and an add, each
+/// writing its own map (a tenth of block1's time).
+#[derive(Debug, Clone)]
+struct Skip1 {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl Skip1 {
+    /// `weight` (24, 1, 1, 1) and `bias` (24) under `vb` (`skip1.1`).
+    fn new(vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get((24, 1, 1, 1), "weight")?.flatten_all()?.to_vec1()?;
+        let bias = vb.get(24, "bias")?.to_vec1()?;
+        Ok(Self { weight, bias })
+    }
+
+    /// `x1 + conv(avg_pool4(gray))` for `x1` (N, 24, H/4, W/4) and `gray` (N, 1, H, W).
+    fn add_to(&self, x1: &Tensor, gray: &Tensor) -> Result<Tensor> {
+        let (n, c, h4, w4) = x1.dims4()?;
+        let (gn, gc, h, w) = gray.dims4()?;
+        if (gn, gc, c) != (n, 1, self.bias.len()) || (h / 4, w / 4) != (h4, w4) {
+            candle_core::bail!("xfeat: skip of {:?} onto {:?}", gray.shape(), x1.shape());
+        }
+        let (g, x1v) = (gray.contiguous()?, x1.contiguous()?);
+        let (gs, gl) = g.storage_and_layout();
+        let (xs, xl) = x1v.storage_and_layout();
+        let (
+            candle_core::Storage::Cpu(CpuStorage::F32(g)),
+            Some((g0, g1)),
+            candle_core::Storage::Cpu(CpuStorage::F32(x)),
+            Some((x0, x1e)),
+        ) = (&*gs, gl.contiguous_offsets(), &*xs, xl.contiguous_offsets())
+        else {
+            candle_core::bail!("xfeat: the skip's inputs must be f32 on the CPU");
+        };
+        let (g, x) = (&g[g0..g1], &x[x0..x1e]);
+        let plane = h4 * w4;
+        let mut pooled = vec![0f32; n * plane];
+        units::for_chunks_mut(
+            &mut pooled,
+            w4,
+            || (),
+            |_, row, dst| {
+                let (image, y) = (row / h4, row % h4);
+                let src = &g[image * h * w..(image + 1) * h * w];
+                // Summed as candle's avg_pool2d sums: the window's rows, each left to right.
+                for (px, p) in dst.iter_mut().enumerate() {
+                    let mut sum = 0f32;
+                    for ky in 0..4 {
+                        for &v in &src[(4 * y + ky) * w + 4 * px..][..4] {
+                            sum += v;
+                        }
+                    }
+                    *p = sum / 16.0;
+                }
+            },
+        );
+        let mut out = vec![0f32; n * c * plane];
+        units::for_chunks_mut(
+            &mut out,
+            plane,
+            || (),
+            |_, p, dst| {
+                let (image, channel) = (p / c, p % c);
+                let (wc, bc) = (self.weight[channel], self.bias[channel]);
+                let pool = &pooled[image * plane..(image + 1) * plane];
+                let src = &x[p * plane..(p + 1) * plane];
+                for ((d, &v), &q) in dst.iter_mut().zip(src).zip(pool) {
+                    *d = v + (q * wc + bc);
+                }
+            },
+        );
+        Tensor::from_vec(out, (n, c, h4, w4), x1.device())
+    }
+}
+
 /// A plain 1x1 convolution with bias at index `i` under `vb`.
 fn head(vb: &VarBuilder, i: usize, c_in: usize, c_out: usize) -> Result<ConvBn> {
     ConvBn::with_bias(
@@ -111,8 +188,8 @@ pub struct XFeatOutput {
 /// The XFeat network.
 #[derive(Debug, Clone)]
 pub struct XFeat {
-    /// 4x4 average pool then this 1x1 convolution (1 -> 24), added to `block1`'s output.
-    skip1: ConvBn,
+    /// 4x4 average pool then a 1x1 convolution (1 -> 24), added to `block1`'s output.
+    skip1: Skip1,
     block1: Vec<BasicLayer>,
     block2: Vec<BasicLayer>,
     block3: Vec<BasicLayer>,
@@ -158,10 +235,7 @@ impl XFeat {
         let heat = vb.pp("heatmap_head");
         let kp = vb.pp("keypoint_head");
         Ok(Self {
-            skip1: ConvBn::with_bias(
-                ConvSpec::dense(1, 24, 1, 1, Padding::Symmetric(0)),
-                vb.pp("skip1.1"),
-            )?,
+            skip1: Skip1::new(vb.pp("skip1.1"))?,
             block1: block(
                 "block1",
                 &[(1, 4, 3, 1), (4, 8, 3, 2), (8, 8, 3, 1), (8, 24, 3, 2)],
@@ -215,8 +289,7 @@ impl XFeat {
         }
         let x = x.contiguous()?.apply_op1_no_bwd(&GrayInstanceNorm)?;
         let x1 = forward_all(&self.block1, &x)?;
-        let skip = self.skip1.forward(&x.avg_pool2d(4)?)?;
-        let x2 = forward_all(&self.block2, &(x1 + skip)?)?;
+        let x2 = forward_all(&self.block2, &self.skip1.add_to(&x1, &x)?)?;
         let fused = if self.blocked {
             self.deep_blocked(&x2)?
         } else {
@@ -298,14 +371,29 @@ impl CustomOp1 for GrayInstanceNorm {
                     let (gray, sum) = &mut piece[0];
                     let (image, start) = (u / bands, u % bands * band);
                     let src = &x[image * c * plane..(image + 1) * c * plane];
-                    for (i, g) in gray.iter_mut().enumerate() {
-                        let v: f32 =
-                            (0..c).map(|ch| src[ch * plane + start + i]).sum::<f32>() / c as f32;
-                        *g = v;
-                        // In f64: 307k values of similar size lose digits in f32.
-                        sum.0 += v as f64;
-                        sum.1 += (v as f64) * (v as f64);
+                    if c == 1 {
+                        gray.copy_from_slice(&src[start..start + gray.len()]);
+                    } else {
+                        for (i, g) in gray.iter_mut().enumerate() {
+                            *g = (0..c).map(|ch| src[ch * plane + start + i]).sum::<f32>()
+                                / c as f32;
+                        }
                     }
+                    // In f64: 307k values of similar size lose digits in f32. Eight running
+                    // sums, not one, so the adds do not wait on each other.
+                    let (mut s, mut q) = ([0f64; 8], [0f64; 8]);
+                    let lanes = gray.chunks_exact(8);
+                    for &v in lanes.remainder() {
+                        s[0] += v as f64;
+                        q[0] += (v as f64) * (v as f64);
+                    }
+                    for run in lanes {
+                        for ((s, q), &v) in s.iter_mut().zip(q.iter_mut()).zip(run) {
+                            *s += v as f64;
+                            *q += (v as f64) * (v as f64);
+                        }
+                    }
+                    **sum = (s.iter().sum(), q.iter().sum());
                 },
             );
         }
@@ -372,5 +460,94 @@ impl CustomOp1 for Unfold8 {
             },
         );
         Ok((CpuStorage::F32(out), Shape::from((n, 64, ch, cw))))
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    use candle_core::Device;
+
+    /// Where the network's time goes at 640x480 on the kernels' threads: the best of 40 passes
+    /// per segment, with the original weights. A measurement, not a check: `cargo test
+    /// --release --lib xfeat_segments -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn xfeat_segments() {
+        let shared = std::env::var_os("POSEGNN_SHARED_DIR")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|| {
+                std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared")
+            });
+        let Ok(bytes) = std::fs::read(shared.join("weights/xfeat.safetensors")) else {
+            println!(
+                "skipped: no weights/xfeat.safetensors under {}",
+                shared.display()
+            );
+            return;
+        };
+        let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, &Device::Cpu).unwrap();
+        let net = XFeat::new(vb).unwrap();
+        let x = Tensor::rand(0f32, 1., (1, 1, 480, 640), &Device::Cpu).unwrap();
+        let names = [
+            "norm",
+            "block1",
+            "skip",
+            "block2",
+            "block3",
+            "block4",
+            "block5",
+            "add",
+            "fusion",
+            "fusion_out",
+            "heatmap",
+            "keypoint",
+        ];
+        let mut best = [f64::MAX; 12];
+        units::on_pool(|| {
+            for _ in 0..40 {
+                let mut at = 0;
+                let mut t = std::time::Instant::now();
+                let mut mark = |best: &mut [f64; 12]| {
+                    best[at] = best[at].min(t.elapsed().as_secs_f64());
+                    (at, t) = (at + 1, std::time::Instant::now());
+                };
+                let g = x.apply_op1_no_bwd(&GrayInstanceNorm).unwrap();
+                mark(&mut best);
+                let x1 = forward_all(&net.block1, &g).unwrap();
+                mark(&mut best);
+                let s = net.skip1.add_to(&x1, &g).unwrap();
+                mark(&mut best);
+                let x2 = forward_all(&net.block2, &s).unwrap();
+                mark(&mut best);
+                if !net.blocked {
+                    println!("skipped: the blocked kernels are off on this CPU");
+                    return;
+                }
+                let x3 = forward_all(&net.block3, &nchwc::pad_planar(&x2, 1).unwrap()).unwrap();
+                mark(&mut best);
+                let x4 = forward_all(&net.block4, &x3).unwrap();
+                mark(&mut best);
+                let x5 = forward_all(&net.block5, &x4).unwrap();
+                mark(&mut best);
+                let f = resize::add_upsampled_blocked(&x3, 1, &[(&x4, 1), (&x5, 0)]).unwrap();
+                mark(&mut best);
+                let f = nchwc::to_nchw(&forward_all(&net.block_fusion, &f).unwrap()).unwrap();
+                mark(&mut best);
+                let feats = net.fusion_out.forward(&f).unwrap();
+                mark(&mut best);
+                let heat = forward_all(&net.heatmap_head, &feats).unwrap();
+                candle_nn::ops::sigmoid(&net.heatmap_out.forward(&heat).unwrap()).unwrap();
+                mark(&mut best);
+                let cells = g.apply_op1_no_bwd(&Unfold8).unwrap();
+                let k = forward_all(&net.keypoint_head, &cells).unwrap();
+                net.keypoint_out.forward(&k).unwrap();
+                mark(&mut best);
+            }
+        });
+        for (name, b) in names.iter().zip(best) {
+            println!("{name:>10} {:6.0} us", b * 1e6);
+        }
+        println!("sum {:.0} us", best.iter().sum::<f64>() * 1e6);
     }
 }
