@@ -371,13 +371,17 @@ impl CustomOp1 for GrayInstanceNorm {
                     let (gray, sum) = &mut piece[0];
                     let (image, start) = (u / bands, u % bands * band);
                     let src = &x[image * c * plane..(image + 1) * c * plane];
-                    if c == 1 {
-                        gray.copy_from_slice(&src[start..start + gray.len()]);
-                    } else {
-                        for (i, g) in gray.iter_mut().enumerate() {
-                            *g = (0..c).map(|ch| src[ch * plane + start + i]).sum::<f32>()
-                                / c as f32;
+                    // The channels summed in order (the original's mean), a plane at a time.
+                    let len = gray.len();
+                    gray.copy_from_slice(&src[start..start + len]);
+                    for ch in 1..c {
+                        let run = &src[ch * plane + start..ch * plane + start + len];
+                        for (g, &v) in gray.iter_mut().zip(run) {
+                            *g += v;
                         }
+                    }
+                    if c > 1 {
+                        gray.iter_mut().for_each(|g| *g /= c as f32);
                     }
                     // In f64: 307k values of similar size lose digits in f32. Eight running
                     // sums, not one, so the adds do not wait on each other.
