@@ -5,7 +5,8 @@
 # machine, and the mean of every `posegnn_stage_seconds` stage over each run from /metrics.
 # Arms alternate within each round. Needs built binaries (cargo build --release --bins); to
 # set two builds side by side, BIN_A and BIN_B name each arm's binaries' directory (default
-# target/release: the same build, two sets of flags).
+# target/release: the same build, two sets of flags); LOAD_FLAGS go to every posegnn-load run
+# (e.g. --skip-refinement, to time the coarse path).
 #   bash benches/serve_ab.sh MAP_DIR OUT_DIR "A flags" "B flags" [rounds]
 #   e.g. bash benches/serve_ab.sh /tmp/maps target/ab "--max-wait-us 1000" "--max-wait-us 0" 2
 #   BIN_A=/tmp/before bash benches/serve_ab.sh /tmp/maps target/ab "" "" 2
@@ -37,11 +38,12 @@ stage_means() { # before after
     join "$1" "$2" | awk '{ n = $5 - $3; if (n > 0) printf "%s %.1fms(n=%d); ", $1, 1000 * ($4 - $2) / n, n }'
 }
 load() { # name, flags...
-    "$bin/posegnn-load" --target "http://$addr" --images "$dataset" --json "$out/$1.json" "${@:2}"
+    # shellcheck disable=SC2086
+    "$bin/posegnn-load" --target "http://$addr" --images "$dataset" --json "$out/$1.json" "${@:2}" ${LOAD_FLAGS:-}
 }
 
 date -u +"sitting: %Y-%m-%d %H:%M UTC" | tee "$out/summary.txt"
-echo "binaries: arm0 ${bins[0]}, arm1 ${bins[1]}" | tee -a "$out/summary.txt"
+echo "binaries: arm0 ${bins[0]}, arm1 ${bins[1]}; load flags: ${LOAD_FLAGS:-none}" | tee -a "$out/summary.txt"
 grep -m1 "model name" /proc/cpuinfo | sed 's/.*: /cpu: /' | tee -a "$out/summary.txt"
 for r in $(seq "$rounds"); do
     for a in 0 1; do
