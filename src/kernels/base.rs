@@ -1,5 +1,6 @@
-//! The types every kernel shares: the activation fused into a store, the padding rule, and the
-//! pointer through which several threads write disjoint parts of one output. Nothing here
+//! The types every kernel shares: the activation fused into a store, the padding rule, the
+//! pointer through which several threads write disjoint parts of one output, and the split of a
+//! padded row into the phases of a stride-2 layer. Nothing here
 //! depends on another kernel file; every kernel file may depend on this one.
 
 /// The activation applied to a convolution's output as it is stored.
@@ -85,6 +86,33 @@ pub(crate) fn grown<T: Copy + Default>(buf: &mut Vec<T>, len: usize) -> &mut [T]
     &mut buf[..len]
 }
 
+/// Input row `src` into the two phases of a padded row of a stride-2 layer (`row`: phase 0,
+/// then phase 1, each `phase_len` long, whose padded column `r + 2 j` is phase `r`'s `j`):
+/// input column `c` is padded column `c + pad`. Each phase takes as many values as it holds.
+/// Pairs of columns rather than a step of two, so the compiler splits them with shuffles (the
+/// copy by steps was a third of the time of XFeat's 4 -> 8 layer, 2.6 % of a serving core's).
+pub(crate) fn split_phases(src: &[f32], pad: usize, row: &mut [f32], phase_len: usize) {
+    let (p0, p1) = row.split_at_mut(phase_len.min(row.len()));
+    let (even, odd) = if pad.is_multiple_of(2) {
+        (p0, p1)
+    } else {
+        (p1, p0)
+    };
+    let (e0, o0) = ((pad / 2).min(even.len()), pad.div_ceil(2).min(odd.len()));
+    let (even, odd) = (&mut even[e0..], &mut odd[o0..]);
+    let pairs = src.chunks_exact(2);
+    let (last, n) = (pairs.remainder().first().copied(), pairs.len());
+    for (d, p) in even.iter_mut().zip(pairs.clone()) {
+        *d = p[0];
+    }
+    for (d, p) in odd.iter_mut().zip(pairs) {
+        *d = p[1];
+    }
+    if let (Some(v), Some(d)) = (last, even.get_mut(n)) {
+        *d = v;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -95,5 +123,28 @@ mod tests {
         assert_eq!(Padding::TfSame.resolve(112, 3, 1), (1, 1, 112));
         assert_eq!(Padding::TfSame.resolve(28, 5, 2), (1, 2, 14));
         assert_eq!(Padding::Symmetric(1).resolve(56, 3, 2), (1, 1, 28));
+    }
+
+    #[test]
+    fn split_phases_is_the_step_of_two() {
+        for w in [1usize, 2, 7, 8, 33] {
+            for pad in 0..3 {
+                for phase_len in [w.div_ceil(2), w.div_ceil(2) + 2, 3] {
+                    let src: Vec<f32> = (0..w).map(|c| c as f32 + 1.0).collect();
+                    let mut row = vec![0f32; 2 * phase_len];
+                    split_phases(&src, pad, &mut row, phase_len);
+                    // The definition: padded column c + pad is phase (c + pad) % 2's value
+                    // (c + pad) / 2, where the phase holds it.
+                    let mut want = vec![0f32; 2 * phase_len];
+                    for (c, &v) in src.iter().enumerate() {
+                        let (r, j) = ((c + pad) % 2, (c + pad) / 2);
+                        if j < phase_len {
+                            want[r * phase_len + j] = v;
+                        }
+                    }
+                    assert_eq!(row, want, "w {w} pad {pad} phase {phase_len}");
+                }
+            }
+        }
     }
 }

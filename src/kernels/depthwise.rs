@@ -9,7 +9,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape};
 
-use super::base::{Act, Padding};
+use super::base::{Act, Padding, split_phases};
 use super::dispatch;
 use super::simd::{self, Body, Simd};
 use super::units;
@@ -194,6 +194,10 @@ fn pad_plane(g: &DwGeometry, src: &[f32], scratch: &mut DwScratch) -> (usize, us
         let src_row = &src[iy * w..(iy + 1) * w];
         if s == 1 {
             row[pl..pl + w].copy_from_slice(src_row);
+            continue;
+        }
+        if s == 2 {
+            split_phases(src_row, pl, row, phase_len);
             continue;
         }
         for (r, phase) in row.chunks_exact_mut(phase_len).enumerate() {

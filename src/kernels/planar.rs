@@ -18,7 +18,7 @@ use std::mem::MaybeUninit;
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-use super::base::Act;
+use super::base::{Act, split_phases};
 use super::dispatch::{self, Isa};
 use super::units;
 
@@ -240,22 +240,7 @@ impl Band {
                     continue;
                 }
                 if s == 2 {
-                    // Input column c is padded column c + pad: even columns go to one phase
-                    // and odd ones to the other. Pairs, not a step of two, so the compiler
-                    // splits them with shuffles (the copy was a third of the 4 -> 8 layer).
-                    let (p0, p1) = row.split_at_mut(phase_len);
-                    let (even, odd) = if pad % 2 == 0 { (p0, p1) } else { (p1, p0) };
-                    let even = &mut even[pad / 2..];
-                    let odd = &mut odd[pad.div_ceil(2)..];
-                    let pairs = line.chunks_exact(2);
-                    if let (Some(&last), Some(d)) = (pairs.remainder().first(), even.get_mut(w / 2))
-                    {
-                        *d = last;
-                    }
-                    for ((pair, e), o) in pairs.zip(even.iter_mut()).zip(odd.iter_mut()) {
-                        *e = pair[0];
-                        *o = pair[1];
-                    }
+                    split_phases(line, pad, row, phase_len);
                     continue;
                 }
                 for (phase_index, phase) in row.chunks_exact_mut(phase_len).enumerate() {
