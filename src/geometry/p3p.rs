@@ -12,7 +12,7 @@
 //! them: up to four solutions. A few Gauss-Newton steps on the three quadratics polish the
 //! depths, then the pose aligns the three camera points with the world points.
 
-use nalgebra::{Matrix3, Rotation3, SymmetricEigen, Vector3};
+use nalgebra::{Matrix3, Rotation3, Vector3};
 
 use super::Rigid;
 
@@ -99,6 +99,48 @@ fn align(world: &[Vector3<f64>; 3], cam: &[Vector3<f64>; 3]) -> Option<Rigid> {
         .then_some(Rigid { r, t })
 }
 
+/// An eigenvalue and its unit eigenvector.
+type EigenPair = (f64, Vector3<f64>);
+
+/// The two eigenpairs of a symmetric 3x3 matrix with one eigenvalue zero (`D0` is singular:
+/// gamma is a root of its determinant), the larger in magnitude first. With det = 0 the
+/// characteristic polynomial is l (l^2 - tr l + m), m the sum of the principal 2x2 minors;
+/// each eigenvector is the cross product of two rows of `D0 - l I`, the pair whose product is
+/// longest. Closed form: nalgebra's iterative `SymmetricEigen`, called for every root of every
+/// hypothesis, took 1.3 % of a serving host's CPU at concurrency 4. `None` where the two
+/// roots are complex or a vector is not found.
+fn eig_known_zero(d: &Matrix3<f64>) -> Option<(EigenPair, EigenPair)> {
+    let tr = d.trace();
+    let m = d[(0, 0)] * d[(1, 1)] - d[(0, 1)] * d[(1, 0)] + d[(0, 0)] * d[(2, 2)]
+        - d[(0, 2)] * d[(2, 0)]
+        + d[(1, 1)] * d[(2, 2)]
+        - d[(1, 2)] * d[(2, 1)];
+    let disc = tr * tr - 4.0 * m;
+    if disc.is_nan() || disc < 0.0 {
+        return None;
+    }
+    // The numerically stable pair of roots of l^2 - tr l + m.
+    let q = 0.5 * (tr + tr.signum() * disc.sqrt());
+    let (mut l1, mut l2) = (q, if q != 0.0 { m / q } else { 0.0 });
+    if l2.abs() > l1.abs() {
+        std::mem::swap(&mut l1, &mut l2);
+    }
+    let vector = |l: f64| {
+        let a = d - Matrix3::identity() * l;
+        let (r0, r1, r2) = (
+            a.row(0).transpose(),
+            a.row(1).transpose(),
+            a.row(2).transpose(),
+        );
+        let v = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)]
+            .into_iter()
+            .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
+        let n = v.norm();
+        (n.is_finite() && n > 1e-300).then(|| v / n)
+    };
+    Some(((l1, vector(l1)?), (l2, vector(l2)?)))
+}
+
 /// Every pose (world-to-camera) under which `points[i]` lies along `bearings[i]` (unit
 /// vectors), in front of the camera: up to four. None for degenerate inputs (coincident or
 /// collinear points, parallel bearings).
@@ -146,22 +188,13 @@ pub fn lambda_twist(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
     let mut out: Vec<Rigid> = Vec::new();
     for gamma in gammas {
         let d0 = d1 + d2 * gamma;
-        let eig = SymmetricEigen::new(d0);
         // The eigenvalue nearest zero is the degenerate one; the other two must differ in sign.
-        let mut idx = [0usize, 1, 2];
-        idx.sort_by(|&i, &j| {
-            eig.eigenvalues[i]
-                .abs()
-                .total_cmp(&eig.eigenvalues[j].abs())
-        });
-        let (s1, s2) = (eig.eigenvalues[idx[2]], eig.eigenvalues[idx[1]]);
+        let Some(((s1, e1), (s2, e2))) = eig_known_zero(&d0) else {
+            continue;
+        };
         if s1 * s2 >= 0.0 {
             continue;
         }
-        let (e1, e2) = (
-            eig.eigenvectors.column(idx[2]).into_owned(),
-            eig.eigenvectors.column(idx[1]).into_owned(),
-        );
         let s = (-s2 / s1).sqrt();
         for sign in [1.0, -1.0] {
             // s1 (e1.l)^2 + s2 (e2.l)^2 = 0  =>  e1.l = +-s e2.l: the plane n.l = 0.
@@ -259,6 +292,40 @@ mod tests {
             std::array::from_fn(|_| testing::point_in_view(&mut rng, &pose, &cam));
         let bearings = points.map(|p| pose.apply(&p).normalize());
         (pose, bearings, points)
+    }
+
+    #[test]
+    fn eigenpairs_of_singular_symmetric_matrices_with_known_answers() {
+        let mut rng = testing::rng(7);
+        for case in 0..500 {
+            let r = *testing::rotation(&mut rng).matrix();
+            // Eigenvalues of either sign and very different sizes, one zero.
+            let (a, b) = match case % 3 {
+                0 => (3.0, -0.5),
+                1 => (-2.0, 1e-3),
+                _ => (0.7, 0.69),
+            };
+            let d = r * Matrix3::from_diagonal(&Vector3::new(a, b, 0.0)) * r.transpose();
+            let ((l1, v1), (l2, v2)) = eig_known_zero(&d).expect("well separated");
+            assert!(
+                (l1 - a).abs() < 1e-12 && (l2 - b).abs() < 1e-9,
+                "case {case}: {l1} {l2}"
+            );
+            // Each vector is the matching column of r, up to its sign.
+            assert!(
+                (v1.dot(&r.column(0)).abs() - 1.0).abs() < 1e-9,
+                "case {case}"
+            );
+            let tolerance = if case % 3 == 2 { 1e-6 } else { 1e-9 };
+            assert!(
+                (v2.dot(&r.column(1)).abs() - 1.0).abs() < tolerance,
+                "case {case}"
+            );
+        }
+        // A matrix whose two other eigenvalues are complex (not symmetric, never a D0): none.
+        assert!(
+            eig_known_zero(&Matrix3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0)).is_none()
+        );
     }
 
     #[test]
