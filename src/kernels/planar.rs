@@ -135,8 +135,9 @@ impl PlanarConv {
         let bands = oh.div_ceil(BAND);
         let len = n * g.c_out * oh * ow;
         // Not zeroed first (as `sgemm`'s outputs): every element is written by one unit below,
-        // and zeroing on this thread made it own every line the other core then writes (the
-        // 1 -> 4 layer's 4.9 MB at 640x480).
+        // and zeroing on this thread made it own every line the other core then writes
+        // (`planar::speed`, XFeat's block1 alternated 3 times: the 1 -> 4 layer at 640x480
+        // 465-470 us, zeroed first 557-581; the block 2.38-2.41 against 2.59-2.72 ms).
         let mut out: Vec<f32> = Vec::with_capacity(len);
         let spare = &mut out.spare_capacity_mut()[..len];
         // Under test an element no unit writes reads as NaN, which the tests against candle
