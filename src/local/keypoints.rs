@@ -105,7 +105,7 @@ pub fn keypoint_heatmap(logits: &[f32], h: usize, w: usize) -> Vec<f32> {
 /// bits and the compiler runs eight at once; `f32::exp` is a library call per value, and the
 /// heatmap's 312 thousand of them were a third of the detection's time.
 #[inline(always)]
-pub fn exp_nonpositive(x: f32) -> f32 {
+fn exp_nonpositive(x: f32) -> f32 {
     // e^x = 2^n e^r, n = round(x / ln 2), |r| <= ln 2 / 2; ln 2 in two parts so r is exact.
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;

@@ -6,7 +6,7 @@
 //! parameters + ReLU). The semi-dense matcher's MLP (`fine_matcher`) is not used for sparse
 //! matching and not loaded.
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::kernels::base::{Act, Padding};
@@ -108,24 +108,33 @@ impl Skip1 {
 
     /// `x1 + conv(avg_pool4(gray))` for `x1` (N, 24, H/4, W/4) and `gray` (N, 1, H, W).
     fn add_to(&self, x1: &Tensor, gray: &Tensor) -> Result<Tensor> {
-        let (n, c, h4, w4) = x1.dims4()?;
-        let (gn, gc, h, w) = gray.dims4()?;
+        x1.contiguous()?.apply_op2_no_bwd(&gray.contiguous()?, self)
+    }
+}
+
+impl CustomOp2 for Skip1 {
+    fn name(&self) -> &'static str {
+        "xfeat-skip1"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h4, w4) = xl.shape().dims4()?;
+        let (gn, gc, h, w) = gl.shape().dims4()?;
         if (gn, gc, c) != (n, 1, self.bias.len()) || (h / 4, w / 4) != (h4, w4) {
-            candle_core::bail!("xfeat: skip of {:?} onto {:?}", gray.shape(), x1.shape());
+            candle_core::bail!("xfeat: skip of {:?} onto {:?}", gl.shape(), xl.shape());
         }
-        let (g, x1v) = (gray.contiguous()?, x1.contiguous()?);
-        let (gs, gl) = g.storage_and_layout();
-        let (xs, xl) = x1v.storage_and_layout();
-        let (
-            candle_core::Storage::Cpu(CpuStorage::F32(g)),
-            Some((g0, g1)),
-            candle_core::Storage::Cpu(CpuStorage::F32(x)),
-            Some((x0, x1e)),
-        ) = (&*gs, gl.contiguous_offsets(), &*xs, xl.contiguous_offsets())
+        let (CpuStorage::F32(x), Some((x0, x1)), CpuStorage::F32(g), Some((g0, g1))) =
+            (xs, xl.contiguous_offsets(), gs, gl.contiguous_offsets())
         else {
-            candle_core::bail!("xfeat: the skip's inputs must be f32 on the CPU");
+            candle_core::bail!("xfeat: the skip's inputs must be contiguous f32");
         };
-        let (g, x) = (&g[g0..g1], &x[x0..x1e]);
+        let (g, x) = (&g[g0..g1], &x[x0..x1]);
         let plane = h4 * w4;
         let mut pooled = vec![0f32; n * plane];
         units::for_chunks_mut(
@@ -162,7 +171,7 @@ impl Skip1 {
                 }
             },
         );
-        Tensor::from_vec(out, (n, c, h4, w4), x1.device())
+        Ok((CpuStorage::F32(out), Shape::from((n, c, h4, w4))))
     }
 }
 
