@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng, rngs::StdRng};
 
 use super::refine::{self, RefineOptions};
 use super::{Correspondence, GeometryError, Rigid, p3p};
+use crate::kernels::units;
 
 /// How the estimate runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -324,9 +325,8 @@ fn needed(ratio: f64, confidence: f64) -> f64 {
     (1.0 - confidence).ln() / (1.0 - p).ln()
 }
 
-/// The P3P poses of one random minimal sample (three distinct correspondences).
-fn sample(rng: &mut StdRng, corr: &[Correspondence]) -> Vec<Rigid> {
-    let n = corr.len();
+/// One random minimal sample: three distinct correspondences.
+fn draw(rng: &mut StdRng, n: usize) -> [usize; 3] {
     let i = rng.random_range(0..n);
     let mut j = rng.random_range(0..n - 1);
     if j >= i {
@@ -338,10 +338,19 @@ fn sample(rng: &mut StdRng, corr: &[Correspondence]) -> Vec<Rigid> {
             k += 1;
         }
     }
+    [i, j, k]
+}
+
+/// The P3P poses of a minimal sample.
+fn solve(corr: &[Correspondence], [i, j, k]: [usize; 3]) -> Vec<Rigid> {
     let bearings = [corr[i].bearing, corr[j].bearing, corr[k].bearing];
     let points = [corr[i].point, corr[j].point, corr[k].point];
     p3p::lambda_twist(&bearings, &points)
 }
+
+/// Samples drawn, solved and scored side by side before their results are taken in order:
+/// enough to share between two threads, few enough that an early stop wastes little.
+const STEP: usize = 8;
 
 /// The pose of a camera (of focal lengths `focal`, pixels) that sees each correspondence's
 /// point along its bearing, robust to outliers.
@@ -349,6 +358,17 @@ pub fn estimate_pose(
     corr: &[Correspondence],
     focal: [f64; 2],
     opts: &RansacOptions,
+) -> Result<Estimate, GeometryError> {
+    estimate_in_steps(corr, focal, opts, STEP)
+}
+
+/// [`estimate_pose`] drawing `step` samples at a time (1: one after the other, the loop as
+/// written in the papers, against which the tests hold the steps).
+fn estimate_in_steps(
+    corr: &[Correspondence],
+    focal: [f64; 2],
+    opts: &RansacOptions,
+    step: usize,
 ) -> Result<Estimate, GeometryError> {
     if corr.len() < 4 {
         return Err(GeometryError::TooFew {
@@ -379,41 +399,97 @@ pub fn estimate_pose(
     let mut best: Option<(Rigid, f64, usize)> = None;
     let mut iterations = 0;
     let mut limit = opts.max_iterations as f64;
-    let mut prior = opts.prior;
-    while (iterations as f64) < limit.max(opts.min_iterations as f64)
-        && iterations < opts.max_iterations
-    {
-        iterations += 1;
-        let hypotheses = match prior.take() {
-            Some(p) => vec![p],
-            None => sample(&mut rng, corr),
+    // Whether one more hypothesis is drawn: the loop's condition, read again after every
+    // iteration, since a new best lowers `limit`.
+    let more = |iterations: usize, limit: f64| {
+        (iterations as f64) < limit.max(opts.min_iterations as f64)
+            && iterations < opts.max_iterations
+    };
+    // A new best, polished: the local optimisation refines it on its inliers and keeps the
+    // better of the two.
+    let take = |pose: Rigid, s: f64, count: usize, best: &mut Option<(Rigid, f64, usize)>| {
+        let (mask, _, _) = table.inliers(&pose);
+        let polished = refine::refine_pose(
+            &pose,
+            &select(corr, &mask),
+            focal,
+            RefineOptions {
+                max_iterations: opts.refine.max_iterations.min(10),
+                ..opts.refine
+            },
+        )
+        .pose;
+        let (ps, pcount) = table.score(&polished, f64::INFINITY);
+        let (pose, s, count) = if ps < s {
+            (polished, ps, pcount)
+        } else {
+            (pose, s, count)
         };
-        for pose in hypotheses {
-            let bound = best.as_ref().map_or(f64::INFINITY, |b| b.1);
-            let (s, count) = table.score(&pose, bound);
-            if s >= bound || count < 4 {
-                continue;
-            }
-            // Local optimisation: the new best, refined on its inliers, scored again.
-            let (mask, _, _) = table.inliers(&pose);
-            let polished = refine::refine_pose(
-                &pose,
-                &select(corr, &mask),
-                focal,
-                RefineOptions {
-                    max_iterations: opts.refine.max_iterations.min(10),
-                    ..opts.refine
-                },
-            )
-            .pose;
-            let (ps, pcount) = table.score(&polished, f64::INFINITY);
-            let (pose, s, count) = if ps < s {
-                (polished, ps, pcount)
-            } else {
-                (pose, s, count)
-            };
-            best = Some((pose, s, count));
+        *best = Some((pose, s, count));
+        count
+    };
+    let bound = |best: &Option<(Rigid, f64, usize)>| best.as_ref().map_or(f64::INFINITY, |b| b.1);
+    if let Some(pose) = opts.prior.filter(|_| more(0, limit)) {
+        iterations += 1;
+        let (s, count) = table.score(&pose, f64::INFINITY);
+        if count >= 4 {
+            let count = take(pose, s, count, &mut best);
             limit = needed(count as f64 / n as f64, opts.confidence);
+        }
+    }
+    // Inside the pool the samples of a step are solved and scored on its threads; elsewhere
+    // (a caller off the pool would wake it at every step) on this one. Either way they are
+    // drawn in the same order and taken in that order, so the pose is the same bit for bit:
+    // a hypothesis scored against the bound at the step's start (never below the bound it
+    // would have met in turn) is abandoned only where it would have lost, and otherwise
+    // scored in full, as in turn.
+    let parallel = rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1;
+    let mut scored: Vec<Vec<(Rigid, f64, usize)>> = Vec::with_capacity(step);
+    while more(iterations, limit) {
+        let room = limit
+            .max(opts.min_iterations as f64)
+            .min(opts.max_iterations as f64)
+            .ceil() as usize
+            - iterations;
+        let samples: Vec<[usize; 3]> = (0..room.clamp(1, step))
+            .map(|_| draw(&mut rng, n))
+            .collect();
+        let at_start = bound(&best);
+        let hypotheses = |sample: [usize; 3]| -> Vec<(Rigid, f64, usize)> {
+            solve(corr, sample)
+                .into_iter()
+                .map(|pose| {
+                    let (s, count) = table.score(&pose, at_start);
+                    (pose, s, count)
+                })
+                .collect()
+        };
+        scored.clear();
+        if parallel {
+            scored.resize(samples.len(), Vec::new());
+            units::for_chunks_mut(
+                &mut scored,
+                1,
+                || (),
+                |_, i, out| {
+                    out[0] = hypotheses(samples[i]);
+                },
+            );
+        } else {
+            scored.extend(samples.iter().map(|&sample| hypotheses(sample)));
+        }
+        for solutions in scored.drain(..) {
+            if !more(iterations, limit) {
+                break;
+            }
+            iterations += 1;
+            for (pose, s, count) in solutions {
+                if s >= bound(&best) || count < 4 {
+                    continue;
+                }
+                let count = take(pose, s, count, &mut best);
+                limit = needed(count as f64 / n as f64, opts.confidence);
+            }
         }
     }
     let Some((pose, _, _)) = best else {
@@ -514,6 +590,37 @@ mod tests {
                 unsafe { table.terms_avx2(&pose, 0..corr.len(), &mut b, &mut nb, Some(&mut mb)) };
                 assert_eq!((a.to_bits(), na, ma), (b.to_bits(), nb, mb));
             }
+        }
+    }
+
+    #[test]
+    fn steps_on_the_pool_give_the_pose_of_samples_one_after_the_other() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for seed in 0..12 {
+            // Outlier shares from none to most, so the loop stops within its first step in
+            // some (the limit falling below the samples already drawn) and runs long (new
+            // bests late) in others; every fourth with a prior.
+            let outliers = [0.0, 0.2, 0.5, 0.7, 0.85, 0.3][seed as usize % 6];
+            let (truth, corr, cam) = scene(seed, 300, outliers, 1.0);
+            let opts = RansacOptions {
+                threshold_px: 4.0,
+                min_iterations: [1, 3, 50][seed as usize % 3],
+                seed,
+                prior: (seed % 4 == 3).then(|| Rigid {
+                    r: truth.r,
+                    t: truth.t + Vector3::new(0.02, 0.0, -0.01),
+                }),
+                ..Default::default()
+            };
+            let focal = [cam.fx, cam.fy];
+            let one_by_one = estimate_in_steps(&corr, focal, &opts, 1).unwrap();
+            let here = estimate_pose(&corr, focal, &opts).unwrap();
+            let pooled = pool.install(|| estimate_pose(&corr, focal, &opts)).unwrap();
+            assert_eq!(here, one_by_one, "seed {seed}: off the pool");
+            assert_eq!(pooled, one_by_one, "seed {seed}: on the pool");
         }
     }
 

@@ -21,6 +21,7 @@ use super::{Localization, Map, MapError};
 use crate::geometry::ransac::{self, Estimate, RansacOptions};
 use crate::geometry::refine::RefineOptions;
 use crate::geometry::{Camera, Correspondence, covariance};
+use crate::kernels::units;
 use crate::local::{Int8Rows, LocalFeatures, XFeat, mutual_nearest, mutual_nearest_i8};
 use crate::pose::Pose;
 
@@ -309,6 +310,17 @@ impl Map {
     /// [`Map::localize`] with the first pass's training images given instead of found by
     /// global features (a study's hard cases; `None`: as `localize`).
     pub fn localize_seeded(
+        &self,
+        query: &Query<'_>,
+        first_images: Option<&[usize]>,
+    ) -> Result<Answer, MapError> {
+        // On a thread of the pool, so that matching's and RANSAC's parallel loops start inside
+        // it instead of waking it from outside each time (eval's test split: matching
+        // 6.0-6.7 -> 4.1-5.1 ms per query, alternated 3 times).
+        units::on_pool(|| self.localize_here(query, first_images))
+    }
+
+    fn localize_here(
         &self,
         query: &Query<'_>,
         first_images: Option<&[usize]>,
