@@ -77,6 +77,28 @@ impl OutPtr {
     }
 }
 
+/// Room for `len` values in `out` (empty), left unwritten: a kernel whose units write every
+/// element once skips the zeroing, which would make this thread own every line the other core
+/// then writes (see `sgemm::conv_product`). Under test the room is NaN, so an element no unit
+/// writes fails the kernels' tests. The caller sets the length once every element is written.
+pub(crate) fn unwritten(out: &mut Vec<f32>, len: usize) -> &mut [std::mem::MaybeUninit<f32>] {
+    out.reserve(len);
+    let spare = &mut out.spare_capacity_mut()[..len];
+    #[cfg(test)]
+    spare.fill(std::mem::MaybeUninit::new(f32::NAN));
+    spare
+}
+
+impl OutPtr {
+    /// The room `unwritten` made, for several threads to write.
+    pub(crate) fn over(spare: &mut [std::mem::MaybeUninit<f32>]) -> OutPtr {
+        OutPtr {
+            ptr: spare.as_mut_ptr().cast::<f32>(),
+            len: spare.len(),
+        }
+    }
+}
+
 /// The first `len` values of a reused buffer, growing it when it is shorter (the contents are
 /// whatever the last use left: callers overwrite what they read).
 pub(crate) fn grown<T: Copy + Default>(buf: &mut Vec<T>, len: usize) -> &mut [T] {

@@ -119,6 +119,9 @@ pub struct ConvBn {
     depthwise: bool,
 }
 
+/// A layer's weights packed for [`sgemm`] and its bias.
+type Packed = (sgemm::PackedWeights, Vec<f32>);
+
 /// A [`ConvBn`]'s folded weight in one form only (ResNet50's are 100 MB; both would double it).
 #[derive(Debug, Clone)]
 enum Weight {
@@ -130,7 +133,7 @@ enum Weight {
     Planar(Tensor, Arc<planar::PlanarConv>),
     /// Packed for [`sgemm`] (dense convolutions on CPUs with AVX2 or AVX-512), with the bias
     /// as a plain vector.
-    Packed(Arc<(sgemm::PackedWeights, Vec<f32>)>),
+    Packed(Arc<Packed>),
     /// Packed for the blocked-layout kernels: this layer reads and writes NCHWc tensors.
     Blocked(Arc<blocked::Conv>),
 }
@@ -424,7 +427,7 @@ impl ConvBn {
     /// product per image with bias, residual and activation applied on store.
     fn packed_forward(
         &self,
-        packed: &Arc<(sgemm::PackedWeights, Vec<f32>)>,
+        packed: &Arc<Packed>,
         x: &Tensor,
         act: Act,
         residual: Option<&Tensor>,
@@ -500,10 +503,71 @@ impl ConvBn {
     }
 }
 
+/// 1x1 stride-1 layers applied one after another in one pass ([`sgemm::pointwise_chain`]): a
+/// head of per-pixel layers (XFeat's keypoint and heatmap heads) without a whole map written
+/// between two of them. The same bits as running the layers one by one.
+#[derive(Debug, Clone)]
+pub struct PointwiseChain {
+    layers: Vec<(Arc<Packed>, Act)>,
+}
+
+impl PointwiseChain {
+    /// The chain of `layers`, each with its activation; `None` unless every one is a 1x1
+    /// stride-1 layer on the f32 [`sgemm`] path (elsewhere they run one by one).
+    pub fn new(layers: &[(&ConvBn, Act)]) -> Option<Self> {
+        let layers = layers
+            .iter()
+            .map(|(conv, act)| match &conv.weight {
+                Weight::Packed(p)
+                    if conv.kernel == 1
+                        && conv.stride == 1
+                        && matches!(conv.padding, Padding::Symmetric(0))
+                        && !p.0.is_bf16() =>
+                {
+                    Some((p.clone(), *act))
+                }
+                _ => None,
+            })
+            .collect::<Option<Vec<_>>>()?;
+        (!layers.is_empty()).then_some(Self { layers })
+    }
+
+    /// The chain over an (N, C, H, W) map.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.contiguous()?.apply_op1_no_bwd(self)
+    }
+}
+
+impl candle_core::CustomOp1 for PointwiseChain {
+    fn name(&self) -> &'static str {
+        "pointwise-chain"
+    }
+
+    fn cpu_fwd(&self, x: &CpuStorage, lx: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), Some((x0, x1))) = (x, lx.contiguous_offsets()) else {
+            candle_core::bail!("pointwise chain: the input must be contiguous f32");
+        };
+        let (n, _, h, w) = lx.shape().dims4()?;
+        let layers: Vec<sgemm::Pointwise> = self
+            .layers
+            .iter()
+            .map(|(p, act)| sgemm::Pointwise {
+                weights: &p.0,
+                bias: &p.1,
+                act: *act,
+            })
+            .collect();
+        let y = sgemm::pointwise_chain(&layers, &x[x0..x1], n, h * w)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let m = layers.last().map_or(0, |l| l.weights.rows());
+        Ok((CpuStorage::F32(y), Shape::from((n, m, h, w))))
+    }
+}
+
 /// A dense convolution's product through [`sgemm`] on its (N, K, OH*OW) columns, optionally
 /// with a residual (N, C_out, OH, OW) added before the activation.
 struct PackedConv {
-    packed: Arc<(sgemm::PackedWeights, Vec<f32>)>,
+    packed: Arc<Packed>,
     act: Act,
     input: sgemm::Input,
     /// (N, OH, OW) of the output.
@@ -819,6 +883,57 @@ mod tests {
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a - b).unwrap().abs().unwrap();
         d.max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// The chain of 1x1 layers in one pass against the same layers one by one: the same bits,
+    /// on ragged shapes (depths not a multiple of a tile, pixels not a multiple of a band,
+    /// one output channel).
+    #[test]
+    fn a_chain_of_1x1_layers_gives_the_bits_of_the_layers_one_by_one() {
+        let dev = Device::Cpu;
+        let layer = |c_in: usize, c_out: usize| {
+            let spec = ConvSpec::dense(c_in, c_out, 1, 1, Padding::Symmetric(0));
+            let w = Tensor::randn(0f32, 0.3, (c_out, c_in, 1, 1), &dev).unwrap();
+            let b = Tensor::randn(0f32, 0.1, (1, c_out, 1, 1), &dev).unwrap();
+            ConvBn::from_folded(spec, w, b).unwrap()
+        };
+        for (dims, (n, h, w)) in [
+            (vec![64, 64, 64, 65], (1, 60, 80)),
+            (vec![37, 64, 1], (2, 7, 45)),
+            (vec![16, 23], (3, 1, 1)),
+        ] {
+            let layers: Vec<ConvBn> = dims.windows(2).map(|d| layer(d[0], d[1])).collect();
+            let with_acts: Vec<(&ConvBn, Act)> = layers
+                .iter()
+                .enumerate()
+                .map(|(i, l)| {
+                    (
+                        l,
+                        if i + 1 < layers.len() {
+                            Act::Relu
+                        } else {
+                            Act::Identity
+                        },
+                    )
+                })
+                .collect();
+            let chain = PointwiseChain::new(&with_acts);
+            let packed = layers.iter().all(|l| matches!(l.weight, Weight::Packed(_)));
+            assert_eq!(chain.is_some(), packed, "{dims:?}");
+            let Some(chain) = chain else { continue };
+            let x = Tensor::randn(0f32, 1., (n, dims[0], h, w), &dev).unwrap();
+            let mut want = x.clone();
+            for (l, act) in &with_acts {
+                want = l.forward_act(&want, *act).unwrap();
+            }
+            let got = chain.forward(&x).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|x| x.to_bits()).collect()
+            };
+            assert_eq!(bits(&got), bits(&want), "{dims:?}");
+        }
     }
 
     /// The folded unit against candle's stock convolution + `BatchNorm` on random weights.

@@ -26,7 +26,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::base::Act;
-use super::base::OutPtr;
+use super::base::{OutPtr, unwritten};
 use super::dispatch;
 use super::simd::{self, Body, Simd, Vector};
 use super::units;
@@ -383,14 +383,7 @@ impl DirectConv {
             // Not zeroed first (the zeroing thread would own every line the other core then
             // writes, see `sgemm::conv_product`): every element is written by exactly one row
             // below.
-            out.reserve(len);
-            let spare = &mut out.spare_capacity_mut()[..len];
-            #[cfg(test)]
-            spare.fill(std::mem::MaybeUninit::new(f32::NAN));
-            let dst = OutPtr {
-                ptr: spare.as_mut_ptr().cast::<f32>(),
-                len,
-            };
+            let dst = OutPtr::over(unwritten(&mut out, len));
             // Only ever read through (the `OutPtr` is the rows' shared pointer type).
             let from = match residual {
                 Residual::From(r) => Some(OutPtr {

@@ -18,7 +18,7 @@ use std::mem::MaybeUninit;
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-use super::base::{Act, split_phases};
+use super::base::{Act, split_phases, unwritten};
 use super::dispatch::{self, Isa};
 use super::units;
 
@@ -138,12 +138,8 @@ impl PlanarConv {
         // and zeroing on this thread made it own every line the other core then writes
         // (`planar::speed`, XFeat's block1 alternated 3 times: the 1 -> 4 layer at 640x480
         // 465-470 us, zeroed first 557-581; the block 2.38-2.41 against 2.59-2.72 ms).
-        let mut out: Vec<f32> = Vec::with_capacity(len);
-        let spare = &mut out.spare_capacity_mut()[..len];
-        // Under test an element no unit writes reads as NaN, which the tests against candle
-        // catch.
-        #[cfg(test)]
-        spare.fill(MaybeUninit::new(f32::NAN));
+        let mut out: Vec<f32> = Vec::new();
+        let spare = unwritten(&mut out, len);
         // One unit per (image, band): every output channel's rows of that band.
         let mut units: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..n * bands)
             .map(|_| Vec::with_capacity(g.c_out))

@@ -14,7 +14,7 @@
 //! CPUs without a vector backend (and non-x86 builds) never reach the kernel:
 //! [`PackedWeights::new`] returns `None` there and the caller keeps candle's matmul.
 
-use super::base::{Act, OutPtr, grown};
+use super::base::{Act, OutPtr, grown, unwritten};
 use super::dispatch;
 use super::simd::{self, Body, Simd, Vector};
 use super::units;
@@ -254,17 +254,10 @@ pub fn conv_product(
     // Not zeroed first: this thread would then own every line of the buffer, and the other
     // core would fetch each of its lines across before overwriting it (measured on ResNet50's
     // K = 64 layers alone: 655 -> 217-254 us with two threads; one thread took 250).
-    let mut out: Vec<f32> = Vec::with_capacity(len);
-    let spare = &mut out.spare_capacity_mut()[..len];
-    // Under test an element no piece writes reads as NaN, which every product test catches.
-    #[cfg(test)]
-    spare.fill(std::mem::MaybeUninit::new(f32::NAN));
+    let mut out: Vec<f32> = Vec::new();
+    let all = OutPtr::over(unwritten(&mut out, len));
     let (mr, nr) = w.tile();
     let pieces = split(images, m, cols, rayon::current_num_threads(), mr, nr);
-    let all = OutPtr {
-        ptr: spare.as_mut_ptr().cast::<f32>(),
-        len,
-    };
     // Pieces cover disjoint rectangles of their image's output (see `split`), and each writes
     // only inside its own, so they may run side by side on one buffer.
     units::for_each(pieces.len(), |i| {
@@ -284,6 +277,146 @@ pub fn conv_product(
     // pieces; `run_piece` stores every element of its piece in the first K block (its tiles
     // of `rows` x `cols` tile the piece, stored whole when `first`), and `amx::run_piece`
     // stores each 32 x 32 tile of its piece once. A panic in a piece never gets here.
+    unsafe { out.set_len(len) };
+    Ok(out)
+}
+
+/// One layer of [`pointwise_chain`]: a 1x1 stride-1 convolution's packed weights, its bias and
+/// its activation.
+#[derive(Debug, Clone, Copy)]
+pub struct Pointwise<'a> {
+    /// (M, K): K input channels to M output channels.
+    pub weights: &'a PackedWeights,
+    /// One per output channel.
+    pub bias: &'a [f32],
+    /// Applied as each value is stored.
+    pub act: Act,
+}
+
+/// Pixels a unit of [`pointwise_chain`] carries through every layer: two scratch maps of 64
+/// channels by this many stay in the core's L2.
+const CHAIN_COLS: usize = 128;
+
+thread_local! {
+    /// The two maps a unit of [`pointwise_chain`] passes between its layers.
+    static CHAIN: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// 1x1 convolutions one after another over `images` (K, `pixels`) maps stored one after another
+/// in `x`, a band of [`CHAIN_COLS`] pixels at a time through all of them: each layer's output
+/// stays in the thread's cache for the next instead of a whole map written to memory and read
+/// back. Each output value is the same product, in the same order, as [`conv_product`]'s layer
+/// by layer (the same micro-kernel over the same K block), so the result is the same bits.
+/// Returns the (images, M of the last layer, pixels) result. Not for AMX weights.
+pub fn pointwise_chain(
+    layers: &[Pointwise],
+    x: &[f32],
+    images: usize,
+    pixels: usize,
+) -> Result<Vec<f32>, ShapeError> {
+    let (Some(first), Some(last)) = (layers.first(), layers.last()) else {
+        return Err(ShapeError("a chain of no layers".into()));
+    };
+    if x.len() != images * first.weights.k * pixels {
+        return Err(ShapeError(format!(
+            "input of {} values is not {images} x {} x {pixels}",
+            x.len(),
+            first.weights.k
+        )));
+    }
+    for (i, l) in layers.iter().enumerate() {
+        if l.weights.amx.is_some() {
+            return Err(ShapeError("the chain runs f32 weights only".into()));
+        }
+        if l.bias.len() != l.weights.m {
+            return Err(ShapeError(format!(
+                "layer {i}: {} biases for {} rows",
+                l.bias.len(),
+                l.weights.m
+            )));
+        }
+        if let Some(next) = layers.get(i + 1)
+            && next.weights.k != l.weights.m
+        {
+            return Err(ShapeError(format!(
+                "layer {i} gives {} channels, layer {} takes {}",
+                l.weights.m,
+                i + 1,
+                next.weights.k
+            )));
+        }
+    }
+    let m = last.weights.m;
+    let len = images * m * pixels;
+    if len == 0 {
+        return Ok(Vec::new());
+    }
+    let widest = layers
+        .iter()
+        .map(|l| l.weights.m)
+        .chain([first.weights.k])
+        .max()
+        .unwrap_or(0);
+    let mut out: Vec<f32> = Vec::new();
+    let all = OutPtr::over(unwritten(&mut out, len));
+    let bands = pixels.div_ceil(CHAIN_COLS);
+    let k0 = first.weights.k;
+    units::for_each(images * bands, |u| {
+        let (image, c0) = (u / bands, (u % bands) * CHAIN_COLS);
+        let cols = CHAIN_COLS.min(pixels - c0);
+        CHAIN.with_borrow_mut(|(a, b)| {
+            let (mut src, mut dst) = (grown(a, widest * cols), grown(b, widest * cols));
+            for c in 0..k0 {
+                let from = (image * k0 + c) * pixels + c0;
+                src[c * cols..(c + 1) * cols].copy_from_slice(&x[from..from + cols]);
+            }
+            for l in layers {
+                let rows = l.weights.m;
+                let piece = Piece {
+                    image: 0,
+                    r0: 0,
+                    r1: rows,
+                    c0: 0,
+                    c1: cols,
+                };
+                let epi = Epilogue {
+                    bias: l.bias,
+                    residual: None,
+                    act: l.act,
+                };
+                let to = OutPtr {
+                    ptr: dst.as_mut_ptr(),
+                    len: rows * cols,
+                };
+                run_piece(
+                    l.weights,
+                    &src[..l.weights.k * cols],
+                    Input::Matrix { cols },
+                    epi,
+                    None,
+                    piece,
+                    to,
+                );
+                std::mem::swap(&mut src, &mut dst);
+            }
+            let dst = all.image(image, m * pixels);
+            for r in 0..m {
+                let at = r * pixels + c0;
+                assert!(
+                    at + cols <= dst.len,
+                    "pointwise chain: row outside the output"
+                );
+                // SAFETY: inside the image's output (asserted); unit u alone writes columns
+                // c0..c0 + cols of its image's rows, and `out` stays borrowed for the loop.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(src.as_ptr().add(r * cols), dst.ptr.add(at), cols)
+                };
+            }
+        });
+    });
+    // SAFETY: the units cover every image's band of columns once, and each stores all `m`
+    // rows of its band (the last layer's piece covers its rows x cols, stored whole).
     unsafe { out.set_len(len) };
     Ok(out)
 }

@@ -10,7 +10,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape
 use candle_nn::VarBuilder;
 
 use crate::kernels::base::{Act, Padding};
-use crate::kernels::conv::{ConvBn, ConvSpec};
+use crate::kernels::conv::{ConvBn, ConvSpec, PointwiseChain};
 use crate::kernels::{dispatch, nchwc, resize, units};
 
 /// Batch-norm epsilon of the original layers (PyTorch's default).
@@ -87,6 +87,19 @@ fn layers_blocked(
 
 fn forward_all(layers: &[BasicLayer], x: &Tensor) -> Result<Tensor> {
     layers.iter().try_fold(x.clone(), |x, l| l.forward(&x))
+}
+
+/// A head: its layers (ReLU each), then its output layer; in one pass where it has its chain.
+fn forward_head(
+    chain: &Option<PointwiseChain>,
+    layers: &[BasicLayer],
+    out: &ConvBn,
+    x: &Tensor,
+) -> Result<Tensor> {
+    match chain {
+        Some(c) => c.forward(x),
+        None => out.forward(&forward_all(layers, x)?),
+    }
 }
 
 /// `skip1`: a 4x4 average pool of the normalised gray image, a 1 -> 24 1x1 convolution with
@@ -213,6 +226,11 @@ pub struct XFeat {
     keypoint_head: Vec<BasicLayer>,
     /// `keypoint_head.3`: 64 -> 65 logits.
     keypoint_out: ConvBn,
+    /// Each head's 1x1 layers in one pass, where they run on the f32 product kernel (a band
+    /// of pixels through every layer: the same bits as layer by layer, tested in
+    /// `kernels::conv`).
+    heatmap_chain: Option<PointwiseChain>,
+    keypoint_chain: Option<PointwiseChain>,
     /// `block3` to `block5` and `block_fusion` run on the blocked layout ([`nchwc`]; where
     /// the CPU has its kernels): their 64 and 128 channels suit its 16-channel blocks and
     /// Winograd, 2.5-5x the planar kernel's speed on those layers (`xfeat_layers_blocked`).
@@ -276,8 +294,24 @@ impl XFeat {
             heatmap_out: head(&heat, 2, 64, 1)?,
             keypoint_head: layers(&kp, &[(64, 64, 1, 1), (64, 64, 1, 1), (64, 64, 1, 1)])?,
             keypoint_out: head(&kp, 3, 64, 65)?,
+            heatmap_chain: None,
+            keypoint_chain: None,
             blocked,
-        })
+        }
+        .with_chains())
+    }
+
+    /// The heads' one-pass forms, where their layers allow it.
+    fn with_chains(mut self) -> Self {
+        let chain = |layers: &[BasicLayer], out: &ConvBn| {
+            let mut all: Vec<(&ConvBn, Act)> =
+                layers.iter().map(|l| (&l.conv, Act::Relu)).collect();
+            all.push((out, Act::Identity));
+            PointwiseChain::new(&all)
+        };
+        self.heatmap_chain = chain(&self.heatmap_head, &self.heatmap_out);
+        self.keypoint_chain = chain(&self.keypoint_head, &self.keypoint_out);
+        self
     }
 
     /// The network on an (N, C, H, W) f32 batch (C = 3 for RGB in [0, 1], or 1 for grayscale;
@@ -312,15 +346,19 @@ impl XFeat {
             forward_all(&self.block_fusion, &fused)?
         };
         let feats = self.fusion_out.forward(&fused)?;
-        let heatmap = candle_nn::ops::sigmoid(
-            &self
-                .heatmap_out
-                .forward(&forward_all(&self.heatmap_head, &feats)?)?,
-        )?;
+        let heatmap = candle_nn::ops::sigmoid(&forward_head(
+            &self.heatmap_chain,
+            &self.heatmap_head,
+            &self.heatmap_out,
+            &feats,
+        )?)?;
         let cells = x.apply_op1_no_bwd(&Unfold8)?;
-        let keypoint_logits = self
-            .keypoint_out
-            .forward(&forward_all(&self.keypoint_head, &cells)?)?;
+        let keypoint_logits = forward_head(
+            &self.keypoint_chain,
+            &self.keypoint_head,
+            &self.keypoint_out,
+            &cells,
+        )?;
         Ok(XFeatOutput {
             feats,
             keypoint_logits,
@@ -515,13 +553,16 @@ mod speed {
             "fusion_out",
             "heatmap",
             "keypoint",
+            // The heads layer by layer, as they run where the chain does not: not in the sum.
+            "heatmap 1x1",
+            "keypoint 1x1",
         ];
-        let mut best = [f64::MAX; 12];
+        let mut best = [f64::MAX; 14];
         units::on_pool(|| {
             for _ in 0..40 {
                 let mut at = 0;
                 let mut t = std::time::Instant::now();
-                let mut mark = |best: &mut [f64; 12]| {
+                let mut mark = |best: &mut [f64; 14]| {
                     best[at] = best[at].min(t.elapsed().as_secs_f64());
                     (at, t) = (at + 1, std::time::Instant::now());
                 };
@@ -549,18 +590,25 @@ mod speed {
                 mark(&mut best);
                 let feats = net.fusion_out.forward(&f).unwrap();
                 mark(&mut best);
-                let heat = forward_all(&net.heatmap_head, &feats).unwrap();
-                candle_nn::ops::sigmoid(&net.heatmap_out.forward(&heat).unwrap()).unwrap();
+                let (hh, ho) = (&net.heatmap_head, &net.heatmap_out);
+                let heat = forward_head(&net.heatmap_chain, hh, ho, &feats).unwrap();
+                candle_nn::ops::sigmoid(&heat).unwrap();
                 mark(&mut best);
                 let cells = g.apply_op1_no_bwd(&Unfold8).unwrap();
-                let k = forward_all(&net.keypoint_head, &cells).unwrap();
-                net.keypoint_out.forward(&k).unwrap();
+                let (kh, ko) = (&net.keypoint_head, &net.keypoint_out);
+                forward_head(&net.keypoint_chain, kh, ko, &cells).unwrap();
+                mark(&mut best);
+                let heat = forward_head(&None, hh, ho, &feats).unwrap();
+                candle_nn::ops::sigmoid(&heat).unwrap();
+                mark(&mut best);
+                let cells = g.apply_op1_no_bwd(&Unfold8).unwrap();
+                forward_head(&None, kh, ko, &cells).unwrap();
                 mark(&mut best);
             }
         });
         for (name, b) in names.iter().zip(best) {
             println!("{name:>10} {:6.0} us", b * 1e6);
         }
-        println!("sum {:.0} us", best.iter().sum::<f64>() * 1e6);
+        println!("sum {:.0} us", best[..12].iter().sum::<f64>() * 1e6);
     }
 }
