@@ -1554,9 +1554,70 @@ fn geo_fixture() -> Option<&'static GeoFixture> {
 
 impl GeoFixture {
     fn start(&self) -> Server {
-        let xfeat = self.xfeat.to_str().unwrap().to_string();
-        Server::start(&self.base.with_maps(&self.maps), &["--weights", &xfeat])
+        self.start_with(&[])
     }
+
+    fn start_with(&self, extra: &[&str]) -> Server {
+        let xfeat = self.xfeat.to_str().unwrap().to_string();
+        let mut args = vec!["--weights", xfeat.as_str()];
+        args.extend_from_slice(extra);
+        Server::start(&self.base.with_maps(&self.maps), &args)
+    }
+}
+
+/// A refined query waits in two queues at once (its XFeat pass runs beside its backbone
+/// pass): a flood that fills either one is refused as RESOURCE_EXHAUSTED, every admitted query
+/// is answered through the geometric stage, and queries after the flood are answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_refined_queries_is_answered_or_refused_and_the_server_recovers() {
+    let Some(g) = geo_fixture() else { return };
+    let server = g.start_with(&["--queue-capacity", "1", "--max-batch", "1"]);
+    let client = server.client().await;
+    let frames = test_frames(g.base);
+    let tasks: Vec<_> = (0..24)
+        .map(|i| {
+            let mut c = client.clone();
+            let mut req = encoded(&frames[i % frames.len()].image, &format!("flood-{i}"));
+            req.map_id = "kitchen".into();
+            tokio::spawn(async move {
+                tokio::time::timeout(Duration::from_secs(120), c.localize(req))
+                    .await
+                    .map(|r| r.map(|r| r.into_inner()))
+            })
+        })
+        .collect();
+    let (mut ok, mut exhausted) = (0, 0);
+    for t in tasks {
+        match t
+            .await
+            .unwrap()
+            .expect("every query is answered or refused")
+        {
+            Ok(r) => {
+                assert!(went_through_the_geometric_stage(&r), "{r:?}");
+                ok += 1
+            }
+            Err(s) if s.code() == Code::ResourceExhausted => exhausted += 1,
+            Err(s) => panic!("unexpected {s}"),
+        }
+    }
+    assert!(ok >= 1 && exhausted >= 1, "{ok} ok, {exhausted} refused");
+    for frame in frames.iter().take(3) {
+        let mut req = encoded(&frame.image, "after");
+        req.map_id = "kitchen".into();
+        let mut c = client.clone();
+        let r = tokio::time::timeout(Duration::from_secs(60), c.localize(req))
+            .await
+            .expect("answered after the flood")
+            .unwrap()
+            .into_inner();
+        assert!(went_through_the_geometric_stage(&r), "{r:?}");
+    }
+}
+
+/// XFeat ran on the query and its keypoints were matched to the map's.
+fn went_through_the_geometric_stage(r: &proto::LocalizeResponse) -> bool {
+    r.timing.as_ref().is_some_and(|t| t.keypoints_us > 0) && refinement_of(r).matches > 0
 }
 
 fn refinement_of(r: &proto::LocalizeResponse) -> &proto::Refinement {
@@ -1659,7 +1720,12 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
         }
         let t = r.timing.unwrap();
         assert!(t.keypoints_us > 0 && t.matching_us > 0, "{t:?}");
-        assert!(t.total_us >= t.keypoints_us + t.extract_us, "{t:?}");
+        // The two passes run side by side; each stage after XFeat runs after both.
+        assert!(
+            t.total_us >= t.keypoints_us + t.refine_wait_us + t.matching_us + t.pose_us,
+            "{t:?}"
+        );
+        assert!(t.total_us >= t.queue_us + t.extract_us, "{t:?}");
     }
     // The fixture's test frames sit between its training frames: most verify.
     assert!(
@@ -1711,7 +1777,13 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
 
     // The new stages are in the stage histogram.
     let text = http_get(&server.metrics, "/metrics");
-    for stage in ["keypoints", "matching", "pose", "refine_queue"] {
+    for stage in [
+        "keypoints",
+        "matching",
+        "pose",
+        "refine_queue",
+        "refine_wait",
+    ] {
         assert!(
             text.contains(&format!("posegnn_stage_seconds_count{{stage=\"{stage}\"}}")),
             "no {stage} stage in\n{text}"

@@ -1,6 +1,8 @@
 //! The model side of the service: one thread per backbone, fed by a bounded queue that forms
 //! batches (as in text-embeddings-inference). The async gRPC layer only ever enqueues a job and
-//! awaits its answer; every forward pass, search and graph product happens here.
+//! awaits its answer; every forward pass, search and graph product happens here. A refined
+//! query's answer comes from its keypoint thread (`refiner`), which this thread sends the
+//! query's global features.
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
@@ -13,17 +15,15 @@ use tokio::sync::oneshot;
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
-use super::queue::{self, Answer, BatchConfig, Inbox, Next as Taken, Outbox, panic_message};
-use super::refiner::{RefineJob, Refiner};
+use super::queue::{
+    self, Answer, BatchConfig, Global, GlobalSender, Inbox, Next as Taken, Outbox, panic_message,
+};
 use crate::backbone::Backbone;
 
 /// One preprocessed image waiting for its pose.
 pub struct Job {
     /// The backbone input, planar CHW f32.
     pub input: Vec<f32>,
-    /// The image as sent, with the stage that refines its pose: present when the map has
-    /// geometry and the request did not skip refinement.
-    pub refine: Option<(image::RgbImage, Arc<Refiner>)>,
     /// The query's camera, when the request gave one.
     pub camera: Option<crate::geometry::Camera>,
     /// False when the request asked for the coarse pose only.
@@ -36,8 +36,39 @@ pub struct Job {
     pub deadline: Option<Instant>,
     /// When the job entered the queue.
     pub enqueued: Instant,
-    /// Where the answer goes; a dropped receiver means the client went away.
-    pub reply: oneshot::Sender<Result<Answer, ServeError>>,
+    /// Where the outcome goes; a dropped receiver means nobody waits for it any more.
+    pub reply: Reply,
+}
+
+/// Where a job's outcome goes.
+pub enum Reply {
+    /// The coarse answer, to the client.
+    Answer(oneshot::Sender<Result<Answer, ServeError>>),
+    /// The global features, to the keypoint thread that refines the query and answers it.
+    Refine(GlobalSender),
+}
+
+impl Reply {
+    /// Whether nobody waits for the outcome: the client went away, or the keypoint thread
+    /// gave the query up (its deadline passed, or its client went away).
+    fn is_closed(&self) -> bool {
+        match self {
+            Reply::Answer(tx) => tx.is_closed(),
+            Reply::Refine(tx) => tx.is_closed(),
+        }
+    }
+
+    /// Sends why the job was not computed.
+    fn fail(self, e: ServeError) {
+        match self {
+            Reply::Answer(tx) => {
+                let _ = tx.send(Err(e));
+            }
+            Reply::Refine(tx) => {
+                let _ = tx.send(Err(e));
+            }
+        }
+    }
 }
 
 /// A map update's image through the served backbone, at a lower priority than requests.
@@ -128,7 +159,7 @@ fn run(
                     return None; // the client went away: not worth a forward pass
                 }
                 if j.deadline.is_some_and(|d| d <= now) {
-                    let _ = j.reply.send(Err(ServeError::DeadlineExceeded));
+                    j.reply.fail(ServeError::DeadlineExceeded);
                     return None;
                 }
                 Some(j)
@@ -142,28 +173,32 @@ fn run(
             std::panic::catch_unwind(AssertUnwindSafe(|| forward(backbone, &live, metrics)));
         match outcome {
             Ok(Ok(answers)) => {
-                for (job, answer) in live.into_iter().zip(answers) {
-                    match answer {
-                        Next::Done(a) => {
-                            let _ = job.reply.send(*a);
+                for (job, outcome) in live.into_iter().zip(answers) {
+                    match (job.reply, outcome) {
+                        (Reply::Answer(tx), Next::Done(a)) => {
+                            let _ = tx.send(*a);
                         }
-                        Next::Refine(handoff) => hand_off(job, handoff, metrics),
+                        (Reply::Refine(tx), Next::Refine(global)) => {
+                            let _ = tx.send(Ok(global));
+                        }
+                        (reply, _) => reply.fail(ServeError::Internal(
+                            "a backbone outcome for the wrong stage".into(),
+                        )),
                     }
                 }
             }
             Ok(Err(e)) => {
                 tracing::error!("backbone pass failed: {e}");
                 for job in live {
-                    let _ = job.reply.send(Err(e.clone()));
+                    job.reply.fail(e.clone());
                 }
             }
             Err(panic) => {
                 let what = panic_message(panic.as_ref());
                 tracing::error!("model thread caught a panic: {what}");
                 for job in live {
-                    let _ = job
-                        .reply
-                        .send(Err(ServeError::Internal(format!("model panic: {what}"))));
+                    job.reply
+                        .fail(ServeError::Internal(format!("model panic: {what}")));
                 }
             }
         }
@@ -192,50 +227,14 @@ fn side_features(backbone: &dyn Backbone, input: &[f32]) -> Result<Vec<f32>, Ser
 
 /// What becomes of a job after the backbone pass.
 enum Next {
-    /// Answered here (coarse). Boxed: an answer is ~10x the size of a hand-off.
+    /// Answered here (coarse). Boxed: an answer is ~10x the size of the global share.
     Done(Box<Result<Answer, ServeError>>),
-    /// On to the geometric stage with these features.
-    Refine(Handoff),
+    /// The global share, for the keypoint thread that refines the query.
+    Refine(Global),
 }
 
-/// What the geometric stage takes over from the backbone stage.
-struct Handoff {
-    features: Vec<f32>,
-    cells: Option<Vec<f32>>,
-    queue: Duration,
-    extract: Duration,
-    batch_size: usize,
-}
-
-/// Passes a job on to its refiner; a full refiner queue answers RESOURCE_EXHAUSTED at once.
-fn hand_off(job: Job, h: Handoff, metrics: &Metrics) {
-    let Some((image, refiner)) = job.refine else {
-        let _ = job.reply.send(Err(ServeError::Internal(
-            "a refinement without its stage".into(),
-        )));
-        return;
-    };
-    let refine_job = RefineJob {
-        image,
-        features: h.features,
-        cells: h.cells,
-        map: job.map,
-        k: job.k,
-        camera: job.camera,
-        deadline: job.deadline,
-        enqueued: Instant::now(),
-        backbone: (h.queue, h.extract, h.batch_size),
-        reply: job.reply,
-    };
-    if let Err(refused) = refiner.submit(refine_job) {
-        let (e, back) = *refused;
-        metrics.stage("refine_refused", Duration::ZERO);
-        let _ = back.reply.send(Err(e));
-    }
-}
-
-/// One backbone pass over the batch, then each job's search and graph step, or its hand-off
-/// to the geometric stage.
+/// One backbone pass over the batch, then each job's search and graph step, or its global
+/// share for the geometric stage.
 fn forward(
     backbone: &dyn Backbone,
     jobs: &[Job],
@@ -287,8 +286,8 @@ fn forward(
         .zip(cells)
         .map(|((job, feature), cells)| {
             let queue = start.saturating_duration_since(job.enqueued);
-            if job.refine.is_some() {
-                return Next::Refine(Handoff {
+            if matches!(job.reply, Reply::Refine(_)) {
+                return Next::Refine(Global {
                     features: feature,
                     cells,
                     queue,
@@ -341,5 +340,6 @@ fn coarse(
         batch_size,
         keypoints: crate::local::ExtractTimings::default(),
         refine_queue: Duration::ZERO,
+        refine_wait: Duration::ZERO,
     })
 }

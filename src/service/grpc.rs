@@ -14,13 +14,13 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use super::batcher::{Batcher, Job};
+use super::batcher::{Batcher, Job, Reply};
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
 use super::proto;
 use super::queue::Answer;
-use super::refiner::Refiner;
+use super::refiner::{RefineJob, Refiner};
 use crate::image::DecodeLimits;
 use crate::pose::Pose;
 
@@ -235,16 +235,39 @@ impl Relocalizer {
         self.inner.metrics.stage("decode", decode);
 
         let (tx, rx) = oneshot::channel();
+        // A refined query enters the keypoint queue first (so a full one refuses it before
+        // its backbone pass), and both passes run at once; its keypoint thread answers.
+        let reply = match image.zip(refiner) {
+            Some((image, refiner)) => {
+                let (global, from_backbone) = oneshot::channel();
+                refiner
+                    .submit(RefineJob {
+                        image,
+                        global: from_backbone,
+                        map: map.clone(),
+                        k,
+                        camera,
+                        deadline,
+                        enqueued: Instant::now(),
+                        reply: tx,
+                    })
+                    .map_err(|refused| {
+                        self.inner.metrics.stage("refine_refused", Duration::ZERO);
+                        refused.0
+                    })?;
+                Reply::Refine(global)
+            }
+            None => Reply::Answer(tx),
+        };
         batcher.submit(Job {
             input,
-            refine: image.zip(refiner),
             camera,
             refine_requested: !req.skip_refinement,
             map: map.clone(),
             k,
             deadline,
             enqueued: Instant::now(),
-            reply: tx,
+            reply,
         })?;
         let answer = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx)
@@ -487,6 +510,7 @@ fn response(
             matching_us: micros(answer.answer.timings.matching),
             pose_us: micros(answer.answer.timings.pose),
             refine_queue_us: micros(answer.refine_queue),
+            refine_wait_us: micros(answer.refine_wait),
         }),
         coarse_pose: Some(pose(&loc.pose)),
         refinement: Some(refinement(map, &answer.answer)),

@@ -74,7 +74,7 @@ impl Metrics {
         );
         registry.register(
             "stage_seconds",
-            "Latency per request stage (decode, queue, extract, search, graph, refine_queue, keypoints = xfeat + detection, matching, pose, total)",
+            "Latency per request stage (decode, queue, extract, search, graph, refine_queue, keypoints = xfeat + detection, refine_wait, matching, pose, total)",
             stages.clone(),
         );
         let batch_size = Histogram::new(exponential_buckets(1.0, 2.0, 8));

@@ -1,7 +1,8 @@
 //! What both model threads share, below both: a bounded queue that forms batches of requests
 //! and carries a map update's images at a lower priority ([`Inbox`], [`Outbox`]), what a thread
-//! answers, and how a caught panic is reported. The backbone threads (`batcher`) hand jobs to
-//! the keypoint threads (`refiner`); neither imports anything back.
+//! answers, what the backbone threads (`batcher`) send the keypoint threads (`refiner`) for a
+//! refined query ([`Global`]), and how a caught panic is reported. Neither thread's module
+//! imports the other.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -47,9 +48,32 @@ pub struct Answer {
     /// The XFeat pass of the batch the request rode in, network and detection (zero when not
     /// refined).
     pub keypoints: crate::local::ExtractTimings,
-    /// Waiting in the keypoint queue.
+    /// Waiting in the keypoint queue (it is entered when the backbone's is).
     pub refine_queue: Duration,
+    /// After the XFeat pass, waiting for the backbone's share ([`Global`]).
+    pub refine_wait: Duration,
 }
+
+/// The backbone's share of a refined query, which the keypoint thread needs for the query's
+/// search, graph step and pose. A refined request goes to both model threads when it is decoded,
+/// so its XFeat pass runs beside its backbone pass; the backbone thread sends this (or why not)
+/// to the keypoint thread, which answers the client.
+#[derive(Debug)]
+pub struct Global {
+    /// The pooled backbone features.
+    pub features: Vec<f32>,
+    /// The feature-map cells, for a graph-pose map.
+    pub cells: Option<Vec<f32>>,
+    /// Waiting in the backbone's queue.
+    pub queue: Duration,
+    /// The backbone pass of the whole batch.
+    pub extract: Duration,
+    /// Images in the backbone pass.
+    pub batch_size: usize,
+}
+
+/// Where the backbone thread sends a refined query's [`Global`].
+pub type GlobalSender = tokio::sync::oneshot::Sender<Result<Global, ServeError>>;
 
 /// A batch: `first` and whatever joins it within `max_wait`, up to `max_batch` jobs (what is
 /// already queued joins without waiting). Both model threads batch this way.

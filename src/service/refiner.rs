@@ -1,13 +1,15 @@
 //! The geometric stage of the service: one thread per XFeat instance, fed by a bounded queue
-//! like the backbones'. A job arrives from a backbone thread with its image and global
-//! features; the thread runs XFeat over a batch of images of one size, then each job's
-//! `Map::localize` (coarse pose, matching, P3P in LO-RANSAC, refinement) and answers. The
-//! backbone thread meanwhile runs the next batch, so the two stages overlap under load.
+//! like the backbones'. A refined request enters this queue and its backbone's when it is
+//! decoded, so a query's XFeat pass runs beside its backbone pass even when it is alone (at
+//! concurrency 1 the two passes share the pool's threads instead of taking them in turn; see
+//! BENCHMARKS.md). The thread runs XFeat over a batch of images of one size, waits for each
+//! job's global features from its backbone thread (`queue::Global`), then runs its
+//! `Map::localize` (coarse pose, matching, P3P in LO-RANSAC, refinement) and answers.
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::sync::mpsc::TrySendError;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use image::RgbImage;
 use tokio::sync::oneshot;
@@ -15,7 +17,7 @@ use tokio::sync::oneshot;
 use super::error::ServeError;
 use super::maps::LoadedMap;
 use super::metrics::Metrics;
-use super::queue::{self, Answer, BatchConfig, Inbox, Next, Outbox, panic_message};
+use super::queue::{self, Answer, BatchConfig, Global, Inbox, Next, Outbox, panic_message};
 use crate::geometry::Camera;
 use crate::local::{DetectOptions, Extractor, LocalFeatures};
 use crate::map::{Query, QueryOptions};
@@ -24,10 +26,9 @@ use crate::map::{Query, QueryOptions};
 pub struct RefineJob {
     /// The image as sent (decoded).
     pub image: RgbImage,
-    /// Its pooled backbone features.
-    pub features: Vec<f32>,
-    /// Its feature-map cells, for a graph-pose map.
-    pub cells: Option<Vec<f32>>,
+    /// The backbone thread's share (features, cells, its timings), or why not; a closed
+    /// channel means the backbone stage dropped the query.
+    pub global: oneshot::Receiver<Result<Global, ServeError>>,
     /// The map (with geometry).
     pub map: Arc<LoadedMap>,
     /// Neighbour count override.
@@ -38,10 +39,36 @@ pub struct RefineJob {
     pub deadline: Option<Instant>,
     /// When it entered this queue.
     pub enqueued: Instant,
-    /// The backbone stage's share of the answer: its queue, its pass and its batch.
-    pub backbone: (Duration, Duration, usize),
     /// Where the answer goes.
     pub reply: oneshot::Sender<Result<Answer, ServeError>>,
+}
+
+/// What a job's pass consumes besides its image: all but its reply, which answers a panic too.
+struct Pending {
+    global: oneshot::Receiver<Result<Global, ServeError>>,
+    map: Arc<LoadedMap>,
+    k: Option<usize>,
+    camera: Option<Camera>,
+    enqueued: Instant,
+}
+
+impl RefineJob {
+    fn split(
+        self,
+    ) -> (
+        oneshot::Sender<Result<Answer, ServeError>>,
+        RgbImage,
+        Pending,
+    ) {
+        let pending = Pending {
+            global: self.global,
+            map: self.map,
+            k: self.k,
+            camera: self.camera,
+            enqueued: self.enqueued,
+        };
+        (self.reply, self.image, pending)
+    }
 }
 
 /// A map update's image through the served XFeat, at a lower priority than requests.
@@ -149,27 +176,35 @@ fn run(
             let (group, rest): (Vec<RefineJob>, Vec<RefineJob>) =
                 live.into_iter().partition(|j| key(j) == k0);
             live = rest;
+            let mut replies = Vec::with_capacity(group.len());
+            let mut images = Vec::with_capacity(group.len());
+            let mut pending = Vec::with_capacity(group.len());
+            for job in group {
+                let (reply, image, p) = job.split();
+                replies.push(reply);
+                images.push(image);
+                pending.push(p);
+            }
             let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                refine(&mut extractor, &group, k0.1, metrics)
+                refine(&mut extractor, &images, pending, k0.1, metrics)
             }));
             match outcome {
                 Ok(Ok(answers)) => {
-                    for (job, answer) in group.into_iter().zip(answers) {
-                        let _ = job.reply.send(answer);
+                    for (reply, answer) in replies.into_iter().zip(answers) {
+                        let _ = reply.send(answer);
                     }
                 }
                 Ok(Err(e)) => {
                     tracing::error!("keypoint pass failed: {e}");
-                    for job in group {
-                        let _ = job.reply.send(Err(e.clone()));
+                    for reply in replies {
+                        let _ = reply.send(Err(e.clone()));
                     }
                 }
                 Err(panic) => {
                     let what = panic_message(panic.as_ref());
                     tracing::error!("keypoint thread caught a panic: {what}");
-                    for job in group {
-                        let _ = job
-                            .reply
+                    for reply in replies {
+                        let _ = reply
                             .send(Err(ServeError::Internal(format!("keypoint panic: {what}"))));
                     }
                 }
@@ -188,29 +223,38 @@ fn query_keypoints(j: &RefineJob) -> usize {
         .map_or(DetectOptions::default().top_k, |g| g.refine.query_keypoints)
 }
 
-/// One XFeat pass over the group's images, then each job's whole query.
+/// One XFeat pass over the group's images, then each job's whole query once its backbone
+/// thread has sent the job's global features.
 fn refine(
     extractor: &mut Extractor,
-    jobs: &[RefineJob],
+    images: &[RgbImage],
+    jobs: Vec<Pending>,
     top_k: usize,
     metrics: &Metrics,
 ) -> Result<Vec<Result<Answer, ServeError>>, ServeError> {
     let start = Instant::now();
     extractor.options.top_k = top_k;
-    let images: Vec<RgbImage> = jobs.iter().map(|j| j.image.clone()).collect();
     let (local, split) = extractor
-        .extract_timed(&images)
+        .extract_timed(images)
         .map_err(|e| ServeError::Internal(format!("keypoints: {e}")))?;
     metrics.stage("keypoints", start.elapsed());
     metrics.stage("xfeat", split.network);
     metrics.stage("detection", split.detection);
     Ok(jobs
-        .iter()
+        .into_iter()
         .zip(&local)
         .map(|(job, f)| {
+            let waited = Instant::now();
+            // The backbone thread never waits for this one, so the wait ends: with the
+            // features, with why not, or closed when that thread dropped the job.
+            let global = job.global.blocking_recv().map_err(|_| {
+                ServeError::Internal("the model thread dropped the request".into())
+            })??;
+            let refine_wait = waited.elapsed();
+            metrics.stage("refine_wait", refine_wait);
             let answer = job.map.map.localize(&Query {
-                features: &job.features,
-                cells: job.cells.as_deref(),
+                features: &global.features,
+                cells: global.cells.as_deref(),
                 local: Some(f),
                 camera: job.camera,
                 options: QueryOptions {
@@ -225,14 +269,14 @@ fn refine(
             metrics.stage("pose", answer.timings.pose);
             let refine_queue = start.saturating_duration_since(job.enqueued);
             metrics.stage("refine_queue", refine_queue);
-            let (queue, extract, batch_size) = job.backbone;
             Ok(Answer {
                 answer,
-                queue,
-                extract,
-                batch_size,
+                queue: global.queue,
+                extract: global.extract,
+                batch_size: global.batch_size,
                 keypoints: split,
                 refine_queue,
+                refine_wait,
             })
         })
         .collect())
