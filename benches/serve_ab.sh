@@ -45,6 +45,8 @@ load() { # name, flags...
 date -u +"sitting: %Y-%m-%d %H:%M UTC" | tee "$out/summary.txt"
 echo "binaries: arm0 ${bins[0]}, arm1 ${bins[1]}; load flags: ${LOAD_FLAGS:-none}" | tee -a "$out/summary.txt"
 grep -m1 "model name" /proc/cpuinfo | sed 's/.*: /cpu: /' | tee -a "$out/summary.txt"
+# "AMD EPYC" alone does not say which generation: the family and model do (26 = Zen 5).
+awk -F": " '/^cpu family/ { f = $2 } /^model\t/ { m = $2 } END { print "cpu family " f ", model " m }' /proc/cpuinfo | tee -a "$out/summary.txt"
 for r in $(seq "$rounds"); do
     for a in 0 1; do
         name="arm$a"

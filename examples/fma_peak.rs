@@ -8,6 +8,10 @@
 //! 16 lanes, AVX2: 8), written once over `posegnn::kernels::simd` like the kernels; nothing is
 //! read from memory, so this is what no real network can exceed on that backend. ResNet50 at
 //! 224x224 is 4.1 GMAC (8.2 GFLOP) per image: its floor in ms is 8200 / the GFLOP/s printed.
+//!
+//! Where the CPU has AVX512-BF16, the same for its dot product (`vdpbf16ps`: 32 bf16 products
+//! summed in pairs into 16 f32 lanes, 64 flops an instruction): what a bf16 path could gain
+//! over f32 on this CPU before any memory traffic (issue 29's bf16 study).
 
 use std::time::Instant;
 
@@ -35,6 +39,55 @@ impl Body for Spin {
             let mut lanes = [0f32; 16];
             S::store_first(lanes.as_mut_ptr(), sum, S::W);
             lanes.iter().sum()
+        }
+    }
+}
+
+/// `iters` rounds of 12 chains of `vdpbf16ps`, summed so nothing is optimised away.
+///
+/// # Safety
+/// The CPU must have AVX512-BF16 (`dispatch::avx512_bf16`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn spin_bf16(iters: usize) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_setzero_ps(); 12];
+    let a = _mm512_cvtne2ps_pbh(_mm512_set1_ps(1.000_000_1), _mm512_set1_ps(0.999_999_9));
+    let b = _mm512_cvtne2ps_pbh(_mm512_set1_ps(0.5), _mm512_set1_ps(0.25));
+    for _ in 0..iters {
+        for r in acc.iter_mut() {
+            *r = _mm512_dpbf16_ps(*r, a, b);
+        }
+    }
+    let sum = acc
+        .into_iter()
+        .fold(_mm512_setzero_ps(), |s, r| _mm512_add_ps(s, r));
+    _mm512_reduce_add_ps(sum)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn bf16_peak(iters: usize, cores: usize, json: bool) {
+    if !dispatch::avx512_bf16() {
+        return;
+    }
+    for threads in [1, cores] {
+        let t = Instant::now();
+        std::thread::scope(|sc| {
+            for _ in 0..threads {
+                // SAFETY: the CPU has AVX512-BF16 (checked above).
+                sc.spawn(|| std::hint::black_box(unsafe { spin_bf16(iters) }));
+            }
+        });
+        let gflops = (threads * iters * 12 * 64) as f64 / t.elapsed().as_secs_f64() / 1e9;
+        if json {
+            println!(
+                "{{\"isa\": \"avx512-bf16\", \"threads\": {threads}, \"gflops\": {gflops:.1}}}"
+            );
+        } else {
+            println!(
+                "avx512-bf16 (vdpbf16ps), {threads} thread(s): {gflops:.0} GFLOP/s; ResNet50 floor {:.1} ms per image",
+                8.2e3 / gflops
+            );
         }
     }
 }
@@ -76,4 +129,6 @@ fn main() {
             }
         }
     }
+    #[cfg(target_arch = "x86_64")]
+    bf16_peak(iters, cores, json);
 }
