@@ -40,7 +40,8 @@ struct Args {
     /// Where results.json and tables.md go.
     #[arg(long, default_value = "docs/refine-study")]
     out: PathBuf,
-    /// Only these parts (comma-separated: store, candidates, threshold, final); all by default.
+    /// Only these parts (comma-separated: store, candidates, threshold, retrieval, final); all
+    /// by default.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// The chosen settings, as `key=value,...` over the defaults, for the threshold and final
@@ -978,6 +979,240 @@ fn fit_unverified_covariance(
     floor
 }
 
+/// The retrieval descriptors compared against the backbone's (issue 29: "sharing work between
+/// them, XFeat's pyramid is an image encoder too"): each pooled from what a refined query's
+/// XFeat pass already computes, so a map searched by one of them would need no backbone pass
+/// on the refined path.
+const POOLINGS: [&str; 5] = [
+    "XFeat dense, mean",
+    "XFeat dense, signed sqrt of the mean",
+    "XFeat dense, 2 x 2 regions",
+    "XFeat dense, 3 x 3 regions",
+    "XFeat keypoints, mean",
+];
+
+fn unit(mut v: Vec<f32>) -> Vec<f32> {
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+    v.iter_mut().for_each(|x| *x /= n);
+    v
+}
+
+/// Each region's mean of the unit cell descriptors of a (64, h, w) map (row-major), over a
+/// g x g grid of regions, each region's mean made unit length, all of them concatenated.
+fn regions(map: &[f32], (dim, h, w): (usize, usize, usize), g: usize) -> Vec<f32> {
+    let mut out = vec![0f32; g * g * dim];
+    let mut cell = vec![0f32; dim];
+    for p in 0..h * w {
+        for (c, v) in cell.iter_mut().enumerate() {
+            *v = map[c * h * w + p];
+        }
+        let n = cell.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        let r = (p / w * g / h) * g + p % w * g / w;
+        for (o, v) in out[r * dim..(r + 1) * dim].iter_mut().zip(&cell) {
+            *o += v / n;
+        }
+    }
+    out.chunks_exact(dim)
+        .flat_map(|r| unit(r.to_vec()))
+        .collect()
+}
+
+/// Every frame's descriptors, in [`POOLINGS`]' order, each unit length.
+fn xfeat_globals(
+    xfeat: &Extractor,
+    frames: &[posegnn::dataset::Frame],
+    local: &[LocalFeatures],
+) -> Result<Vec<Vec<Vec<f32>>>> {
+    use candle_core::{Device, IndexOp, Tensor};
+    let bar = posegnn::progress::bar(frames.len() as u64, "XFeat global descriptors");
+    let out = frames
+        .iter()
+        .zip(local)
+        .map(|(f, l)| {
+            let img = image::open(&f.image)?.to_rgb8();
+            let (w, h) = (img.width() as usize, img.height() as usize);
+            anyhow::ensure!(
+                w % 32 == 0 && h % 32 == 0,
+                "{}: {w}x{h} is not a multiple of 32",
+                f.id
+            );
+            // The gray plane in the extractor's arithmetic (`Extractor::extract`).
+            let gray: Vec<f32> = img
+                .as_raw()
+                .chunks_exact(3)
+                .map(|p| (p[0] as f32 / 255.0 + p[1] as f32 / 255.0 + p[2] as f32 / 255.0) / 3.0)
+                .collect();
+            let x = Tensor::from_vec(gray, (1, 1, h, w), &Device::Cpu)?;
+            let feats = xfeat.net().forward(&x)?.feats.i(0)?;
+            let dims = feats.dims3()?;
+            let map = feats.flatten_all()?.to_vec1::<f32>()?;
+            let mean = regions(&map, dims, 1);
+            let sqrt = unit(mean.iter().map(|v| v.signum() * v.abs().sqrt()).collect());
+            let kp = unit(
+                l.descriptors
+                    .chunks_exact(64)
+                    .fold(vec![0f32; 64], |mut acc, d| {
+                        acc.iter_mut().zip(d).for_each(|(a, v)| *a += v);
+                        acc
+                    }),
+            );
+            bar.inc(1);
+            Ok(vec![
+                mean,
+                sqrt,
+                regions(&map, dims, 2),
+                regions(&map, dims, 3),
+                kp,
+            ])
+        })
+        .collect();
+    bar.finish_and_clear();
+    out
+}
+
+/// One retrieval's result on a block: its top-1 images' pose distances and the answers when
+/// the first pass is seeded with them.
+#[derive(Debug, Clone, Serialize)]
+struct RetrievalRow {
+    fold: usize,
+    descriptor: String,
+    dim: usize,
+    /// Median distance of the top-1 image's camera from the query's (m, deg).
+    top1_m: f64,
+    top1_deg: f64,
+    /// Share of queries whose top-1 camera is within 0.5 m and 30 deg of theirs (%).
+    top1_near: f64,
+    /// Share of queries for which it is the backbone's top-1 too (%).
+    same_as_backbone: f64,
+    served_cm: f64,
+    served_deg: f64,
+    served_5cm_5deg: f64,
+    served_10cm_10deg: f64,
+    refined: f64,
+    /// REFINED answers worse than 10 cm / 5 deg (% of the REFINED).
+    refined_worse: f64,
+    median_inliers: f64,
+}
+
+/// The backbone's retrieval against XFeat's pooled descriptors on one validation block:
+/// which map image seeds the first pass, and what the answers become.
+fn retrieval_part(
+    b: &Block,
+    s: &RefineSettings,
+    xfeat: &Extractor,
+    fold: usize,
+) -> Result<Vec<RetrievalRow>> {
+    use posegnn::map::{Query, QueryOptions};
+    let train_g = xfeat_globals(xfeat, &b.train, &b.train_local)?;
+    let query_g = xfeat_globals(xfeat, &b.queries, &b.query_local)?;
+    let dim = b.map.index().dim();
+    let local = truncated(&b.query_local, s.query_keypoints);
+    let backbone: Vec<usize> = b
+        .map
+        .search(&b.query_features, Some(1))?
+        .iter()
+        .map(|n| n[0].index)
+        .collect();
+    let mut rows = Vec::new();
+    for v in 0..=POOLINGS.len() {
+        let top1: Vec<usize> = if v == 0 {
+            backbone.clone()
+        } else {
+            query_g
+                .iter()
+                .map(|q| {
+                    let dot = |t: &Vec<Vec<f32>>| -> f32 {
+                        t[v - 1].iter().zip(&q[v - 1]).map(|(a, b)| a * b).sum()
+                    };
+                    let mut best = (f32::NEG_INFINITY, 0);
+                    for (i, t) in train_g.iter().enumerate() {
+                        let d = dot(t);
+                        if d > best.0 {
+                            best = (d, i);
+                        }
+                    }
+                    best.1
+                })
+                .collect()
+        };
+        let (mut dm, mut dd, mut near, mut served, mut inliers) =
+            (Vec::new(), Vec::new(), 0, Vec::new(), Vec::new());
+        let (mut refined, mut worse) = (0usize, 0usize);
+        for (qi, (q, f)) in b.queries.iter().zip(&local).enumerate() {
+            let t = &b.train[top1[qi]].pose;
+            let (m, deg) = (t.translation_error(&q.pose), t.rotation_error_deg(&q.pose));
+            near += usize::from(m <= 0.5 && deg <= 30.0);
+            dm.push(m);
+            dd.push(deg);
+            let query = Query {
+                features: &b.query_features[qi * dim..(qi + 1) * dim],
+                cells: None,
+                local: Some(f),
+                camera: None,
+                options: QueryOptions {
+                    k: None,
+                    refine: true,
+                    settings: Some(*s),
+                },
+            };
+            let a = b.map.localize_seeded(&query, Some(&[top1[qi]]))?;
+            let e = (
+                a.pose.translation_error(&q.pose),
+                a.pose.rotation_error_deg(&q.pose),
+            );
+            if a.status.is_refined() {
+                refined += 1;
+                worse += usize::from(e.0 > 0.10 || e.1 > 5.0);
+            }
+            served.push(e);
+            inliers.push(a.evidence.as_ref().map_or(0.0, |ev| ev.inliers as f64));
+        }
+        let n = b.queries.len().max(1) as f64;
+        let (cm, deg, w5, w10, _) = summary(&served);
+        let row = RetrievalRow {
+            fold,
+            descriptor: if v == 0 {
+                "backbone (EfficientNet-Lite0, the map's search)".into()
+            } else {
+                POOLINGS[v - 1].into()
+            },
+            dim: if v == 0 { dim } else { query_g[0][v - 1].len() },
+            top1_m: quantile(&mut dm, 0.5),
+            top1_deg: quantile(&mut dd, 0.5),
+            top1_near: 100.0 * near as f64 / n,
+            same_as_backbone: 100.0
+                * top1.iter().zip(&backbone).filter(|(a, b)| a == b).count() as f64
+                / n,
+            served_cm: cm,
+            served_deg: deg,
+            served_5cm_5deg: w5,
+            served_10cm_10deg: w10,
+            refined: 100.0 * refined as f64 / n,
+            refined_worse: 100.0 * worse as f64 / refined.max(1) as f64,
+            median_inliers: quantile(&mut inliers, 0.5),
+        };
+        println!(
+            "| {} | {} | {} | {:.2} m / {:.1} deg | {:.1} | {:.1} | {:.1} cm / {:.2} deg | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} |",
+            fold,
+            row.descriptor,
+            row.dim,
+            row.top1_m,
+            row.top1_deg,
+            row.top1_near,
+            row.same_as_backbone,
+            row.served_cm,
+            row.served_deg,
+            row.served_5cm_5deg,
+            row.served_10cm_10deg,
+            row.refined,
+            row.refined_worse,
+            row.median_inliers
+        );
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
 fn main() -> Result<()> {
     posegnn::cli::init_logging();
     let args = Args::parse();
@@ -1018,7 +1253,7 @@ fn main() -> Result<()> {
         args.geometry == "depth" || !part("store"),
         "the store part compares depth models: run it with --geometry depth"
     );
-    if part("store") || part("candidates") || part("threshold") {
+    if part("store") || part("candidates") || part("threshold") || part("retrieval") {
         let t = Instant::now();
         let mut b = block(&args, Some((4, 5)), &xfeat)?;
         tracing::info!(
@@ -1097,6 +1332,33 @@ fn main() -> Result<()> {
         let p = points(&b, n, precision, model, &calib)?;
         let source = b.source(model);
         let bytes = attach(&mut b.map, p, n, precision, source, &xfeat_sha)?;
+        if part("retrieval") {
+            println!(
+                "\n| block | first pass seeded by | dim | top-1 camera, median | top-1 within 0.5 m / 30 deg % | backbone's top-1 % | served median | 5cm/5deg % | 10cm/10deg % | REFINED % | REFINED worse % | median inliers |"
+            );
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            let mut found = Vec::new();
+            for i in 0..args.folds {
+                // The last of five blocks (or the one block) is the one built above.
+                let built;
+                let f = if (i, args.folds) == (4, 5) || args.folds == 1 {
+                    &b
+                } else {
+                    let mut f = block(&args, Some((i, args.folds)), &xfeat)?;
+                    let p = points(&f, n, precision, model, &calib)?;
+                    let source = f.source(model);
+                    attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
+                    built = f;
+                    &built
+                };
+                let fold = if args.folds == 1 { 4 } else { i };
+                found.extend(retrieval_part(f, &chosen, &xfeat, fold)?);
+            }
+            std::fs::write(
+                args.out.join("retrieval.json"),
+                serde_json::to_string_pretty(&found)?,
+            )?;
+        }
         if part("candidates") {
             let mut best: Option<(f64, RefineSettings)> = None;
             let grid: Vec<(&str, RefineSettings)> = vec![

@@ -11,7 +11,10 @@
 //! - `shared`: both at once, each from its own thread, on the same pool (what the server's two
 //!   model threads do when requests overlap);
 //! - `a_thread_each`: both at once, each on a pool of one thread;
-//! - `backbone_1t`, `xfeat_1t`: each alone on one thread, for the arithmetic of the above.
+//! - `backbone_1t`, `xfeat_1t`: each alone on one thread, for the arithmetic of the above;
+//! - `backbone_pool`, `xfeat_pool`: each alone on the whole pool (`xfeat_pool` is what a refined
+//!   query would cost if its first map images came from its own XFeat pass instead of the
+//!   backbone's features: refine_study's retrieval part measures whether they can).
 //!
 //! The backbone's time includes its resize and normalisation, XFeat's its detection.
 
@@ -85,12 +88,14 @@ fn main() -> Result<()> {
     let a_thread_each = || both(&|| pool_a.install(global), &|| pool_b.install(local));
     let backbone_1t = || pool_a.install(global);
     let xfeat_1t = || pool_b.install(local);
-    let arms: [(&str, &dyn Fn() -> Result<()>); 5] = [
+    let arms: [(&str, &dyn Fn() -> Result<()>); 7] = [
         ("serial", &serial),
         ("shared", &shared),
         ("a_thread_each", &a_thread_each),
         ("backbone_1t", &backbone_1t),
         ("xfeat_1t", &xfeat_1t),
+        ("backbone_pool", &global),
+        ("xfeat_pool", &local),
     ];
     for _ in 0..3 {
         for (_, f) in &arms {
