@@ -238,6 +238,44 @@ mod speed {
         measure(&shapes, &[1, 2]);
     }
 
+    /// Every distinct convolution of ResNet50 at 224x224 (c_in, c_out, kernel, stride, pad,
+    /// input side; how many times the network has it), on two threads, to set beside
+    /// onnxruntime's per-layer profile (`benches/peers/ort_layers.py`): `cargo test --release
+    /// --lib resnet50_layers_alone -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn resnet50_layers_alone() {
+        let layers = [
+            ((3, 64, 7, 2, 3, 224), 1),
+            ((64, 64, 1, 1, 0, 56), 1),
+            ((64, 64, 3, 1, 1, 56), 3),
+            ((64, 256, 1, 1, 0, 56), 4),
+            ((256, 64, 1, 1, 0, 56), 2),
+            ((256, 128, 1, 1, 0, 56), 1),
+            ((128, 128, 3, 2, 1, 56), 1),
+            ((256, 512, 1, 2, 0, 56), 1),
+            ((128, 512, 1, 1, 0, 28), 4),
+            ((512, 128, 1, 1, 0, 28), 3),
+            ((128, 128, 3, 1, 1, 28), 3),
+            ((512, 256, 1, 1, 0, 28), 1),
+            ((256, 256, 3, 2, 1, 28), 1),
+            ((512, 1024, 1, 2, 0, 28), 1),
+            ((256, 1024, 1, 1, 0, 14), 6),
+            ((1024, 256, 1, 1, 0, 14), 5),
+            ((256, 256, 3, 1, 1, 14), 5),
+            ((1024, 512, 1, 1, 0, 14), 1),
+            ((512, 512, 3, 2, 1, 14), 1),
+            ((1024, 2048, 1, 2, 0, 14), 1),
+            ((512, 2048, 1, 1, 0, 7), 3),
+            ((2048, 512, 1, 1, 0, 7), 2),
+            ((512, 512, 3, 1, 1, 7), 2),
+        ];
+        for ((c_in, c_out, k, s, pad, h), n) in layers {
+            println!("x{n}");
+            measure(&[(c_in, c_out, k, s, pad, h, h)], &[2]);
+        }
+    }
+
     /// XFeat's layers of 64 and more output channels (at 640x480) on the blocked kernels, on
     /// two threads, to set beside `planar_against_im2col`: `cargo test --release --lib
     /// xfeat_layers_blocked -- --ignored --nocapture`.
