@@ -21,7 +21,7 @@ use posegnn::dataset::features::extract_local;
 use posegnn::dataset::seven_scenes::SplitFiles;
 use posegnn::eval::{EvalQueries, evaluate};
 use posegnn::local::{DetectOptions, Extractor, LocalFeatures};
-use posegnn::map::points::{DescriptorPrecision, MapPoints, PointSource};
+use posegnn::map::points::{DescriptorPrecision, MapPoints, PointSource, TriangulationOptions};
 use posegnn::map::verdict::{FEATURES, Inputs, Verdict};
 use posegnn::map::{GeometrySpec, Map, RefineSettings, TrainConfig};
 use posegnn::metrics::{Metrics, RefinedReport, quantile};
@@ -40,8 +40,8 @@ struct Args {
     /// Where results.json and tables.md go.
     #[arg(long, default_value = "docs/refine-study")]
     out: PathBuf,
-    /// Only these parts (comma-separated: store, candidates, threshold, retrieval, final); all
-    /// by default.
+    /// Only these parts (comma-separated: store, candidates, threshold, retrieval,
+    /// triangulation (with `--geometry triangulate`), final); all by default.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// The chosen settings, as `key=value,...` over the defaults, for the threshold and final
@@ -77,6 +77,15 @@ struct Args {
     /// (from the training poses, as `posegnn-train --geometry triangulate` builds them).
     #[arg(long, default_value = "depth")]
     geometry: String,
+    /// Triangulation settings over the defaults (`--geometry triangulate`), `key=value,...`:
+    /// neighbors, min_similarity, epipolar_px, min_baseline_m, min_angle_deg,
+    /// max_reprojection_px.
+    #[arg(long, default_value = "")]
+    triangulation: String,
+    /// The triangulation part's settings instead of its grid: `key=value,...` per setting,
+    /// settings separated by `;`.
+    #[arg(long)]
+    triangulation_grid: Option<String>,
 }
 
 /// One evaluated configuration.
@@ -140,6 +149,8 @@ struct Block {
     query_local: Vec<LocalFeatures>,
     /// Points triangulated instead of read from depth (`--geometry triangulate`).
     triangulate: bool,
+    /// How they are triangulated (`--triangulation`; the triangulation part varies it).
+    triangulation: TriangulationOptions,
 }
 
 fn truncated(f: &[LocalFeatures], n: usize) -> Vec<LocalFeatures> {
@@ -171,7 +182,7 @@ fn points(
             &poses,
             calib.color,
             calib.color_to_pose_frame(),
-            &Default::default(),
+            &b.triangulation,
             precision,
         )
         .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -441,6 +452,52 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
     Ok(s)
 }
 
+fn parse_triangulation(text: &str, mut t: TriangulationOptions) -> Result<TriangulationOptions> {
+    for kv in text.split(',').filter(|x| !x.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("{kv}: key=value"))?;
+        match k {
+            "neighbors" => t.neighbors = v.parse()?,
+            "min_similarity" => t.min_similarity = v.parse()?,
+            "epipolar_px" => t.epipolar_px = v.parse()?,
+            "min_baseline_m" => t.min_baseline_m = v.parse()?,
+            "min_angle_deg" => t.checks.min_angle_deg = v.parse()?,
+            "max_reprojection_px" => t.checks.max_reprojection_px = v.parse()?,
+            other => anyhow::bail!("unknown triangulation setting {other}"),
+        }
+    }
+    Ok(t)
+}
+
+/// The triangulation part's grid: the defaults, then one setting changed at a time.
+const TRIANGULATION_GRID: &str = "default;neighbors=3;neighbors=8;neighbors=12;\
+    min_baseline_m=0.05;min_baseline_m=0.2;epipolar_px=2;epipolar_px=8;min_similarity=0.7;\
+    min_similarity=0.9;min_angle_deg=1;min_angle_deg=4;max_reprojection_px=2;\
+    max_reprojection_px=8";
+
+/// One triangulation setting's answers pooled over the blocks, every pose the stage finds
+/// (the REFINED rule off).
+#[derive(Debug, Clone, Default, Serialize)]
+struct TriangulationRow {
+    setting: String,
+    points_per_image: f64,
+    queries: usize,
+    /// Queries whose pose is within 10 cm / 5 deg (the issue's precision threshold), %.
+    right: f64,
+    /// Poses worse than 10 cm / 5 deg, % of the poses.
+    worse: f64,
+    /// Every query's pose, else its coarse pose: median cm, deg, % within 5 cm / 5 deg and
+    /// 10 cm / 10 deg.
+    served_cm: f64,
+    served_deg: f64,
+    served_5cm_5deg: f64,
+    served_10cm_10deg: f64,
+    median_inliers: f64,
+    /// Per block, the share right (%).
+    right_per_block: Vec<f64>,
+}
+
 /// Validation block `fold` of `folds` (contiguous in the training split; `(folds - 1,
 /// 5)` is the last fifth the other parts use) against a map of the rest, or the test split
 /// against all training frames (`None`).
@@ -531,6 +588,7 @@ fn block(args: &Args, fold: Option<(usize, usize)>, xfeat: &Extractor) -> Result
         train_local,
         query_local,
         triangulate: args.geometry == "triangulate",
+        triangulation: parse_triangulation(&args.triangulation, TriangulationOptions::default())?,
     })
 }
 
@@ -1253,7 +1311,12 @@ fn main() -> Result<()> {
         args.geometry == "depth" || !part("store"),
         "the store part compares depth models: run it with --geometry depth"
     );
-    if part("store") || part("candidates") || part("threshold") || part("retrieval") {
+    if part("store")
+        || part("candidates")
+        || part("threshold")
+        || part("retrieval")
+        || part("triangulation")
+    {
         let t = Instant::now();
         let mut b = block(&args, Some((4, 5)), &xfeat)?;
         tracing::info!(
@@ -1357,6 +1420,97 @@ fn main() -> Result<()> {
             std::fs::write(
                 args.out.join("retrieval.json"),
                 serde_json::to_string_pretty(&found)?,
+            )?;
+        }
+        if part("triangulation") && args.geometry == "triangulate" {
+            let grid: Vec<String> = args
+                .triangulation_grid
+                .as_deref()
+                .unwrap_or(TRIANGULATION_GRID)
+                .split(';')
+                .map(|x| x.trim().to_string())
+                .filter(|x| !x.is_empty())
+                .collect();
+            let base = b.triangulation;
+            let mut pooled: Vec<(Vec<Case>, Vec<Errors>, Vec<f64>, Vec<f64>)> =
+                vec![Default::default(); grid.len()];
+            for i in 0..args.folds {
+                let mut built;
+                let f = if (i, args.folds) == (4, 5) || args.folds == 1 {
+                    &mut b
+                } else {
+                    built = block(&args, Some((i, args.folds)), &xfeat)?;
+                    &mut built
+                };
+                for (g, setting) in grid.iter().enumerate() {
+                    let text = if setting == "default" { "" } else { setting };
+                    f.triangulation = parse_triangulation(text, base)?;
+                    let p = points(f, n, precision, model, &calib)?;
+                    let per_image = p.stats().points_per_image;
+                    let source = f.source(model);
+                    attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
+                    let (c, bare) = cases(f, &chosen, "validation")?;
+                    let right = c.iter().filter(|c| !c.worse()).count();
+                    let slot = &mut pooled[g];
+                    slot.2.push(per_image);
+                    slot.3
+                        .push(100.0 * right as f64 / f.queries.len().max(1) as f64);
+                    slot.0.extend(c);
+                    slot.1.extend(bare);
+                    tracing::info!(fold = i, setting, right, "triangulation");
+                }
+            }
+            // Fold 4's map back to the settings the other parts use.
+            b.triangulation = base;
+            let p = points(&b, n, precision, model, &calib)?;
+            let source = b.source(model);
+            attach(&mut b.map, p, n, precision, source, &xfeat_sha)?;
+            println!(
+                "\n| triangulation | points / image | right (10 cm / 5 deg) % | poses worse % | served median | 5cm/5deg % | 10cm/10deg % | median inliers | right per block % |"
+            );
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            let mut rows = Vec::new();
+            for (setting, (c, bare, per_image, per_block)) in grid.iter().zip(pooled) {
+                let queries = c.len() + bare.len();
+                let served: Vec<Errors> = c.iter().map(|c| (c.t, c.r)).chain(bare).collect();
+                let (cm, deg, w5, w10, _) = summary(&served);
+                let mut inl: Vec<f64> = c.iter().map(|c| c.inliers as f64).collect();
+                let right = c.iter().filter(|c| !c.worse()).count();
+                let row = TriangulationRow {
+                    setting: setting.clone(),
+                    points_per_image: per_image.iter().sum::<f64>() / per_image.len().max(1) as f64,
+                    queries,
+                    right: 100.0 * right as f64 / queries.max(1) as f64,
+                    worse: 100.0 * (c.len() - right) as f64 / c.len().max(1) as f64,
+                    served_cm: cm,
+                    served_deg: deg,
+                    served_5cm_5deg: w5,
+                    served_10cm_10deg: w10,
+                    median_inliers: quantile(&mut inl, 0.5),
+                    right_per_block: per_block,
+                };
+                println!(
+                    "| {} | {:.0} | {:.1} | {:.1} | {:.1} cm / {:.2} deg | {:.1} | {:.1} | {:.0} | {} |",
+                    row.setting,
+                    row.points_per_image,
+                    row.right,
+                    row.worse,
+                    row.served_cm,
+                    row.served_deg,
+                    row.served_5cm_5deg,
+                    row.served_10cm_10deg,
+                    row.median_inliers,
+                    row.right_per_block
+                        .iter()
+                        .map(|x| format!("{x:.1}"))
+                        .collect::<Vec<_>>()
+                        .join(" / ")
+                );
+                rows.push(row);
+            }
+            std::fs::write(
+                args.out.join("triangulation.json"),
+                serde_json::to_string_pretty(&rows)?,
             )?;
         }
         if part("candidates") {

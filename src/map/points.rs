@@ -5,7 +5,7 @@
 //!
 //! Points come from depth (the depth camera's measurement carried into the colour camera, then
 //! to world by the training pose) or, for datasets without depth, by triangulation: every
-//! training image is matched with its nearest training images at least 10 cm away, and each
+//! training image is matched with its 16 nearest training images at least 20 cm away, and each
 //! keypoint is triangulated from its mutual matches there that agree with the known poses, and
 //! checked (two views at least, 2 degrees of triangulation angle, in front of every camera,
 //! within 4 px of every observation). Keypoints without a point are not stored.
@@ -920,13 +920,17 @@ pub struct TriangulationOptions {
 }
 
 impl Default for TriangulationOptions {
+    /// Chosen on the five validation blocks of redkitchen (docs/refine-study.md, 2026-12-24):
+    /// 16 views at least 0.2 m away put 76.7 % of the queries' poses within 10 cm / 5 deg,
+    /// where 5 views from 0.1 m put 66.2 % (the other settings at their old values were each
+    /// level or worse when changed alone).
     fn default() -> Self {
         Self {
-            neighbors: 5,
+            neighbors: 16,
             min_similarity: 0.8,
             epipolar_px: 4.0,
             checks: PointChecks::default(),
-            min_baseline_m: 0.1,
+            min_baseline_m: 0.2,
         }
     }
 }
