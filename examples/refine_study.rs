@@ -476,6 +476,16 @@ const TRIANGULATION_GRID: &str = "default;neighbors=3;neighbors=8;neighbors=12;\
     min_similarity=0.9;min_angle_deg=1;min_angle_deg=4;max_reprojection_px=2;\
     max_reprojection_px=8";
 
+/// One triangulation setting's cases over the blocks, as they come.
+#[derive(Debug, Clone, Default)]
+struct Pooled {
+    cases: Vec<Case>,
+    /// The coarse errors of the queries without a pose.
+    bare: Vec<Errors>,
+    per_image: Vec<f64>,
+    right_per_block: Vec<f64>,
+}
+
 /// One triangulation setting's answers pooled over the blocks, every pose the stage finds
 /// (the REFINED rule off).
 #[derive(Debug, Clone, Default, Serialize)]
@@ -1432,8 +1442,7 @@ fn main() -> Result<()> {
                 .filter(|x| !x.is_empty())
                 .collect();
             let base = b.triangulation;
-            let mut pooled: Vec<(Vec<Case>, Vec<Errors>, Vec<f64>, Vec<f64>)> =
-                vec![Default::default(); grid.len()];
+            let mut pooled = vec![Pooled::default(); grid.len()];
             for i in 0..args.folds {
                 let mut built;
                 let f = if (i, args.folds) == (4, 5) || args.folds == 1 {
@@ -1452,11 +1461,11 @@ fn main() -> Result<()> {
                     let (c, bare) = cases(f, &chosen, "validation")?;
                     let right = c.iter().filter(|c| !c.worse()).count();
                     let slot = &mut pooled[g];
-                    slot.2.push(per_image);
-                    slot.3
+                    slot.per_image.push(per_image);
+                    slot.right_per_block
                         .push(100.0 * right as f64 / f.queries.len().max(1) as f64);
-                    slot.0.extend(c);
-                    slot.1.extend(bare);
+                    slot.cases.extend(c);
+                    slot.bare.extend(bare);
                     tracing::info!(fold = i, setting, right, "triangulation");
                 }
             }
@@ -1470,7 +1479,13 @@ fn main() -> Result<()> {
             );
             println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
             let mut rows = Vec::new();
-            for (setting, (c, bare, per_image, per_block)) in grid.iter().zip(pooled) {
+            for (setting, p) in grid.iter().zip(pooled) {
+                let Pooled {
+                    cases: c,
+                    bare,
+                    per_image,
+                    right_per_block: per_block,
+                } = p;
                 let queries = c.len() + bare.len();
                 let served: Vec<Errors> = c.iter().map(|c| (c.t, c.r)).chain(bare).collect();
                 let (cm, deg, w5, w10, _) = summary(&served);
