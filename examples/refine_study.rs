@@ -41,7 +41,7 @@ struct Args {
     #[arg(long, default_value = "docs/refine-study")]
     out: PathBuf,
     /// Only these parts (comma-separated: store, candidates, threshold, retrieval,
-    /// triangulation (with `--geometry triangulate`), final); all by default.
+    /// triangulation (with `--geometry triangulate`), views, final); all by default.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// The chosen settings, as `key=value,...` over the defaults, for the threshold and final
@@ -57,7 +57,7 @@ struct Args {
     /// Descriptor storage of that map: f32, f16 or i8.
     #[arg(long, default_value = "i8")]
     descriptors: String,
-    /// The candidates part's settings instead of its grid: `key=value,...` per setting,
+    /// The candidates (and views) part's settings instead of its grid: `key=value,...` per setting,
     /// settings separated by `;`.
     #[arg(long)]
     grid: Option<String>,
@@ -476,7 +476,7 @@ const TRIANGULATION_GRID: &str = "default;neighbors=3;neighbors=8;neighbors=12;\
     min_similarity=0.9;min_angle_deg=1;min_angle_deg=4;max_reprojection_px=2;\
     max_reprojection_px=8";
 
-/// One triangulation setting's cases over the blocks, as they come.
+/// One grid setting's cases over the blocks, as they come.
 #[derive(Debug, Clone, Default)]
 struct Pooled {
     cases: Vec<Case>,
@@ -486,10 +486,10 @@ struct Pooled {
     right_per_block: Vec<f64>,
 }
 
-/// One triangulation setting's answers pooled over the blocks, every pose the stage finds
+/// One grid setting's answers pooled over the blocks, every pose the stage finds
 /// (the REFINED rule off).
 #[derive(Debug, Clone, Default, Serialize)]
-struct TriangulationRow {
+struct GridRow {
     setting: String,
     points_per_image: f64,
     queries: usize,
@@ -507,6 +507,67 @@ struct TriangulationRow {
     /// Per block, the share right (%).
     right_per_block: Vec<f64>,
 }
+
+/// The triangulation and views parts' table: each setting's cases pooled over the blocks,
+/// printed and returned.
+fn grid_table(title: &str, grid: &[String], pooled: Vec<Pooled>) -> Vec<GridRow> {
+    println!(
+        "\n| {title} | points / image | right (10 cm / 5 deg) % | poses worse % | served median | 5cm/5deg % | 10cm/10deg % | median inliers | right per block % |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    let mut rows = Vec::new();
+    for (setting, p) in grid.iter().zip(pooled) {
+        let Pooled {
+            cases: c,
+            bare,
+            per_image,
+            right_per_block: per_block,
+        } = p;
+        let queries = c.len() + bare.len();
+        let served: Vec<Errors> = c.iter().map(|c| (c.t, c.r)).chain(bare).collect();
+        let (cm, deg, w5, w10, _) = summary(&served);
+        let mut inl: Vec<f64> = c.iter().map(|c| c.inliers as f64).collect();
+        let right = c.iter().filter(|c| !c.worse()).count();
+        let row = GridRow {
+            setting: setting.clone(),
+            points_per_image: per_image.iter().sum::<f64>() / per_image.len().max(1) as f64,
+            queries,
+            right: 100.0 * right as f64 / queries.max(1) as f64,
+            worse: 100.0 * (c.len() - right) as f64 / c.len().max(1) as f64,
+            served_cm: cm,
+            served_deg: deg,
+            served_5cm_5deg: w5,
+            served_10cm_10deg: w10,
+            median_inliers: quantile(&mut inl, 0.5),
+            right_per_block: per_block,
+        };
+        println!(
+            "| {} | {:.0} | {:.1} | {:.1} | {:.1} cm / {:.2} deg | {:.1} | {:.1} | {:.0} | {} |",
+            row.setting,
+            row.points_per_image,
+            row.right,
+            row.worse,
+            row.served_cm,
+            row.served_deg,
+            row.served_5cm_5deg,
+            row.served_10cm_10deg,
+            row.median_inliers,
+            row.right_per_block
+                .iter()
+                .map(|x| format!("{x:.1}"))
+                .collect::<Vec<_>>()
+                .join(" / ")
+        );
+        rows.push(row);
+    }
+    rows
+}
+
+/// The views part's grid: the query's passes as chosen (2026-12-22, on one block), then
+/// one setting changed at a time.
+const VIEWS_GRID: &str = "chosen;mutual_views=1;mutual_views=3;pose_views=2;pose_views=5;\
+    passes=2;passes=4;projection_px=6;threshold_px=4;threshold_px=8;max_view_angle_deg=45;\
+    max_view_angle_deg=90;query_keypoints=2048";
 
 /// Validation block `fold` of `folds` (contiguous in the training split; `(folds - 1,
 /// 5)` is the last fifth the other parts use) against a map of the rest, or the test split
@@ -1326,6 +1387,7 @@ fn main() -> Result<()> {
         || part("threshold")
         || part("retrieval")
         || part("triangulation")
+        || part("views")
     {
         let t = Instant::now();
         let mut b = block(&args, Some((4, 5)), &xfeat)?;
@@ -1474,57 +1536,54 @@ fn main() -> Result<()> {
             let p = points(&b, n, precision, model, &calib)?;
             let source = b.source(model);
             attach(&mut b.map, p, n, precision, source, &xfeat_sha)?;
-            println!(
-                "\n| triangulation | points / image | right (10 cm / 5 deg) % | poses worse % | served median | 5cm/5deg % | 10cm/10deg % | median inliers | right per block % |"
-            );
-            println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-            let mut rows = Vec::new();
-            for (setting, p) in grid.iter().zip(pooled) {
-                let Pooled {
-                    cases: c,
-                    bare,
-                    per_image,
-                    right_per_block: per_block,
-                } = p;
-                let queries = c.len() + bare.len();
-                let served: Vec<Errors> = c.iter().map(|c| (c.t, c.r)).chain(bare).collect();
-                let (cm, deg, w5, w10, _) = summary(&served);
-                let mut inl: Vec<f64> = c.iter().map(|c| c.inliers as f64).collect();
-                let right = c.iter().filter(|c| !c.worse()).count();
-                let row = TriangulationRow {
-                    setting: setting.clone(),
-                    points_per_image: per_image.iter().sum::<f64>() / per_image.len().max(1) as f64,
-                    queries,
-                    right: 100.0 * right as f64 / queries.max(1) as f64,
-                    worse: 100.0 * (c.len() - right) as f64 / c.len().max(1) as f64,
-                    served_cm: cm,
-                    served_deg: deg,
-                    served_5cm_5deg: w5,
-                    served_10cm_10deg: w10,
-                    median_inliers: quantile(&mut inl, 0.5),
-                    right_per_block: per_block,
-                };
-                println!(
-                    "| {} | {:.0} | {:.1} | {:.1} | {:.1} cm / {:.2} deg | {:.1} | {:.1} | {:.0} | {} |",
-                    row.setting,
-                    row.points_per_image,
-                    row.right,
-                    row.worse,
-                    row.served_cm,
-                    row.served_deg,
-                    row.served_5cm_5deg,
-                    row.served_10cm_10deg,
-                    row.median_inliers,
-                    row.right_per_block
-                        .iter()
-                        .map(|x| format!("{x:.1}"))
-                        .collect::<Vec<_>>()
-                        .join(" / ")
-                );
-                rows.push(row);
-            }
+            let rows = grid_table("triangulation", &grid, pooled);
             std::fs::write(
                 args.out.join("triangulation.json"),
+                serde_json::to_string_pretty(&rows)?,
+            )?;
+        }
+        if part("views") {
+            // How a query chooses and matches its map views, on every block: the map's points
+            // stay, the query's settings change (`--grid` over the chosen settings).
+            let grid: Vec<String> = args
+                .grid
+                .as_deref()
+                .unwrap_or(VIEWS_GRID)
+                .split(';')
+                .map(|x| x.trim().to_string())
+                .filter(|x| !x.is_empty())
+                .collect();
+            let mut pooled = vec![Pooled::default(); grid.len()];
+            for i in 0..args.folds {
+                let built;
+                let f = if (i, args.folds) == (4, 5) || args.folds == 1 {
+                    &b
+                } else {
+                    let mut f = block(&args, Some((i, args.folds)), &xfeat)?;
+                    let p = points(&f, n, precision, model, &calib)?;
+                    let source = f.source(model);
+                    attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
+                    built = f;
+                    &built
+                };
+                let per_image = f.map.points().map_or(0.0, |p| p.stats().points_per_image);
+                for (g, setting) in grid.iter().enumerate() {
+                    let text = if setting == "chosen" { "" } else { setting };
+                    let s = parse_settings(text, chosen)?;
+                    let (c, bare) = cases(f, &s, "validation")?;
+                    let right = c.iter().filter(|c| !c.worse()).count();
+                    let slot = &mut pooled[g];
+                    slot.per_image.push(per_image);
+                    slot.right_per_block
+                        .push(100.0 * right as f64 / f.queries.len().max(1) as f64);
+                    slot.cases.extend(c);
+                    slot.bare.extend(bare);
+                    tracing::info!(fold = i, setting, right, "views");
+                }
+            }
+            let rows = grid_table("query settings", &grid, pooled);
+            std::fs::write(
+                args.out.join("views.json"),
                 serde_json::to_string_pretty(&rows)?,
             )?;
         }
