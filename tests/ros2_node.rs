@@ -315,7 +315,10 @@ fn ros2_node_against_cyclone_dds() {
     eprintln!("node overhead beyond the gRPC round trip, ms: {latencies:?}");
 
     // Continuous raw bgr8 frames faster than the service answers: frames are dropped, never
-    // queued, and every pose names an image that was published.
+    // queued, and every pose names an image that was published. 120 per second, because the
+    // service must be slower than the frames on every CPU: at 30 a 2-vCPU Zen 5 answered every
+    // frame (a refined Localize there takes ~20 ms; 8 ms between frames is below any refined
+    // answer this service gives on two cores).
     let node = t.node(&[
         "--mode",
         "continuous",
@@ -325,7 +328,7 @@ fn ros2_node_against_cyclone_dds() {
     ]);
     let run = t.peer(
         "continuous",
-        &["--encoding", "bgr8", "--rate", "30", "--duration", "8"],
+        &["--encoding", "bgr8", "--rate", "120", "--duration", "8"],
     );
     drop(node);
     passes_nav2(&run);
