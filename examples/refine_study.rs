@@ -486,6 +486,74 @@ struct Pooled {
     right_per_block: Vec<f64>,
 }
 
+impl Pooled {
+    /// One block's cases under the setting; returns how many are right (within 10 cm / 5 deg).
+    fn add(
+        &mut self,
+        cases: Vec<Case>,
+        bare: Vec<Errors>,
+        per_image: f64,
+        queries: usize,
+    ) -> usize {
+        let right = cases.iter().filter(|c| !c.worse()).count();
+        self.per_image.push(per_image);
+        self.right_per_block
+            .push(100.0 * right as f64 / queries.max(1) as f64);
+        self.cases.extend(cases);
+        self.bare.extend(bare);
+        right
+    }
+}
+
+/// A grid's settings, `;`-separated.
+fn settings_list(text: &str) -> Vec<String> {
+    text.split(';')
+        .map(|x| x.trim().to_string())
+        .filter(|x| !x.is_empty())
+        .collect()
+}
+
+/// Each of the `--folds` validation blocks in turn, with its map's points: `first` (the one
+/// built at the start) stands for the last of five blocks, or for the only one, and the others
+/// are built here.
+fn each_block(
+    args: &Args,
+    first: &Block,
+    xfeat: &Extractor,
+    store: (usize, DescriptorPrecision, DepthModel),
+    calib: &Calibration,
+    xfeat_sha: &str,
+    mut visit: impl FnMut(usize, &Block) -> Result<()>,
+) -> Result<()> {
+    for i in 0..args.folds {
+        if (i, args.folds) == (4, 5) || args.folds == 1 {
+            visit(i, first)?;
+        } else {
+            let f = block_with_points(args, (i, args.folds), xfeat, store, calib, xfeat_sha)?;
+            visit(i, &f)?;
+        }
+    }
+    Ok(())
+}
+
+/// Validation block `fold` with the map's points as `store` (keypoints, precision, depth model)
+/// makes them: what every part that runs over several blocks builds for the blocks but the one
+/// built first.
+fn block_with_points(
+    args: &Args,
+    fold: (usize, usize),
+    xfeat: &Extractor,
+    (n, precision, model): (usize, DescriptorPrecision, DepthModel),
+    calib: &Calibration,
+    xfeat_sha: &str,
+) -> Result<Block> {
+    let mut f = block(args, Some(fold), xfeat)?;
+    let p = points(&f, n, precision, model, calib)?;
+    let source = f.source(model);
+    attach(&mut f.map, p, n, precision, source, xfeat_sha)?;
+    Ok(f)
+}
+
 /// One grid setting's answers pooled over the blocks, every pose the stage finds
 /// (the REFINED rule off).
 #[derive(Debug, Clone, Default, Serialize)]
@@ -1366,7 +1434,7 @@ fn main() -> Result<()> {
         Some(text) => parse_settings(text, base)?,
         None => base,
     };
-    let mut store = (
+    let store = (
         args.keypoints,
         args.descriptors
             .parse::<DescriptorPrecision>()
@@ -1473,36 +1541,22 @@ fn main() -> Result<()> {
             );
             println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
             let mut found = Vec::new();
-            for i in 0..args.folds {
-                // The last of five blocks (or the one block) is the one built above.
-                let built;
-                let f = if (i, args.folds) == (4, 5) || args.folds == 1 {
-                    &b
-                } else {
-                    let mut f = block(&args, Some((i, args.folds)), &xfeat)?;
-                    let p = points(&f, n, precision, model, &calib)?;
-                    let source = f.source(model);
-                    attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
-                    built = f;
-                    &built
-                };
+            each_block(&args, &b, &xfeat, store, &calib, &xfeat_sha, |i, f| {
                 let fold = if args.folds == 1 { 4 } else { i };
                 found.extend(retrieval_part(f, &chosen, &xfeat, fold)?);
-            }
+                Ok(())
+            })?;
             std::fs::write(
                 args.out.join("retrieval.json"),
                 serde_json::to_string_pretty(&found)?,
             )?;
         }
         if part("triangulation") && args.geometry == "triangulate" {
-            let grid: Vec<String> = args
-                .triangulation_grid
-                .as_deref()
-                .unwrap_or(TRIANGULATION_GRID)
-                .split(';')
-                .map(|x| x.trim().to_string())
-                .filter(|x| !x.is_empty())
-                .collect();
+            let grid = settings_list(
+                args.triangulation_grid
+                    .as_deref()
+                    .unwrap_or(TRIANGULATION_GRID),
+            );
             let base = b.triangulation;
             let mut pooled = vec![Pooled::default(); grid.len()];
             for i in 0..args.folds {
@@ -1521,13 +1575,7 @@ fn main() -> Result<()> {
                     let source = f.source(model);
                     attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
                     let (c, bare) = cases(f, &chosen, "validation")?;
-                    let right = c.iter().filter(|c| !c.worse()).count();
-                    let slot = &mut pooled[g];
-                    slot.per_image.push(per_image);
-                    slot.right_per_block
-                        .push(100.0 * right as f64 / f.queries.len().max(1) as f64);
-                    slot.cases.extend(c);
-                    slot.bare.extend(bare);
+                    let right = pooled[g].add(c, bare, per_image, f.queries.len());
                     tracing::info!(fold = i, setting, right, "triangulation");
                 }
             }
@@ -1545,42 +1593,19 @@ fn main() -> Result<()> {
         if part("views") {
             // How a query chooses and matches its map views, on every block: the map's points
             // stay, the query's settings change (`--grid` over the chosen settings).
-            let grid: Vec<String> = args
-                .grid
-                .as_deref()
-                .unwrap_or(VIEWS_GRID)
-                .split(';')
-                .map(|x| x.trim().to_string())
-                .filter(|x| !x.is_empty())
-                .collect();
+            let grid = settings_list(args.grid.as_deref().unwrap_or(VIEWS_GRID));
             let mut pooled = vec![Pooled::default(); grid.len()];
-            for i in 0..args.folds {
-                let built;
-                let f = if (i, args.folds) == (4, 5) || args.folds == 1 {
-                    &b
-                } else {
-                    let mut f = block(&args, Some((i, args.folds)), &xfeat)?;
-                    let p = points(&f, n, precision, model, &calib)?;
-                    let source = f.source(model);
-                    attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
-                    built = f;
-                    &built
-                };
+            each_block(&args, &b, &xfeat, store, &calib, &xfeat_sha, |i, f| {
                 let per_image = f.map.points().map_or(0.0, |p| p.stats().points_per_image);
                 for (g, setting) in grid.iter().enumerate() {
                     let text = if setting == "chosen" { "" } else { setting };
                     let s = parse_settings(text, chosen)?;
                     let (c, bare) = cases(f, &s, "validation")?;
-                    let right = c.iter().filter(|c| !c.worse()).count();
-                    let slot = &mut pooled[g];
-                    slot.per_image.push(per_image);
-                    slot.right_per_block
-                        .push(100.0 * right as f64 / f.queries.len().max(1) as f64);
-                    slot.cases.extend(c);
-                    slot.bare.extend(bare);
+                    let right = pooled[g].add(c, bare, per_image, f.queries.len());
                     tracing::info!(fold = i, setting, right, "views");
                 }
-            }
+                Ok(())
+            })?;
             let rows = grid_table("query settings", &grid, pooled);
             std::fs::write(
                 args.out.join("views.json"),
@@ -1701,19 +1726,7 @@ fn main() -> Result<()> {
             let (val, hard, bare, n_queries) = if args.folds > 1 {
                 let (mut val, mut hard, mut bare, mut n_queries) =
                     (Vec::new(), Vec::new(), Vec::new(), 0);
-                for i in 0..args.folds {
-                    // The last of five blocks is the one built above.
-                    let built;
-                    let f = if (i, args.folds) == (4, 5) {
-                        &b
-                    } else {
-                        let mut f = block(&args, Some((i, args.folds)), &xfeat)?;
-                        let p = points(&f, n, precision, model, &calib)?;
-                        let source = f.source(model);
-                        attach(&mut f.map, p, n, precision, source, &xfeat_sha)?;
-                        built = f;
-                        &built
-                    };
+                each_block(&args, &b, &xfeat, store, &calib, &xfeat_sha, |i, f| {
                     n_queries += f.queries.len();
                     let tag = |c: Case| Case { fold: i, ..c };
                     let (c, no_pose) = cases(f, &chosen, "validation")?;
@@ -1721,7 +1734,8 @@ fn main() -> Result<()> {
                     bare.extend(no_pose.into_iter().map(|(t, r)| (i, t, r)));
                     hard.extend(hard_cases(f, &chosen, 3)?.into_iter().map(tag));
                     tracing::info!(fold = i, cases = val.len(), hard = hard.len(), "fold done");
-                }
+                    Ok(())
+                })?;
                 (val, hard, bare, n_queries)
             } else {
                 let (val, no_pose) = cases(&b, &chosen, "validation")?;
@@ -2012,7 +2026,6 @@ fn main() -> Result<()> {
             println!("covariance on validation: {:?}", report.covariance);
             rows.push(r);
         }
-        store = (n, precision, model);
     }
     if part("final") {
         let mut b = block(&args, None, &xfeat)?;
