@@ -143,8 +143,13 @@ enum Weight {
 /// `planar::speed`): planar 1.5-6x faster than im2col + candle's matmul from 40 outputs wide,
 /// level at 20 (where strips waste 38 %).
 pub const PLANAR_MIN_WIDTH: usize = 40;
-/// Largest input depth (C_in x k x k) packed for the [`planar`] kernel.
+/// Largest input depth (C_in x k x k) packed for the [`planar`] kernel on AVX2.
 pub const PLANAR_MAX_DEPTH: usize = 576;
+/// The same on AVX-512, where the packed product's 8 x 32 tile is twice as wide and wins from
+/// 24 input channels on. Measured on 2 Zen 5 cores (`planar_against_im2col`, XFeat's layers at
+/// 640x480): planar 254-392 us against the product's 443-842 on the four layers of depth 9 to
+/// 72, the product 763 against 808 us at depth 216 and ahead by 1.1-2x from there.
+pub const PLANAR_MAX_DEPTH_AVX512: usize = 128;
 
 /// The weight and bias of a batch norm without affine parameters (running statistics only)
 /// folded in: w' = w / sqrt(var + eps), b' = -mean / sqrt(var + eps).
@@ -296,10 +301,10 @@ impl ConvBn {
     }
 
     /// The [`planar`] form of a dense k x k layer with symmetric padding, where the default
-    /// kernels run on an AVX2 CPU, the one it was measured on: there it beats `sgemm` with the
-    /// image unfolded while packing (XFeat detect-and-compute 57-60 against 65-72 ms); with
-    /// AVX-512 `sgemm` runs these layers; without AVX2, candle's product was faster on deep
-    /// layers.
+    /// kernels run and the layer is shallow enough: on AVX2 up to [`PLANAR_MAX_DEPTH`] (it
+    /// beats `sgemm` with the image unfolded while packing: XFeat detect-and-compute 57-60
+    /// against 65-72 ms on Zen 3), on AVX-512 up to [`PLANAR_MAX_DEPTH_AVX512`] (XFeat's
+    /// block1); without AVX2, candle's product was faster on deep layers.
     fn planar(
         spec: ConvSpec,
         weight: &Tensor,
@@ -311,10 +316,14 @@ impl ConvBn {
         let depth = spec.c_in * spec.kernel * spec.kernel;
         if spec.depthwise
             || spec.kernel < 2
-            || depth > PLANAR_MAX_DEPTH
             || pad >= spec.kernel
             || !matches!(kernels(), Kernels::Fast | Kernels::Direct)
-            || dispatch::isa() != Isa::Avx2
+            || depth
+                > match dispatch::isa() {
+                    Isa::Avx2 => PLANAR_MAX_DEPTH,
+                    Isa::Avx512 => PLANAR_MAX_DEPTH_AVX512,
+                    Isa::Scalar => 0,
+                }
             || weight.device().is_cuda()
         {
             return Ok(None);

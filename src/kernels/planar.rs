@@ -525,73 +525,110 @@ mod speed {
     use super::*;
     use crate::kernels::base::Padding;
     use crate::kernels::conv::im2col_conv;
+    use crate::kernels::{sgemm, units};
     use candle_core::Device;
 
-    /// XFeat's 3x3 layers at 640x480 on this kernel and on the im2col product, in GFLOP/s. A
+    /// XFeat's 3x3 layers at 640x480 on this kernel, on the im2col product and on the packed
+    /// product, in GFLOP/s. A
     /// measurement, not a check: `cargo test --release --lib planar_against_im2col -- --ignored
     /// --nocapture`.
     #[test]
     #[ignore]
     fn planar_against_im2col() {
         let dev = Device::Cpu;
-        // (c_in, c_out, stride, input h, w)
-        for (c_in, c_out, s, h, w) in [
-            (1, 4, 1, 480, 640),
-            (4, 8, 2, 480, 640),
-            (8, 8, 1, 240, 320),
-            (8, 24, 2, 240, 320),
-            (24, 24, 1, 120, 160),
-            (24, 64, 2, 120, 160),
-            (64, 64, 1, 60, 80),
-            (64, 64, 2, 60, 80),
-            (64, 64, 1, 30, 40),
-            (64, 128, 2, 30, 40),
-            (128, 128, 1, 15, 20),
-        ] {
-            let g = Geometry {
-                c_in,
-                c_out,
-                kernel: 3,
-                stride: s,
-                pad: 1,
-            };
-            let wt = Tensor::randn(0f32, 0.1, (c_out, c_in, 3, 3), &dev).unwrap();
-            let planar = PlanarConv::new(
-                g,
-                &wt.flatten_all().unwrap().to_vec1().unwrap(),
-                vec![0.0; c_out],
-            )
-            .unwrap();
-            let x = Tensor::randn(0f32, 1., (1, c_in, h, w), &dev).unwrap();
-            let (oh, ow) = g.out_size(h, w);
-            let flops = 2.0 * (c_out * c_in * 9 * oh * ow) as f64;
-            let best = |f: &dyn Fn()| {
-                let mut best = f64::MAX;
-                for _ in 0..(2e9 / flops) as usize + 10 {
-                    let t = std::time::Instant::now();
-                    f();
-                    best = best.min(t.elapsed().as_secs_f64());
-                }
-                best
-            };
-            let tp = best(&|| {
-                planar.forward(&x, Act::Relu).unwrap();
-            });
-            let ts = best(&|| {
-                // The product path `ConvBn` had on AVX2 before `sgemm` ran there, and has on
-                // the scalar level (its bias add fused with the ReLU there; a separate ReLU here).
-                im2col_conv(&x, &wt, s, Padding::Symmetric(1))
-                    .unwrap()
-                    .relu()
-                    .unwrap();
-            });
-            println!(
-                "{c_in}->{c_out} s{s} {h}x{w}: planar {:.0} us ({:.0} GF/s), im2col {:.0} us ({:.0} GF/s)",
-                tp * 1e6,
-                flops / tp / 1e9,
-                ts * 1e6,
-                flops / ts / 1e9
-            );
-        }
+        // On the kernels' threads, as the networks run.
+        units::on_pool(|| {
+            // (c_in, c_out, stride, input h, w)
+            for (c_in, c_out, s, h, w) in [
+                (1, 4, 1, 480, 640),
+                (4, 8, 2, 480, 640),
+                (8, 8, 1, 240, 320),
+                (8, 24, 2, 240, 320),
+                (24, 24, 1, 120, 160),
+                (24, 64, 2, 120, 160),
+                (64, 64, 1, 60, 80),
+                (64, 64, 2, 60, 80),
+                (64, 64, 1, 30, 40),
+                (64, 128, 2, 30, 40),
+                (128, 128, 1, 15, 20),
+            ] {
+                let g = Geometry {
+                    c_in,
+                    c_out,
+                    kernel: 3,
+                    stride: s,
+                    pad: 1,
+                };
+                let wt = Tensor::randn(0f32, 0.1, (c_out, c_in, 3, 3), &dev).unwrap();
+                let planar = PlanarConv::new(
+                    g,
+                    &wt.flatten_all().unwrap().to_vec1().unwrap(),
+                    vec![0.0; c_out],
+                )
+                .unwrap();
+                let x = Tensor::randn(0f32, 1., (1, c_in, h, w), &dev).unwrap();
+                let (oh, ow) = g.out_size(h, w);
+                let flops = 2.0 * (c_out * c_in * 9 * oh * ow) as f64;
+                let best = |f: &dyn Fn()| {
+                    let mut best = f64::MAX;
+                    for _ in 0..(2e9 / flops) as usize + 10 {
+                        let t = std::time::Instant::now();
+                        f();
+                        best = best.min(t.elapsed().as_secs_f64());
+                    }
+                    best
+                };
+                let tp = best(&|| {
+                    planar.forward(&x, Act::Relu).unwrap();
+                });
+                let ts = best(&|| {
+                    // The product path `ConvBn` had on AVX2 before `sgemm` ran there, and has on
+                    // the scalar level (its bias add fused with the ReLU there; a separate ReLU here).
+                    im2col_conv(&x, &wt, s, Padding::Symmetric(1))
+                        .unwrap()
+                        .relu()
+                        .unwrap();
+                });
+                // The packed product reading the image unfolded while packing, as `ConvBn` runs
+                // these layers where the planar kernel does not.
+                let w_flat: Vec<f32> = wt.flatten_all().unwrap().to_vec1().unwrap();
+                let tg = sgemm::PackedWeights::new(&w_flat, c_out, c_in * 9).map(|packed| {
+                    let xs: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+                    let bias = vec![0.0; c_out];
+                    let input = sgemm::Input::Unfold(sgemm::Unfold {
+                        c: c_in,
+                        h,
+                        w,
+                        kh: 3,
+                        kw: 3,
+                        stride: s,
+                        pad_top: 1,
+                        pad_left: 1,
+                        oh,
+                        ow,
+                    });
+                    let epi = sgemm::Epilogue {
+                        bias: &bias,
+                        residual: None,
+                        act: Act::Relu,
+                    };
+                    best(&|| {
+                        sgemm::conv_product(&packed, &xs, 1, input, epi).unwrap();
+                    })
+                });
+                println!(
+                    "{c_in}->{c_out} s{s} {h}x{w}: planar {:.0} us ({:.0} GF/s), im2col {:.0} us ({:.0} GF/s), sgemm {}",
+                    tp * 1e6,
+                    flops / tp / 1e9,
+                    ts * 1e6,
+                    flops / ts / 1e9,
+                    tg.map_or("-".into(), |t| format!(
+                        "{:.0} us ({:.0} GF/s)",
+                        t * 1e6,
+                        flops / t / 1e9
+                    )),
+                );
+            }
+        });
     }
 }
