@@ -286,9 +286,7 @@ impl ConvBn {
             Kernels::Fast | Kernels::Direct => {
                 sgemm::PackedWeights::new(&weight.flatten_all()?.to_vec1()?, c, k)
             }
-            Kernels::Bf16Amx => {
-                sgemm::PackedWeights::bf16_amx(&weight.flatten_all()?.to_vec1()?, c, k)
-            }
+            Kernels::Bf16 => sgemm::PackedWeights::bf16(&weight.flatten_all()?.to_vec1()?, c, k),
         };
         let weight = match packed {
             Some(p) => Weight::Packed(Arc::new((p, bias.flatten_all()?.to_vec1()?))),
@@ -317,7 +315,7 @@ impl ConvBn {
         if spec.depthwise
             || spec.kernel < 2
             || pad >= spec.kernel
-            || !matches!(kernels(), Kernels::Fast | Kernels::Direct)
+            || !matches!(kernels(), Kernels::Fast | Kernels::Direct | Kernels::Bf16)
             || depth
                 > match dispatch::isa() {
                     Isa::Avx2 => PLANAR_MAX_DEPTH,

@@ -179,8 +179,9 @@ pub fn amx() -> bool {
     })
 }
 
-/// Whether the AVX512-BF16 conversion and the AVX-512BW stores of the AMX path's helpers can
-/// run (checked once; never true below [`Isa::Avx512`]).
+/// Whether AVX512-BF16's conversions and dot products (and the AVX-512BW permutes beside
+/// them) can run: the bf16 kernels' engine without AMX (checked once; never true below
+/// [`Isa::Avx512`]).
 pub fn avx512_bf16() -> bool {
     static OK: OnceLock<bool> = OnceLock::new();
     *OK.get_or_init(|| {
@@ -209,9 +210,10 @@ pub enum Kernels {
     /// `fast` with ResNet50's 3x3 layers on the direct kernel rather than Winograd (`direct`):
     /// for comparisons.
     Direct,
-    /// `sgemm::amx` in bf16 where the CPU has AMX (`bf16-amx`): faster, the features change
-    /// slightly (BENCHMARKS.md measures by how much), never on unless asked.
-    Bf16Amx,
+    /// `sgemm::bf16` for every dense convolution where the CPU has AMX or AVX512-BF16
+    /// (`bf16`; `bf16-amx`, its first name, is taken too): faster on some layers, the
+    /// features change slightly (BENCHMARKS.md measures by how much), never on unless asked.
+    Bf16,
 }
 
 impl Kernels {
@@ -221,7 +223,7 @@ impl Kernels {
             Kernels::Stock => "stock",
             Kernels::Fast => "fast",
             Kernels::Direct => "direct",
-            Kernels::Bf16Amx => "bf16-amx",
+            Kernels::Bf16 => "bf16",
         }
     }
 }
@@ -234,10 +236,11 @@ pub fn kernels() -> Kernels {
     static CHOICE: OnceLock<Kernels> = OnceLock::new();
     *CHOICE.get_or_init(|| match std::env::var(KERNELS_ENV).as_deref() {
         Ok("stock") => Kernels::Stock,
-        Ok("bf16-amx") if amx() => Kernels::Bf16Amx,
-        Ok("bf16-amx") => {
+        Ok("bf16" | "bf16-amx") if amx() || avx512_bf16() => Kernels::Bf16,
+        Ok(bf @ ("bf16" | "bf16-amx")) => {
             tracing::warn!(
-                "{KERNELS_ENV}=bf16-amx: no AMX on this CPU (or not permitted), using f32"
+                "{KERNELS_ENV}={bf}: neither AMX nor AVX512-BF16 on this CPU (or at this \
+                 POSEGNN_ISA), using f32"
             );
             Kernels::Fast
         }
@@ -245,7 +248,7 @@ pub fn kernels() -> Kernels {
         Ok("direct") => Kernels::Direct,
         Ok(other) => {
             tracing::warn!(
-                "{KERNELS_ENV}={other}: expected fast, direct, bf16-amx or stock; using fast"
+                "{KERNELS_ENV}={other}: expected fast, direct, bf16 or stock; using fast"
             );
             Kernels::Fast
         }

@@ -47,8 +47,8 @@ pub struct PackedWeights {
     /// The backend the panels are cut for.
     vector: Vector,
     data: Vec<f32>,
-    /// The weights as bf16 pairs for the AMX kernel (then `data` is empty), see [`amx`].
-    amx: Option<Vec<u32>>,
+    /// The weights as bf16 pairs for the bf16 kernels (then `data` is empty), see [`bf16`].
+    bf16: Option<(Vec<u32>, bf16::Engine)>,
 }
 
 impl PackedWeights {
@@ -84,19 +84,20 @@ impl PackedWeights {
             k,
             vector,
             data,
-            amx: None,
+            bf16: None,
         })
     }
 
-    /// Packs a row-major (m, k) matrix for the AMX bf16 kernel; `None` where the CPU (or the
-    /// kernel's permission) has no AMX.
-    pub fn bf16_amx(w: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !amx::available()
-            || dispatch::vector() != Some(Vector::Avx512)
-            || w.len() != m * k
-            || m == 0
-            || k == 0
-        {
+    /// Packs a row-major (m, k) matrix for the bf16 product on the best engine this CPU has
+    /// ([`bf16::engines`]: AMX's tiles, else AVX512-BF16's dot products); `None` where it has
+    /// neither.
+    pub fn bf16(w: &[f32], m: usize, k: usize) -> Option<Self> {
+        Self::bf16_on(*bf16::engines().first()?, w, m, k)
+    }
+
+    /// [`PackedWeights::bf16`] on a given engine, which the CPU must have ([`bf16::engines`]).
+    pub fn bf16_on(engine: bf16::Engine, w: &[f32], m: usize, k: usize) -> Option<Self> {
+        if !bf16::engines().contains(&engine) || w.len() != m * k || m == 0 || k == 0 {
             return None;
         }
         Some(Self {
@@ -104,13 +105,18 @@ impl PackedWeights {
             k,
             vector: Vector::Avx512,
             data: Vec::new(),
-            amx: Some(amx::pack_weights(w, m, k)),
+            bf16: Some((bf16::pack_weights(w, m, k), engine)),
         })
     }
 
-    /// Whether the product runs on the AMX tiles in bf16.
+    /// The bf16 engine the product runs on, if it runs in bf16.
+    pub fn bf16_engine(&self) -> Option<bf16::Engine> {
+        self.bf16.as_ref().map(|(_, e)| *e)
+    }
+
+    /// Whether the product runs in bf16.
     pub fn is_bf16(&self) -> bool {
-        self.amx.is_some()
+        self.bf16.is_some()
     }
 
     /// The kc x mr micro-panel of rows `row..row + mr` for the K block starting at `pc`.
@@ -125,10 +131,10 @@ impl PackedWeights {
         self.vector
     }
 
-    /// (rows, columns) of the output one micro-tile covers: the backend's, or AMX's 32 x 32.
+    /// (rows, columns) of the output one micro-tile covers: the backend's, or bf16's 32 x 32.
     fn tile(&self) -> (usize, usize) {
-        if self.amx.is_some() {
-            (amx::ROWS, amx::ROWS)
+        if self.bf16.is_some() {
+            (bf16::ROWS, bf16::ROWS)
         } else {
             tile_shape(self.vector)
         }
@@ -268,14 +274,14 @@ pub fn conv_product(
             .residual
             .map(|r| &r[image * m * cols..(image + 1) * m * cols]);
         let dst = all.image(image, m * cols);
-        match &w.amx {
-            Some(a) => amx::run_piece(a, w.m, w.k, xi, input, epi, ri, p, dst),
+        match &w.bf16 {
+            Some((a, engine)) => bf16::run_piece(a, *engine, w.m, w.k, xi, input, epi, ri, p, dst),
             None => run_piece(w, xi, input, epi, ri, p, dst),
         }
     });
     // SAFETY: every element is written by now. `split` covers each image's M x cols with
     // pieces; `run_piece` stores every element of its piece in the first K block (its tiles
-    // of `rows` x `cols` tile the piece, stored whole when `first`), and `amx::run_piece`
+    // of `rows` x `cols` tile the piece, stored whole when `first`), and `bf16::run_piece`
     // stores each 32 x 32 tile of its piece once. A panic in a piece never gets here.
     unsafe { out.set_len(len) };
     Ok(out)
@@ -308,7 +314,7 @@ thread_local! {
 /// stays in the thread's cache for the next instead of a whole map written to memory and read
 /// back. Each output value is the same product, in the same order, as [`conv_product`]'s layer
 /// by layer (the same micro-kernel over the same K block), so the result is the same bits.
-/// Returns the (images, M of the last layer, pixels) result. Not for AMX weights.
+/// Returns the (images, M of the last layer, pixels) result. Not for bf16 weights.
 pub fn pointwise_chain(
     layers: &[Pointwise],
     x: &[f32],
@@ -326,7 +332,7 @@ pub fn pointwise_chain(
         )));
     }
     for (i, l) in layers.iter().enumerate() {
-        if l.weights.amx.is_some() {
+        if l.weights.bf16.is_some() {
             return Err(ShapeError("the chain runs f32 weights only".into()));
         }
         if l.bias.len() != l.weights.m {
@@ -637,15 +643,18 @@ pub(crate) fn pack_unfold(
     }
 }
 
-/// The bf16 product on the AMX tile unit (`tdpbf16ps`: a 16 x 16 f32 tile += 16 x 32 by
-/// 32 x 16 bf16 in one instruction), behind `POSEGNN_KERNELS=bf16-amx`.
+/// The bf16 product behind `POSEGNN_KERNELS=bf16`: operands rounded to bf16 (nearest even),
+/// products accumulated in f32, on one of two engines ([`Engine`]): the AMX tile unit
+/// (`tdpbf16ps`: a 16 x 16 f32 tile += 16 x 32 by 32 x 16 bf16 in one instruction) where the
+/// CPU has it, else AVX512-BF16's `vdpbf16ps` (16 f32 lanes += 16 bf16 pairs by 16 pairs).
 ///
 /// Weights: per panel of 16 rows, per block of 32 k, 16 rows x 16 u32 (bf16 pairs of k 2q,
 /// 2q + 1), one tile load. X: packed in f32 by [`pack_x`] / [`pack_unfold`], then rewritten as
 /// per panel of 16 columns, per block of 32 k, 16 pair rows x 16 columns. A micro-tile is
 /// 32 x 32 (four accumulator tiles) over the whole depth, stored once through a 4 KiB buffer
-/// where bias, residual and activation are applied.
-pub mod amx {
+/// where bias, residual and activation are applied. Both engines read the same packed operands
+/// and fill the same buffer, so everything but the inner product is shared.
+pub mod bf16 {
     use super::{Epilogue, Input, KC, NR, OutPtr, Piece, Unfold, dispatch, grown, pack_unfold};
     use crate::kernels::base::Act;
 
@@ -656,13 +665,29 @@ pub mod amx {
     /// Columns packed per block of X.
     const NCA: usize = 256;
 
-    /// Whether AMX-BF16 can run here: [`dispatch::amx`].
-    pub fn available() -> bool {
-        dispatch::amx()
+    /// Which instructions multiply the bf16 operands.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Engine {
+        /// AMX's `tdpbf16ps` on eight tile registers (Sapphire Rapids and later).
+        Tiles,
+        /// AVX512-BF16's `vdpbf16ps` on the vector registers (Zen 4, Zen 5, Cooper Lake and
+        /// every AMX CPU).
+        Dots,
+    }
+
+    /// The engines this CPU (and its kernel's AMX permission) can run, the faster first; none
+    /// below AVX-512 (`POSEGNN_ISA=avx2` rules both out).
+    pub fn engines() -> &'static [Engine] {
+        match (dispatch::amx(), dispatch::avx512_bf16()) {
+            (true, true) => &[Engine::Tiles, Engine::Dots],
+            (true, false) => &[Engine::Tiles],
+            (false, true) => &[Engine::Dots],
+            (false, false) => &[],
+        }
     }
 
     /// bf16 bits of an f32, rounded to nearest even.
-    pub(super) fn bf16(v: f32) -> u32 {
+    pub(super) fn bits(v: f32) -> u32 {
         if v.is_nan() {
             return 0x7FC0;
         }
@@ -677,9 +702,9 @@ pub mod amx {
         for r in 0..m {
             let (panel, i) = (r / 16, r % 16);
             for q in 0..k.div_ceil(2) {
-                let lo = bf16(w[r * k + 2 * q]);
+                let lo = bits(w[r * k + 2 * q]);
                 let hi = if 2 * q + 1 < k {
-                    bf16(w[r * k + 2 * q + 1])
+                    bits(w[r * k + 2 * q + 1])
                 } else {
                     0
                 };
@@ -695,10 +720,11 @@ pub mod amx {
         static TILES: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
 
-    /// One piece on the tile unit (rows r0..r1 start at a multiple of 32).
+    /// One piece on `engine` (rows r0..r1 start at a multiple of 32).
     #[allow(clippy::too_many_arguments)]
     pub(super) fn run_piece(
         a: &[u32],
+        engine: Engine,
         m: usize,
         k: usize,
         x: &[f32],
@@ -730,8 +756,11 @@ pub mod amx {
                         Input::Unfold(u) => pair_unfold(x, &u, k, jc, nc, blocks, pack, tiles),
                     }
                     let mut c = [0f32; ROWS * ROWS];
-                    // SAFETY: AMX was permitted when these weights were packed (`available`).
-                    unsafe { tile_config() };
+                    let tiles_on = engine == Engine::Tiles;
+                    if tiles_on {
+                        // SAFETY: AMX was permitted when these weights were packed (`engines`).
+                        unsafe { tile_config() };
+                    }
                     for row in (piece.r0..piece.r1).step_by(ROWS) {
                         let pa = row / 16;
                         let a0 = &a[pa * blocks * 256..(pa + 1) * blocks * 256];
@@ -739,10 +768,14 @@ pub mod amx {
                         for g in 0..groups {
                             let b0 = &tiles[g * 2 * blocks * 256..(g * 2 + 1) * blocks * 256];
                             let b1 = &tiles[(g * 2 + 1) * blocks * 256..(g * 2 + 2) * blocks * 256];
-                            // SAFETY: AMX permission was granted (`available`, checked when
-                            // these weights were packed) and every operand holds `blocks`
-                            // tiles of 1 KiB; `c` holds the four 1 KiB result tiles.
-                            unsafe { tile_product(a0, a1, b0, b1, blocks, &mut c) };
+                            if tiles_on {
+                                // SAFETY: AMX permission was granted (`engines`, checked when
+                                // these weights were packed) and every operand holds `blocks`
+                                // tiles of 1 KiB; `c` holds the four 1 KiB result tiles.
+                                unsafe { tile_product(a0, a1, b0, b1, blocks, &mut c) };
+                            } else {
+                                dot_product(a0, a1, b0, b1, blocks, &mut c);
+                            }
                             let col = jc + g * ROWS;
                             store(
                                 &c,
@@ -757,8 +790,10 @@ pub mod amx {
                             );
                         }
                     }
-                    // SAFETY: as for `tile_config`; no tile is used after this.
-                    unsafe { tile_release() };
+                    if tiles_on {
+                        // SAFETY: as for `tile_config`; no tile is used after this.
+                        unsafe { tile_release() };
+                    }
                 }
             })
         });
@@ -922,6 +957,80 @@ pub mod amx {
         }
     }
 
+    /// [`tile_product`]'s 32 x 32 result from the same operands on AVX512-BF16's dot
+    /// products (CPUs without AMX).
+    pub(super) fn dot_product(
+        a0: &[u32],
+        a1: &[u32],
+        b0: &[u32],
+        b1: &[u32],
+        blocks: usize,
+        c: &mut [f32; ROWS * ROWS],
+    ) {
+        assert!(blocks > 0 && [a0, a1, b0, b1].iter().all(|t| t.len() == blocks * 256));
+        #[cfg(target_arch = "x86_64")]
+        if dispatch::avx512_bf16() {
+            // SAFETY: the CPU has AVX-512F and AVX512-BF16 (checked just above); the operand
+            // sizes were asserted.
+            return unsafe { dot_product_wide(a0, a1, b0, b1, blocks, c) };
+        }
+        unreachable!("bf16 dot products packed on a CPU without AVX512-BF16")
+    }
+
+    /// The body of [`dot_product`]: a quarter of the tile (8 rows x 32 columns, 16 of the 32
+    /// registers) at a time over the whole depth; per pair row of a block two loads of X's
+    /// pairs and eight broadcast weight pairs feed 16 `vdpbf16ps`, as the f32 kernel's 8 x 32
+    /// tile feeds 16 FMAs per k, each instruction here doing two k.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX512-BF16 are present; every operand holds `blocks` * 256 values.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn dot_product_wide(
+        a0: &[u32],
+        a1: &[u32],
+        b0: &[u32],
+        b1: &[u32],
+        blocks: usize,
+        c: &mut [f32; ROWS * ROWS],
+    ) {
+        use std::arch::x86_64::*;
+        for quarter in 0..4 {
+            let a = if quarter < 2 { a0 } else { a1 };
+            let r0 = (quarter % 2) * 8;
+            let mut acc = [[_mm512_setzero_ps(); 2]; 8];
+            for block in 0..blocks {
+                let (pa, pb) = (block * 256 + r0 * 16, block * 256);
+                for q in 0..16 {
+                    // SAFETY: block < blocks and q < 16 index inside the 256 values of one
+                    // block of each operand (sizes from the caller); r0 + r < 16 rows.
+                    unsafe {
+                        let x0: __m512bh = std::mem::transmute(_mm512_loadu_si512(
+                            b0.as_ptr().add(pb + q * 16).cast(),
+                        ));
+                        let x1: __m512bh = std::mem::transmute(_mm512_loadu_si512(
+                            b1.as_ptr().add(pb + q * 16).cast(),
+                        ));
+                        for (r, row) in acc.iter_mut().enumerate() {
+                            let pair = *a.get_unchecked(pa + r * 16 + q) as i32;
+                            let w: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+                            row[0] = _mm512_dpbf16_ps(row[0], w, x0);
+                            row[1] = _mm512_dpbf16_ps(row[1], w, x1);
+                        }
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                let at = (quarter * 8 + r) * ROWS;
+                // SAFETY: rows below 32 of the 32 x 32 `c`, 16 lanes at columns 0 and 16.
+                unsafe {
+                    _mm512_storeu_ps(c.as_mut_ptr().add(at), row[0]);
+                    _mm512_storeu_ps(c.as_mut_ptr().add(at + 16), row[1]);
+                }
+            }
+        }
+    }
+
     /// 16 bf16 pairs: low halves from `lo`, high halves from `hi` (zero when absent).
     fn pair_row(lo: &[f32], hi: Option<&[f32]>, out: &mut [u32]) {
         #[cfg(target_arch = "x86_64")]
@@ -930,7 +1039,7 @@ pub mod amx {
             return unsafe { pair_row_wide(lo, hi, out) };
         }
         for (j, o) in out.iter_mut().enumerate() {
-            *o = bf16(lo[j]) | hi.map_or(0, |h| bf16(h[j])) << 16;
+            *o = bits(lo[j]) | hi.map_or(0, |h| bits(h[j])) << 16;
         }
     }
 
@@ -998,7 +1107,7 @@ pub mod amx {
         }
     }
 
-    // Elsewhere `dispatch::avx512_products()` is false, so none of these is ever reached; they exist so the
+    // Elsewhere `dispatch::amx()` is false, so none of these is ever reached; they exist so the
     // crate builds for every target.
     #[cfg(not(target_arch = "x86_64"))]
     unsafe fn tile_config() {
@@ -1361,14 +1470,16 @@ mod tests {
     }
 
     #[test]
-    fn amx_bf16_product_is_the_f32_one_to_bf16_precision() {
-        if !amx::available() {
+    fn bf16_product_is_the_f32_one_to_bf16_precision() {
+        let engines = bf16::engines();
+        if engines.is_empty() {
             eprintln!(
-                "SKIPPED: no AMX on this CPU (or not permitted), the AMX kernel is never used"
+                "SKIPPED: neither AMX nor AVX512-BF16 on this CPU (or at this POSEGNN_ISA), \
+                 the bf16 kernels are never used"
             );
             return;
         }
-        let bf = |v: f32| f32::from_bits(amx::bf16(v) << 16);
+        let bf = |v: f32| f32::from_bits(bf16::bits(v) << 16);
         // Odd depth, several K blocks, rows and columns not multiples of 32, several images,
         // a wide output split by columns, a thin one by rows.
         for (images, m, k, cols) in [
@@ -1382,18 +1493,22 @@ mod tests {
             let x = values(images * k * cols, 6);
             let bias = values(m, 7);
             let res = values(images * m * cols, 8);
-            for (act, residual) in [(Act::Relu, Some(&res[..])), (Act::Relu6, None)] {
+            for (&engine, (act, residual)) in engines
+                .iter()
+                .flat_map(|e| [(e, (Act::Relu, Some(&res[..]))), (e, (Act::Relu6, None))])
+            {
                 let epi = Epilogue {
                     bias: &bias,
                     residual,
                     act,
                 };
-                let packed = PackedWeights::bf16_amx(&w, m, k).unwrap();
+                let packed = PackedWeights::bf16_on(engine, &w, m, k).unwrap();
                 let got = conv_product(&packed, &x, images, Input::Matrix { cols }, epi).unwrap();
                 // Against the operands rounded the same way only the summation order differs.
                 let round = |v: &[f32]| v.iter().map(|&a| bf(a)).collect::<Vec<_>>();
                 let want = reference(&round(&w), &round(&x), m, k, cols, epi);
-                assert_close(&got, &want, k, &format!("{images}x{m}x{k}x{cols} {act:?}"));
+                let what = format!("{engine:?} {images}x{m}x{k}x{cols} {act:?}");
+                assert_close(&got, &want, k, &what);
             }
         }
     }
@@ -1450,13 +1565,17 @@ mod tests {
             .iter()
             .filter_map(|&v| PackedWeights::for_vector(v, &weights, m, k))
             .collect();
-        packings.extend(PackedWeights::bf16_amx(&weights, m, k));
+        packings.extend(
+            bf16::engines()
+                .iter()
+                .filter_map(|&e| PackedWeights::bf16_on(e, &weights, m, k)),
+        );
         for packed in &packings {
             let direct = conv_product(packed, &image, 1, Input::Unfold(unfold), epi).unwrap();
             let cols = Input::Matrix { cols: oh * ow };
             let via_matrix = conv_product(packed, &unfolded, 1, cols, epi).unwrap();
             let worst = max_abs_diff(&direct, &via_matrix);
-            let what = (packed.vector(), packed.is_bf16());
+            let what = (packed.vector(), packed.bf16_engine());
             assert!(worst < 1e-5, "{what:?}: {worst}");
         }
     }
@@ -1496,6 +1615,21 @@ mod kernel_speed {
     fn kernel_alone() {
         for vector in dispatch::supported_vectors() {
             alone(vector);
+        }
+        if bf16::engines().contains(&bf16::Engine::Dots) {
+            // The bf16 engine's 32 x 32 tile over 256 k (8 blocks, 8 KiB per operand).
+            let blocks = 8;
+            let v = vec![0x3C00_3C00u32; blocks * 256];
+            let mut c = [0f32; bf16::ROWS * bf16::ROWS];
+            let n = 100_000;
+            let start = std::time::Instant::now();
+            for _ in 0..n {
+                bf16::dot_product(&v, &v, &v, &v, blocks, &mut c);
+                std::hint::black_box(&mut c);
+            }
+            let s = start.elapsed().as_secs_f64();
+            let flops = (n * bf16::ROWS * bf16::ROWS * 2 * blocks * 32) as f64;
+            println!("kernel alone (bf16 dots, 32 x 32): {:.0} GFLOP/s", flops / s / 1e9);
         }
     }
 

@@ -38,9 +38,9 @@ struct BuildLabels {
     version: String,
     /// The vector backend of the kernels (`avx512`, `avx2`, `scalar`).
     kernels: String,
-    /// `POSEGNN_KERNELS`' choice (`fast`, `direct`, `bf16-amx`, `stock`).
+    /// `POSEGNN_KERNELS`' choice (`fast`, `direct`, `bf16`, `stock`).
     choice: String,
-    /// Whether the AMX tiles may be used (`POSEGNN_KERNELS=bf16-amx` then runs on them).
+    /// Whether the AMX tiles may be used (`POSEGNN_KERNELS=bf16` then runs on them).
     amx: String,
 }
 
