@@ -3,19 +3,19 @@ prints the ratios.
 
     cargo build --release --example backbone_time --example fma_peak
     python benches/peers/compare.py [--shared ../shared] [--threads 2] [--rounds 3] [--json out.json]
-                            [--only-onnxruntime] [--isas avx512,avx2]
+                            [--only-onnxruntime [--bf16]] [--isas avx512,avx2]
 
 Each round times, for every model and batch size, PyTorch, onnxruntime, posegnn (its own
 kernels), posegnn with candle's matmul for the dense convolutions (`POSEGNN_KERNELS=stock`,
-the path before backbone/sgemm.rs) and posegnn's opt-in bf16 AMX path
-(`POSEGNN_KERNELS=bf16-amx`; f32 where the CPU has no AMX), one after the other,
+the path before backbone/sgemm.rs) and posegnn's opt-in bf16 path (`POSEGNN_KERNELS=bf16`: AMX
+or AVX512-BF16; f32 where the CPU has neither), one after the other,
 so slow and fast phases of a noisy machine fall on every implementation alike; the table shows
 the median over rounds. posegnn runs once per kernel backend in `--isas` (default: every one
 this CPU has, from `examples/fma_peak`; `POSEGNN_ISA` forces each), the first being the one a
 plain run picks. The floor is the model's FLOPs (counted by PyTorch) at this machine's fp32 peak
 on the first backend (`examples/fma_peak`); every backend's peak is in the JSON.
 `--only-onnxruntime` times posegnn and onnxruntime alone, in turn: rounds a fifth as long, so a
-noisy machine's phases split them less.
+noisy machine's phases split them less (`--bf16` adds the bf16 kernels to them).
 
 ResNet50 uses the golden seeded weights (the arithmetic is what is timed; real ImageNet weights
 cost the same). EfficientNet-Lite0 uses the real weights through a PyTorch definition written
@@ -178,6 +178,8 @@ def main():
     ap.add_argument("--only-onnxruntime", action="store_true",
                     help="time ours and onnxruntime only (shorter rounds, fewer processes "
                          "between the two: the quieter side-by-side)")
+    ap.add_argument("--bf16", action="store_true",
+                    help="with --only-onnxruntime, time the opt-in bf16 kernels too")
     args = ap.parse_args()
     if not os.path.exists(args.ours):
         raise SystemExit(f"{args.ours} not found: run `cargo build --release --example "
@@ -225,27 +227,27 @@ def main():
                     if not args.only_onnxruntime:
                         st = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
                                      "stock")
-                        bf = (ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
-                                      "bf16-amx", isas[0])
-                              if isas[0] in ("avx512", None) else float("nan"))
+                    if (not args.only_onnxruntime or args.bf16) and isas[0] in ("avx512", None):
+                        bf = ours_ms(args.ours, args.shared, name, batch, reps, args.threads,
+                                     "bf16", isas[0])
                     for impl, ms in (("pytorch", pt), ("onnxruntime", ox), ("posegnn", us),
-                                     ("candle-matmul", st), ("posegnn-bf16-amx", bf)):
+                                     ("candle-matmul", st), ("posegnn-bf16", bf)):
                         times.setdefault((name, batch, impl), []).append(ms)
                     print(f"round {r + 1} {name}/batch{batch}: posegnn {us / batch:.2f}, "
-                          f"bf16 AMX {bf / batch:.2f}, candle matmul {st / batch:.2f}, "
+                          f"bf16 {bf / batch:.2f}, candle matmul {st / batch:.2f}, "
                           f"onnxruntime {ox / batch:.2f}, PyTorch {pt / batch:.2f} ms/image, "
                           f"posegnn / onnxruntime {us / ox:.2f}x", flush=True)
     rows = []
     print()
     print("| model | batch | posegnn ms/image | posegnn, candle matmul | PyTorch | onnxruntime | floor | "
-          "posegnn / onnxruntime | posegnn / PyTorch | posegnn bf16 (AMX, opt-in) | bf16 / onnxruntime |"
+          "posegnn / onnxruntime | posegnn / PyTorch | posegnn bf16 (opt-in) | bf16 / onnxruntime |"
           + "".join(f" posegnn POSEGNN_ISA={i} (/ onnxruntime) |" for i in extra))
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |" + " --- |" * len(extra))
     for name in gflop:
         for batch in (1, 8):
             med = {impl: statistics.median(times[(name, batch, impl)]) / batch
                    for impl in ("posegnn", "candle-matmul", "pytorch", "onnxruntime",
-                                "posegnn-bf16-amx") + tuple(f"posegnn-{i}" for i in extra)}
+                                "posegnn-bf16") + tuple(f"posegnn-{i}" for i in extra)}
             floor = gflop[name] / peak * 1e3 if peak else None
             for impl, ms in med.items():
                 if math.isnan(ms):
@@ -257,7 +259,7 @@ def main():
             print(f"| {name} | {batch} | {med['posegnn']:.2f} | {med['candle-matmul']:.2f} | "
                   f"{med['pytorch']:.2f} | {med['onnxruntime']:.2f} | {fl} | "
                   f"{med['posegnn'] / med['onnxruntime']:.2f}x | {med['posegnn'] / med['pytorch']:.2f}x | "
-                  f"{med['posegnn-bf16-amx']:.2f} | {med['posegnn-bf16-amx'] / med['onnxruntime']:.2f}x |"
+                  f"{med['posegnn-bf16']:.2f} | {med['posegnn-bf16'] / med['onnxruntime']:.2f}x |"
                   + "".join(f" POSEGNN_ISA={i}: {med[f'posegnn-{i}']:.2f} "
                             f"({med[f'posegnn-{i}'] / med['onnxruntime']:.2f}x) |" for i in extra))
     print(f"\n{args.threads} threads, {args.rounds} rounds (medians); GFLOP per image: "

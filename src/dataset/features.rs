@@ -71,8 +71,13 @@ impl FeatureCache {
             "{:x}",
             Sha256::digest(canonical.to_string_lossy().as_bytes())
         );
+        // bf16 features differ from f32 ones by more than rounding: never served for each other.
+        let precision = match crate::kernels::dispatch::kernels() {
+            crate::kernels::dispatch::Kernels::Bf16 => "-bf16",
+            _ => "",
+        };
         let name = format!(
-            "{}-{}-{backbone}-{}.safetensors",
+            "{}-{}-{backbone}-{}{precision}.safetensors",
             canonical
                 .file_name()
                 .and_then(|n| n.to_str())

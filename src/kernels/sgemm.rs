@@ -1629,7 +1629,10 @@ mod kernel_speed {
             }
             let s = start.elapsed().as_secs_f64();
             let flops = (n * bf16::ROWS * bf16::ROWS * 2 * blocks * 32) as f64;
-            println!("kernel alone (bf16 dots, 32 x 32): {:.0} GFLOP/s", flops / s / 1e9);
+            println!(
+                "kernel alone (bf16 dots, 32 x 32): {:.0} GFLOP/s",
+                flops / s / 1e9
+            );
         }
     }
 
