@@ -234,25 +234,38 @@ pub const KERNELS_ENV: &str = "POSEGNN_KERNELS";
 /// The kernels chosen by `POSEGNN_KERNELS` (read once).
 pub fn kernels() -> Kernels {
     static CHOICE: OnceLock<Kernels> = OnceLock::new();
-    *CHOICE.get_or_init(|| match std::env::var(KERNELS_ENV).as_deref() {
-        Ok("stock") => Kernels::Stock,
-        Ok("bf16" | "bf16-amx") if amx() || avx512_bf16() => Kernels::Bf16,
-        Ok(bf @ ("bf16" | "bf16-amx")) => {
-            tracing::warn!(
-                "{KERNELS_ENV}={bf}: neither AMX nor AVX512-BF16 on this CPU (or at this \
-                 POSEGNN_ISA), using f32"
-            );
-            Kernels::Fast
+    *CHOICE.get_or_init(|| {
+        let value = std::env::var(KERNELS_ENV).ok();
+        let (choice, warning) = choose_kernels(value.as_deref(), amx() || avx512_bf16());
+        if let Some(w) = warning {
+            tracing::warn!("{w}");
         }
-        Ok("fast") | Err(_) => Kernels::Fast,
-        Ok("direct") => Kernels::Direct,
-        Ok(other) => {
-            tracing::warn!(
-                "{KERNELS_ENV}={other}: expected fast, direct, bf16 or stock; using fast"
-            );
-            Kernels::Fast
-        }
+        choice
     })
+}
+
+/// [`kernels`]' rule: the choice for a `POSEGNN_KERNELS` value where the CPU has (`bf16`) a
+/// bf16 engine or not, and why a value was not taken as it is.
+fn choose_kernels(value: Option<&str>, bf16: bool) -> (Kernels, Option<String>) {
+    match value {
+        Some("stock") => (Kernels::Stock, None),
+        Some("bf16" | "bf16-amx") if bf16 => (Kernels::Bf16, None),
+        Some(v @ ("bf16" | "bf16-amx")) => (
+            Kernels::Fast,
+            Some(format!(
+                "{KERNELS_ENV}={v}: neither AMX nor AVX512-BF16 on this CPU (or at this \
+                 POSEGNN_ISA), using f32"
+            )),
+        ),
+        Some("fast") | None => (Kernels::Fast, None),
+        Some("direct") => (Kernels::Direct, None),
+        Some(other) => (
+            Kernels::Fast,
+            Some(format!(
+                "{KERNELS_ENV}={other}: expected fast, direct, bf16 or stock; using fast"
+            )),
+        ),
+    }
 }
 
 /// The vector backend of the packed products (`sgemm`) and the blocked layout (`nchwc`,
@@ -322,5 +335,22 @@ mod tests {
         ));
         assert_eq!(Isa::Avx2.vector(), Some(Vector::Avx2));
         assert_eq!(Isa::Scalar.vector(), None);
+    }
+
+    #[test]
+    fn posegnn_kernels_takes_bf16_only_where_an_engine_runs_it() {
+        assert_eq!(choose_kernels(None, true), (Kernels::Fast, None));
+        assert_eq!(choose_kernels(Some("direct"), false).0, Kernels::Direct);
+        assert_eq!(choose_kernels(Some("stock"), true).0, Kernels::Stock);
+        for name in ["bf16", "bf16-amx"] {
+            assert_eq!(choose_kernels(Some(name), true), (Kernels::Bf16, None));
+            let (choice, warning) = choose_kernels(Some(name), false);
+            assert_eq!(choice, Kernels::Fast);
+            assert!(warning.is_some_and(|w| w.contains("neither AMX nor AVX512-BF16")));
+        }
+        let (choice, warning) = choose_kernels(Some("fp8"), true);
+        assert_eq!(choice, Kernels::Fast);
+        assert!(warning.is_some_and(|w| w.contains("POSEGNN_KERNELS=fp8")));
+        assert_eq!(Kernels::Bf16.name(), "bf16");
     }
 }
