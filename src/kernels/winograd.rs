@@ -1,17 +1,20 @@
-//! Winograd F(2x2, 3x3) on the NCHWc layout: ResNet50's stride-1 3x3 convolutions with 2.25x
-//! fewer multiplications than the direct kernel.
+//! Winograd F(2x2, 3x3) and F(4x4, 3x3) on the NCHWc layout: ResNet50's and XFeat's stride-1
+//! 3x3 convolutions with 2.25x or 4x fewer multiplications than the direct kernel.
 //!
-//! Every 4x4 input tile d (tiles overlap by 2) becomes V = Bt d B and every 3x3 filter g, once at
-//! load, U = G g Gt; a 2x2 output tile is At (sum over input channels of U * V) A. The sum over
-//! channels of each of the 16 element-wise products is a 1x1 convolution over the tiles, so the
-//! 16 of them run as one [`DirectConv`] with a weight set per transform point
-//! ([`DirectConv::products`]): the same blocked kernel, on each chunk's (16, C/16, tiles)
-//! transformed values. Only the two transforms are new code.
+//! Every (m + 2) x (m + 2) input tile d (tiles overlap by 2) becomes V = Bt d B and every 3x3
+//! filter g, once at load, U = G g Gt; an m x m output tile is At (sum over input channels of
+//! U * V) A. The sum over channels of each of the (m + 2)^2 element-wise products is a 1x1
+//! convolution over the tiles, so they run as one [`DirectConv`] with a weight set per
+//! transform point ([`DirectConv::products`]): the same blocked kernel, on each chunk's
+//! (points, C/16, tiles) transformed values. Only the transforms are new code, one pair per
+//! form.
 //!
 //! The direct kernel already runs these layers near the core's peak (BENCHMARKS.md, issue 5), so
 //! fewer multiplications is what is left to gain; the price is the transformed maps (4x the
-//! input's size, kept in L2 by doing one chunk of tiles at a time) and weights 16/9 the size
-//! (ResNet50's last stage reads 2 x 16.8 MB of them from memory on a batch-1 pass).
+//! input's size for F(2x2), 2.25x for F(4x4), kept in L2 by doing one chunk of tiles at a time)
+//! and weights 16/9 or 4x the size, which come from memory on a batch-1 pass (ResNet50's last
+//! stage reads 2 x 16.8 MB of them in F(2x2)): F(4x4) only where they stay small
+//! ([`F4_MAX_WEIGHT_BYTES`]).
 
 use super::base::Act;
 use super::base::OutPtr;
@@ -20,19 +23,54 @@ use super::nchwc::{
 };
 use super::simd::{self, Body, Simd};
 
-/// Points of a transformed tile (4 x 4).
-const POINTS: usize = 16;
+/// Which Winograd form a layer runs: F(m x m, 3x3), an m x m output tile from an
+/// (m + 2) x (m + 2) input tile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Form {
+    /// F(2x2, 3x3): 16 products per 4 outputs (2.25x fewer multiplications than direct),
+    /// transformed weights 16/9 the direct ones.
+    F2,
+    /// F(4x4, 3x3): 36 products per 16 outputs (4x fewer), transformed weights 4x the direct
+    /// ones and the transforms' constants up to 8 (a little more rounding; tested).
+    F4,
+}
 
-/// A stride-1, padding-1 3x3 convolution with its batch norm folded in, as Winograd F(2x2, 3x3).
+impl Form {
+    /// Output pixels per tile side.
+    pub fn m(self) -> usize {
+        match self {
+            Form::F2 => 2,
+            Form::F4 => 4,
+        }
+    }
+
+    /// Points of a transformed tile: (m + 2)^2.
+    pub fn points(self) -> usize {
+        (self.m() + 2) * (self.m() + 2)
+    }
+}
+
+/// A stride-1, padding-1 3x3 convolution with its batch norm folded in, as Winograd F(2x2, 3x3)
+/// or F(4x4, 3x3).
 #[derive(Debug, Clone)]
 pub struct Winograd {
     g: Geometry,
+    form: Form,
     /// U = G g Gt of every (c_out, c_in) filter: point p's matrix is weight set p of a 1x1
     /// convolution without bias.
     products: DirectConv,
     /// One bias per output channel, added after the output transform.
     bias: Vec<f32>,
 }
+
+/// The largest transformed weights of a layer on F(4x4, 3x3) (64 and 128 channels: 0.6 and
+/// 2.4 MB), measured alone on two Zen 5 threads (`resnet50_layers_alone`,
+/// `xfeat_layers_blocked`, three and two runs): ResNet50's 56x56 layer 190-209 us against
+/// F(2x2)'s 274-321, 28x28 179-220 against 243-250, XFeat's 60x80 layer 257-287 against
+/// 422-452; the 14x14 layer of 256 channels (9.4 MB) level, 238-253 against 236-244, and the 7x7
+/// one (38 MB) behind, 304-344 against 292-299: past this the 4x larger weights, which come from
+/// memory at batch 1, cost what the multiplications save.
+const F4_MAX_WEIGHT_BYTES: usize = 4 << 20;
 
 /// Each unit's transformed input and output together stay below this, to sit in its core's L2
 /// (2 MB per core here) beside the weights streaming through: ResNet50's 14x14 layer at batch 1
@@ -49,8 +87,29 @@ impl Winograd {
         g.kernel == 3 && g.stride == 1 && g.pad == 1 && !g.planar
     }
 
-    /// Transforms a folded (c_out, c_in, 3, 3) weight and keeps its bias.
+    /// Transforms a folded (c_out, c_in, 3, 3) weight and keeps its bias, in the form
+    /// [`Winograd::form_for`] picks.
     pub fn new(g: Geometry, weight: &[f32], bias: Vec<f32>) -> Result<Self, Unsupported> {
+        Self::with_form(g, Self::form_for(&g), weight, bias)
+    }
+
+    /// The form a layer of `g` runs: F(4x4) where its transformed weights stay within
+    /// [`F4_MAX_WEIGHT_BYTES`], else F(2x2).
+    pub fn form_for(g: &Geometry) -> Form {
+        if Form::F4.points() * g.c_in * g.c_out * size_of::<f32>() <= F4_MAX_WEIGHT_BYTES {
+            Form::F4
+        } else {
+            Form::F2
+        }
+    }
+
+    /// [`Winograd::new`] in a given form.
+    pub fn with_form(
+        g: Geometry,
+        form: Form,
+        weight: &[f32],
+        bias: Vec<f32>,
+    ) -> Result<Self, Unsupported> {
         if !Self::suits(&g) {
             return Err(Unsupported(format!(
                 "winograd: no F(2x2, 3x3) form for {g:?}"
@@ -63,9 +122,12 @@ impl Winograd {
                 bias.len()
             )));
         }
-        let mut sets = vec![vec![0f32; g.c_out * g.c_in]; POINTS];
+        let mut sets = vec![vec![0f32; g.c_out * g.c_in]; form.points()];
         for (at, filter) in weight.chunks_exact(9).enumerate() {
-            let u = transform_filter(filter);
+            let u = match form {
+                Form::F2 => transform_filter(filter).to_vec(),
+                Form::F4 => transform_filter_f4(filter).to_vec(),
+            };
             for (set, &v) in sets.iter_mut().zip(&u) {
                 set[at] = v;
             }
@@ -83,7 +145,17 @@ impl Winograd {
                 "winograd: {g:?} has too many channels"
             )));
         }
-        Ok(Self { g, products, bias })
+        Ok(Self {
+            g,
+            form,
+            products,
+            bias,
+        })
+    }
+
+    /// The layer's form.
+    pub fn form(&self) -> Form {
+        self.form
     }
 
     /// The layer's geometry.
@@ -133,7 +205,8 @@ impl Winograd {
             candle_core::bail!("winograd: input {dims:?} for {g:?}");
         }
         let (h, w) = (hp - 2, wp - 2);
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let (fm, points) = (self.form.m(), self.form.points());
+        let (th, tw) = (h.div_ceil(fm), w.div_ceil(fm));
         let ob = g.out_border;
         let out_blocks = g.c_out / LANES;
         let len = self.out_len(dims);
@@ -151,7 +224,7 @@ impl Winograd {
         let t = th * tw;
         let threads = rayon::current_num_threads().max(1);
         let groups = out_blocks / GROUP;
-        let weight_bytes = POINTS * g.c_in * g.c_out * size_of::<f32>();
+        let weight_bytes = points * g.c_in * g.c_out * size_of::<f32>();
         let parts = if weight_bytes > PART_BYTES {
             let want = threads.div_ceil(n);
             (1..=want.min(groups))
@@ -162,7 +235,7 @@ impl Winograd {
             1
         };
         let part_blocks = out_blocks / parts;
-        let per_tile = POINTS * (blocks + part_blocks) * LANES * size_of::<f32>();
+        let per_tile = points * (blocks + part_blocks) * LANES * size_of::<f32>();
         let most = (CHUNK_BYTES / per_tile).max(1);
         let mut chunks = t.div_ceil(most);
         while !(n * chunks * parts).is_multiple_of(threads) && chunks < t {
@@ -170,8 +243,8 @@ impl Winograd {
         }
         let tc = t.div_ceil(chunks);
         let (v_unit, m_unit) = (
-            POINTS * blocks * tc * LANES,
-            POINTS * part_blocks * tc * LANES,
+            points * blocks * tc * LANES,
+            points * part_blocks * tc * LANES,
         );
         let units = n * chunks * parts;
         // Scratch per share of the units (one per thread), not per unit: a share's units run
@@ -275,7 +348,7 @@ impl Winograd {
 }
 
 /// U = G g Gt for one 3x3 filter (row-major), in f64 before rounding: point (i, j) at 4 i + j.
-fn transform_filter(g: &[f32]) -> [f32; POINTS] {
+fn transform_filter(g: &[f32]) -> [f32; 16] {
     // G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]].
     let gm = |r: [f64; 3]| {
         [
@@ -288,11 +361,38 @@ fn transform_filter(g: &[f32]) -> [f32; POINTS] {
     let f = |i: usize| f64::from(g[i]);
     // G g: the columns of g through G, as 4 rows of 3.
     let cols: [[f64; 4]; 3] = std::array::from_fn(|c| gm([f(c), f(3 + c), f(6 + c)]));
-    let mut u = [0f32; POINTS];
+    let mut u = [0f32; 16];
     for i in 0..4 {
         let row = gm([cols[0][i], cols[1][i], cols[2][i]]);
         for j in 0..4 {
             u[4 * i + j] = row[j] as f32;
+        }
+    }
+    u
+}
+
+/// U = G g Gt of F(4x4, 3x3) for one 3x3 filter, in f64 before rounding: point (i, j) at
+/// 6 i + j.
+fn transform_filter_f4(g: &[f32]) -> [f32; 36] {
+    // G = [[1/4, 0, 0], [-1/6, -1/6, -1/6], [-1/6, 1/6, -1/6], [1/24, 1/12, 1/6],
+    //      [1/24, -1/12, 1/6], [0, 0, 1]].
+    let gm = |r: [f64; 3]| {
+        [
+            r[0] / 4.0,
+            -(r[0] + r[1] + r[2]) / 6.0,
+            -(r[0] - r[1] + r[2]) / 6.0,
+            r[0] / 24.0 + r[1] / 12.0 + r[2] / 6.0,
+            r[0] / 24.0 - r[1] / 12.0 + r[2] / 6.0,
+            r[2],
+        ]
+    };
+    let f = |i: usize| f64::from(g[i]);
+    let cols: [[f64; 6]; 3] = std::array::from_fn(|c| gm([f(c), f(3 + c), f(6 + c)]));
+    let mut u = [0f32; 36];
+    for i in 0..6 {
+        let row = gm([cols[0][i], cols[1][i], cols[2][i]]);
+        for j in 0..6 {
+            u[6 * i + j] = row[j] as f32;
         }
     }
     u
@@ -352,8 +452,8 @@ impl Job<'_> {
         assert!(
             t1 <= self.th * self.tw
                 && blocks_out.end <= self.out_blocks
-                && POINTS * self.blocks * tc * LANES <= v.len
-                && POINTS * part_blocks * tc * LANES <= m.len
+                && self.conv.form.points() * self.blocks * tc * LANES <= v.len
+                && self.conv.form.points() * part_blocks * tc * LANES <= m.len
                 && (image + 1) * self.out_blocks * plane_out <= out.len,
             "winograd: chunk out of bounds"
         );
@@ -374,6 +474,7 @@ impl Job<'_> {
             let point_stride = self.blocks * tc * LANES;
             for b in 0..self.blocks {
                 let body = InputTiles {
+                    form: self.conv.form,
                     g: &tiles,
                     src: x.as_ptr().add(b * plane_in),
                     out: v.ptr.add(b * tc * LANES),
@@ -386,6 +487,7 @@ impl Job<'_> {
             for (local, b) in blocks_out.clone().enumerate() {
                 let at = base + b * plane_out;
                 let body = OutputTiles {
+                    form: self.conv.form,
                     g: &tiles,
                     m: m.ptr.add(local * tc * LANES),
                     point_stride: part_blocks * tc * LANES,
@@ -426,7 +528,8 @@ impl Job<'_> {
         for b in blocks {
             for t in t0..t1 {
                 let (ty, tx) = (t / self.tw, t % self.tw);
-                let rows = (2 * ty..(2 * ty + 2).min(self.h)).map(|y| y + self.ob);
+                let fm = self.conv.form.m();
+                let rows = (fm * ty..(fm * ty + fm).min(self.h)).map(|y| y + self.ob);
                 if tx == 0 {
                     rows.clone().for_each(|y| zero(b, y, 0, self.ob));
                 }
@@ -464,6 +567,7 @@ struct Tiles {
 /// # Safety (of `run`)
 /// The CPU has the backend; `src` holds the plane (`hp` x `wp` x 16), `out` the points' values.
 struct InputTiles<'a> {
+    form: Form,
     g: &'a Tiles,
     src: *const f32,
     out: *mut f32,
@@ -477,11 +581,16 @@ impl Body for InputTiles<'_> {
     // Indexing the 4 x 4 tile by row and column keeps it a fixed grid of registers.
     #[allow(clippy::needless_range_loop)]
     unsafe fn run<S: Simd>(self) {
+        if self.form == Form::F4 {
+            // SAFETY: the same contract.
+            return unsafe { input_f4::<S>(self) };
+        }
         let InputTiles {
             g,
             src,
             out,
             point_stride,
+            ..
         } = self;
         // SAFETY (all `S` calls and raw accesses below): the contract above.
         // Bt = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], on the rows then on
@@ -528,6 +637,7 @@ impl Body for InputTiles<'_> {
 /// The CPU has the backend; `m` holds the points' values, `bias` 16 values, `out` (and `res`
 /// unless null) the block's pixels.
 struct OutputTiles<'a> {
+    form: Form,
     g: &'a Tiles,
     m: *const f32,
     point_stride: usize,
@@ -544,6 +654,10 @@ impl Body for OutputTiles<'_> {
     #[inline(always)]
     #[allow(clippy::needless_range_loop)]
     unsafe fn run<S: Simd>(self) {
+        if self.form == Form::F4 {
+            // SAFETY: the same contract.
+            return unsafe { output_f4::<S>(self) };
+        }
         let OutputTiles {
             g,
             m,
@@ -553,6 +667,7 @@ impl Body for OutputTiles<'_> {
             act,
             out,
             row_stride,
+            ..
         } = self;
         // SAFETY (all `S` calls and raw accesses below): the contract above.
         // At = [[1, 1, 1, 0], [0, 1, -1, -1]].
@@ -563,7 +678,7 @@ impl Body for OutputTiles<'_> {
             let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
             for lane in (0..LANES).step_by(S::W) {
                 let bias = unsafe { S::load(bias.add(lane)) };
-                let p: [S::F; POINTS] = std::array::from_fn(|p| unsafe {
+                let p: [S::F; 16] = std::array::from_fn(|p| unsafe {
                     S::load(m.add(p * point_stride + j * LANES + lane))
                 });
                 // Rows first: s[k] holds column k of At M.
@@ -593,6 +708,167 @@ impl Body for OutputTiles<'_> {
     }
 }
 
+/// Bt d of F(4x4, 3x3) on one column (or row) of a tile: Bt = [[4, 0, -5, 0, 1, 0],
+/// [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0], [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0],
+/// [0, 4, 0, -5, 0, 1]], in 12 operations (8 of them fused) on shared terms. A function forced
+/// inline rather than a closure, which the compiler left out of line, outside the caller's
+/// instruction set (the transform took 2x the products' time).
+///
+/// # Safety
+/// The CPU has `S`'s instructions.
+#[inline(always)]
+unsafe fn bt6<S: Simd>(d: [S::F; 6]) -> [S::F; 6] {
+    // SAFETY: the caller's.
+    unsafe {
+        let (four, m4, m5) = (S::splat(4.0), S::splat(-4.0), S::splat(-5.0));
+        let t0 = S::fma(m4, d[2], d[4]);
+        let t1 = S::fma(m4, d[1], d[3]);
+        let t2 = S::sub(d[4], d[2]);
+        let t3 = S::sub(d[3], d[1]);
+        let t3 = S::add(t3, t3);
+        [
+            S::fma(four, d[0], S::fma(m5, d[2], d[4])),
+            S::add(t0, t1),
+            S::sub(t0, t1),
+            S::add(t2, t3),
+            S::sub(t2, t3),
+            S::fma(four, d[1], S::fma(m5, d[3], d[5])),
+        ]
+    }
+}
+
+/// At p of F(4x4, 3x3) on one column (or row) of products: At = [[1, 1, 1, 1, 1, 0],
+/// [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]].
+///
+/// # Safety
+/// The CPU has `S`'s instructions.
+#[inline(always)]
+unsafe fn at6<S: Simd>(p: [S::F; 6]) -> [S::F; 4] {
+    // SAFETY: the caller's.
+    unsafe {
+        let (a, b) = (S::add(p[1], p[2]), S::sub(p[1], p[2]));
+        let (c, d) = (S::add(p[3], p[4]), S::sub(p[3], p[4]));
+        [
+            S::add(S::add(p[0], a), c),
+            S::fma(S::splat(2.0), d, b),
+            S::fma(S::splat(4.0), c, a),
+            S::add(S::fma(S::splat(8.0), d, b), p[5]),
+        ]
+    }
+}
+
+/// [`InputTiles`] for F(4x4, 3x3): V = Bt d B of 6 x 6 tiles 4 apart, point (i, k) at 6 i + k.
+///
+/// # Safety
+/// As [`InputTiles`]'s `run`.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+unsafe fn input_f4<S: Simd>(t: InputTiles<'_>) {
+    let InputTiles {
+        g,
+        src,
+        out,
+        point_stride,
+        ..
+    } = t;
+    // SAFETY (all `S` calls and raw accesses below): the contract of `InputTiles`.
+    for j in 0..g.tc {
+        let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
+        for lane in (0..LANES).step_by(S::W) {
+            // Columns first: cols[k] is Bt times column k of the tile.
+            let mut cols = [[unsafe { S::zero() }; 6]; 6];
+            for (k, col) in cols.iter_mut().enumerate() {
+                let c = 4 * tx + k;
+                if c >= g.wp {
+                    break;
+                }
+                let mut d = [unsafe { S::zero() }; 6];
+                for (i, v) in d.iter_mut().enumerate() {
+                    let r = 4 * ty + i;
+                    if r >= g.hp {
+                        break;
+                    }
+                    // r < hp, c < wp: inside the plane.
+                    *v = unsafe { S::load(src.add((r * g.wp + c) * LANES + lane)) };
+                }
+                *col = unsafe { bt6::<S>(d) };
+            }
+            for i in 0..6 {
+                let mut row = [unsafe { S::zero() }; 6];
+                for (k, v) in row.iter_mut().enumerate() {
+                    *v = cols[k][i];
+                }
+                let v = unsafe { bt6::<S>(row) };
+                for (k, v) in v.into_iter().enumerate() {
+                    let at = (6 * i + k) * point_stride + j * LANES + lane;
+                    unsafe { S::store(out.add(at), v) };
+                }
+            }
+        }
+    }
+}
+
+/// [`OutputTiles`] for F(4x4, 3x3): At M A + bias (+ residual), activated, 4 x 4 pixels a tile.
+///
+/// # Safety
+/// As [`OutputTiles`]'s `run`.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+unsafe fn output_f4<S: Simd>(t: OutputTiles<'_>) {
+    let OutputTiles {
+        g,
+        m,
+        point_stride,
+        bias,
+        res,
+        act,
+        out,
+        row_stride,
+        ..
+    } = t;
+    // SAFETY (all `S` calls and raw accesses below): the contract of `OutputTiles`.
+    for j in 0..g.tc {
+        let (ty, tx) = ((g.t0 + j) / g.tw, (g.t0 + j) % g.tw);
+        for lane in (0..LANES).step_by(S::W) {
+            let bias = unsafe { S::load(bias.add(lane)) };
+            // Rows first: s[k] holds column k of At M.
+            // Loops, not `array::from_fn`: its closure, left out of line, would run without
+            // the caller's instruction set.
+            let mut s = [[unsafe { S::zero() }; 4]; 6];
+            for (k, col) in s.iter_mut().enumerate() {
+                let mut p = [unsafe { S::zero() }; 6];
+                for (i, v) in p.iter_mut().enumerate() {
+                    *v = unsafe { S::load(m.add((6 * i + k) * point_stride + j * LANES + lane)) };
+                }
+                *col = unsafe { at6::<S>(p) };
+            }
+            for i in 0..4 {
+                let y = 4 * ty + i;
+                if y >= g.h {
+                    break;
+                }
+                let mut row = [unsafe { S::zero() }; 6];
+                for (k, v) in row.iter_mut().enumerate() {
+                    *v = s[k][i];
+                }
+                let v = unsafe { at6::<S>(row) };
+                for (k, v) in v.into_iter().enumerate() {
+                    let x = 4 * tx + k;
+                    if x >= g.w {
+                        break;
+                    }
+                    let o = (y * row_stride + x) * LANES + lane;
+                    let mut v = unsafe { S::add(v, bias) };
+                    if !res.is_null() {
+                        v = unsafe { S::add(v, S::load(res.add(o))) };
+                    }
+                    unsafe { S::store(out.add(o), simd::act::<S>(v, act)) };
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -609,11 +885,13 @@ mod tests {
     #[test]
     fn winograd_matches_candle_and_the_direct_kernel() {
         for vector in crate::kernels::dispatch::supported_vectors() {
-            against_candle(vector);
+            for form in [Form::F2, Form::F4] {
+                against_candle(vector, form);
+            }
         }
     }
 
-    fn against_candle(vector: crate::kernels::simd::Vector) {
+    fn against_candle(vector: crate::kernels::simd::Vector, form: Form) {
         let dev = Device::Cpu;
         // (batch, c_in, c_out, h, w, out_border, residual)
         let cases = [
@@ -642,7 +920,7 @@ mod tests {
             let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
             assert!(Winograd::suits(&g), "case {i}");
             let wino = crate::kernels::nchwc::tests::built_for(vector, || {
-                Winograd::new(g, &values, bias.to_vec1().unwrap())
+                Winograd::with_form(g, form, &values, bias.to_vec1().unwrap())
             })
             .unwrap();
             let direct = crate::kernels::nchwc::tests::built_for(vector, || {
@@ -691,12 +969,20 @@ mod tests {
             let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
             // The direct kernel's tolerance (~sqrt(K) ulps of the sum's size): the transforms'
             // extra sums stay well inside it (3e-5 at K = 2304 against 1e-3).
-            let tol = 2e-5 * ((c_in * 9) as f32).sqrt();
+            // F(4x4)'s transforms (constants up to 8, 1/24 in the filter's) round more: 10-15x
+            // F(2x2)'s error on these cases (at K = 2304 4.5e-4 against 3e-5).
+            let scale = match form {
+                Form::F2 => 1.0,
+                Form::F4 => 2.0,
+            };
+            let tol = scale * 2e-5 * ((c_in * 9) as f32).sqrt();
             let direct_err = max_abs_diff(&got, &by_direct);
-            println!("{vector:?} case {i}: {err:e} from candle, {direct_err:e} from direct");
+            println!(
+                "{vector:?} {form:?} case {i}: {err:e} from candle, {direct_err:e} from direct"
+            );
             assert!(
                 err < tol,
-                "{vector:?} case {i} {g:?}: {err} (tolerance {tol})"
+                "{vector:?} {form:?} case {i} {g:?}: {err} (tolerance {tol})"
             );
             assert!(
                 direct_err < tol,
