@@ -181,7 +181,10 @@ mod speed {
                 if winograd && matches!(conv, Conv::Direct(_)) {
                     continue;
                 }
-                let kind = if winograd { "winograd" } else { "direct" };
+                let kind = match &conv {
+                    Conv::Winograd(w) => format!("winograd {:?}", w.form()),
+                    Conv::Direct(_) => "direct".to_string(),
+                };
                 let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{w} {kind}:");
                 let buffers = Buffers::default();
                 for &threads in threads {

@@ -992,6 +992,25 @@ mod tests {
     }
 
     #[test]
+    fn f4_only_where_its_weights_stay_small() {
+        let g = |c: usize| Geometry {
+            c_in: c,
+            c_out: c,
+            kernel: 3,
+            stride: 1,
+            pad: 1,
+            planar: false,
+            out_border: 0,
+        };
+        // 36 x c^2 x 4 bytes: 0.6 MB at 64 channels, 2.4 MB at 128, 9.4 MB at 256.
+        assert_eq!(Winograd::form_for(&g(64)), Form::F4);
+        assert_eq!(Winograd::form_for(&g(128)), Form::F4);
+        assert_eq!(Winograd::form_for(&g(256)), Form::F2);
+        assert_eq!(Winograd::form_for(&g(512)), Form::F2);
+        assert_eq!((Form::F2.points(), Form::F4.points()), (16, 36));
+    }
+
+    #[test]
     fn shapes_without_a_winograd_form_are_refused_or_direct() {
         if !available() {
             return;
