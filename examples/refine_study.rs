@@ -414,11 +414,17 @@ fn report_bias(cases: &[Case]) {
     );
 }
 
+/// The `key=value` pairs of a comma-separated list (empty items skipped).
+fn key_values(text: &str) -> impl Iterator<Item = Result<(&str, &str)>> {
+    text.split(',').filter(|x| !x.is_empty()).map(|kv| {
+        kv.split_once('=')
+            .with_context(|| format!("{kv}: key=value"))
+    })
+}
+
 fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
-    for kv in text.split(',').filter(|x| !x.is_empty()) {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("{kv}: key=value"))?;
+    for kv in key_values(text) {
+        let (k, v) = kv?;
         match k {
             "candidates" => s.candidates = v.parse()?,
             "pose_candidates" => s.pose_candidates = v.parse()?,
@@ -453,10 +459,8 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
 }
 
 fn parse_triangulation(text: &str, mut t: TriangulationOptions) -> Result<TriangulationOptions> {
-    for kv in text.split(',').filter(|x| !x.is_empty()) {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("{kv}: key=value"))?;
+    for kv in key_values(text) {
+        let (k, v) = kv?;
         match k {
             "neighbors" => t.neighbors = v.parse()?,
             "min_similarity" => t.min_similarity = v.parse()?,

@@ -768,14 +768,8 @@ pub mod bf16 {
                         for g in 0..groups {
                             let b0 = &tiles[g * 2 * blocks * 256..(g * 2 + 1) * blocks * 256];
                             let b1 = &tiles[(g * 2 + 1) * blocks * 256..(g * 2 + 2) * blocks * 256];
-                            if tiles_on {
-                                // SAFETY: AMX permission was granted (`engines`, checked when
-                                // these weights were packed) and every operand holds `blocks`
-                                // tiles of 1 KiB; `c` holds the four 1 KiB result tiles.
-                                unsafe { tile_product(a0, a1, b0, b1, blocks, &mut c) };
-                            } else {
-                                dot_product(a0, a1, b0, b1, blocks, &mut c);
-                            }
+                            // SAFETY: on the tiles, `tile_config` ran above on this thread.
+                            unsafe { product(engine, a0, a1, b0, b1, blocks, &mut c) };
                             let col = jc + g * ROWS;
                             store(
                                 &c,
@@ -912,7 +906,6 @@ pub mod bf16 {
         blocks: usize,
         c: &mut [f32; ROWS * ROWS],
     ) {
-        assert!(blocks > 0 && [a0, a1, b0, b1].iter().all(|t| t.len() == blocks * 256));
         let cp = c.as_mut_ptr();
         // SAFETY: the caller guarantees AMX, the configuration and the operand sizes; the four
         // stores write the 32 x 32 f32 `c` (row stride 128 bytes).
@@ -957,9 +950,13 @@ pub mod bf16 {
         }
     }
 
-    /// [`tile_product`]'s 32 x 32 result from the same operands on AVX512-BF16's dot
-    /// products (CPUs without AMX).
-    pub(super) fn dot_product(
+    /// c = [a0; a1] x [b0, b1] on `engine`: the operands' sizes checked once for both.
+    ///
+    /// # Safety
+    /// `engine` is one of [`engines`]; for [`Engine::Tiles`], [`tile_config`] ran on this
+    /// thread since the last [`tile_release`].
+    pub(super) unsafe fn product(
+        engine: Engine,
         a0: &[u32],
         a1: &[u32],
         b0: &[u32],
@@ -968,16 +965,21 @@ pub mod bf16 {
         c: &mut [f32; ROWS * ROWS],
     ) {
         assert!(blocks > 0 && [a0, a1, b0, b1].iter().all(|t| t.len() == blocks * 256));
-        #[cfg(target_arch = "x86_64")]
-        if dispatch::avx512_bf16() {
-            // SAFETY: the CPU has AVX-512F and AVX512-BF16 (checked just above); the operand
-            // sizes were asserted.
-            return unsafe { dot_product_wide(a0, a1, b0, b1, blocks, c) };
+        match engine {
+            // SAFETY: AMX is permitted (`engines` has the tiles only then) and configured (the
+            // caller); every operand holds `blocks` tiles of 1 KiB (asserted), `c` the four
+            // 1 KiB result tiles.
+            Engine::Tiles => unsafe { tile_product(a0, a1, b0, b1, blocks, c) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `engines` has the dot products only where the CPU has AVX-512F and
+            // AVX512-BF16; the operand sizes were asserted.
+            Engine::Dots => unsafe { dot_product_wide(a0, a1, b0, b1, blocks, c) },
+            #[cfg(not(target_arch = "x86_64"))]
+            Engine::Dots => unreachable!("AVX512-BF16 is x86-64 only"),
         }
-        unreachable!("bf16 dot products packed on a CPU without AVX512-BF16")
     }
 
-    /// The body of [`dot_product`]: a quarter of the tile (8 rows x 32 columns, 16 of the 32
+    /// The dot-product engine's [`product`]: a quarter of the tile (8 rows x 32 columns, 16 of the 32
     /// registers) at a time over the whole depth; per pair row of a block two loads of X's
     /// pairs and eight broadcast weight pairs feed 16 `vdpbf16ps`, as the f32 kernel's 8 x 32
     /// tile feeds 16 FMAs per k, each instruction here doing two k.
@@ -1624,7 +1626,8 @@ mod kernel_speed {
             let n = 100_000;
             let start = std::time::Instant::now();
             for _ in 0..n {
-                bf16::dot_product(&v, &v, &v, &v, blocks, &mut c);
+                // SAFETY: the dot products are one of this CPU's engines (checked above).
+                unsafe { bf16::product(bf16::Engine::Dots, &v, &v, &v, &v, blocks, &mut c) };
                 std::hint::black_box(&mut c);
             }
             let s = start.elapsed().as_secs_f64();

@@ -696,15 +696,36 @@ impl Body for OutputTiles<'_> {
                             break;
                         }
                         let o = (y * row_stride + x) * LANES + lane;
-                        let mut v = unsafe { S::add(v, bias) };
-                        if !res.is_null() {
-                            v = unsafe { S::add(v, S::load(res.add(o))) };
-                        }
-                        unsafe { S::store(out.add(o), simd::act::<S>(v, act)) };
+                        unsafe { store_pixel::<S>(v, bias, res, act, out, o) };
                     }
                 }
             }
         }
+    }
+}
+
+/// One output value of a tile stored at `out + o`: `act(v + bias (+ res[o]))`, the last step
+/// of both forms' output transform.
+///
+/// # Safety
+/// The CPU has `S`'s instructions; `out + o` (and `res + o` unless `res` is null) hold `S::W`
+/// values.
+#[inline(always)]
+unsafe fn store_pixel<S: Simd>(
+    v: S::F,
+    bias: S::F,
+    res: *const f32,
+    act: Act,
+    out: *mut f32,
+    o: usize,
+) {
+    // SAFETY: the caller's.
+    unsafe {
+        let mut v = S::add(v, bias);
+        if !res.is_null() {
+            v = S::add(v, S::load(res.add(o)));
+        }
+        S::store(out.add(o), simd::act::<S>(v, act));
     }
 }
 
@@ -858,11 +879,7 @@ unsafe fn output_f4<S: Simd>(t: OutputTiles<'_>) {
                         break;
                     }
                     let o = (y * row_stride + x) * LANES + lane;
-                    let mut v = unsafe { S::add(v, bias) };
-                    if !res.is_null() {
-                        v = unsafe { S::add(v, S::load(res.add(o))) };
-                    }
-                    unsafe { S::store(out.add(o), simd::act::<S>(v, act)) };
+                    unsafe { store_pixel::<S>(v, bias, res, act, out, o) };
                 }
             }
         }
