@@ -8,6 +8,20 @@ use posegnn::backbone::{self, EfficientNetLite0, ResNet50};
 
 /// Tolerance on max |ours - reference| / max |reference|, per output.
 const TOLERANCE: f32 = 1e-3;
+/// The same under `POSEGNN_KERNELS=bf16` (where the CPU has a bf16 engine), whose products
+/// round inputs and weights to 8 significant bits, twice the largest error measured (AMD EPYC
+/// Zen 5): the pooled features 0.9e-2 (ResNet50) and 2.1e-2 (EfficientNet-Lite0), single
+/// values of the feature maps and logits up to 6.0e-2. A broken kernel is off by O(1).
+const BF16_TOLERANCE: f32 = 1.2e-1;
+
+fn tolerance() -> f32 {
+    use posegnn::kernels::dispatch::{Kernels, kernels};
+    if kernels() == Kernels::Bf16 {
+        BF16_TOLERANCE
+    } else {
+        TOLERANCE
+    }
+}
 
 fn load_reference(relative: &str) -> Option<std::collections::HashMap<String, Tensor>> {
     let path = common::file(relative)?;
@@ -77,11 +91,11 @@ fn reference_map(reference: &std::collections::HashMap<String, Tensor>) -> Tenso
 }
 
 fn check(name: &str, ours: &Tensor, reference: &Tensor) {
-    let err = relative_error(ours, reference);
+    let (err, tolerance) = (relative_error(ours, reference), tolerance());
     println!("{name}: max relative error {err:.3e}");
     assert!(
-        err < TOLERANCE,
-        "{name}: relative error {err:e} over {TOLERANCE:e}"
+        err < tolerance,
+        "{name}: relative error {err:e} over {tolerance:e}"
     );
 }
 

@@ -19,18 +19,30 @@ pub enum Conv {
 
 impl Conv {
     /// Packs a folded (c_out, c_in, k, k) weight and its bias: as [`Winograd`] when `winograd`
-    /// and the layer suits it, else direct.
+    /// and the layer suits it, else direct, in bf16 when `bf16` ([`DirectConv::new_bf16`]).
+    /// Under `bf16` Winograd (f32) keeps only its F(4x4) layers: alone on two threads the bf16
+    /// direct kernel ran ResNet50's 256-channel 3x3 layer level with F(2x2) (290 against 280
+    /// us) and its 512-channel one faster (234 against 302), with half the weights' bytes,
+    /// while F(4x4) stayed ahead on 64 and 128 channels (195 against 280, 255 against 271).
     pub fn new(
         g: Geometry,
         weight: &[f32],
         bias: Vec<f32>,
         winograd: bool,
+        bf16: bool,
     ) -> std::result::Result<Self, Unsupported> {
         // ResNet50's last stage too: its weights, 16/9 the size, come from memory at batch 1,
         // which then gains nothing (fastest 30.5 vs 30.1 ms) but loses nothing either, and
         // batch 8 gains 0.2-0.4 ms per image.
-        if winograd && Winograd::suits(&g) {
+        let bf16_direct = bf16 && DirectConv::bf16_runs(&g);
+        if winograd
+            && Winograd::suits(&g)
+            && (!bf16_direct || Winograd::form_for(&g) == super::winograd::Form::F4)
+        {
             return Winograd::new(g, weight, bias).map(Self::Winograd);
+        }
+        if bf16 {
+            return DirectConv::new_bf16(g, weight, bias).map(Self::Direct);
         }
         DirectConv::new(g, weight, bias).map(Self::Direct)
     }
@@ -127,15 +139,15 @@ mod choice {
             out_border: 0,
         };
         let w = vec![0.0; 16 * 64 * 9];
-        let conv = Conv::new(g, &w, vec![0.0; 64], true).unwrap();
+        let conv = Conv::new(g, &w, vec![0.0; 64], true, false).unwrap();
         assert!(matches!(conv, Conv::Direct(_)), "stride 2 stays direct");
         let g = Geometry { stride: 1, ..g };
-        let conv = Conv::new(g, &w, vec![0.0; 64], true).unwrap();
+        let conv = Conv::new(g, &w, vec![0.0; 64], true, false).unwrap();
         assert!(
             matches!(conv, Conv::Winograd(_)),
             "stride 1 3x3 takes Winograd"
         );
-        let conv = Conv::new(g, &w, vec![0.0; 64], false).unwrap();
+        let conv = Conv::new(g, &w, vec![0.0; 64], false, false).unwrap();
         assert!(matches!(conv, Conv::Direct(_)), "direct when asked");
     }
 }
@@ -147,7 +159,7 @@ mod speed {
     use candle_core::Device;
 
     /// Each layer shape (c_in, c_out, kernel, stride, pad, input h, w) alone on the blocked
-    /// kernels (direct, and Winograd where it suits), on pools of each of `threads`, in
+    /// kernels (direct, Winograd where it suits, direct in bf16 where the CPU has it), on pools of each of `threads`, in
     /// GFLOP/s; an input of fewer than 16 channels is read planar, as a stem's.
     fn measure(shapes: &[(usize, usize, usize, usize, usize, usize, usize)], threads: &[usize]) {
         if crate::kernels::dispatch::products().is_none() {
@@ -176,13 +188,13 @@ mod speed {
             let dims = (d[0], d[1], d[2], d[3]);
             let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
             let flops = 2.0 * (c_out * c_in * k * k * (h / s) * (w / s)) as f64;
-            for winograd in [false, true] {
-                let conv = Conv::new(g, &wt, vec![0.0; c_out], winograd).unwrap();
-                if winograd && matches!(conv, Conv::Direct(_)) {
-                    continue;
-                }
+            let bf16 = crate::kernels::dispatch::avx512_bf16();
+            for (winograd, bf16) in [(false, false), (true, false), (false, bf16)] {
+                let conv = Conv::new(g, &wt, vec![0.0; c_out], winograd, bf16).unwrap();
                 let kind = match &conv {
                     Conv::Winograd(w) => format!("winograd {:?}", w.form()),
+                    Conv::Direct(d) if d.is_bf16() => "direct bf16".to_string(),
+                    Conv::Direct(_) if winograd || bf16 => continue,
                     Conv::Direct(_) => "direct".to_string(),
                 };
                 let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{w} {kind}:");

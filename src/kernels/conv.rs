@@ -383,7 +383,8 @@ impl ConvBn {
             g,
             &weight.flatten_all()?.to_vec1()?,
             bias.flatten_all()?.to_vec1()?,
-            kernels() == Kernels::Fast,
+            matches!(kernels(), Kernels::Fast | Kernels::Bf16),
+            kernels() == Kernels::Bf16,
         )
         .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         Ok(Self::with_weight(

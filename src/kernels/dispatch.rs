@@ -277,10 +277,11 @@ pub fn products() -> Option<Vector> {
     vector()
 }
 
-/// Whether the dense convolutions of ResNet50 run on the blocked layout (`nchwc`): the default
-/// `fast` kernels on a CPU with a vector backend.
+/// Whether the dense convolutions of ResNet50 (and XFeat's deep blocks) run on the blocked
+/// layout (`nchwc`): our own kernels (`fast`, `direct`, or `bf16`, whose blocked layers take
+/// bf16 tiles) on a CPU with a vector backend.
 pub fn nchwc_enabled() -> bool {
-    matches!(kernels(), Kernels::Fast | Kernels::Direct) && vector().is_some()
+    matches!(kernels(), Kernels::Fast | Kernels::Direct | Kernels::Bf16) && vector().is_some()
 }
 
 /// A one-line description of the CPU and the kernels in use, for benchmark output.

@@ -31,6 +31,8 @@ use super::dispatch;
 use super::simd::{self, Body, Simd, Vector};
 use super::units;
 
+mod bf16;
+
 /// Channels per block: one 16-lane vector.
 pub const LANES: usize = 16;
 /// Output channel blocks per group (64 channels): the unit of work and of weight packing.
@@ -103,6 +105,10 @@ pub struct DirectConv {
     bias: Vec<f32>,
     /// The backend the tiles run on.
     vector: Vector,
+    /// `weights` holds bf16 pairs (`u32` bits: input lanes 2q and 2q + 1 of one output
+    /// channel) in place of f32 values, one vector per pair of lanes, and the tiles run on
+    /// AVX512-BF16 ([`bf16`]).
+    pairs: bool,
 }
 
 /// (N, blocks, Hp, Wp) of a batch (blocks are channels for a planar one).
@@ -177,6 +183,23 @@ impl DirectConv {
         Self::with_sets(g, &[weight], bias)
     }
 
+    /// [`DirectConv::new`] with the weights in bf16 and the tiles on AVX512-BF16, where the
+    /// CPU has it and the layer reads a blocked input (not the planar stem); elsewhere the
+    /// same as `new`, in f32. Its sums differ from the f32 layer's by the inputs' and weights'
+    /// rounding to 8 significant bits (`POSEGNN_KERNELS=bf16` only).
+    pub fn new_bf16(
+        g: Geometry,
+        weight: &[f32],
+        bias: Vec<f32>,
+    ) -> std::result::Result<Self, Unsupported> {
+        let mut conv = Self::with_sets(g, &[weight], bias)?;
+        if conv.vector == Vector::Avx512 && Self::bf16_runs(&g) {
+            conv.weights = Self::pack_pairs(g, conv.group, weight);
+            conv.pairs = true;
+        }
+        Ok(conv)
+    }
+
     /// Packs several (c_out, c_in, k, k) weights sharing one bias: the batch given to
     /// [`DirectConv::run`] is then `weights.len()` runs of images, one per weight set.
     pub fn with_sets(
@@ -226,6 +249,7 @@ impl DirectConv {
             sets: sets.len(),
             bias,
             vector,
+            pairs: false,
         })
     }
 
@@ -285,6 +309,55 @@ impl DirectConv {
                 }
             }
         }
+    }
+
+    /// Whether [`DirectConv::new_bf16`] gives a layer of `g` bf16 tiles on this CPU (a
+    /// blocked input, AVX512-BF16, the AVX-512 backend).
+    pub fn bf16_runs(g: &Geometry) -> bool {
+        !g.planar && dispatch::avx512_bf16() && build_vector() == Some(Vector::Avx512)
+    }
+
+    /// A weight in [`DirectConv::pack`]'s interleaved order (AVX-512), each vector holding
+    /// the bf16 pairs of two input lanes: per group, input block, tap and pair of lanes, the
+    /// group's `gb` vectors side by side.
+    fn pack_pairs(g: Geometry, gb: usize, weight: &[f32]) -> Vec<Lanes> {
+        let k = g.kernel;
+        let (blocks, half) = (g.c_in / LANES, LANES / 2);
+        let mut words = vec![[0u32; LANES]; g.c_out / LANES * blocks * k * k * half];
+        for co in 0..g.c_out {
+            let (group, f, lane) = (co / (gb * LANES), co / LANES % gb, co % LANES);
+            for ci in 0..g.c_in {
+                let (b, i) = (ci / LANES, ci % LANES);
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let tap = ((b * k + ky) * k + kx) * half + i / 2;
+                        let at = (group * blocks * k * k * half + tap) * gb + f;
+                        let v = super::sgemm::bf16::bits(
+                            weight[((co * g.c_in + ci) * k + ky) * k + kx],
+                        );
+                        words[at][lane] |= v << (16 * (i % 2));
+                    }
+                }
+            }
+        }
+        words
+            .into_iter()
+            .map(|w| Lanes(w.map(f32::from_bits)))
+            .collect()
+    }
+
+    /// Weight vectors per input block and tap: one per input lane, or per pair of them.
+    fn lane_steps(&self) -> usize {
+        if self.pairs {
+            LANES / 2
+        } else {
+            self.g.lanes()
+        }
+    }
+
+    /// Whether the tiles run on bf16 ([`DirectConv::new_bf16`] on a CPU that has it).
+    pub fn is_bf16(&self) -> bool {
+        self.pairs
     }
 
     /// Output height and width (without border) for a padded input of `hp` x `wp`.
@@ -367,7 +440,8 @@ impl DirectConv {
             - 1;
         assert!(
             last_read < x.len()
-                && self.weights.len() == self.sets * blocks * k * k * lanes * out_blocks,
+                && self.weights.len()
+                    == self.sets * blocks * k * k * self.lane_steps() * out_blocks,
             "nchwc conv: operands out of bounds"
         );
         let (dst, residual) = if in_place {
@@ -395,7 +469,7 @@ impl DirectConv {
             (dst, from)
         };
         let groups = g.c_out / (self.group * LANES);
-        let per_block = k * k * lanes * self.group * LANES * std::mem::size_of::<f32>();
+        let per_block = k * k * self.lane_steps() * self.group * LANES * std::mem::size_of::<f32>();
         let chunk = if per_block * blocks <= WHOLE_BYTES {
             blocks
         } else {
@@ -413,9 +487,29 @@ impl DirectConv {
         } else {
             oh.div_ceil(BAND_PX.div_ceil(ow).min(oh))
         };
+        // bf16 tiles read a bf16 copy of the input, made once here (a few microseconds per
+        // layer from cache: ResNet50's largest input is 0.8 MB at batch 1).
+        let mut pairs = Vec::new();
+        if self.pairs {
+            pairs = PAIRS.take();
+            // Grown only: zeroing the whole copy per layer cost as much as converting it.
+            if pairs.len() < x.len() {
+                pairs.resize(x.len(), 0);
+            }
+            units::for_chunks_mut(
+                &mut pairs[..x.len()],
+                CONVERT_CHUNK,
+                || (),
+                |_, i, dst| {
+                    let at = i * CONVERT_CHUNK;
+                    bf16::to_bf16(&x[at..at + dst.len()], dst);
+                },
+            );
+        }
         let rows = Rows {
             conv: self,
             x,
+            x16: pairs.get(..x.len()).unwrap_or_default(),
             residual,
             act,
             hp,
@@ -441,6 +535,9 @@ impl DirectConv {
             // between units, inside the `len` elements bounded above.
             unsafe { rows.run(image, group, band, dst) };
         });
+        if self.pairs {
+            PAIRS.set(pairs);
+        }
         // SAFETY: the units cover every (image, group, band); each writes its band's interior
         // and the left / right border of the rows it holds (a flat band: of those whose
         // first pixel it holds) in all blocks of the group, and the units of the first and
@@ -477,7 +574,12 @@ impl DirectConv {
         let (ib, gb) = (g.c_in / LANES, self.group);
         let groups = g.c_out / LANES / gb;
         assert!(
-            g.kernel == 1 && !g.planar && gb == GROUP && px > 0 && part.end <= groups,
+            g.kernel == 1
+                && !g.planar
+                && !self.pairs
+                && gb == GROUP
+                && px > 0
+                && part.end <= groups,
             "nchwc: products of {g:?}, groups {part:?} of {gb}"
         );
         let ob = part.len() * gb;
@@ -582,10 +684,21 @@ impl Residual<'_> {
     }
 }
 
+/// Values per unit of work when a layer converts its input to bf16 (a multiple of 16).
+const CONVERT_CHUNK: usize = 16 << 10;
+
+thread_local! {
+    /// The bf16 copy of a layer's input, kept for the next layer on this thread (a fresh
+    /// buffer per layer would fault its pages in again on every pass).
+    static PAIRS: std::cell::Cell<Vec<u16>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
 /// Everything one output row needs, validated by `DirectConv::run`.
 struct Rows<'a> {
     conv: &'a DirectConv,
     x: &'a [f32],
+    /// `x` in bf16, for a layer whose weights are pairs (empty otherwise).
+    x16: &'a [u16],
     /// The residual's values, `len` of them like the output's (possibly the output itself).
     residual: Option<OutPtr>,
     act: Act,
@@ -683,7 +796,7 @@ impl Rows<'_> {
         let groups = out_blocks / gb;
         let first_block = image * out_blocks + group * gb;
         let extent = self.band(band);
-        let per_group = self.in_blocks * k * k * l * gb;
+        let per_group = self.in_blocks * k * k * self.conv.lane_steps() * gb;
         let set = image / self.images_per_set;
         let weights = self.conv.weights[set * groups * per_group..]
             .as_ptr()
@@ -740,7 +853,7 @@ impl Rows<'_> {
         for b0 in (0..self.in_blocks).step_by(self.chunk) {
             let cb = self.chunk.min(self.in_blocks - b0);
             let last = b0 + cb == self.in_blocks;
-            let w = w.wrapping_add(b0 * k * k * l * self.conv.lane_step());
+            let w = w.wrapping_add(b0 * k * k * self.conv.lane_steps() * self.conv.lane_step());
             let x_planes = (image * self.in_blocks + b0) * self.hp * self.wp * l;
             for i in 0..spans {
                 let sp = self.span(extent, tiles, i);
@@ -752,6 +865,10 @@ impl Rows<'_> {
                     ..geo
                 };
                 let x = self.x[x_planes + sp.x..].as_ptr();
+                let x16 = self
+                    .x16
+                    .get(x_planes + sp.x..)
+                    .map_or(std::ptr::null(), <[u16]>::as_ptr);
                 for part in 0..parts {
                     let at = first_block * plane_out + sp.out + part * tile_blocks * plane_out;
                     // SAFETY (pointer offsets): inside `out` / `residual`, which have the
@@ -772,20 +889,38 @@ impl Rows<'_> {
                     // pixels below oh * ow), the weights hold `per_group` vectors for this
                     // group from block b0 on and the bias gb * LANES values. Prefetching never
                     // faults: past the weights' end it is only wasted.
+                    // A pairs layer's `x16` is the input in bf16, value for value, and its
+                    // weights `lane_steps` vectors of pairs per tap (checked in `run`).
                     unsafe {
-                        run_tile(
-                            self.conv.vector,
-                            (tile_blocks, sp.px, l),
-                            TileArgs {
-                                t: &geo,
-                                x,
-                                w,
-                                bias,
-                                res: r,
-                                out: o,
-                                pf,
-                            },
-                        )
+                        if self.conv.pairs {
+                            bf16::run_tile(
+                                tile_blocks,
+                                sp.px,
+                                bf16::PairArgs {
+                                    t: &geo,
+                                    x: x16,
+                                    w: w.cast(),
+                                    bias,
+                                    res: r,
+                                    out: o,
+                                    pf: pf.cast(),
+                                },
+                            )
+                        } else {
+                            run_tile(
+                                self.conv.vector,
+                                (tile_blocks, sp.px, l),
+                                TileArgs {
+                                    t: &geo,
+                                    x,
+                                    w,
+                                    bias,
+                                    res: r,
+                                    out: o,
+                                    pf,
+                                },
+                            )
+                        }
                     }
                     pf = pf.wrapping_add(cb * k * k * geo.prefetch_per_tap * LANES);
                 }
@@ -1456,11 +1591,32 @@ pub(crate) mod tests {
             return;
         }
         for vector in vectors {
-            every_geometry(vector);
+            every_geometry(vector, false);
         }
     }
 
-    fn every_geometry(vector: Vector) {
+    /// The same geometries on the bf16 tiles, against candle's convolution of the inputs and
+    /// weights rounded to bf16 (the values the tiles multiply): what is left is f32 rounding.
+    #[test]
+    fn bf16_convolution_matches_candle_on_the_rounded_values() {
+        if !dispatch::avx512_bf16() {
+            eprintln!("SKIPPED: no AVX512-BF16 on this CPU, the bf16 tiles never run here");
+            return;
+        }
+        every_geometry(Vector::Avx512, true);
+    }
+
+    fn every_geometry(vector: Vector, bf16: bool) {
+        let round = |t: Tensor| {
+            if bf16 {
+                t.to_dtype(candle_core::DType::BF16)
+                    .unwrap()
+                    .to_dtype(candle_core::DType::F32)
+                    .unwrap()
+            } else {
+                t
+            }
+        };
         let dev = Device::Cpu;
         // (c_in, c_out, kernel, stride, pad, planar, out_border, h, w, residual)
         let cases = [
@@ -1497,14 +1653,23 @@ pub(crate) mod tests {
             let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, k, k), &dev).unwrap();
             let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
             let conv = built_for(vector, || {
-                DirectConv::new(
-                    g,
-                    &weight.flatten_all().unwrap().to_vec1().unwrap(),
-                    bias.to_vec1().unwrap(),
-                )
+                let w: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
+                if bf16 {
+                    DirectConv::new_bf16(g, &w, bias.to_vec1().unwrap())
+                } else {
+                    DirectConv::new(g, &w, bias.to_vec1().unwrap())
+                }
             })
             .unwrap();
+            // The planar stem has no bf16 tile: it stays f32.
+            assert_eq!(conv.is_bf16(), bf16 && !planar, "case {i}");
+            let weight = if conv.is_bf16() {
+                round(weight)
+            } else {
+                weight
+            };
             let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
+            let x = if conv.is_bf16() { round(x) } else { x };
             let (want, residual) = reference(&x, &weight, &bias, (pad, s), with_res);
             let input = if planar {
                 x.pad_with_zeros(2, pad, pad)

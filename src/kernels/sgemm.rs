@@ -687,7 +687,7 @@ pub mod bf16 {
     }
 
     /// bf16 bits of an f32, rounded to nearest even.
-    pub(super) fn bits(v: f32) -> u32 {
+    pub(in crate::kernels) fn bits(v: f32) -> u32 {
         if v.is_nan() {
             return 0x7FC0;
         }
