@@ -210,9 +210,10 @@ pub enum Kernels {
     /// `fast` with ResNet50's 3x3 layers on the direct kernel rather than Winograd (`direct`):
     /// for comparisons.
     Direct,
-    /// `sgemm::bf16` for every dense convolution where the CPU has AMX or AVX512-BF16
-    /// (`bf16`; `bf16-amx`, its first name, is taken too): faster on some layers, the
-    /// features change slightly (BENCHMARKS.md measures by how much), never on unless asked.
+    /// bf16 products where the CPU has AMX or AVX512-BF16 (`bf16`; `bf16-amx`, its first
+    /// name, is taken too): the blocked layers on `nchwc`'s bf16 tiles (AVX512-BF16), the
+    /// other dense layers on `sgemm::bf16`; the features change slightly (BENCHMARKS.md
+    /// measures by how much), never on unless asked.
     Bf16,
 }
 
@@ -278,10 +279,17 @@ pub fn products() -> Option<Vector> {
 }
 
 /// Whether the dense convolutions of ResNet50 (and XFeat's deep blocks) run on the blocked
-/// layout (`nchwc`): our own kernels (`fast`, `direct`, or `bf16`, whose blocked layers take
-/// bf16 tiles) on a CPU with a vector backend.
+/// layout (`nchwc`): our own kernels on a CPU with a vector backend, `fast` or `direct`, or
+/// `bf16` where its engine is AVX512-BF16 (the blocked layers then take bf16 tiles). Where the
+/// CPU has AMX, `bf16` keeps every dense layer on `sgemm::bf16`'s tiles: on the Sapphire
+/// Rapids machine `vdpbf16ps` ran below the f32 FMA, and AMX is what paid there.
 pub fn nchwc_enabled() -> bool {
-    matches!(kernels(), Kernels::Fast | Kernels::Direct | Kernels::Bf16) && vector().is_some()
+    let ours = match kernels() {
+        Kernels::Fast | Kernels::Direct => true,
+        Kernels::Bf16 => !amx(),
+        Kernels::Stock => false,
+    };
+    ours && vector().is_some()
 }
 
 /// A one-line description of the CPU and the kernels in use, for benchmark output.

@@ -312,7 +312,8 @@ impl DirectConv {
     }
 
     /// Whether [`DirectConv::new_bf16`] gives a layer of `g` bf16 tiles on this CPU (a
-    /// blocked input, AVX512-BF16, the AVX-512 backend).
+    /// blocked input, AVX512-BF16, the AVX-512 backend). True on AMX CPUs as well, though
+    /// `POSEGNN_KERNELS=bf16` does not take the blocked layout there ([`dispatch::nchwc_enabled`]).
     pub fn bf16_runs(g: &Geometry) -> bool {
         !g.planar && dispatch::avx512_bf16() && build_vector() == Some(Vector::Avx512)
     }
