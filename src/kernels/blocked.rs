@@ -188,11 +188,8 @@ mod speed {
             let dims = (d[0], d[1], d[2], d[3]);
             let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
             let flops = 2.0 * (c_out * c_in * k * k * (h / s) * (w / s)) as f64;
-            let mut variants = vec![(false, false), (true, false)];
-            if crate::kernels::dispatch::avx512_bf16() {
-                variants.push((false, true));
-            }
-            for (winograd, bf16) in variants {
+            let bf16 = crate::kernels::dispatch::avx512_bf16();
+            for (winograd, bf16) in [(false, false), (true, false), (false, bf16)] {
                 let conv = Conv::new(g, &wt, vec![0.0; c_out], winograd, bf16).unwrap();
                 let kind = match &conv {
                     Conv::Winograd(w) => format!("winograd {:?}", w.form()),
@@ -302,9 +299,6 @@ mod speed {
     fn xfeat_layers_blocked() {
         measure(
             &[
-                // block2's 24 channels padded to 32, then block3's first layer reading them.
-                (32, 32, 3, 1, 1, 120, 160),
-                (32, 64, 3, 2, 1, 120, 160),
                 (24, 64, 3, 2, 1, 120, 160),
                 (64, 64, 3, 1, 1, 60, 80),
                 (64, 64, 1, 1, 0, 60, 80),

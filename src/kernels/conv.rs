@@ -266,38 +266,6 @@ impl ConvBn {
         Self::blocked_from_folded(spec, weight, bias, out_border)
     }
 
-    /// [`ConvBn::with_stats_nchwc`] for a layer whose channels are no multiple of 16 (XFeat's
-    /// block2, 24): its folded weight and bias padded with zeros to `c_in` x `c_out` channels,
-    /// so that it reads and writes a blocked map whose extra channels are zero (a ReLU after it
-    /// keeps them zero).
-    pub fn with_stats_nchwc_padded(
-        spec: ConvSpec,
-        eps: f64,
-        conv: VarBuilder,
-        bn: VarBuilder,
-        out_border: usize,
-        (c_in, c_out): (usize, usize),
-    ) -> Result<Self> {
-        if spec.depthwise || c_in < spec.c_in || c_out < spec.c_out {
-            candle_core::bail!("nchwc: {spec:?} cannot be padded to {c_in} -> {c_out}");
-        }
-        let (weight, bias) = fold_stats(spec, eps, conv, bn)?;
-        let weight = weight
-            .pad_with_zeros(0, 0, c_out - spec.c_out)?
-            .pad_with_zeros(1, 0, c_in - spec.c_in)?;
-        let bias = bias.pad_with_zeros(1, 0, c_out - spec.c_out)?;
-        Self::blocked_from_folded(
-            ConvSpec {
-                c_in,
-                c_out,
-                ..spec
-            },
-            weight,
-            bias,
-            out_border,
-        )
-    }
-
     /// A plain convolution with its own bias (`{conv}.weight`, `{conv}.bias`), no norm.
     pub fn with_bias(spec: ConvSpec, conv: VarBuilder) -> Result<Self> {
         let weight = conv.get(weight_shape(spec), "weight")?;

@@ -212,7 +212,7 @@ impl DirectConv {
             return Err(Unsupported("no vector backend on this CPU".into()));
         };
         if g.c_out == 0
-            || !g.c_out.is_multiple_of(2 * LANES)
+            || !g.c_out.is_multiple_of(GROUP * LANES)
             || g.c_in == 0
             || !g.c_in.is_multiple_of(lanes)
         {
@@ -234,13 +234,7 @@ impl DirectConv {
         }
         let blocks = g.c_in / lanes;
         let per_group = g.c_in * k * k * GROUP * LANES * std::mem::size_of::<f32>();
-        // Groups of 2 blocks also where the channels are not a multiple of 64 (XFeat's block2,
-        // 24 channels padded to 32).
-        let gb = if per_group > GROUP_BYTES || !g.c_out.is_multiple_of(GROUP * LANES) {
-            2
-        } else {
-            GROUP
-        };
+        let gb = if per_group > GROUP_BYTES { 2 } else { GROUP };
         let vectors = g.c_out / LANES * blocks * k * k * lanes;
         let mut weights = vec![Lanes([0.0; LANES]); sets.len() * vectors];
         let part_major = vector == Vector::Avx2;
@@ -556,10 +550,9 @@ impl DirectConv {
 }
 
 impl DirectConv {
-    /// Output blocks per group of packed weights (4, or 2: see [`GROUP_BYTES`]), the unit of
-    /// [`DirectConv::products`]' `part`.
-    pub(super) fn group(&self) -> usize {
-        self.group
+    /// Whether the weights are packed in groups of 4 blocks, as [`DirectConv::products`] needs.
+    pub(super) fn has_full_groups(&self) -> bool {
+        self.group == GROUP
     }
 
     /// The 1x1 products of every weight set for the output blocks of `groups` (groups of 4), on
@@ -582,7 +575,12 @@ impl DirectConv {
         let (ib, gb) = (g.c_in / LANES, self.group);
         let groups = g.c_out / LANES / gb;
         assert!(
-            g.kernel == 1 && !g.planar && !self.pairs && px > 0 && part.end <= groups,
+            g.kernel == 1
+                && !g.planar
+                && !self.pairs
+                && gb == GROUP
+                && px > 0
+                && part.end <= groups,
             "nchwc: products of {g:?}, groups {part:?} of {gb}"
         );
         let ob = part.len() * gb;
@@ -609,10 +607,10 @@ impl DirectConv {
             skip: 0,
         };
         let bias = self.bias.as_ptr();
-        // A group is one tile of its 4 (or 2) blocks on AVX-512, 4 (2) of one block on AVX2.
+        // A group is one tile of 4 blocks on AVX-512, four of one block on AVX2.
         let (tile_blocks, parts) = match self.vector {
-            Vector::Avx512 => (gb, 1),
-            Vector::Avx2 => (1, gb),
+            Vector::Avx512 => (GROUP, 1),
+            Vector::Avx2 => (1, GROUP),
         };
         for step in 0..steps {
             let (set, group) = (step / part.len(), step % part.len());
@@ -1640,9 +1638,6 @@ pub(crate) mod tests {
             (256, 64, 1, 1, 0, false, 1, 7, 9, true),
             (320, 64, 1, 2, 0, false, 0, 9, 11, true),
             (64, 64, 1, 1, 0, false, 1, 20, 9, false),
-            // 32 output channels: one group of 2 blocks (XFeat's block2, padded to 32).
-            (32, 32, 3, 1, 1, false, 1, 12, 17, true),
-            (32, 32, 1, 1, 0, false, 0, 6, 13, false),
         ];
         for (i, (c_in, c_out, k, s, pad, planar, ob, h, w, with_res)) in
             cases.into_iter().enumerate()

@@ -18,7 +18,9 @@
 
 use super::base::Act;
 use super::base::OutPtr;
-use super::nchwc::{Buffers, Dims, DirectConv, Geometry, LANES, Residual, Unsupported, forward_op};
+use super::nchwc::{
+    Buffers, Dims, DirectConv, GROUP, Geometry, LANES, Residual, Unsupported, forward_op,
+};
 use super::simd::{self, Body, Simd};
 
 /// Which Winograd form a layer runs: F(m x m, 3x3), an m x m output tile from an
@@ -138,6 +140,11 @@ impl Winograd {
             ..g
         };
         let products = DirectConv::with_sets(product, &sets, vec![0.0; g.c_out])?;
+        if !products.has_full_groups() {
+            return Err(Unsupported(format!(
+                "winograd: {g:?} has too many channels"
+            )));
+        }
         Ok(Self {
             g,
             form,
@@ -216,7 +223,7 @@ impl Winograd {
         // blocks in `parts` (large weights), its tiles in `chunks`.
         let t = th * tw;
         let threads = rayon::current_num_threads().max(1);
-        let groups = out_blocks / self.products.group();
+        let groups = out_blocks / GROUP;
         let weight_bytes = points * g.c_in * g.c_out * size_of::<f32>();
         let parts = if weight_bytes > PART_BYTES {
             let want = threads.div_ceil(n);
@@ -420,8 +427,8 @@ struct Job<'a> {
 }
 
 impl Job<'_> {
-    /// Tiles `tiles` of `image` for the output blocks of `groups` (the products' groups, of 4
-    /// or 2 blocks): input transform into `v`, products into `m`, output transform into `out`.
+    /// Tiles `tiles` of `image` for the output blocks of `groups` (of 4): input transform into
+    /// `v`, products into `m`, output transform into `out`.
     ///
     /// # Safety
     /// `v` and `m` hold this chunk's 16 x blocks x tiles x 16 values each (input and output
@@ -436,8 +443,7 @@ impl Job<'_> {
         out: OutPtr,
     ) {
         let (t0, t1, tc) = (tiles.start, tiles.end, tiles.len());
-        let gb = self.conv.products.group();
-        let blocks_out = groups.start * gb..groups.end * gb;
+        let blocks_out = groups.start * GROUP..groups.end * GROUP;
         let part_blocks = blocks_out.len();
         let plane_in = self.hp * self.wp * LANES;
         let (owp, ohp) = (self.w + 2 * self.ob, self.h + 2 * self.ob);
@@ -915,9 +921,6 @@ mod tests {
             (2, 16, 64, 1, 2, 2, true),
             // Several chunks per image, the last tile row and column half outside.
             (1, 16, 64, 41, 39, 1, true),
-            // 32 output channels: products in one group of 2 blocks.
-            (1, 32, 32, 30, 41, 1, true),
-            (2, 32, 32, 9, 8, 0, false),
         ];
         for (i, (batch, c_in, c_out, h, w, ob, with_res)) in cases.into_iter().enumerate() {
             let g = Geometry {

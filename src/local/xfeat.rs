@@ -55,50 +55,10 @@ impl BasicLayer {
         })
     }
 
-    /// [`BasicLayer::new_blocked`] padded with zero channels to `channels` (in, out):
-    /// [`ConvBn::with_stats_nchwc_padded`].
-    pub fn new_blocked_padded(
-        vb: VarBuilder,
-        (c_in, c_out, kernel, stride): (usize, usize, usize, usize),
-        out_border: usize,
-        channels: (usize, usize),
-    ) -> Result<Self> {
-        let spec = ConvSpec::dense(c_in, c_out, kernel, stride, Padding::Symmetric(kernel / 2));
-        let vb = vb.pp("layer");
-        Ok(Self {
-            conv: ConvBn::with_stats_nchwc_padded(
-                spec,
-                BN_EPS,
-                vb.pp("0"),
-                vb.pp("1"),
-                out_border,
-                channels,
-            )?,
-        })
-    }
-
     /// relu(bn(conv(x))), the norm folded into the convolution.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.conv.forward_act(x, Act::Relu)
     }
-}
-
-/// block2's channels on the blocked layout: its 24, padded with zeros to two blocks of 16.
-const BLOCK2_CHANNELS: usize = 32;
-
-/// block2 on the blocked layout: its two 24 -> 24 layers padded to [`BLOCK2_CHANNELS`], each
-/// writing the border of 1 its reader pads with.
-fn block2_blocked(vb: &VarBuilder) -> Result<Vec<BasicLayer>> {
-    (0..2)
-        .map(|i| {
-            BasicLayer::new_blocked_padded(
-                vb.pp(i.to_string()),
-                (24, 24, 3, 1),
-                1,
-                (BLOCK2_CHANNELS, BLOCK2_CHANNELS),
-            )
-        })
-        .collect()
 }
 
 /// A run of [`BasicLayer`]s numbered 0.. under one prefix.
@@ -163,104 +123,6 @@ impl Skip1 {
     fn add_to(&self, x1: &Tensor, gray: &Tensor) -> Result<Tensor> {
         x1.contiguous()?.apply_op2_no_bwd(&gray.contiguous()?, self)
     }
-
-    /// [`Skip1::add_to`] as block2's blocked input ([`Skip1Blocked`]).
-    fn add_to_blocked(&self, x1: &Tensor, gray: &Tensor) -> Result<Tensor> {
-        x1.contiguous()?
-            .apply_op2_no_bwd(&gray.contiguous()?, &Skip1Blocked(self))
-    }
-}
-
-/// The 4x4 average pool of `n` gray (h, w) images, summed as candle's avg_pool2d sums (the
-/// window's rows, each left to right).
-fn pool4(g: &[f32], n: usize, (h, w): (usize, usize)) -> Vec<f32> {
-    let (h4, w4) = (h / 4, w / 4);
-    let mut pooled = vec![0f32; n * h4 * w4];
-    units::for_chunks_mut(
-        &mut pooled,
-        w4,
-        || (),
-        |_, row, dst| {
-            let (image, y) = (row / h4, row % h4);
-            let src = &g[image * h * w..(image + 1) * h * w];
-            for (px, p) in dst.iter_mut().enumerate() {
-                let mut sum = 0f32;
-                for ky in 0..4 {
-                    for &v in &src[(4 * y + ky) * w + 4 * px..][..4] {
-                        sum += v;
-                    }
-                }
-                *p = sum / 16.0;
-            }
-        },
-    );
-    pooled
-}
-
-/// [`Skip1`]'s sum written as block2's blocked input: (N, 2, H + 2, W + 2, 16), channels
-/// 24-31 and the border of 1 zero. The same values as [`Skip1`]'s, in one pass instead of the
-/// sum, a channel pad and a layout change (candle's pad and permute took 1.7 ms here).
-struct Skip1Blocked<'a>(&'a Skip1);
-
-impl CustomOp2 for Skip1Blocked<'_> {
-    fn name(&self) -> &'static str {
-        "xfeat-skip1-blocked"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h4, w4) = xl.shape().dims4()?;
-        let (gn, gc, h, w) = gl.shape().dims4()?;
-        if (gn, gc, c) != (n, 1, self.0.bias.len())
-            || (h / 4, w / 4) != (h4, w4)
-            || c > BLOCK2_CHANNELS
-        {
-            candle_core::bail!("xfeat: skip of {:?} onto {:?}", gl.shape(), xl.shape());
-        }
-        let (CpuStorage::F32(x), Some((x0, x1)), CpuStorage::F32(g), Some((g0, g1))) =
-            (xs, xl.contiguous_offsets(), gs, gl.contiguous_offsets())
-        else {
-            candle_core::bail!("xfeat: the skip's inputs must be contiguous f32");
-        };
-        let (g, x) = (&g[g0..g1], &x[x0..x1]);
-        let plane = h4 * w4;
-        let pooled = pool4(g, n, (h, w));
-        const L: usize = nchwc::LANES;
-        let blocks = BLOCK2_CHANNELS / L;
-        let (hp, wp) = (h4 + 2, w4 + 2);
-        let mut out = vec![0f32; n * blocks * hp * wp * L];
-        // One padded row of one block per unit; the border rows stay zero.
-        units::for_chunks_mut(
-            &mut out,
-            wp * L,
-            || (),
-            |_, r, dst| {
-                let (image, block, yp) = (r / (blocks * hp), r / hp % blocks, r % hp);
-                if yp == 0 || yp == hp - 1 {
-                    return;
-                }
-                let y = yp - 1;
-                let pool = &pooled[image * plane + y * w4..][..w4];
-                for lane in 0..L {
-                    let ch = block * L + lane;
-                    if ch >= c {
-                        break;
-                    }
-                    let (wc, bc) = (self.0.weight[ch], self.0.bias[ch]);
-                    let src = &x[(image * c + ch) * plane + y * w4..][..w4];
-                    for (px, (&v, &q)) in src.iter().zip(pool).enumerate() {
-                        dst[(px + 1) * L + lane] = v + (q * wc + bc);
-                    }
-                }
-            },
-        );
-        Ok((CpuStorage::F32(out), Shape::from((n, blocks, hp, wp, L))))
-    }
 }
 
 impl CustomOp2 for Skip1 {
@@ -287,7 +149,26 @@ impl CustomOp2 for Skip1 {
         };
         let (g, x) = (&g[g0..g1], &x[x0..x1]);
         let plane = h4 * w4;
-        let pooled = pool4(g, n, (h, w));
+        let mut pooled = vec![0f32; n * plane];
+        units::for_chunks_mut(
+            &mut pooled,
+            w4,
+            || (),
+            |_, row, dst| {
+                let (image, y) = (row / h4, row % h4);
+                let src = &g[image * h * w..(image + 1) * h * w];
+                // Summed as candle's avg_pool2d sums: the window's rows, each left to right.
+                for (px, p) in dst.iter_mut().enumerate() {
+                    let mut sum = 0f32;
+                    for ky in 0..4 {
+                        for &v in &src[(4 * y + ky) * w + 4 * px..][..4] {
+                            sum += v;
+                        }
+                    }
+                    *p = sum / 16.0;
+                }
+            },
+        );
         let mut out = vec![0f32; n * c * plane];
         units::for_chunks_mut(
             &mut out,
@@ -350,11 +231,9 @@ pub struct XFeat {
     /// `kernels::conv`).
     heatmap_chain: Option<PointwiseChain>,
     keypoint_chain: Option<PointwiseChain>,
-    /// `block2` to `block5` and `block_fusion` run on the blocked layout ([`nchwc`]; where
+    /// `block3` to `block5` and `block_fusion` run on the blocked layout ([`nchwc`]; where
     /// the CPU has its kernels): their 64 and 128 channels suit its 16-channel blocks and
-    /// Winograd, 2.5-5x the planar kernel's speed on those layers (`xfeat_layers_blocked`);
-    /// block2's 24 channels run padded to 32, on Winograd F(4x4) (365 against sgemm's 747 us
-    /// per layer on AVX-512, 616 against the planar kernel's 909 on AVX2, Zen 5).
+    /// Winograd, 2.5-5x the planar kernel's speed on those layers (`xfeat_layers_blocked`).
     blocked: bool,
 }
 
@@ -388,35 +267,12 @@ impl XFeat {
                 "block1",
                 &[(1, 4, 3, 1), (4, 8, 3, 2), (8, 8, 3, 1), (8, 24, 3, 2)],
             )?,
-            block2: if blocked {
-                block2_blocked(&vb.pp("block2"))?
-            } else {
-                block("block2", &[(24, 24, 3, 1), (24, 24, 3, 1)])?
-            },
-            block3: if blocked {
-                // Its first layer reads block2's blocked output, 24 channels padded to 32.
-                let vb = vb.pp("block3");
-                let first = (24, 64, 3, 2);
-                let mut layers = vec![BasicLayer::new_blocked_padded(
-                    vb.pp("0"),
-                    first,
-                    1,
-                    (BLOCK2_CHANNELS, 64),
-                )?];
-                for (i, (spec, border)) in [((64, 64, 3, 1), 0), ((64, 64, 1, 1), 1)]
-                    .into_iter()
-                    .enumerate()
-                {
-                    layers.push(BasicLayer::new_blocked(
-                        vb.pp((i + 1).to_string()),
-                        spec,
-                        border,
-                    )?);
-                }
-                layers
-            } else {
-                block("block3", &[(24, 64, 3, 2), (64, 64, 3, 1), (64, 64, 1, 1)])?
-            },
+            block2: block("block2", &[(24, 24, 3, 1), (24, 24, 3, 1)])?,
+            block3: deep(
+                "block3",
+                &[(24, 64, 3, 2), (64, 64, 3, 1), (64, 64, 1, 1)],
+                &[1, 0, 1],
+            )?,
             block4: deep(
                 "block4",
                 &[(64, 64, 3, 2), (64, 64, 3, 1), (64, 64, 3, 1)],
@@ -476,11 +332,10 @@ impl XFeat {
         }
         let x = x.contiguous()?.apply_op1_no_bwd(&GrayInstanceNorm)?;
         let x1 = forward_all(&self.block1, &x)?;
+        let x2 = forward_all(&self.block2, &self.skip1.add_to(&x1, &x)?)?;
         let fused = if self.blocked {
-            let x2 = forward_all(&self.block2, &self.skip1.add_to_blocked(&x1, &x)?)?;
             self.deep_blocked(&x2)?
         } else {
-            let x2 = forward_all(&self.block2, &self.skip1.add_to(&x1, &x)?)?;
             let x3 = forward_all(&self.block3, &x2)?;
             let x4 = forward_all(&self.block4, &x3)?;
             let x5 = forward_all(&self.block5, &x4)?;
@@ -511,11 +366,12 @@ impl XFeat {
         })
     }
 
-    /// `block3` to `block_fusion` on the blocked layout, from `block2`'s blocked output to
-    /// the fusion's planar output. Each layer writes the zero border its reader pads with, and
-    /// the three scales are added without leaving the layout.
+    /// `block3` to `block_fusion` on the blocked layout, from `block2`'s planar output to the
+    /// fusion's planar output. Each layer writes the zero border its reader pads with, and the
+    /// three scales are added without leaving the layout.
     fn deep_blocked(&self, x2: &Tensor) -> Result<Tensor> {
-        let x3 = forward_all(&self.block3, x2)?;
+        // block3's first layer reads 24 planar channels, padded like the blocked stems.
+        let x3 = forward_all(&self.block3, &nchwc::pad_planar(x2, 1)?)?;
         let x4 = forward_all(&self.block4, &x3)?;
         let x5 = forward_all(&self.block5, &x4)?;
         let fused = resize::add_upsampled_blocked(&x3, 1, &[(&x4, 1), (&x5, 0)])?;
@@ -714,16 +570,15 @@ mod speed {
                 mark(&mut best);
                 let x1 = forward_all(&net.block1, &g).unwrap();
                 mark(&mut best);
+                let s = net.skip1.add_to(&x1, &g).unwrap();
+                mark(&mut best);
+                let x2 = forward_all(&net.block2, &s).unwrap();
+                mark(&mut best);
                 if !net.blocked {
                     println!("skipped: the blocked kernels are off on this CPU");
                     return;
                 }
-                // The skip's add and block2's blocked input.
-                let s = net.skip1.add_to_blocked(&x1, &g).unwrap();
-                mark(&mut best);
-                let x2 = forward_all(&net.block2, &s).unwrap();
-                mark(&mut best);
-                let x3 = forward_all(&net.block3, &x2).unwrap();
+                let x3 = forward_all(&net.block3, &nchwc::pad_planar(&x2, 1).unwrap()).unwrap();
                 mark(&mut best);
                 let x4 = forward_all(&net.block4, &x3).unwrap();
                 mark(&mut best);
@@ -755,27 +610,5 @@ mod speed {
             println!("{name:>10} {:6.0} us", b * 1e6);
         }
         println!("sum {:.0} us", best[..12].iter().sum::<f64>() * 1e6);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_blocked_skip_is_the_planar_one_padded_and_blocked() {
-        let skip = Skip1 {
-            weight: (0..24).map(|i| i as f32 * 0.1 - 1.0).collect(),
-            bias: (0..24).map(|i| 0.05 * i as f32).collect(),
-        };
-        let dev = candle_core::Device::Cpu;
-        let x1 = Tensor::randn(0f32, 1., (2, 24, 5, 7), &dev).unwrap();
-        let gray = Tensor::randn(0f32, 1., (2, 1, 20, 28), &dev).unwrap();
-        let planar = skip.add_to(&x1, &gray).unwrap();
-        let want = nchwc::from_nchw(&planar.pad_with_zeros(1, 0, 8).unwrap(), 1).unwrap();
-        let got = skip.add_to_blocked(&x1, &gray).unwrap();
-        assert_eq!(got.dims(), want.dims());
-        let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-        assert_eq!(values(&got), values(&want));
     }
 }
