@@ -188,8 +188,11 @@ mod speed {
             let dims = (d[0], d[1], d[2], d[3]);
             let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
             let flops = 2.0 * (c_out * c_in * k * k * (h / s) * (w / s)) as f64;
-            let bf16 = crate::kernels::dispatch::avx512_bf16();
-            for (winograd, bf16) in [(false, false), (true, false), (false, bf16)] {
+            let mut variants = vec![(false, false), (true, false)];
+            if crate::kernels::dispatch::avx512_bf16() {
+                variants.push((false, true));
+            }
+            for (winograd, bf16) in variants {
                 let conv = Conv::new(g, &wt, vec![0.0; c_out], winograd, bf16).unwrap();
                 let kind = match &conv {
                     Conv::Winograd(w) => format!("winograd {:?}", w.form()),
