@@ -493,7 +493,7 @@ impl DirectConv {
         let mut pairs = Vec::new();
         if self.pairs {
             pairs = PAIRS.take();
-            // Grown only: zeroing the whole copy per layer cost as much as converting it.
+            // Grown only, never cleared: the conversion overwrites every value the tiles read.
             if pairs.len() < x.len() {
                 pairs.resize(x.len(), 0);
             }
