@@ -10,7 +10,7 @@ use posegnn::backbone::{self, EfficientNetLite0, ResNet50};
 const TOLERANCE: f32 = 1e-3;
 /// The same under `POSEGNN_KERNELS=bf16` (where the CPU has a bf16 engine), whose products
 /// round inputs and weights to 8 significant bits, twice the largest error measured (AMD EPYC
-/// Zen 5): the pooled features 0.9e-2 (ResNet50) and 2.1e-2 (EfficientNet-Lite0), single
+/// Zen 5): the pooled features 1.0e-2 (ResNet50) and 2.1e-2 (EfficientNet-Lite0), single
 /// values of the feature maps and logits up to 6.0e-2. A broken kernel is off by O(1).
 const BF16_TOLERANCE: f32 = 1.2e-1;
 

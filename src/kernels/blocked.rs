@@ -19,11 +19,12 @@ pub enum Conv {
 
 impl Conv {
     /// Packs a folded (c_out, c_in, k, k) weight and its bias: as [`Winograd`] when `winograd`
-    /// and the layer suits it, else direct, in bf16 when `bf16` ([`DirectConv::new_bf16`]).
-    /// Under `bf16` Winograd (f32) keeps only its F(4x4) layers: alone on two threads the bf16
-    /// direct kernel ran ResNet50's 256-channel 3x3 layer level with F(2x2) (290 against 280
-    /// us) and its 512-channel one faster (234 against 302), with half the weights' bytes,
-    /// while F(4x4) stayed ahead on 64 and 128 channels (195 against 280, 255 against 271).
+    /// and the layer suits it, else direct; in bf16 when `bf16` (where the CPU runs the bf16
+    /// tiles: [`DirectConv::new_bf16`], and Winograd's products in F(2x2),
+    /// [`Winograd::new_bf16`]). Alone on two threads F(2x2) in bf16 ran ResNet50's 3x3 layers
+    /// in 132-186 us against F(4x4) f32's 196-232 and F(2x2) f32's 232-308, XFeat's 69-86
+    /// against 87 except its 60x80 layer (300 against 257): kept for every layer, since
+    /// F(4x4)'s rounding in bf16 is 13x F(2x2)'s.
     pub fn new(
         g: Geometry,
         weight: &[f32],
@@ -34,17 +35,13 @@ impl Conv {
         // ResNet50's last stage too: its weights, 16/9 the size, come from memory at batch 1,
         // which then gains nothing (fastest 30.5 vs 30.1 ms) but loses nothing either, and
         // batch 8 gains 0.2-0.4 ms per image.
-        let bf16_direct = bf16 && DirectConv::bf16_runs(&g);
-        if winograd
-            && Winograd::suits(&g)
-            && (!bf16_direct || Winograd::form_for(&g) == super::winograd::Form::F4)
-        {
-            return Winograd::new(g, weight, bias).map(Self::Winograd);
+        let bf16 = bf16 && DirectConv::bf16_runs(&g);
+        match (winograd && Winograd::suits(&g), bf16) {
+            (true, true) => Winograd::new_bf16(g, weight, bias).map(Self::Winograd),
+            (true, false) => Winograd::new(g, weight, bias).map(Self::Winograd),
+            (false, true) => DirectConv::new_bf16(g, weight, bias).map(Self::Direct),
+            (false, false) => DirectConv::new(g, weight, bias).map(Self::Direct),
         }
-        if bf16 {
-            return DirectConv::new_bf16(g, weight, bias).map(Self::Direct);
-        }
-        DirectConv::new(g, weight, bias).map(Self::Direct)
     }
 
     /// The layer's geometry.
@@ -159,7 +156,7 @@ mod speed {
     use candle_core::Device;
 
     /// Each layer shape (c_in, c_out, kernel, stride, pad, input h, w) alone on the blocked
-    /// kernels (direct, Winograd where it suits, direct in bf16 where the CPU has it), on pools of each of `threads`, in
+    /// kernels (direct, Winograd where it suits, both in bf16 where the CPU has it), on pools of each of `threads`, in
     /// GFLOP/s; an input of fewer than 16 channels is read planar, as a stem's.
     fn measure(shapes: &[(usize, usize, usize, usize, usize, usize, usize)], threads: &[usize]) {
         if crate::kernels::dispatch::products().is_none() {
@@ -188,16 +185,23 @@ mod speed {
             let dims = (d[0], d[1], d[2], d[3]);
             let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
             let flops = 2.0 * (c_out * c_in * k * k * (h / s) * (w / s)) as f64;
-            let mut variants = vec![(false, false), (true, false)];
-            if crate::kernels::dispatch::avx512_bf16() {
-                variants.push((false, true));
+            let bf16 = crate::kernels::dispatch::avx512_bf16();
+            let bias = || vec![0.0; c_out];
+            let mut convs = vec![Conv::Direct(DirectConv::new(g, &wt, bias()).unwrap())];
+            if Winograd::suits(&g) {
+                convs.push(Conv::Winograd(Winograd::new(g, &wt, bias()).unwrap()));
             }
-            for (winograd, bf16) in variants {
-                let conv = Conv::new(g, &wt, vec![0.0; c_out], winograd, bf16).unwrap();
+            if bf16 && DirectConv::bf16_runs(&g) {
+                convs.push(Conv::Direct(DirectConv::new_bf16(g, &wt, bias()).unwrap()));
+                if Winograd::suits(&g) {
+                    convs.push(Conv::Winograd(Winograd::new_bf16(g, &wt, bias()).unwrap()));
+                }
+            }
+            for conv in convs {
                 let kind = match &conv {
+                    Conv::Winograd(w) if w.is_bf16() => format!("winograd {:?} bf16", w.form()),
                     Conv::Winograd(w) => format!("winograd {:?}", w.form()),
                     Conv::Direct(d) if d.is_bf16() => "direct bf16".to_string(),
-                    Conv::Direct(_) if winograd || bf16 => continue,
                     Conv::Direct(_) => "direct".to_string(),
                 };
                 let mut line = format!("{c_in}->{c_out} k{k} s{s} {h}x{w} {kind}:");

@@ -192,9 +192,22 @@ impl DirectConv {
         weight: &[f32],
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
-        let mut conv = Self::with_sets(g, &[weight], bias)?;
+        Self::with_sets_bf16(g, &[weight], bias)
+    }
+
+    /// [`DirectConv::with_sets`] in bf16 as [`DirectConv::new_bf16`] (Winograd's products
+    /// under `POSEGNN_KERNELS=bf16`).
+    pub fn with_sets_bf16(
+        g: Geometry,
+        sets: &[&[f32]],
+        bias: Vec<f32>,
+    ) -> std::result::Result<Self, Unsupported> {
+        let mut conv = Self::with_sets(g, sets, bias)?;
         if conv.vector == Vector::Avx512 && Self::bf16_runs(&g) {
-            conv.weights = Self::pack_pairs(g, conv.group, weight);
+            conv.weights = sets
+                .iter()
+                .flat_map(|w| Self::pack_pairs(g, conv.group, w))
+                .collect();
             conv.pairs = true;
         }
         Ok(conv)
@@ -575,17 +588,12 @@ impl DirectConv {
         let (ib, gb) = (g.c_in / LANES, self.group);
         let groups = g.c_out / LANES / gb;
         assert!(
-            g.kernel == 1
-                && !g.planar
-                && !self.pairs
-                && gb == GROUP
-                && px > 0
-                && part.end <= groups,
+            g.kernel == 1 && !g.planar && gb == GROUP && px > 0 && part.end <= groups,
             "nchwc: products of {g:?}, groups {part:?} of {gb}"
         );
         let ob = part.len() * gb;
-        // Vectors of one group's weights (1x1, 16 lanes): 64-byte lines.
-        let per_group = ib * LANES * gb;
+        // Vectors of one group's weights (1x1, 16 lanes, or 8 pairs of them): 64-byte lines.
+        let per_group = ib * self.lane_steps() * gb;
         assert!(self.weights.len() == self.sets * groups * per_group);
         let steps = self.sets * part.len();
         // Step i's weights: set i / (groups in the part), the part's group i % that.
@@ -612,18 +620,34 @@ impl DirectConv {
             Vector::Avx512 => (GROUP, 1),
             Vector::Avx2 => (1, GROUP),
         };
+        // bf16 products read the chunk's transformed tiles in bf16, converted here on this
+        // thread (they are in its L2).
+        let mut pairs = Vec::new();
+        if self.pairs {
+            let len = self.sets * ib * px * LANES;
+            // SAFETY: the caller's contract: `x` holds sets x input blocks x px pixels.
+            let src = unsafe { std::slice::from_raw_parts(x, len) };
+            pairs = PAIRS.take();
+            if pairs.len() < len {
+                pairs.resize(len, 0);
+            }
+            bf16::to_bf16(src, &mut pairs[..len]);
+        }
+        let x16 = pairs.as_ptr();
         for step in 0..steps {
             let (set, group) = (step / part.len(), step % part.len());
             // SAFETY (offsets): inside the weights (asserted), `x` and `out` (the caller's).
             let w = unsafe { weights.add(at(step) * per_group * LANES) };
             let next = weights.wrapping_add(at((step + 1) % steps) * per_group * LANES);
             let x = unsafe { x.add(set * ib * px * LANES) };
+            let x16 = x16.wrapping_add(set * ib * px * LANES);
             let o = unsafe { out.add((set * ob + group * gb) * px * LANES) };
             let bias = bias.wrapping_add((part.start + group) * gb * LANES);
             let mut p0 = 0;
             for t in 0..tiles {
                 let n = px * (t + 1) / tiles - px * t / tiles;
                 let (x, o) = unsafe { (x.add(p0 * LANES), o.add(p0 * LANES)) };
+                let x16 = x16.wrapping_add(p0 * LANES);
                 // Prefetching never faults: past the weights' end it is only wasted.
                 let pf = next.wrapping_add(t * ib * geo.prefetch_per_tap * LANES);
                 let r = std::ptr::null();
@@ -638,26 +662,47 @@ impl DirectConv {
                     };
                     let o = o.wrapping_add(part * tile_blocks * geo.plane_out);
                     // SAFETY: the backend was checked when the weights were packed; a tile
-                    // reads `ib` blocks of n pixels of this set and writes `tile_blocks` blocks
-                    // of n pixels of `out`.
+                    // reads `ib` blocks of n pixels of this set (of `x16`, its bf16 copy,
+                    // for pairs) and writes `tile_blocks` blocks of n pixels of `out`.
                     unsafe {
-                        run_tile(
-                            self.vector,
-                            (tile_blocks, n, LANES),
-                            TileArgs {
-                                t: &geo,
-                                x,
-                                w: w.wrapping_add(self.block_offset(part * tile_blocks)),
-                                bias: bias.wrapping_add(skip),
-                                res: r,
-                                out: o,
-                                pf,
-                            },
-                        )
+                        let w = w.wrapping_add(self.block_offset(part * tile_blocks));
+                        let bias = bias.wrapping_add(skip);
+                        if self.pairs {
+                            bf16::run_tile(
+                                tile_blocks,
+                                n,
+                                bf16::PairArgs {
+                                    t: &geo,
+                                    x: x16,
+                                    w: w.cast(),
+                                    bias,
+                                    res: r,
+                                    out: o,
+                                    pf: pf.cast(),
+                                },
+                            )
+                        } else {
+                            run_tile(
+                                self.vector,
+                                (tile_blocks, n, LANES),
+                                TileArgs {
+                                    t: &geo,
+                                    x,
+                                    w,
+                                    bias,
+                                    res: r,
+                                    out: o,
+                                    pf,
+                                },
+                            )
+                        }
                     }
                 }
                 p0 += n;
             }
+        }
+        if self.pairs {
+            PAIRS.set(pairs);
         }
     }
 }

@@ -103,6 +103,14 @@ impl Winograd {
         }
     }
 
+    /// [`Winograd::new`] with its products on bf16 tiles where the CPU has them
+    /// ([`DirectConv::with_sets_bf16`]; the transforms stay f32), always in F(2x2): F(4x4)'s
+    /// transforms amplify the products' rounding, 6e-2 of the output's largest value against
+    /// F(2x2)'s 4.6e-3 (`winograd_in_bf16_stays_within_bf16_rounding`).
+    pub fn new_bf16(g: Geometry, weight: &[f32], bias: Vec<f32>) -> Result<Self, Unsupported> {
+        Self::with_precision(g, Form::F2, weight, bias, true)
+    }
+
     /// [`Winograd::new`] in a given form.
     pub fn with_form(
         g: Geometry,
@@ -110,6 +118,22 @@ impl Winograd {
         weight: &[f32],
         bias: Vec<f32>,
     ) -> Result<Self, Unsupported> {
+        Self::with_precision(g, form, weight, bias, false)
+    }
+
+    /// [`Winograd::with_form`], its products in bf16 when `bf16`.
+    pub fn with_precision(
+        g: Geometry,
+        form: Form,
+        weight: &[f32],
+        bias: Vec<f32>,
+        bf16: bool,
+    ) -> Result<Self, Unsupported> {
+        if bf16 && form == Form::F4 {
+            return Err(Unsupported(
+                "winograd: F(4x4) rounds too much for bf16 products".into(),
+            ));
+        }
         if !Self::suits(&g) {
             return Err(Unsupported(format!(
                 "winograd: no F(2x2, 3x3) form for {g:?}"
@@ -139,7 +163,11 @@ impl Winograd {
             out_border: 0,
             ..g
         };
-        let products = DirectConv::with_sets(product, &sets, vec![0.0; g.c_out])?;
+        let products = if bf16 {
+            DirectConv::with_sets_bf16(product, &sets, vec![0.0; g.c_out])?
+        } else {
+            DirectConv::with_sets(product, &sets, vec![0.0; g.c_out])?
+        };
         if !products.has_full_groups() {
             return Err(Unsupported(format!(
                 "winograd: {g:?} has too many channels"
@@ -156,6 +184,11 @@ impl Winograd {
     /// The layer's form.
     pub fn form(&self) -> Form {
         self.form
+    }
+
+    /// Whether its products run on bf16 tiles.
+    pub fn is_bf16(&self) -> bool {
+        self.products.is_bf16()
     }
 
     /// The layer's geometry.
@@ -904,6 +937,81 @@ mod tests {
         for vector in crate::kernels::dispatch::supported_vectors() {
             for form in [Form::F2, Form::F4] {
                 against_candle(vector, form);
+            }
+        }
+    }
+
+    /// F(2x2) with bf16 products against candle's f32 convolution (F(4x4) is refused in bf16):
+    /// the transformed tiles and weights are rounded to bf16, so the bound is bf16's, relative
+    /// to the output's size.
+    #[test]
+    fn winograd_in_bf16_stays_within_bf16_rounding() {
+        if !crate::kernels::dispatch::avx512_bf16() {
+            eprintln!("SKIPPED: no AVX512-BF16 on this CPU, the bf16 tiles never run here");
+            return;
+        }
+        let dev = Device::Cpu;
+        assert!(
+            Winograd::with_precision(
+                Geometry {
+                    c_in: 16,
+                    c_out: 64,
+                    kernel: 3,
+                    stride: 1,
+                    pad: 1,
+                    planar: false,
+                    out_border: 0,
+                },
+                Form::F4,
+                &[0.0; 16 * 64 * 9],
+                vec![0.0; 64],
+                true,
+            )
+            .is_err(),
+            "F(4x4) is refused in bf16"
+        );
+        for form in [Form::F2] {
+            // (batch, c_in, c_out, h, w, out_border, residual)
+            for (i, (batch, c_in, c_out, h, w, ob, with_res)) in [
+                (2, 16, 64, 14, 14, 0, false),
+                (2, 64, 128, 5, 6, 1, true),
+                (1, 256, 256, 7, 5, 1, true),
+                (1, 16, 64, 41, 39, 0, false),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let g = Geometry {
+                    c_in,
+                    c_out,
+                    kernel: 3,
+                    stride: 1,
+                    pad: 1,
+                    planar: false,
+                    out_border: ob,
+                };
+                let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, 3, 3), &dev).unwrap();
+                let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
+                let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
+                let wino = crate::kernels::nchwc::tests::built_for(
+                    crate::kernels::simd::Vector::Avx512,
+                    || Winograd::with_precision(g, form, &values, bias.to_vec1().unwrap(), true),
+                )
+                .unwrap();
+                assert!(wino.is_bf16(), "case {i}");
+                let x = Tensor::randn(0f32, 1., (batch, c_in, h, w), &dev).unwrap();
+                let (want, residual) = reference(&x, &weight, &bias, (1, 1), with_res);
+                let res = residual.map(|r| from_nchw(&r, ob).unwrap());
+                let got = wino
+                    .forward(&from_nchw(&x, 1).unwrap(), Act::Relu, res.as_ref())
+                    .unwrap();
+                let interior = got.narrow(2, ob, h).unwrap().narrow(3, ob, w).unwrap();
+                let err = max_abs_diff(&to_nchw(&interior.contiguous().unwrap()).unwrap(), &want);
+                let size = want.abs().unwrap().max_all().unwrap();
+                let relative = err / size.to_scalar::<f32>().unwrap();
+                println!("{form:?} bf16 case {i}: {relative:e} of the output's largest value");
+                // Twice the largest measured (4.6e-3, AMD EPYC Zen 5); F(4x4) read 6.2e-2.
+                assert!(relative < 1e-2, "{form:?} case {i} {g:?}: {relative}");
             }
         }
     }
