@@ -135,6 +135,16 @@ pub(crate) fn split_phases(src: &[f32], pad: usize, row: &mut [f32], phase_len: 
     }
 }
 
+/// bf16 bits of an f32 (in the low 16 bits), rounded to nearest even; NaN stays a quiet NaN.
+/// The rounding of every bf16 kernel's operands (`sgemm::bf16`, `nchwc`'s bf16 tiles).
+pub fn bf16_bits(v: f32) -> u32 {
+    if v.is_nan() {
+        return 0x7FC0;
+    }
+    let b = v.to_bits();
+    (b + 0x7FFF + ((b >> 16) & 1)) >> 16
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -346,9 +346,8 @@ impl DirectConv {
                     for kx in 0..k {
                         let tap = ((b * k + ky) * k + kx) * half + i / 2;
                         let at = (group * blocks * k * k * half + tap) * gb + f;
-                        let v = super::sgemm::bf16::bits(
-                            weight[((co * g.c_in + ci) * k + ky) * k + kx],
-                        );
+                        let v =
+                            super::base::bf16_bits(weight[((co * g.c_in + ci) * k + ky) * k + kx]);
                         words[at][lane] |= v << (16 * (i % 2));
                     }
                 }

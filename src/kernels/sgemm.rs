@@ -686,14 +686,8 @@ pub mod bf16 {
         }
     }
 
-    /// bf16 bits of an f32, rounded to nearest even.
-    pub(in crate::kernels) fn bits(v: f32) -> u32 {
-        if v.is_nan() {
-            return 0x7FC0;
-        }
-        let b = v.to_bits();
-        (b + 0x7FFF + ((b >> 16) & 1)) >> 16
-    }
+    // The rounding every bf16 kernel shares (also `nchwc`'s tiles).
+    pub(super) use crate::kernels::base::bf16_bits as bits;
 
     /// Weights in tile order (see the module docs); rows padded to 32, depth to 32.
     pub(super) fn pack_weights(w: &[f32], m: usize, k: usize) -> Vec<u32> {

@@ -15,7 +15,7 @@ use std::arch::x86_64::*;
 
 use super::{LANES, Tile};
 use crate::kernels::base::Act;
-use crate::kernels::sgemm::bf16::bits;
+use crate::kernels::base::bf16_bits as bits;
 
 /// The operands of one bf16 tile: as the f32 tile's, the input in bf16 and the weights as
 /// pairs (`u32`: the lower input channel in the low half).
