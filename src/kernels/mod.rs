@@ -3,7 +3,8 @@
 //!
 //! The files are layered; each depends only on those above it in this list:
 //!
-//! - [`base`]: the shared types (activation, padding, the multi-writer output pointer);
+//! - [`base`]: the shared types (activation, padding, the multi-writer output pointer, bf16
+//!   rounding);
 //! - [`simd`]: the portable vector layer the kernels are written on (AVX2, AVX-512);
 //! - [`dispatch`]: the CPU's instruction set and the `POSEGNN_KERNELS` choice, decided once;
 //! - [`units`]: a layer's units of work shared out over the thread pool;
