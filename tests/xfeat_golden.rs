@@ -14,6 +14,18 @@ struct Golden {
     extractor: Extractor,
 }
 
+/// The original's outputs are compared to f32 precision; under `POSEGNN_KERNELS=bf16`
+/// (opt-in) the network differs from them by bf16's rounding, which BENCHMARKS.md measures
+/// (keypoints 96.4 % within 0.5 px of the f32 ones), not by a defect.
+fn under_bf16() -> bool {
+    use posegnn::kernels::dispatch::{Kernels, kernels};
+    let bf16 = kernels() == Kernels::Bf16;
+    if bf16 {
+        eprintln!("SKIPPED: an f32 comparison, and POSEGNN_KERNELS=bf16 is set");
+    }
+    bf16
+}
+
 fn golden() -> Option<Golden> {
     let reference = common::file("golden/xfeat_reference.safetensors")?;
     let weights = common::file("weights/xfeat.safetensors")?;
@@ -43,6 +55,9 @@ fn rows(t: &Tensor) -> Vec<Vec<f32>> {
 
 #[test]
 fn dense_outputs_match_the_original_network() {
+    if under_bf16() {
+        return;
+    }
     let Some(g) = golden() else { return };
     let out = g.extractor.net().forward(&g.reference["input"]).unwrap();
     for (name, ours) in [
@@ -58,6 +73,9 @@ fn dense_outputs_match_the_original_network() {
 
 #[test]
 fn keypoints_descriptors_and_matches_match_the_original() {
+    if under_bf16() {
+        return;
+    }
     let Some(g) = golden() else { return };
     let ours = g.extractor.extract_tensor(&g.reference["input"]).unwrap();
     assert_eq!(ours.len(), 2);

@@ -926,7 +926,10 @@ mod tests {
                 })
                 .collect();
             let chain = PointwiseChain::new(&with_acts);
-            let packed = layers.iter().all(|l| matches!(l.weight, Weight::Packed(_)));
+            // A chain is built over f32 packed layers only (bf16 ones run layer by layer).
+            let packed = layers
+                .iter()
+                .all(|l| matches!(&l.weight, Weight::Packed(p) if !p.0.is_bf16()));
             assert_eq!(chain.is_some(), packed, "{dims:?}");
             let Some(chain) = chain else { continue };
             let x = Tensor::randn(0f32, 1., (n, dims[0], h, w), &dev).unwrap();
@@ -1005,7 +1008,20 @@ mod tests {
                 let got = ours.forward_act(&x, act).unwrap();
                 assert_eq!(got.dims(), reference.dims(), "case {i}");
                 let err = max_abs_diff(&got, &reference);
-                assert!(err < 1e-4, "case {i} {spec:?} {act:?}: {err}");
+                // Under `POSEGNN_KERNELS=bf16` the dense layers round their operands to bf16.
+                let tol = if kernels() == Kernels::Bf16 {
+                    let size: f32 = reference
+                        .abs()
+                        .unwrap()
+                        .max_all()
+                        .unwrap()
+                        .to_scalar()
+                        .unwrap();
+                    1e-4 + 2e-2 * size
+                } else {
+                    1e-4
+                };
+                assert!(err < tol, "case {i} {spec:?} {act:?}: {err}");
             }
         }
     }
