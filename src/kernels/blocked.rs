@@ -156,8 +156,9 @@ mod speed {
     use candle_core::Device;
 
     /// Each layer shape (c_in, c_out, kernel, stride, pad, input h, w) alone on the blocked
-    /// kernels (direct, Winograd where it suits, both in bf16 where the CPU has it), on pools of each of `threads`, in
-    /// GFLOP/s; an input of fewer than 16 channels is read planar, as a stem's.
+    /// kernels (direct, Winograd where it suits, both in bf16 where the CPU has it), on pools
+    /// of each of `threads`, in GFLOP/s; an input of fewer than 16 channels is read planar, as
+    /// a stem's.
     fn measure(shapes: &[(usize, usize, usize, usize, usize, usize, usize)], threads: &[usize]) {
         if crate::kernels::dispatch::products().is_none() {
             return;
@@ -185,13 +186,12 @@ mod speed {
             let dims = (d[0], d[1], d[2], d[3]);
             let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
             let flops = 2.0 * (c_out * c_in * k * k * (h / s) * (w / s)) as f64;
-            let bf16 = crate::kernels::dispatch::avx512_bf16();
             let bias = || vec![0.0; c_out];
             let mut convs = vec![Conv::Direct(DirectConv::new(g, &wt, bias()).unwrap())];
             if Winograd::suits(&g) {
                 convs.push(Conv::Winograd(Winograd::new(g, &wt, bias()).unwrap()));
             }
-            if bf16 && DirectConv::bf16_runs(&g) {
+            if DirectConv::bf16_runs(&g) {
                 convs.push(Conv::Direct(DirectConv::new_bf16(g, &wt, bias()).unwrap()));
                 if Winograd::suits(&g) {
                     convs.push(Conv::Winograd(Winograd::new_bf16(g, &wt, bias()).unwrap()));

@@ -202,15 +202,7 @@ impl DirectConv {
         sets: &[&[f32]],
         bias: Vec<f32>,
     ) -> std::result::Result<Self, Unsupported> {
-        let mut conv = Self::with_sets(g, sets, bias)?;
-        if conv.vector == Vector::Avx512 && Self::bf16_runs(&g) {
-            conv.weights = sets
-                .iter()
-                .flat_map(|w| Self::pack_pairs(g, conv.group, w))
-                .collect();
-            conv.pairs = true;
-        }
-        Ok(conv)
+        Self::build(g, sets, bias, true)
     }
 
     /// Packs several (c_out, c_in, k, k) weights sharing one bias: the batch given to
@@ -219,6 +211,17 @@ impl DirectConv {
         g: Geometry,
         sets: &[&[f32]],
         bias: Vec<f32>,
+    ) -> std::result::Result<Self, Unsupported> {
+        Self::build(g, sets, bias, false)
+    }
+
+    /// [`DirectConv::with_sets`], its weights packed as bf16 pairs when `bf16` and the CPU
+    /// runs the bf16 tiles for `g`.
+    fn build(
+        g: Geometry,
+        sets: &[&[f32]],
+        bias: Vec<f32>,
+        bf16: bool,
     ) -> std::result::Result<Self, Unsupported> {
         let (lanes, k) = (g.lanes(), g.kernel);
         let Some(vector) = build_vector() else {
@@ -248,13 +251,21 @@ impl DirectConv {
         let blocks = g.c_in / lanes;
         let per_group = g.c_in * k * k * GROUP * LANES * std::mem::size_of::<f32>();
         let gb = if per_group > GROUP_BYTES { 2 } else { GROUP };
-        let vectors = g.c_out / LANES * blocks * k * k * lanes;
-        let mut weights = vec![Lanes([0.0; LANES]); sets.len() * vectors];
-        let part_major = vector == Vector::Avx2;
-        for (set, weight) in sets.iter().enumerate() {
-            let packed = &mut weights[set * vectors..(set + 1) * vectors];
-            Self::pack(g, gb, part_major, weight, packed);
-        }
+        let pairs = bf16 && vector == Vector::Avx512 && Self::bf16_runs(&g);
+        let weights = if pairs {
+            sets.iter()
+                .flat_map(|w| Self::pack_pairs(g, gb, w))
+                .collect()
+        } else {
+            let vectors = g.c_out / LANES * blocks * k * k * lanes;
+            let mut weights = vec![Lanes([0.0; LANES]); sets.len() * vectors];
+            let part_major = vector == Vector::Avx2;
+            for (set, weight) in sets.iter().enumerate() {
+                let packed = &mut weights[set * vectors..(set + 1) * vectors];
+                Self::pack(g, gb, part_major, weight, packed);
+            }
+            weights
+        };
         Ok(Self {
             g,
             weights,
@@ -262,7 +273,7 @@ impl DirectConv {
             sets: sets.len(),
             bias,
             vector,
-            pairs: false,
+            pairs,
         })
     }
 
@@ -502,23 +513,11 @@ impl DirectConv {
         };
         // bf16 tiles read a bf16 copy of the input, made once here (a few microseconds per
         // layer from cache: ResNet50's largest input is 0.8 MB at batch 1).
-        let mut pairs = Vec::new();
-        if self.pairs {
-            pairs = PAIRS.take();
-            // Grown only, never cleared: the conversion overwrites every value the tiles read.
-            if pairs.len() < x.len() {
-                pairs.resize(x.len(), 0);
-            }
-            units::for_chunks_mut(
-                &mut pairs[..x.len()],
-                CONVERT_CHUNK,
-                || (),
-                |_, i, dst| {
-                    let at = i * CONVERT_CHUNK;
-                    bf16::to_bf16(&x[at..at + dst.len()], dst);
-                },
-            );
-        }
+        let pairs = if self.pairs {
+            bf16_copy(x, true)
+        } else {
+            Vec::new()
+        };
         let rows = Rows {
             conv: self,
             x,
@@ -621,17 +620,13 @@ impl DirectConv {
         };
         // bf16 products read the chunk's transformed tiles in bf16, converted here on this
         // thread (they are in its L2).
-        let mut pairs = Vec::new();
-        if self.pairs {
-            let len = self.sets * ib * px * LANES;
+        let pairs = if self.pairs {
             // SAFETY: the caller's contract: `x` holds sets x input blocks x px pixels.
-            let src = unsafe { std::slice::from_raw_parts(x, len) };
-            pairs = PAIRS.take();
-            if pairs.len() < len {
-                pairs.resize(len, 0);
-            }
-            bf16::to_bf16(src, &mut pairs[..len]);
-        }
+            let src = unsafe { std::slice::from_raw_parts(x, self.sets * ib * px * LANES) };
+            bf16_copy(src, false)
+        } else {
+            Vec::new()
+        };
         let x16 = pairs.as_ptr();
         for step in 0..steps {
             let (set, group) = (step / part.len(), step % part.len());
@@ -736,6 +731,31 @@ thread_local! {
     /// The bf16 copy of a layer's input, kept for the next layer on this thread (a fresh
     /// buffer per layer would fault its pages in again on every pass).
     static PAIRS: std::cell::Cell<Vec<u16>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// `x` in bf16 at the start of this thread's kept buffer ([`PAIRS`]; hand it back with
+/// `PAIRS.set` when done), converted on the pool (`on_pool`) or on this thread. The buffer
+/// only grows and is never cleared: the conversion overwrites every value the tiles read.
+fn bf16_copy(x: &[f32], on_pool: bool) -> Vec<u16> {
+    let mut pairs = PAIRS.take();
+    if pairs.len() < x.len() {
+        pairs.resize(x.len(), 0);
+    }
+    let dst = &mut pairs[..x.len()];
+    if on_pool {
+        units::for_chunks_mut(
+            dst,
+            CONVERT_CHUNK,
+            || (),
+            |_, i, dst| {
+                let at = i * CONVERT_CHUNK;
+                bf16::to_bf16(&x[at..at + dst.len()], dst);
+            },
+        );
+    } else {
+        bf16::to_bf16(x, dst);
+    }
+    pairs
 }
 
 /// Everything one output row needs, validated by `DirectConv::run`.

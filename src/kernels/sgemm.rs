@@ -973,10 +973,10 @@ pub mod bf16 {
         }
     }
 
-    /// The dot-product engine's [`product`]: a quarter of the tile (8 rows x 32 columns, 16 of the 32
-    /// registers) at a time over the whole depth; per pair row of a block two loads of X's
-    /// pairs and eight broadcast weight pairs feed 16 `vdpbf16ps`, as the f32 kernel's 8 x 32
-    /// tile feeds 16 FMAs per k, each instruction here doing two k.
+    /// The dot-product engine's [`product`]: a quarter of the tile (8 rows x 32 columns, 16 of
+    /// the 32 registers) at a time over the whole depth; per pair row of a block two loads of
+    /// X's pairs and eight broadcast weight pairs feed 16 `vdpbf16ps`, as the f32 kernel's
+    /// 8 x 32 tile feeds 16 FMAs per k, each instruction here doing two k.
     ///
     /// # Safety
     /// AVX-512F and AVX512-BF16 are present; every operand holds `blocks` * 256 values.
