@@ -458,10 +458,10 @@ impl GeometryOptions {
         Self {
             points: PointsFrom::Auto,
             xfeat_weights,
-            keypoints: 1536,
+            keypoints: 2048,
             descriptors: crate::map::points::DescriptorPrecision::I8,
             refine: crate::map::RefineSettings::default(),
-            query_keypoints: 1536,
+            query_keypoints: crate::map::RefineSettings::default().query_keypoints,
             triangulation: Default::default(),
             camera: None,
         }

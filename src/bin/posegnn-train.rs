@@ -110,9 +110,9 @@ struct Args {
     #[arg(long)]
     xfeat_weights: Option<PathBuf>,
     /// XFeat keypoints detected per training image (those with a 3-D point are stored: with
-    /// int8 descriptors 93 KB per image on redkitchen at 1536, 755 KB at 4096 and f32, within
-    /// 5 points of its accuracy; docs/refine-study.md).
-    #[arg(long, default_value_t = 1536)]
+    /// int8 descriptors 125 KiB per image on redkitchen at 2048 from depth, 73 KiB triangulated;
+    /// 2048 chosen on the validation blocks over 1536-4096, docs/refine-study.md).
+    #[arg(long, default_value_t = 2048)]
     keypoints: usize,
     /// Descriptor storage: f32, f16 or i8.
     #[arg(long, default_value = "i8")]
