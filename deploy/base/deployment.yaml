@@ -71,7 +71,7 @@ spec:
           # BENCHMARKS.md: EfficientNet-Lite0 with a 30-image map peaks at 247 MB RSS with
           # batching (136 MB without), and the backbone keeps 2 cores busy. Each training image
           # adds ~6.7 KiB (a 2x10^4-image map: 175 MiB serving, 303 MiB peak under load); with
-          # geometry ~7.2 KiB resident, its ~95 KiB memory-mapped (10^5 images: 0.81 GB
+          # geometry ~7.2 KiB resident, its ~125 KiB memory-mapped (10^5 images: 0.81 GB
           # resident after 200 queries, ../README.md).
           # No CPU limit: throttling would add latency; RAYON_NUM_THREADS bounds the backbone.
           resources:
