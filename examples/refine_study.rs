@@ -429,6 +429,7 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "candidates" => s.candidates = v.parse()?,
             "pose_candidates" => s.pose_candidates = v.parse()?,
             "threshold_px" => s.threshold_px = v.parse()?,
+            "loss_scale_ratio" => s.loss_scale_ratio = v.parse()?,
             "min_inliers" => s.min_inliers = v.parse()?,
             "min_first_inliers" => s.min_first_inliers = v.parse()?,
             "max_position_sigma_m" => s.max_position_sigma_m = v.parse()?,

@@ -438,7 +438,7 @@ impl Map {
         let opts = RansacOptions {
             threshold_px: settings.threshold_px,
             refine: RefineOptions {
-                loss_scale_px: settings.threshold_px / 2.0,
+                loss_scale_px: settings.threshold_px * settings.loss_scale_ratio,
                 ..RansacOptions::default().refine
             },
             ..RansacOptions::default()

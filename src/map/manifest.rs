@@ -239,6 +239,9 @@ pub struct RefineSettings {
     pub min_similarity: f32,
     /// RANSAC inlier threshold, pixels of the query image.
     pub threshold_px: f64,
+    /// The refinement's Cauchy loss scale as a share of `threshold_px` (LO-RANSAC's polish
+    /// and the final Levenberg-Marquardt): residuals well above it pull the pose less.
+    pub loss_scale_ratio: f64,
     /// An answer is REFINED when its pose has at least this many inliers ...
     pub min_inliers: usize,
     /// ... its first pass (against the images found by global features) at least this many:
@@ -323,6 +326,7 @@ impl Default for RefineSettings {
             pose_candidates: 0,
             min_similarity: -1.0,
             threshold_px: 8.0,
+            loss_scale_ratio: 0.5,
             min_inliers: 0,
             min_first_inliers: 0,
             max_position_sigma_m: f64::MAX,
