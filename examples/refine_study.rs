@@ -276,10 +276,61 @@ struct Case {
     cov: Option<posegnn::map::Covariance>,
     /// The error in the estimate's own axes (m, rad).
     local: [f64; 6],
+    /// How well the map's own ground truth agrees with itself where this answer lies: the
+    /// median position error of the other blocks' validation answers whose true camera is
+    /// within [`CONSISTENCY_RADIUS_M`] of this answer's camera, looking within 45 degrees of it
+    /// (`local_consistency`; none where no such answer is).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    consistency_m: Option<f64>,
+    // The poses stay out of the JSON: the ground truth is the dataset's.
     #[serde(skip)]
     estimate: Pose,
     #[serde(skip)]
     truth: Pose,
+}
+
+const CONSISTENCY_RADIUS_M: f64 = 0.5;
+
+/// The optical axis of a camera-to-world pose, in the world.
+fn viewing_direction(p: &Pose) -> nalgebra::Vector3<f64> {
+    let [w, x, y, z] = p.rotation;
+    nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z))
+        * nalgebra::Vector3::z()
+}
+
+/// Sets each case's `consistency_m` from the validation answers `reference` of the other
+/// blocks (a block's own answers never count, so a validation answer is not described by
+/// itself or its neighbours in time).
+fn local_consistency(cases: &mut [Case], reference: &[Case]) {
+    let min_cos = 45f64.to_radians().cos();
+    let refs: Vec<(usize, nalgebra::Vector3<f64>, nalgebra::Vector3<f64>, f64)> = reference
+        .iter()
+        .map(|r| {
+            let p = r.truth.position;
+            (
+                r.fold,
+                nalgebra::Vector3::new(p[0], p[1], p[2]),
+                viewing_direction(&r.truth),
+                r.t,
+            )
+        })
+        .collect();
+    for c in cases {
+        let p = c.estimate.position;
+        let (at, dir) = (
+            nalgebra::Vector3::new(p[0], p[1], p[2]),
+            viewing_direction(&c.estimate),
+        );
+        let mut near: Vec<f64> = refs
+            .iter()
+            .filter(|(fold, q, d, _)| {
+                *fold != c.fold && (q - at).norm() < CONSISTENCY_RADIUS_M && d.dot(&dir) > min_cos
+            })
+            .map(|r| r.3)
+            .collect();
+        near.sort_by(f64::total_cmp);
+        c.consistency_m = (!near.is_empty()).then(|| near[near.len() / 2]);
+    }
 }
 
 fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Case> {
@@ -309,6 +360,7 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
             let e = posegnn::map::calibrate::local_error(&p, truth);
             std::array::from_fn(|i| e[i])
         },
+        consistency_m: None,
         estimate: p,
         truth: *truth,
     })
@@ -1749,6 +1801,12 @@ fn main() -> Result<()> {
                 (val, hard, bare, b.queries.len())
             };
             report_bias(&val);
+            let (mut val, mut hard) = (val, hard);
+            if args.folds > 1 {
+                let reference = val.clone();
+                local_consistency(&mut val, &reference);
+                local_consistency(&mut hard, &reference);
+            }
             std::fs::write(
                 args.out.join("validation-cases.json"),
                 serde_json::to_string(&val.iter().chain(&hard).collect::<Vec<_>>())?,
