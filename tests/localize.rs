@@ -1,7 +1,7 @@
 //! The geometric stage in passes on real frames (redkitchen fixture, calibrated depth): later
 //! passes only ever raise the support, a single pass is the first pass alone, every answer
-//! carries a usable covariance, and a first pass seeded with a far image still ends in an
-//! answer with its evidence.
+//! carries a usable covariance, a first pass seeded with a far image still ends in an answer
+//! with its evidence, and a training frame comes back at its own ground truth.
 
 mod common;
 
@@ -146,6 +146,40 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         if a.status.is_refined() {
             assert!(a.evidence.as_ref().unwrap().inliers >= settings.min_inliers);
         }
+    }
+
+    // A training frame against the map that holds it: its colour keypoints meet the points its
+    // own depth gave, so the answer is its ground truth (the depth camera's pose) within
+    // rounding: the points are built and the answers given through the same colour-to-pose
+    // transform. The colour camera sits 2.6 cm beside the depth camera in 7-Scenes, so an
+    // answer that skipped it comes back 2.8 cm / 0.66 deg off (tried). (A wrong calibration
+    // used alike in both places would not show here; validation chose the calibrated model.)
+    // Measured: 2.7 mm / 0.08 deg on this fixture, 1 mm / 0.05 deg median on the 600-image
+    // redkitchen map (20 frames).
+    let own: Vec<usize> = (0..split.train.len()).step_by(7).collect();
+    let frames: Vec<_> = own.iter().map(|&i| split.train[i].clone()).collect();
+    let own_features =
+        posegnn::dataset::features::extract(net.as_ref(), &frames, None, 8, false).unwrap();
+    let own_local = extract_local(&extractor, &frames, 4, false).unwrap();
+    for (k, (&i, f)) in own.iter().zip(&frames).enumerate() {
+        assert_eq!(map.poses()[i], f.pose, "the map keeps the training order");
+        let query = Query {
+            features: &own_features[k * dim..(k + 1) * dim],
+            cells: None,
+            local: Some(&own_local[k]),
+            camera: None,
+            options: QueryOptions::refined(),
+        };
+        let a = map.localize_seeded(&query, Some(&[i])).unwrap();
+        let (t, r) = (
+            a.pose.translation_error(&f.pose),
+            a.pose.rotation_error_deg(&f.pose),
+        );
+        assert!(a.status.is_refined(), "frame {i}: {:?}", a.status);
+        assert!(
+            t < 0.01 && r < 0.5,
+            "frame {i}: {t} m, {r} deg from its own pose"
+        );
     }
 
     // The REFINED rule's bounds on the first pass and on the normal equations' position
