@@ -438,7 +438,9 @@ impl Map {
         let opts = RansacOptions {
             threshold_px: settings.threshold_px,
             refine: RefineOptions {
-                loss_scale_px: settings.threshold_px * settings.loss_scale_ratio,
+                // A map file's zero, negative or NaN share would make the Cauchy cost NaN
+                // (no step ever accepted); a tiny positive scale keeps the refinement defined.
+                loss_scale_px: (settings.threshold_px * settings.loss_scale_ratio).max(1e-3),
                 ..RansacOptions::default().refine
             },
             ..RansacOptions::default()
