@@ -21,6 +21,22 @@ fn positive_definite(c: &posegnn::map::Covariance) -> bool {
         && m.cholesky().is_some()
 }
 
+/// Query `i` of a batch (`dim` features each, its local features), refinement on.
+fn refined_query<'a>(
+    features: &'a [f32],
+    local: &'a [posegnn::local::LocalFeatures],
+    dim: usize,
+    i: usize,
+) -> Query<'a> {
+    Query {
+        features: &features[i * dim..(i + 1) * dim],
+        cells: None,
+        local: Some(&local[i]),
+        camera: None,
+        options: QueryOptions::refined(),
+    }
+}
+
 #[test]
 fn passes_raise_the_support_and_every_answer_has_a_covariance() {
     let (Some(dataset), Some(weights), Some(xfeat)) = (
@@ -131,13 +147,7 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
                     .total_cmp(&map.poses()[b].translation_error(&f.pose))
             })
             .unwrap();
-        let query = Query {
-            features: &features[i * dim..(i + 1) * dim],
-            cells: None,
-            local: Some(&local[i]),
-            camera: None,
-            options: QueryOptions::refined(),
-        };
+        let query = refined_query(&features, &local, dim, i);
         let a = map.localize_seeded(&query, Some(&[far])).unwrap();
         if let Some(ev) = &a.evidence {
             assert!(!ev.images.is_empty());
@@ -163,13 +173,7 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
     let own_local = extract_local(&extractor, &frames, 4, false).unwrap();
     for (k, (&i, f)) in own.iter().zip(&frames).enumerate() {
         assert_eq!(map.poses()[i], f.pose, "the map keeps the training order");
-        let query = Query {
-            features: &own_features[k * dim..(k + 1) * dim],
-            cells: None,
-            local: Some(&own_local[k]),
-            camera: None,
-            options: QueryOptions::refined(),
-        };
+        let query = refined_query(&own_features, &own_local, dim, k);
         let a = map.localize_seeded(&query, Some(&[i])).unwrap();
         let (t, r) = (
             a.pose.translation_error(&f.pose),

@@ -310,6 +310,37 @@ impl DirectConv {
         }
     }
 
+    /// One tile of this layer's products: f32 FMAs on `a.x`, or, for a pairs layer, `vdpbf16ps`
+    /// on `x16` (the same input in bf16, value for value) with `a`'s weights read as pairs.
+    ///
+    /// # Safety
+    /// That of [`run_tile`], or of [`bf16::run_tile`] with `x16` in place of `a.x`.
+    #[inline(always)]
+    unsafe fn tile(
+        &self,
+        (blocks, px, l): (usize, usize, usize),
+        a: TileArgs<'_>,
+        x16: *const u16,
+    ) {
+        // SAFETY: the caller's.
+        unsafe {
+            if self.pairs {
+                let pairs = bf16::PairArgs {
+                    t: a.t,
+                    x: x16,
+                    w: a.w.cast(),
+                    bias: a.bias,
+                    res: a.res,
+                    out: a.out,
+                    pf: a.pf.cast(),
+                };
+                bf16::run_tile(blocks, px, pairs)
+            } else {
+                run_tile(self.vector, (blocks, px, l), a)
+            }
+        }
+    }
+
     /// One weight set in the kernel's order, `gb` output blocks per group: per group, per input
     /// block, tap and input lane the group's `gb` vectors side by side, or (`part_major`) per
     /// group and output block its run over input blocks, taps and lanes.
@@ -661,35 +692,16 @@ impl DirectConv {
                     unsafe {
                         let w = w.wrapping_add(self.block_offset(part * tile_blocks));
                         let bias = bias.wrapping_add(skip);
-                        if self.pairs {
-                            bf16::run_tile(
-                                tile_blocks,
-                                n,
-                                bf16::PairArgs {
-                                    t: &geo,
-                                    x: x16,
-                                    w: w.cast(),
-                                    bias,
-                                    res: r,
-                                    out: o,
-                                    pf: pf.cast(),
-                                },
-                            )
-                        } else {
-                            run_tile(
-                                self.vector,
-                                (tile_blocks, n, LANES),
-                                TileArgs {
-                                    t: &geo,
-                                    x,
-                                    w,
-                                    bias,
-                                    res: r,
-                                    out: o,
-                                    pf,
-                                },
-                            )
-                        }
+                        let a = TileArgs {
+                            t: &geo,
+                            x,
+                            w,
+                            bias,
+                            res: r,
+                            out: o,
+                            pf,
+                        };
+                        self.tile((tile_blocks, n, LANES), a, x16)
                     }
                 }
                 p0 += n;
@@ -957,35 +969,16 @@ impl Rows<'_> {
                     // A pairs layer's `x16` is the input in bf16, value for value, and its
                     // weights `lane_steps` vectors of pairs per tap (checked in `run`).
                     unsafe {
-                        if self.conv.pairs {
-                            bf16::run_tile(
-                                tile_blocks,
-                                sp.px,
-                                bf16::PairArgs {
-                                    t: &geo,
-                                    x: x16,
-                                    w: w.cast(),
-                                    bias,
-                                    res: r,
-                                    out: o,
-                                    pf: pf.cast(),
-                                },
-                            )
-                        } else {
-                            run_tile(
-                                self.conv.vector,
-                                (tile_blocks, sp.px, l),
-                                TileArgs {
-                                    t: &geo,
-                                    x,
-                                    w,
-                                    bias,
-                                    res: r,
-                                    out: o,
-                                    pf,
-                                },
-                            )
-                        }
+                        let a = TileArgs {
+                            t: &geo,
+                            x,
+                            w,
+                            bias,
+                            res: r,
+                            out: o,
+                            pf,
+                        };
+                        self.conv.tile((tile_blocks, sp.px, l), a, x16)
                     }
                     pf = pf.wrapping_add(cb * k * k * geo.prefetch_per_tap * LANES);
                 }

@@ -981,18 +981,7 @@ mod tests {
             .into_iter()
             .enumerate()
             {
-                let g = Geometry {
-                    c_in,
-                    c_out,
-                    kernel: 3,
-                    stride: 1,
-                    pad: 1,
-                    planar: false,
-                    out_border: ob,
-                };
-                let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, 3, 3), &dev).unwrap();
-                let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
-                let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
+                let (g, weight, bias, values) = random_layer(c_in, c_out, ob, &dev);
                 let wino = crate::kernels::nchwc::tests::built_for(
                     crate::kernels::simd::Vector::Avx512,
                     || Winograd::with_precision(g, form, &values, bias.to_vec1().unwrap(), true),
@@ -1016,6 +1005,29 @@ mod tests {
         }
     }
 
+    /// A stride-1 3x3 layer with random weights and bias: its geometry, the weights and bias as
+    /// tensors (for candle's reference) and the weights' values (for the kernels).
+    fn random_layer(
+        c_in: usize,
+        c_out: usize,
+        out_border: usize,
+        dev: &Device,
+    ) -> (Geometry, Tensor, Tensor, Vec<f32>) {
+        let g = Geometry {
+            c_in,
+            c_out,
+            kernel: 3,
+            stride: 1,
+            pad: 1,
+            planar: false,
+            out_border,
+        };
+        let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, 3, 3), dev).unwrap();
+        let bias = Tensor::randn(0f32, 0.5, c_out, dev).unwrap();
+        let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
+        (g, weight, bias, values)
+    }
+
     fn against_candle(vector: crate::kernels::simd::Vector, form: Form) {
         let dev = Device::Cpu;
         // (batch, c_in, c_out, h, w, out_border, residual)
@@ -1031,18 +1043,7 @@ mod tests {
             (1, 16, 64, 41, 39, 1, true),
         ];
         for (i, (batch, c_in, c_out, h, w, ob, with_res)) in cases.into_iter().enumerate() {
-            let g = Geometry {
-                c_in,
-                c_out,
-                kernel: 3,
-                stride: 1,
-                pad: 1,
-                planar: false,
-                out_border: ob,
-            };
-            let weight = Tensor::randn(0f32, 0.2, (c_out, c_in, 3, 3), &dev).unwrap();
-            let bias = Tensor::randn(0f32, 0.5, c_out, &dev).unwrap();
-            let values: Vec<f32> = weight.flatten_all().unwrap().to_vec1().unwrap();
+            let (g, weight, bias, values) = random_layer(c_in, c_out, ob, &dev);
             assert!(Winograd::suits(&g), "case {i}");
             let wino = crate::kernels::nchwc::tests::built_for(vector, || {
                 Winograd::with_form(g, form, &values, bias.to_vec1().unwrap())
