@@ -448,7 +448,9 @@ pub struct GeometryOptions {
     pub query_keypoints: usize,
     /// Settings of triangulation, where points are triangulated.
     pub triangulation: crate::map::points::TriangulationOptions,
-    /// The images' camera, where the dataset has no `calibration.json`.
+    /// The colour camera: where the dataset has a `calibration.json` it replaces that file's
+    /// colour camera (the depth camera and the depth-to-colour transform stay; the size must be
+    /// the file's), where it has none it is the images' camera.
     pub camera: Option<crate::geometry::Camera>,
 }
 
@@ -466,6 +468,23 @@ impl GeometryOptions {
             camera: None,
         }
     }
+}
+
+/// `calib` with its colour camera replaced by `color`, which must have the same image size.
+fn with_color(
+    calib: &crate::dataset::depth::Calibration,
+    color: Option<crate::geometry::Camera>,
+) -> Result<crate::dataset::depth::Calibration, BuildError> {
+    let Some(color) = color else {
+        return Ok(*calib);
+    };
+    if (color.width, color.height) != (calib.color.width, calib.color.height) {
+        return Err(BuildError::Options(format!(
+            "a colour camera of {}x{} for images of {}x{} (calibration.json)",
+            color.width, color.height, calib.color.width, calib.color.height
+        )));
+    }
+    Ok(crate::dataset::depth::Calibration { color, ..*calib })
 }
 
 /// A dataset's posed frames as images for [`Map::add_images`](crate::map::Map::add_images):
@@ -535,9 +554,11 @@ pub fn images_to_add(
                     };
                     let raw = crate::dataset::depth::read_depth_png(path, &invalid)?;
                     Ok(Some(match (model, &calibration) {
-                        (DepthModel::Calibrated, Some(c)) => {
-                            crate::dataset::depth::depth_in_color(&raw, c)
-                        }
+                        // The map's colour camera, which may have replaced the file's at build.
+                        (DepthModel::Calibrated, Some(c)) => crate::dataset::depth::depth_in_color(
+                            &raw,
+                            &with_color(c, Some(g.camera))?,
+                        ),
                         (DepthModel::Calibrated, None) => {
                             return Err(BuildError::Options(format!(
                                 "the map's depth is calibrated but {} has no calibration.json",
@@ -754,7 +775,7 @@ pub fn add_geometry(
     let points = match source {
         PointSource::Depth { model } => {
             let calib = match &calibration {
-                Some(c) => *c,
+                Some(c) => with_color(c, g.camera)?,
                 None => Calibration::registered(camera_of_images()?),
             };
             let invalid = [0u16, 65535];

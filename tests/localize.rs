@@ -332,3 +332,80 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         );
     }
 }
+
+#[test]
+fn a_colour_camera_given_replaces_the_calibrations_at_build_and_when_images_are_added() {
+    let (Some(dataset), Some(weights), Some(xfeat)) = (
+        common::file("data/fixtures/redkitchen-40"),
+        common::file("weights/efficientnet_lite0.safetensors"),
+        common::file("weights/xfeat.safetensors"),
+    ) else {
+        return;
+    };
+    let file = posegnn::dataset::calibration(&dataset).unwrap().unwrap();
+    let options = |camera| MapOptions {
+        family: Family::NodePose,
+        dataset: dataset.clone(),
+        split: SplitFiles::default(),
+        backbone: BackboneKind::EfficientNetLite0,
+        weights: weights.clone(),
+        k: 5,
+        exclude_adjacent: 0,
+        train: TrainConfig {
+            epochs: 2,
+            ensemble: 1,
+            ..TrainConfig::default()
+        },
+        validation_fraction: 0.0,
+        cache_dir: None,
+        batch_size: 8,
+        progress: false,
+        geometry: Some(GeometryOptions {
+            camera: Some(camera),
+            ..GeometryOptions::new(xfeat.clone())
+        }),
+    };
+    let moved = posegnn::geometry::Camera {
+        cx: file.color.cx + 6.0,
+        cy: file.color.cy - 4.0,
+        ..file.color
+    };
+    // Another image size than the file's is refused, not stretched.
+    let wide = posegnn::geometry::Camera {
+        width: file.color.width + 12,
+        ..moved
+    };
+    assert!(build_map(&options(wide)).is_err());
+
+    let map = build_map(&options(moved)).unwrap().map;
+    assert_eq!(map.manifest.geometry.as_ref().unwrap().camera, moved);
+    // An image added later takes its depth through the map's colour camera, as the build did.
+    let split = posegnn::dataset::load(&dataset, &SplitFiles::default()).unwrap();
+    let frame = &split.test[0];
+    let added = posegnn::train::images_to_add(
+        &map,
+        &dataset,
+        std::slice::from_ref(frame),
+        &weights,
+        Some(&xfeat),
+        4,
+        false,
+    )
+    .unwrap();
+    let raw = posegnn::dataset::depth::read_depth_png(frame.depth.as_ref().unwrap(), &[0, 65535])
+        .unwrap();
+    let want = posegnn::dataset::depth::depth_in_color(
+        &raw,
+        &posegnn::dataset::depth::Calibration {
+            color: moved,
+            ..file
+        },
+    );
+    let got = added[0].depth.as_ref().unwrap();
+    assert_eq!(got.metres, want.metres);
+    assert_ne!(
+        got.metres,
+        posegnn::dataset::depth::depth_in_color(&raw, &file).metres,
+        "the file's camera would give other depth"
+    );
+}

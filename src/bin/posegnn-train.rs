@@ -117,7 +117,9 @@ struct Args {
     /// Descriptor storage: f32, f16 or i8.
     #[arg(long, default_value = "i8")]
     descriptors: String,
-    /// The images' camera as fx,fy,cx,cy (pixels), for a scene without calibration.json.
+    /// The colour camera as fx,fy,cx,cy (pixels): for a scene without calibration.json the
+    /// images' camera (its size twice the principal point), for one with it a replacement of
+    /// that file's colour intrinsics (its image size, depth camera and transform stay).
     #[arg(long)]
     camera: Option<String>,
     /// Refinement settings recorded in the map, as JSON (the `chosen` object a study writes,
@@ -165,8 +167,12 @@ fn geometry(a: &Args) -> Result<Option<GeometryOptions>> {
                 .collect::<Result<_, _>>()
                 .with_context(|| format!("--camera {s}: expected fx,fy,cx,cy"))?;
             anyhow::ensure!(v.len() == 4, "--camera {s}: expected fx,fy,cx,cy");
-            // The image size is what the principal point implies; refined per query image.
-            let (w, h) = ((2.0 * v[2]).round() as u32, (2.0 * v[3]).round() as u32);
+            // Without a calibration the image size is what the principal point implies; a
+            // query image of another size scales the camera.
+            let (w, h) = match posegnn::dataset::calibration(&a.dataset)? {
+                Some(c) => (c.color.width, c.color.height),
+                None => ((2.0 * v[2]).round() as u32, (2.0 * v[3]).round() as u32),
+            };
             let c = posegnn::geometry::Camera::pinhole(w.max(1), h.max(1), v[0], v[1], v[2], v[3]);
             c.validate()?;
             Ok(c)
