@@ -11,8 +11,10 @@ Prints the answer as one JSON object.
 """
 
 import argparse
+import atexit
 import json
 import pathlib
+import shutil
 import sys
 import tempfile
 import time
@@ -26,6 +28,7 @@ PROTO_ROOT = pathlib.Path(__file__).resolve().parents[2] / "proto"
 def load_stubs():
     """Generates posegnn/v1 stubs into a temporary directory and imports them."""
     out = tempfile.mkdtemp(prefix="posegnn-stubs-")
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
     proto = PROTO_ROOT / "posegnn" / "v1" / "relocalizer.proto"
     include = pathlib.Path(protoc.__file__).parent / "_proto"
     rc = protoc.main([
