@@ -103,6 +103,8 @@ pub struct Calibration {
     pub depth_to_color: Rigid,
     /// Whose poses the pose files hold.
     pub poses_are: PosesOf,
+    /// True metres per metre the depth images read (1 unless the file says otherwise).
+    pub depth_scale: f64,
 }
 
 impl Calibration {
@@ -113,6 +115,7 @@ impl Calibration {
             depth: camera,
             depth_to_color: Rigid::identity(),
             poses_are: PosesOf::Color,
+            depth_scale: 1.0,
         }
     }
 
@@ -143,6 +146,11 @@ impl Calibration {
             depth: Cam,
             depth_to_color: [[f64; 4]; 4],
             poses_are: PosesOf,
+            #[serde(default = "one")]
+            depth_scale: f64,
+        }
+        fn one() -> f64 {
+            1.0
         }
         let text = read_text(path)?;
         let f: File = serde_json::from_str(&text).map_err(|e| DatasetError::Parse {
@@ -163,6 +171,12 @@ impl Calibration {
         {
             return Err(bad("depth_to_color is not a rigid transform".into()));
         }
+        if !(f.depth_scale.is_finite() && f.depth_scale > 0.0) {
+            return Err(bad(format!(
+                "depth_scale {} is not a positive number",
+                f.depth_scale
+            )));
+        }
         let (color, depth) = (cam(&f.color), cam(&f.depth));
         for c in [color, depth] {
             c.validate().map_err(|e| bad(e.to_string()))?;
@@ -175,6 +189,7 @@ impl Calibration {
                 t: Vector3::new(m[0][3], m[1][3], m[2][3]),
             },
             poses_are: f.poses_are,
+            depth_scale: f.depth_scale,
         })
     }
 }
@@ -203,7 +218,7 @@ pub fn depth_in_color(depth: &DepthImage, calib: &Calibration) -> DepthImage {
                 continue;
             };
             let b = calib.depth.normalized([x as f64, y as f64]);
-            let xd = Vector3::new(b[0], b[1], 1.0) * z as f64;
+            let xd = Vector3::new(b[0], b[1], 1.0) * (z as f64 * calib.depth_scale);
             let xc = calib.depth_to_color.apply(&xd);
             let Some(px) = c.project(&xc) else {
                 continue;
@@ -281,5 +296,45 @@ mod tests {
         // The pose frame is the depth camera's: colour -> depth adds the 10 cm back.
         let back = calib.color_to_pose_frame().apply(&Vector3::zeros());
         assert!((back - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_depth_scale_scales_every_depth_and_the_file_may_give_one() {
+        let cam = Camera::pinhole(8, 6, 5.0, 5.0, 4.0, 3.0);
+        let depth = DepthImage {
+            width: 8,
+            height: 6,
+            metres: (0..48).map(|i| 1.0 + i as f32 * 0.01).collect(),
+        };
+        let calib = Calibration {
+            depth_scale: 1.25,
+            ..Calibration::registered(cam)
+        };
+        let aligned = depth_in_color(&depth, &calib);
+        for (a, d) in aligned.metres.iter().zip(&depth.metres) {
+            assert!((a - d * 1.25).abs() < 1e-5, "{a} against {d}");
+        }
+
+        let dir = std::env::temp_dir().join(format!("posegnn-calib-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = |extra: &str| {
+            let path = dir.join("calibration.json");
+            let cam =
+                r#"{"width": 640, "height": 480, "fx": 525, "fy": 525, "cx": 320, "cy": 240}"#;
+            std::fs::write(
+                &path,
+                format!(
+                    r#"{{"color": {cam}, "depth": {cam}, "poses_are": "depth", {extra}
+                    "depth_to_color": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}"#
+                ),
+            )
+            .unwrap();
+            Calibration::read(&path)
+        };
+        assert_eq!(file("").unwrap().depth_scale, 1.0);
+        assert_eq!(file(r#""depth_scale": 1.02,"#).unwrap().depth_scale, 1.02);
+        assert!(file(r#""depth_scale": 0,"#).is_err());
+        assert!(file(r#""depth_scale": -1,"#).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
