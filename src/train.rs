@@ -544,7 +544,17 @@ pub fn images_to_add(
             let local =
                 crate::dataset::features::extract_local(&extractor, frames, batch_size, progress)
                     .map_err(Box::new)?;
-            let calibration = crate::dataset::calibration(dataset)?;
+            // A calibrated map carries depth through its own colour camera, which may have
+            // replaced the file's at build.
+            let calibration = match (g.source, crate::dataset::calibration(dataset)?) {
+                (
+                    PointSource::Depth {
+                        model: DepthModel::Calibrated,
+                    },
+                    Some(c),
+                ) => Some(with_color(&c, Some(g.camera))?),
+                (_, c) => c,
+            };
             let invalid = [0u16, 65535];
             let depth = frames
                 .iter()
@@ -554,11 +564,9 @@ pub fn images_to_add(
                     };
                     let raw = crate::dataset::depth::read_depth_png(path, &invalid)?;
                     Ok(Some(match (model, &calibration) {
-                        // The map's colour camera, which may have replaced the file's at build.
-                        (DepthModel::Calibrated, Some(c)) => crate::dataset::depth::depth_in_color(
-                            &raw,
-                            &with_color(c, Some(g.camera))?,
-                        ),
+                        (DepthModel::Calibrated, Some(c)) => {
+                            crate::dataset::depth::depth_in_color(&raw, c)
+                        }
                         (DepthModel::Calibrated, None) => {
                             return Err(BuildError::Options(format!(
                                 "the map's depth is calibrated but {} has no calibration.json",

@@ -5,6 +5,8 @@
 
 mod common;
 
+use std::path::{Path, PathBuf};
+
 use posegnn::backbone::BackboneKind;
 use posegnn::dataset::features::extract_local;
 use posegnn::dataset::seven_scenes::SplitFiles;
@@ -19,6 +21,46 @@ fn positive_definite(c: &posegnn::map::Covariance) -> bool {
     let m = nalgebra::Matrix6::from_fn(|i, j| c[i][j]);
     (0..6).all(|i| (0..6).all(|j| m[(i, j)] == m[(j, i)] && m[(i, j)].is_finite()))
         && m.cholesky().is_some()
+}
+
+/// The redkitchen fixture, its backbone's weights and XFeat's, where the shared files are.
+fn fixture() -> Option<(PathBuf, PathBuf, PathBuf)> {
+    match (
+        common::file("data/fixtures/redkitchen-40"),
+        common::file("weights/efficientnet_lite0.safetensors"),
+        common::file("weights/xfeat.safetensors"),
+    ) {
+        (Some(dataset), Some(weights), Some(xfeat)) => Some((dataset, weights, xfeat)),
+        _ => None,
+    }
+}
+
+/// A node-pose map of the fixture (K = 5, trained `epochs`) with this geometry.
+fn fixture_map(
+    dataset: &Path,
+    weights: &Path,
+    epochs: usize,
+    geometry: GeometryOptions,
+) -> MapOptions {
+    MapOptions {
+        family: Family::NodePose,
+        dataset: dataset.to_path_buf(),
+        split: SplitFiles::default(),
+        backbone: BackboneKind::EfficientNetLite0,
+        weights: weights.to_path_buf(),
+        k: 5,
+        exclude_adjacent: 0,
+        train: TrainConfig {
+            epochs,
+            ensemble: 1,
+            ..TrainConfig::default()
+        },
+        validation_fraction: 0.0,
+        cache_dir: None,
+        batch_size: 8,
+        progress: false,
+        geometry: Some(geometry),
+    }
 }
 
 /// Query `i` of a batch (`dim` features each, its local features), refinement on.
@@ -39,32 +81,15 @@ fn refined_query<'a>(
 
 #[test]
 fn passes_raise_the_support_and_every_answer_has_a_covariance() {
-    let (Some(dataset), Some(weights), Some(xfeat)) = (
-        common::file("data/fixtures/redkitchen-40"),
-        common::file("weights/efficientnet_lite0.safetensors"),
-        common::file("weights/xfeat.safetensors"),
-    ) else {
+    let Some((dataset, weights, xfeat)) = fixture() else {
         return;
     };
-    let built = build_map(&MapOptions {
-        family: Family::NodePose,
-        dataset: dataset.clone(),
-        split: SplitFiles::default(),
-        backbone: BackboneKind::EfficientNetLite0,
-        weights: weights.clone(),
-        k: 5,
-        exclude_adjacent: 0,
-        train: TrainConfig {
-            epochs: 60,
-            ensemble: 1,
-            ..TrainConfig::default()
-        },
-        validation_fraction: 0.0,
-        cache_dir: None,
-        batch_size: 8,
-        progress: false,
-        geometry: Some(GeometryOptions::new(xfeat.clone())),
-    })
+    let built = build_map(&fixture_map(
+        &dataset,
+        &weights,
+        60,
+        GeometryOptions::new(xfeat.clone()),
+    ))
     .unwrap();
     let map = built.map;
     let split = posegnn::dataset::load(&dataset, &SplitFiles::default()).unwrap();
@@ -335,35 +360,16 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
 
 #[test]
 fn a_colour_camera_given_replaces_the_calibrations_at_build_and_when_images_are_added() {
-    let (Some(dataset), Some(weights), Some(xfeat)) = (
-        common::file("data/fixtures/redkitchen-40"),
-        common::file("weights/efficientnet_lite0.safetensors"),
-        common::file("weights/xfeat.safetensors"),
-    ) else {
+    let Some((dataset, weights, xfeat)) = fixture() else {
         return;
     };
     let file = posegnn::dataset::calibration(&dataset).unwrap().unwrap();
-    let options = |camera| MapOptions {
-        family: Family::NodePose,
-        dataset: dataset.clone(),
-        split: SplitFiles::default(),
-        backbone: BackboneKind::EfficientNetLite0,
-        weights: weights.clone(),
-        k: 5,
-        exclude_adjacent: 0,
-        train: TrainConfig {
-            epochs: 2,
-            ensemble: 1,
-            ..TrainConfig::default()
-        },
-        validation_fraction: 0.0,
-        cache_dir: None,
-        batch_size: 8,
-        progress: false,
-        geometry: Some(GeometryOptions {
+    let options = |camera| {
+        let geometry = GeometryOptions {
             camera: Some(camera),
             ..GeometryOptions::new(xfeat.clone())
-        }),
+        };
+        fixture_map(&dataset, &weights, 2, geometry)
     };
     let moved = posegnn::geometry::Camera {
         cx: file.color.cx + 6.0,
