@@ -259,6 +259,8 @@ struct Case {
     change_deg: f64,
     /// The normal equations' position standard deviation (`Evidence::position_sigma_m`).
     sigma_m: f64,
+    /// The pose's distance to the map's nearest view (`Evidence::view_distance_m`).
+    view_m: f64,
     t: f64,
     r: f64,
     /// The coarse (graph network) pose's errors, m and deg: what the query is served when
@@ -290,6 +292,10 @@ struct Case {
 }
 
 const CONSISTENCY_RADIUS_M: f64 = 0.5;
+
+/// The REFINED covariance model must cover at least this share of every validation block's
+/// held-out answers (the band is 90-98 %).
+const MIN_BLOCK_COVERAGE: f64 = 0.90;
 
 /// The optical axis of a camera-to-world pose, in the world.
 fn viewing_direction(p: &Pose) -> nalgebra::Vector3<f64> {
@@ -348,6 +354,7 @@ fn case(kind: &'static str, a: &posegnn::map::Answer, truth: &Pose) -> Option<Ca
         change_m: ev.pass_change.0,
         change_deg: ev.pass_change.1,
         sigma_m: ev.position_sigma_m,
+        view_m: ev.view_distance_m,
         t: p.translation_error(truth),
         r: p.rotation_error_deg(truth),
         coarse_t: a.coarse.pose.translation_error(truth),
@@ -496,6 +503,7 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "mutual_passes" => s.mutual_passes = v.parse()?,
             "mutual_views" => s.mutual_views = v.parse()?,
             "max_view_angle_deg" => s.max_view_angle_deg = v.parse()?,
+            "min_view_spacing_m" => s.min_view_spacing_m = v.parse()?,
             "projection_px" => s.projection_px = v.parse()?,
             "projection_min_similarity" => s.projection_min_similarity = v.parse()?,
             "covariance_scale" => s.covariance_scale = v.parse()?,
@@ -1978,10 +1986,15 @@ fn main() -> Result<()> {
             // candidate (floor shape, size k, scale of the normal equations) is fitted on one
             // half of the block (by frame order) and checked on the other, both ways; kept: the
             // one whose checked coverages are nearest 95 %. With several blocks: fitted on all
-            // blocks but one and checked on that one, for each; kept: the one whose held-out
-            // answers, pooled, lie inside their ellipsoids nearest 95 % of the time (the
-            // blocks lie on different stretches of the trajectory, as the test frames do, so
-            // this measures how the model carries to a new stretch). Then refitted on all.
+            // blocks but one and checked on that one, for each (the blocks lie on different
+            // stretches of the trajectory, as the test frames do, so this measures how the
+            // model carries to a new stretch); kept: the narrowest (least pooled held-out
+            // coverage) of those that cover at least 90 % of every held-out block, or, if none
+            // does, the one whose worst block is covered most. A model nearest 95 % pooled
+            // (the rule before 2026-12-24's last section) covered one block's answers 81 %
+            // and the test frames' 81 %: each stretch has its own correlated error, and a
+            // robot's estimator needs the ellipsoid to hold on whichever it is on. Then
+            // refitted on all.
             use posegnn::map::calibrate::{CovarianceModel, Shape, coverage, second_moment};
             let splits: Vec<(
                 Vec<posegnn::map::calibrate::Sample>,
@@ -2006,7 +2019,7 @@ fn main() -> Result<()> {
                     (second.to_vec(), first.to_vec()),
                 ]
             };
-            let mut best: Option<(f64, Shape, f64, f64)> = None;
+            let mut best: Option<((bool, f64), Shape, f64, f64)> = None;
             let mut covariance_rows = Vec::new();
             for shape in [Shape::Full, Shape::Diagonal, Shape::Isotropic] {
                 for scale in [0.0, 1.0, 10.0, 100.0] {
@@ -2028,21 +2041,29 @@ fn main() -> Result<()> {
                             checked += check.len();
                         }
                         let pooled = inside / checked.max(1) as f64;
+                        // (fails the every-block bound, then what is minimised)
+                        let worst = cross.iter().copied().fold(f64::INFINITY, f64::min);
                         let miss = if args.folds > 1 {
-                            (pooled - 0.95).abs()
+                            if worst >= MIN_BLOCK_COVERAGE {
+                                (false, pooled)
+                            } else {
+                                (true, -worst)
+                            }
                         } else {
-                            cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>()
+                            (false, cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>())
                         };
                         covariance_rows.push(serde_json::json!({
                             "shape": format!("{shape:?}"), "scale": scale, "k": k,
                             "held_out_coverage": cross, "pooled": pooled,
                         }));
-                        if k == 1.0 || best.is_none_or(|b| miss < b.0) {
+                        // Ties (a scale whose normal equations add nothing) go to the larger
+                        // scale: it keeps each answer's own evidence in its covariance.
+                        if k == 1.0 || best.is_none_or(|b| miss <= b.0) {
                             println!(
                                 "covariance {shape:?} scale {scale} k {k}: held-out coverage {cross:.3?}, pooled {pooled:.3}"
                             );
                         }
-                        if best.is_none_or(|b| miss < b.0) {
+                        if best.is_none_or(|b| miss <= b.0) {
                             best = Some((miss, shape, scale, k));
                         }
                     }

@@ -188,6 +188,9 @@ pub struct Evidence {
     /// The normal equations' standard deviation of the position (sqrt of the trace of their
     /// position block, map axes, before the map's model), metres; NaN without a covariance.
     pub position_sigma_m: f64,
+    /// How far `pose` lies from the map's nearest view ([`super::points::pose_distance`]:
+    /// metres + degrees / 100); NaN without a pose. Answers drift with it (docs/refine-study.md).
+    pub view_distance_m: f64,
 }
 
 /// Time per stage of [`Map::localize`].
@@ -402,6 +405,7 @@ impl Map {
             pass_change: (0.0, 0.0),
             covariance: None,
             position_sigma_m: f64::NAN,
+            view_distance_m: f64::NAN,
         };
         let with = |status, evidence, pose, covariance, timings| Answer {
             pose,
@@ -482,7 +486,14 @@ impl Map {
                 };
                 let mut images: Vec<usize> = self
                     .views()
-                    .nearest(self.poses(), &pose, axis, k, settings.max_view_angle_deg)
+                    .nearest_spaced(
+                        self.poses(),
+                        &pose,
+                        axis,
+                        k,
+                        settings.max_view_angle_deg,
+                        settings.min_view_spacing_m,
+                    )
                     .into_iter()
                     .map(|v| v.index)
                     .collect();
@@ -558,6 +569,11 @@ impl Map {
         evidence.rms_px = estimate.rms_px;
         evidence.iterations = estimate.iterations;
         evidence.pose = Some(pose);
+        evidence.view_distance_m = self
+            .views()
+            .nearest(self.poses(), &pose, Vector3::z(), 1, 180.0)
+            .first()
+            .map_or(f64::NAN, |v| v.distance);
         evidence.pass_change = (
             pose.translation_error(&unbiased),
             pose.rotation_error_deg(&unbiased),

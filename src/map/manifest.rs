@@ -268,6 +268,10 @@ pub struct RefineSettings {
     pub pose_views: usize,
     /// Those images' viewing directions are within this angle of the estimate's, degrees.
     pub max_view_angle_deg: f64,
+    /// The later passes' map images lie at least this far apart (metres; 0: the nearest,
+    /// however crowded): the nearest few frames of one stretch of trajectory see the query
+    /// from one side only.
+    pub min_view_spacing_m: f64,
     /// Later passes match by projection within this radius, pixels (0: mutual nearest
     /// neighbours against the pose-nearest images instead).
     pub projection_px: f64,
@@ -315,8 +319,10 @@ impl Default for RefineSettings {
     /// 1536); REFINED by the verdict model alone, no bounds (a logistic regression over the
     /// evidence whose threshold lets at most 2 % of the validation answers, and of those pooled
     /// with the hard cases, be worse than 10 cm / 5 deg; held out block by block it passed
-    /// 89.7 % with 0.9 % worse); the covariance model whose 95 % ellipsoids, fitted on four
-    /// blocks, held closest to 95 % of the fifth's errors, each block in turn; an answer not
+    /// 89.7 % with 0.9 % worse); the covariance model (full, 8x the validation errors' second
+    /// moment, plus the normal equations) whose 95 % ellipsoids, fitted on four blocks and
+    /// checked on the fifth in turn, are the narrowest that hold at least 90 % of every
+    /// block's errors (pooled 97.6 %; the model nearest 95 % pooled held one block's 81 %); an answer not
     /// REFINED whose pose has 150 inliers is served that pose (94.8 % of the served validation
     /// answers within 10 cm / 10 deg, against 89.0 % with the coarse pose) with its own
     /// covariance, fitted the same way.
@@ -336,57 +342,58 @@ impl Default for RefineSettings {
             mutual_views: 2,
             pose_views: 5,
             max_view_angle_deg: 60.0,
+            min_view_spacing_m: 0.0,
             projection_px: 8.0,
             projection_min_similarity: 0.7,
-            covariance_scale: 10.0,
+            covariance_scale: 1.0,
             covariance_floor: [
                 [
-                    0.008752080255188312,
-                    -0.0005162121932918055,
-                    0.0008386542821046419,
-                    0.00020207604670033808,
-                    -0.004479598188266289,
-                    0.0007162291102715225,
+                    0.017504160510376624,
+                    -0.001032424386583611,
+                    0.0016773085642092839,
+                    0.00040415209340067615,
+                    -0.008959196376532579,
+                    0.001432458220543045,
                 ],
                 [
-                    -0.0005162121932918055,
-                    0.0018534545390366652,
-                    0.0008518650986788787,
-                    0.0012285375737053818,
-                    0.0001430624368219944,
-                    0.00021037057579825915,
+                    -0.001032424386583611,
+                    0.0037069090780733303,
+                    0.0017037301973577574,
+                    0.0024570751474107637,
+                    0.0002861248736439888,
+                    0.0004207411515965183,
                 ],
                 [
-                    0.0008386542821046419,
-                    0.0008518650986788787,
-                    0.001180717335706993,
-                    0.0007105867031548931,
-                    -0.0006703436880307039,
-                    0.00038014795189011095,
+                    0.0016773085642092839,
+                    0.0017037301973577574,
+                    0.002361434671413986,
+                    0.0014211734063097861,
+                    -0.0013406873760614078,
+                    0.0007602959037802219,
                 ],
                 [
-                    0.00020207604670033808,
-                    0.0012285375737053818,
-                    0.0007105867031548931,
-                    0.0009495539151902459,
-                    -0.0002337583403626332,
-                    0.00019495927205937674,
+                    0.00040415209340067615,
+                    0.0024570751474107637,
+                    0.0014211734063097861,
+                    0.0018991078303804917,
+                    -0.0004675166807252664,
+                    0.0003899185441187535,
                 ],
                 [
-                    -0.004479598188266289,
-                    0.0001430624368219944,
-                    -0.0006703436880307039,
-                    -0.0002337583403626332,
-                    0.0026630880845726766,
-                    -0.0004393702629199762,
+                    -0.008959196376532579,
+                    0.0002861248736439888,
+                    -0.0013406873760614078,
+                    -0.0004675166807252664,
+                    0.005326176169145353,
+                    -0.0008787405258399525,
                 ],
                 [
-                    0.0007162291102715225,
-                    0.00021037057579825915,
-                    0.00038014795189011095,
-                    0.00019495927205937674,
-                    -0.0004393702629199762,
-                    0.00038823183374618744,
+                    0.001432458220543045,
+                    0.0004207411515965183,
+                    0.0007602959037802219,
+                    0.0003899185441187535,
+                    -0.0008787405258399525,
+                    0.0007764636674923749,
                 ],
             ],
             max_pass_change_m: f64::MAX,

@@ -151,6 +151,50 @@ impl ViewIndex {
             radius *= 2.0;
         }
     }
+
+    /// As [`Self::nearest`], but spread out: taken nearest first, a view is skipped when it
+    /// lies within `min_spacing_m` (positions) of one already taken. Consecutive frames of a
+    /// trajectory crowd the nearest few onto one stretch of it, all seeing the query from one
+    /// side; spread views pull a pose from several sides. 0 gives `nearest`'s views.
+    pub fn nearest_spaced(
+        &self,
+        poses: &[Pose],
+        pose: &Pose,
+        axis: Vector3<f64>,
+        k: usize,
+        max_angle_deg: f64,
+        min_spacing_m: f64,
+    ) -> Vec<View> {
+        // NaN, like 0 or below, asks for no spacing.
+        if min_spacing_m.is_nan() || min_spacing_m <= 0.0 {
+            return self.nearest(poses, pose, axis, k, max_angle_deg);
+        }
+        // The greedy choice over a prefix of the nearest-first order equals the choice over
+        // all of it once k are taken, so widen the prefix until they are (or it is all).
+        let mut ask = k.saturating_mul(4);
+        loop {
+            let views = self.nearest(poses, pose, axis, ask, max_angle_deg);
+            let mut taken: Vec<View> = Vec::with_capacity(k);
+            for v in &views {
+                let p = poses[v.index].position;
+                let crowded = taken.iter().any(|t| {
+                    let q = poses[t.index].position;
+                    let d2: f64 = (0..3).map(|i| (p[i] - q[i]) * (p[i] - q[i])).sum();
+                    d2 < min_spacing_m * min_spacing_m
+                });
+                if !crowded {
+                    taken.push(*v);
+                    if taken.len() == k {
+                        return taken;
+                    }
+                }
+            }
+            if views.len() < ask || ask >= self.len() {
+                return taken;
+            }
+            ask = ask.saturating_mul(2);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -197,6 +241,58 @@ mod tests {
                 assert_eq!(got, want, "query {q}, {max_angle} deg");
                 assert_eq!(got[0], q, "a view is nearest itself");
             }
+        }
+    }
+
+    #[test]
+    fn spaced_views_equal_a_greedy_pass_over_a_full_sort() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        // A trajectory: consecutive frames 2 cm apart, so the nearest views crowd together.
+        let poses: Vec<Pose> = (0..1500)
+            .map(|i| {
+                let t = i as f64 * 0.02;
+                let q = [1.0, 0.0, rng.random_range(-0.2..0.2), 0.0];
+                Pose::new([t.sin() * 3.0, t.cos() * 3.0, 0.001 * i as f64], q).unwrap()
+            })
+            .collect();
+        let index = ViewIndex::new(&poses);
+        for (q, query) in poses.iter().enumerate().step_by(37) {
+            for spacing in [0.05, 0.2, 1.0] {
+                let got = index.nearest_spaced(&poses, query, Vector3::z(), 5, 60.0, spacing);
+                let own = optical_axis(query);
+                let mut all: Vec<(f64, usize)> = poses
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, p)| optical_axis(p).dot(&own) >= 60f64.to_radians().cos() - 1e-12)
+                    .map(|(i, p)| (pose_distance(query, p), i))
+                    .collect();
+                all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let mut want: Vec<usize> = Vec::new();
+                for &(_, i) in &all {
+                    let far = want.iter().all(|&j| {
+                        let (a, b) = (poses[i].position, poses[j].position);
+                        (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>() >= spacing * spacing
+                    });
+                    if far && want.len() < 5 {
+                        want.push(i);
+                    }
+                }
+                let got: Vec<usize> = got.iter().map(|v| v.index).collect();
+                assert_eq!(got, want, "query {q}, spacing {spacing}");
+                assert_eq!(got.len(), 5);
+                for (a, &i) in got.iter().enumerate() {
+                    for &j in &got[..a] {
+                        let (p, r) = (poses[i].position, poses[j].position);
+                        let d = (0..3).map(|k| (p[k] - r[k]).powi(2)).sum::<f64>().sqrt();
+                        assert!(d >= spacing, "{i} and {j} {d} m apart");
+                    }
+                }
+            }
+            let plain = index.nearest(&poses, query, Vector3::z(), 5, 60.0);
+            assert_eq!(
+                index.nearest_spaced(&poses, query, Vector3::z(), 5, 60.0, 0.0),
+                plain
+            );
         }
     }
 
