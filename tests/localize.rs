@@ -141,6 +141,17 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         if let Some(c) = &en.covariance {
             assert!(positive_definite(c), "{c:?}");
         }
+        // The distance to the nearest view is the view index's, equal to a full search.
+        if let Some(p) = &en.pose {
+            let nearest = map
+                .poses()
+                .iter()
+                .map(|v| posegnn::map::points::pose_distance(p, v))
+                .fold(f64::INFINITY, f64::min);
+            assert_eq!(en.view_distance_m, nearest);
+        } else {
+            assert!(en.view_distance_m.is_nan());
+        }
     }
     assert!(
         grew * 2 >= split.test.len(),
@@ -209,6 +220,10 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
             t < 0.01 && r < 0.5,
             "frame {i}: {t} m, {r} deg from its own pose"
         );
+        // Its own view is the nearest, or one nearer still.
+        let ev = a.evidence.as_ref().unwrap();
+        let own = posegnn::map::points::pose_distance(&a.pose, &f.pose);
+        assert!(ev.view_distance_m <= own, "frame {i}: {ev:?}");
     }
 
     // The REFINED rule's bounds on the first pass and on the normal equations' position

@@ -1682,6 +1682,7 @@ async fn refined_answers_over_grpc_equal_the_offline_path() {
         assert_eq!(rf.images_matched.len(), ev.images.len());
         assert_eq!(rf.passes as usize, ev.passes);
         assert_eq!(rf.first_pass_inliers as usize, ev.first_inliers);
+        assert_eq!(rf.view_distance_m, ev.pose.map(|_| ev.view_distance_m));
         // The covariance as served: 36 values, the offline answer's, symmetric with a
         // positive diagonal (what a PoseWithCovarianceStamped consumer checks).
         assert_eq!(r.pose_covariance.len(), 36);

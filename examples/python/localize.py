@@ -103,6 +103,8 @@ def main():
             "passes": f.passes,
             # True when `position` is the unverified geometric pose, not the coarse one.
             "unverified_served": f.unverified_served,
+            # The pose's distance to the map's nearest view (m + deg / 100); None without a pose.
+            "view_distance_m": f.view_distance_m if f.HasField("view_distance_m") else None,
         },
         # Row-major 6x6, ROS PoseWithCovariance order: x, y, z, rotation about X, Y, Z.
         "pose_covariance": list(r.pose_covariance),

@@ -623,6 +623,7 @@ fn refinement(map: &LoadedMap, a: &crate::map::Answer) -> proto::Refinement {
             .filter(|s| s.is_finite())
             .unwrap_or(0.0),
         unverified_served: a.unverified_served(),
+        view_distance_m: ev.map(|e| e.view_distance_m).filter(|d| d.is_finite()),
     }
 }
 
