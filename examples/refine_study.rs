@@ -507,6 +507,7 @@ fn parse_settings(text: &str, mut s: RefineSettings) -> Result<RefineSettings> {
             "projection_px" => s.projection_px = v.parse()?,
             "projection_min_similarity" => s.projection_min_similarity = v.parse()?,
             "covariance_scale" => s.covariance_scale = v.parse()?,
+            "covariance_view_power" => s.covariance_view_power = v.parse()?,
             "covariance_floor" => {
                 let f: Vec<f64> = v.split(':').map(|x| x.parse()).collect::<Result<_, _>>()?;
                 anyhow::ensure!(f.len() == 36, "covariance_floor: 36 values a:b:...");
@@ -1175,6 +1176,7 @@ fn fit_unverified_covariance(
                     estimate: c.estimate,
                     truth: c.truth,
                     normal: [[0.0; 6]; 6],
+                    view_m: c.view_m,
                 },
             )
         })
@@ -1212,7 +1214,8 @@ fn fit_unverified_covariance(
                 }
                 let model = CovarianceModel {
                     scale: 0.0,
-                    floor: second_moment(&fit, shape, k),
+                    floor: second_moment(&fit, shape, k, 0.0),
+                    view_power: 0.0,
                 };
                 inside += coverage(&check, &model).0 * check.len() as f64;
                 n += check.len();
@@ -1226,7 +1229,7 @@ fn fit_unverified_covariance(
     let Some((_, shape, k, pooled)) = best else {
         return [[0.0; 6]; 6];
     };
-    let floor = second_moment(&all, shape, k);
+    let floor = second_moment(&all, shape, k, 0.0);
     println!(
         "unverified covariance ({shape:?}, k {k}) on {} answers: held-out pooled coverage {:.1} %, sigma {:.1} / {:.1} / {:.1} cm, {:.2} / {:.2} / {:.2} deg",
         all.len(),
@@ -1976,6 +1979,7 @@ fn main() -> Result<()> {
                             estimate: c.estimate,
                             truth: c.truth,
                             normal: c.cov?,
+                            view_m: c.view_m,
                         },
                     ))
                 })
@@ -2019,52 +2023,59 @@ fn main() -> Result<()> {
                     (second.to_vec(), first.to_vec()),
                 ]
             };
-            let mut best: Option<((bool, f64), Shape, f64, f64)> = None;
+            // (miss, shape, scale of the normal equations, k, view power)
+            type Candidate = ((bool, f64), Shape, f64, f64, f64);
+            let mut best: Option<Candidate> = None;
             let mut covariance_rows = Vec::new();
-            for shape in [Shape::Full, Shape::Diagonal, Shape::Isotropic] {
-                for scale in [0.0, 1.0, 10.0, 100.0] {
-                    for k in [1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0] {
-                        let mut cross = Vec::new();
-                        let mut inside = 0.0;
-                        let mut checked = 0usize;
-                        for (fit, check) in &splits {
-                            if fit.is_empty() || check.is_empty() {
-                                continue;
+            // The floor constant (view power 0), or growing with the view distance; from the
+            // highest power down, so that a tie keeps the simpler.
+            for view_power in [2.0, 1.0, 0.0] {
+                for shape in [Shape::Full, Shape::Diagonal, Shape::Isotropic] {
+                    for scale in [0.0, 1.0, 10.0, 100.0] {
+                        for k in [1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0] {
+                            let mut cross = Vec::new();
+                            let mut inside = 0.0;
+                            let mut checked = 0usize;
+                            for (fit, check) in &splits {
+                                if fit.is_empty() || check.is_empty() {
+                                    continue;
+                                }
+                                let m = CovarianceModel {
+                                    scale,
+                                    floor: second_moment(fit, shape, k, view_power),
+                                    view_power,
+                                };
+                                let c = coverage(check, &m).0;
+                                cross.push(c);
+                                inside += c * check.len() as f64;
+                                checked += check.len();
                             }
-                            let m = CovarianceModel {
-                                scale,
-                                floor: second_moment(fit, shape, k),
-                            };
-                            let c = coverage(check, &m).0;
-                            cross.push(c);
-                            inside += c * check.len() as f64;
-                            checked += check.len();
-                        }
-                        let pooled = inside / checked.max(1) as f64;
-                        // (fails the every-block bound, then what is minimised)
-                        let worst = cross.iter().copied().fold(f64::INFINITY, f64::min);
-                        let miss = if args.folds > 1 {
-                            if worst >= MIN_BLOCK_COVERAGE {
-                                (false, pooled)
+                            let pooled = inside / checked.max(1) as f64;
+                            // (fails the every-block bound, then what is minimised)
+                            let worst = cross.iter().copied().fold(f64::INFINITY, f64::min);
+                            let miss = if args.folds > 1 {
+                                if worst >= MIN_BLOCK_COVERAGE {
+                                    (false, pooled)
+                                } else {
+                                    (true, -worst)
+                                }
                             } else {
-                                (true, -worst)
-                            }
-                        } else {
-                            (false, cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>())
-                        };
-                        covariance_rows.push(serde_json::json!({
-                            "shape": format!("{shape:?}"), "scale": scale, "k": k,
+                                (false, cross.iter().map(|c| (c - 0.95).abs()).sum::<f64>())
+                            };
+                            covariance_rows.push(serde_json::json!({
+                            "shape": format!("{shape:?}"), "scale": scale, "k": k, "view_power": view_power,
                             "held_out_coverage": cross, "pooled": pooled,
                         }));
-                        // Ties (a scale whose normal equations add nothing) go to the larger
-                        // scale: it keeps each answer's own evidence in its covariance.
-                        if k == 1.0 || best.is_none_or(|b| miss <= b.0) {
-                            println!(
-                                "covariance {shape:?} scale {scale} k {k}: held-out coverage {cross:.3?}, pooled {pooled:.3}"
-                            );
-                        }
-                        if best.is_none_or(|b| miss <= b.0) {
-                            best = Some((miss, shape, scale, k));
+                            // Ties (a scale whose normal equations add nothing) go to the larger
+                            // scale: it keeps each answer's own evidence in its covariance.
+                            if k == 1.0 || best.is_none_or(|b| miss <= b.0) {
+                                println!(
+                                    "covariance {shape:?} scale {scale} k {k} view power {view_power}: held-out coverage {cross:.3?}, pooled {pooled:.3}"
+                                );
+                            }
+                            if best.is_none_or(|b| miss <= b.0) {
+                                best = Some((miss, shape, scale, k, view_power));
+                            }
                         }
                     }
                 }
@@ -2073,14 +2084,16 @@ fn main() -> Result<()> {
                 args.out.join("covariance-models.json"),
                 serde_json::to_string_pretty(&covariance_rows)?,
             )?;
-            if let (Some((_, shape, scale, k)), false) = (best, given("covariance_")) {
+            if let (Some((_, shape, scale, k, view_power)), false) = (best, given("covariance_")) {
                 let model = CovarianceModel {
                     scale,
-                    floor: second_moment(&samples, shape, k),
+                    floor: second_moment(&samples, shape, k, view_power),
+                    view_power,
                 };
                 let (inside, z) = coverage(&samples, &model);
                 chosen.covariance_scale = model.scale;
                 chosen.covariance_floor = model.floor;
+                chosen.covariance_view_power = model.view_power;
                 let flat: Vec<String> = model
                     .floor
                     .iter()
@@ -2088,7 +2101,7 @@ fn main() -> Result<()> {
                     .map(|v| format!("{v:.6e}"))
                     .collect();
                 println!(
-                    "\ncovariance model ({shape:?}, k {k}) on {} REFINED validation answers: scale {} floor {}: inside {:.1} %, z RMS {z:.2?}",
+                    "\ncovariance model ({shape:?}, k {k}, view power {view_power}) on {} REFINED validation answers: scale {} floor {}: inside {:.1} %, z RMS {z:.2?}",
                     samples.len(),
                     model.scale,
                     flat.join(":"),

@@ -325,8 +325,12 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
             match pose.filter(|_| !u.status.is_refined()) {
                 Some(p) => {
                     assert_eq!(u.pose, p, "an unverified answer serves its own pose");
-                    let model = posegnn::map::calibrate::CovarianceModel { scale: 0.0, floor };
-                    let want = model.apply(&p, &nalgebra::Matrix6::zeros());
+                    let model = posegnn::map::calibrate::CovarianceModel {
+                        scale: 0.0,
+                        floor,
+                        view_power: 0.0,
+                    };
+                    let want = model.apply(&p, &nalgebra::Matrix6::zeros(), f64::NAN);
                     let got = nalgebra::Matrix6::from_fn(|i, j| u.covariance[i][j]);
                     assert!((got - want).norm() < 1e-12, "{got} vs {want}");
                     // The trace is the floor's: a rotation keeps it.

@@ -40,14 +40,33 @@ pub fn median_bias(samples: &[(Pose, Pose)]) -> [f64; 6] {
     })
 }
 
+/// A view distance below this counts as this: an answer at a map view still carries the map's
+/// own errors.
+pub const MIN_VIEW_DISTANCE_M: f64 = 0.05;
+/// The view distance at which a floor that grows with it is `floor` itself.
+pub const REFERENCE_VIEW_DISTANCE_M: f64 = 0.5;
+
+/// How much a floor grows at `view_distance_m` (the answer's distance to the map's nearest
+/// view, `Evidence::view_distance_m`): (d / 0.5 m)^power, d at least 5 cm; 1 for power 0 or
+/// an unknown distance.
+pub fn view_factor(view_distance_m: f64, power: f64) -> f64 {
+    if power == 0.0 || !view_distance_m.is_finite() {
+        return 1.0;
+    }
+    (view_distance_m.max(MIN_VIEW_DISTANCE_M) / REFERENCE_VIEW_DISTANCE_M).powf(power)
+}
+
 /// A covariance model: `scale` times the normal equations' covariance plus `floor`, a
-/// covariance in the answer's own axes rotated into the map's.
+/// covariance in the answer's own axes rotated into the map's, grown by [`view_factor`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CovarianceModel {
     /// Times the normal equations' covariance.
     pub scale: f64,
-    /// In the answer's own axes (m^2, rad^2).
+    /// In the answer's own axes (m^2, rad^2), at the reference view distance.
     pub floor: Covariance,
+    /// The floor grows as the view distance to this power (0: a constant floor). Answers
+    /// drift as the map's views move away (docs/refine-study.md).
+    pub view_power: f64,
 }
 
 /// The 6x6 block rotation taking the answer's axes to the map's, for position and rotation.
@@ -60,11 +79,12 @@ fn block_rotation(pose: &Pose) -> Matrix6<f64> {
 }
 
 impl CovarianceModel {
-    /// The served covariance (map axes) of an answer at `pose` whose normal equations gave
-    /// `normal` (map axes, unscaled).
-    pub fn apply(&self, pose: &Pose, normal: &Matrix6<f64>) -> Matrix6<f64> {
+    /// The served covariance (map axes) of an answer at `pose`, `view_distance_m` from the
+    /// map's nearest view, whose normal equations gave `normal` (map axes, unscaled).
+    pub fn apply(&self, pose: &Pose, normal: &Matrix6<f64>, view_distance_m: f64) -> Matrix6<f64> {
         let rr = block_rotation(pose);
-        let floor = Matrix6::from_fn(|i, j| self.floor[i][j]);
+        let grow = view_factor(view_distance_m, self.view_power);
+        let floor = Matrix6::from_fn(|i, j| self.floor[i][j] * grow);
         let m = normal * self.scale + rr * floor * rr.transpose();
         (m + m.transpose()) * 0.5
     }
@@ -80,6 +100,8 @@ pub struct Sample {
     pub truth: Pose,
     /// `geometry::covariance::to_world` of its inliers' normal equations.
     pub normal: Covariance,
+    /// Its distance to the map's nearest view (`Evidence::view_distance_m`).
+    pub view_m: f64,
 }
 
 /// The share of `samples` whose error lies inside the 95 % ellipsoid of `model`, and the RMS
@@ -89,7 +111,7 @@ pub fn coverage(samples: &[Sample], model: &CovarianceModel) -> (f64, [f64; 6]) 
     let mut z2 = [0.0f64; 6];
     for s in samples {
         let normal = Matrix6::from_fn(|i, j| s.normal[i][j]);
-        let world = model.apply(&s.estimate, &normal);
+        let world = model.apply(&s.estimate, &normal, s.view_m);
         let rr = block_rotation(&s.estimate);
         let local = rr.transpose() * world * rr;
         let e = local_error(&s.estimate, &s.truth);
@@ -116,14 +138,16 @@ pub enum Shape {
     Isotropic,
 }
 
-/// `k` times the second moment of `samples`' local errors, in `shape`.
-pub fn second_moment(samples: &[Sample], shape: Shape, k: f64) -> Covariance {
+/// `k` times the second moment of `samples`' local errors, in `shape`; each error's outer
+/// product divided by its [`view_factor`] at `view_power`, so that the moment is the floor at
+/// the reference distance.
+pub fn second_moment(samples: &[Sample], shape: Shape, k: f64, view_power: f64) -> Covariance {
     let n = samples.len().max(1) as f64;
     let m: Matrix6<f64> = samples
         .iter()
         .map(|s| {
             let e = local_error(&s.estimate, &s.truth);
-            e * e.transpose()
+            e * e.transpose() / view_factor(s.view_m, view_power)
         })
         .sum::<Matrix6<f64>>()
         / n;
@@ -147,17 +171,19 @@ pub fn second_moment(samples: &[Sample], shape: Shape, k: f64) -> Covariance {
 pub fn fit_covariance(
     samples: &[Sample],
     shape: Shape,
+    view_power: f64,
 ) -> Option<(CovarianceModel, f64, [f64; 6])> {
     if samples.len() < 20 {
         return None;
     }
-    let empirical = second_moment(samples, shape, 1.0);
+    let empirical = second_moment(samples, shape, 1.0, view_power);
     let mut best: Option<(f64, CovarianceModel, f64, [f64; 6])> = None;
     for scale in [0.0, 1.0, 10.0, 100.0, 1000.0] {
         for k in [0.6, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.7, 2.0] {
             let model = CovarianceModel {
                 scale,
                 floor: empirical.map(|row| row.map(|v| k * v)),
+                view_power,
             };
             let (inside, z) = coverage(samples, &model);
             let loss = (inside - 0.95).abs() * 10.0
@@ -231,11 +257,12 @@ mod tests {
                     estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
                     truth,
                     normal: [[0.0; 6]; 6],
+                    view_m: 0.3,
                 }
             })
             .collect();
-        let d = second_moment(&samples, Shape::Diagonal, 1.0);
-        let i = second_moment(&samples, Shape::Isotropic, 2.0);
+        let d = second_moment(&samples, Shape::Diagonal, 1.0, 0.0);
+        let i = second_moment(&samples, Shape::Isotropic, 2.0, 0.0);
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1e-12);
         assert!(close(d[0][0], 1e-4) && d[1][1].abs() < 1e-12 && close(d[4][4], 1e-4));
         for k in 0..3 {
@@ -268,15 +295,74 @@ mod tests {
                         estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
                         truth,
                         normal: [[0.0; 6]; 6],
+                        view_m: 0.3,
                     }
                 })
                 .collect()
         };
         let fit = draw(&mut rng);
-        let (model, inside, _) = fit_covariance(&fit, Shape::Full).unwrap();
+        let (model, inside, _) = fit_covariance(&fit, Shape::Full, 0.0).unwrap();
         assert!((0.92..=0.98).contains(&inside), "{inside}");
         let (inside, z) = coverage(&draw(&mut rng), &model);
         assert!((0.90..=0.99).contains(&inside), "{inside}");
         assert!(z.iter().all(|v| (0.8..1.25).contains(v)), "{z:?}");
+    }
+
+    #[test]
+    fn errors_that_grow_with_the_view_distance_are_covered_near_and_far_only_by_a_growing_floor() {
+        // Errors whose variance grows linearly with the distance to the nearest view, 0.1 to
+        // 1.0 m: a floor fitted with view power 1 holds ~95 % of the near half and of the far
+        // half; a constant floor holds too many near and too few far.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(12);
+        let sigma = [0.02, 0.01, 0.015, 0.01, 0.02, 0.005];
+        let draw = |rng: &mut rand::rngs::StdRng| -> Vec<Sample> {
+            (0..1200)
+                .map(|_| {
+                    let truth = random_pose(rng);
+                    let d: f64 = rng.random_range(0.1..1.0);
+                    let g = |rng: &mut rand::rngs::StdRng| {
+                        let u: f64 = rng.random_range(1e-12..1.0);
+                        let v: f64 = rng.random_range(0.0..1.0);
+                        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+                    };
+                    let grow = (d / REFERENCE_VIEW_DISTANCE_M).sqrt();
+                    let e: Vec<f64> = sigma.iter().map(|s| s * grow * g(rng)).collect();
+                    let r = rotation(&truth);
+                    let q = r * UnitQuaternion::from_scaled_axis(Vector3::new(e[3], e[4], e[5]));
+                    let p = Vector3::from(truth.position) + q * Vector3::new(e[0], e[1], e[2]);
+                    Sample {
+                        estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
+                        truth,
+                        normal: [[0.0; 6]; 6],
+                        view_m: d,
+                    }
+                })
+                .collect()
+        };
+        let fit = draw(&mut rng);
+        let check = draw(&mut rng);
+        let (near, far): (Vec<Sample>, Vec<Sample>) = check.iter().partition(|s| s.view_m < 0.55);
+        let model = |power: f64| CovarianceModel {
+            scale: 0.0,
+            floor: second_moment(&fit, Shape::Full, 1.0, power),
+            view_power: power,
+        };
+        let (n1, f1) = (
+            coverage(&near, &model(1.0)).0,
+            coverage(&far, &model(1.0)).0,
+        );
+        assert!(
+            (0.91..=0.99).contains(&n1) && (0.91..=0.99).contains(&f1),
+            "{n1} {f1}"
+        );
+        let (n0, f0) = (
+            coverage(&near, &model(0.0)).0,
+            coverage(&far, &model(0.0)).0,
+        );
+        assert!(n0 > 0.98 && f0 < 0.9, "constant floor: near {n0}, far {f0}");
+        // A floor at the reference distance is the floor itself; below 5 cm it stops shrinking.
+        assert_eq!(view_factor(REFERENCE_VIEW_DISTANCE_M, 2.0), 1.0);
+        assert_eq!(view_factor(0.0, 1.0), view_factor(MIN_VIEW_DISTANCE_M, 1.0));
+        assert_eq!(view_factor(f64::NAN, 1.0), 1.0);
     }
 }

@@ -425,8 +425,9 @@ impl Map {
                 let model = super::calibrate::CovarianceModel {
                     scale: 0.0,
                     floor: settings.unverified_covariance,
+                    view_power: 0.0,
                 };
-                let cov = to_array(&model.apply(&pose, &Matrix6::zeros()));
+                let cov = to_array(&model.apply(&pose, &Matrix6::zeros(), f64::NAN));
                 with(status, evidence, pose, cov, timings)
             }
             _ => with(status, evidence, coarse.pose, coarse_covariance, timings),
@@ -593,8 +594,9 @@ impl Map {
             let model = super::calibrate::CovarianceModel {
                 scale: settings.covariance_scale,
                 floor: settings.covariance_floor,
+                view_power: settings.covariance_view_power,
             };
-            to_array(&model.apply(&pose, &world))
+            to_array(&model.apply(&pose, &world, evidence.view_distance_m))
         });
         evidence.covariance = cov;
         if estimate.num_inliers < settings.min_inliers {

@@ -284,6 +284,10 @@ pub struct RefineSettings {
     /// map itself (depth, calibration, its poses), correlated across every inlier, which the
     /// normal equations of independent pixel errors do not see. Fitted on validation.
     pub covariance_floor: [[f64; 6]; 6],
+    /// ... grown as the answer's distance to the map's nearest view to this power, at 0.5 m
+    /// the floor itself (`map::calibrate::view_factor`; 0: a constant floor). Fitted on
+    /// validation.
+    pub covariance_view_power: f64,
     /// REFINED only if the passes by projection moved the pose at most this far from the
     /// last pose of mutual matches, metres ...
     pub max_pass_change_m: f64,
@@ -396,6 +400,7 @@ impl Default for RefineSettings {
                     0.0007764636674923749,
                 ],
             ],
+            covariance_view_power: 0.0,
             max_pass_change_m: f64::MAX,
             max_pass_change_deg: f64::MAX,
             int8_matching: true,
