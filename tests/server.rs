@@ -730,8 +730,8 @@ async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
     let client = server.client().await;
     let frames = test_frames(f);
     // Keep the model thread busy for ~0.8 s, then ask for an answer within 200 ms. (The server
-    // answers 10 ms before the deadline; a much shorter timeout lets the client's own timer win,
-    // and tonic's client reports that as CANCELLED.) How many requests that takes depends on how
+    // answers a tenth of the timeout, here 20 ms, before the deadline; a much shorter timeout
+    // lets the client's own timer win, and tonic's client reports that as CANCELLED.) How many requests that takes depends on how
     // fast this machine runs the backbone, so one warm request is timed first.
     let mut warm = client.clone();
     warm.localize(encoded(&frames[0].image, "warm-up"))
@@ -748,8 +748,10 @@ async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
     let busy_requests = ((800.0 / per_request_ms).ceil() as usize).clamp(10, 120);
     // On a host loaded by the other tests the server's timer can wake later than the 20 ms it
     // has before the client's: that round ends CANCELLED by the client's own transport timeout
-    // and is tried again. A server that ignored deadlines would give CANCELLED every time.
-    for attempt in 0..3 {
+    // and is tried again (three rounds lost in a row once in a full CI run on 2 cores, so six).
+    // A server that ignored deadlines would give CANCELLED every time.
+    const ROUNDS: usize = 6;
+    for attempt in 0..ROUNDS {
         let busy: Vec<_> = (0..busy_requests)
             .map(|i| {
                 let mut c = client.clone();
@@ -767,7 +769,7 @@ async fn a_request_past_its_deadline_is_answered_deadline_exceeded() {
         }
         let client_timer =
             err.code() == Code::Cancelled && err.message().contains("Timeout expired");
-        if client_timer && attempt < 2 {
+        if client_timer && attempt + 1 < ROUNDS {
             eprintln!("attempt {attempt}: the client's timer won ({err}); again");
             continue;
         }
