@@ -46,14 +46,19 @@ pub const MIN_VIEW_DISTANCE_M: f64 = 0.05;
 /// The view distance at which a floor that grows with it is `floor` itself.
 pub const REFERENCE_VIEW_DISTANCE_M: f64 = 0.5;
 
+/// The largest view power served: a map file's power comes from its manifest, and a huge one
+/// would turn the floor into zeros or infinities.
+pub const MAX_VIEW_POWER: f64 = 4.0;
+
 /// How much a floor grows at `view_distance_m` (the answer's distance to the map's nearest
-/// view, `Evidence::view_distance_m`): (d / 0.5 m)^power, d at least 5 cm; 1 for power 0 or
-/// an unknown distance.
+/// view, `Evidence::view_distance_m`): (d / 0.5 m)^power, d at least 5 cm, the power at most
+/// [`MAX_VIEW_POWER`]; 1 for a power of 0 or below (or NaN) or an unknown distance.
 pub fn view_factor(view_distance_m: f64, power: f64) -> f64 {
-    if power == 0.0 || !view_distance_m.is_finite() {
+    if power.is_nan() || power <= 0.0 || !view_distance_m.is_finite() {
         return 1.0;
     }
-    (view_distance_m.max(MIN_VIEW_DISTANCE_M) / REFERENCE_VIEW_DISTANCE_M).powf(power)
+    (view_distance_m.max(MIN_VIEW_DISTANCE_M) / REFERENCE_VIEW_DISTANCE_M)
+        .powf(power.min(MAX_VIEW_POWER))
 }
 
 /// A covariance model: `scale` times the normal equations' covariance plus `floor`, a
@@ -364,5 +369,12 @@ mod tests {
         assert_eq!(view_factor(REFERENCE_VIEW_DISTANCE_M, 2.0), 1.0);
         assert_eq!(view_factor(0.0, 1.0), view_factor(MIN_VIEW_DISTANCE_M, 1.0));
         assert_eq!(view_factor(f64::NAN, 1.0), 1.0);
+        // What a damaged manifest might hold stays finite and positive.
+        for power in [f64::NAN, -3.0, 1e300, f64::INFINITY] {
+            for d in [0.0, 0.5, 30.0] {
+                let f = view_factor(d, power);
+                assert!(f.is_finite() && f > 0.0, "{d} m, power {power}: {f}");
+            }
+        }
     }
 }
