@@ -256,14 +256,7 @@ mod tests {
         let samples: Vec<Sample> = (0..10)
             .map(|_| {
                 let truth = random_pose(&mut rng);
-                let q = rotation(&truth) * UnitQuaternion::from_scaled_axis(Vector3::y() * 0.01);
-                let p = Vector3::from(truth.position) + q * Vector3::x() * 0.01;
-                Sample {
-                    estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
-                    truth,
-                    normal: [[0.0; 6]; 6],
-                    view_m: 0.3,
-                }
+                with_error(truth, &[0.01, 0.0, 0.0, 0.0, 0.01, 0.0], 0.3)
             })
             .collect();
         let d = second_moment(&samples, Shape::Diagonal, 1.0, 0.0);
@@ -277,6 +270,25 @@ mod tests {
         assert!(i[0][1] == 0.0 && i[0][3] == 0.0);
     }
 
+    /// A standard normal draw (Box-Muller).
+    fn gaussian(rng: &mut rand::rngs::StdRng) -> f64 {
+        let u: f64 = rng.random_range(1e-12..1.0);
+        let v: f64 = rng.random_range(0.0..1.0);
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+
+    /// `truth` moved by the local error `e` (position, then rotation vector, its own axes).
+    fn with_error(truth: Pose, e: &[f64], view_m: f64) -> Sample {
+        let q = rotation(&truth) * UnitQuaternion::from_scaled_axis(Vector3::new(e[3], e[4], e[5]));
+        let p = Vector3::from(truth.position) + q * Vector3::new(e[0], e[1], e[2]);
+        Sample {
+            estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
+            truth,
+            normal: [[0.0; 6]; 6],
+            view_m,
+        }
+    }
+
     #[test]
     fn gaussian_errors_are_covered_as_their_covariance_says() {
         // Errors drawn from a known local covariance: the fitted model holds about 95 % of
@@ -287,21 +299,8 @@ mod tests {
             (0..400)
                 .map(|_| {
                     let truth = random_pose(rng);
-                    let g = |rng: &mut rand::rngs::StdRng| {
-                        let u: f64 = rng.random_range(1e-12..1.0);
-                        let v: f64 = rng.random_range(0.0..1.0);
-                        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-                    };
-                    let e: Vec<f64> = sigma.iter().map(|s| s * g(rng)).collect();
-                    let r = rotation(&truth);
-                    let q = r * UnitQuaternion::from_scaled_axis(Vector3::new(e[3], e[4], e[5]));
-                    let p = Vector3::from(truth.position) + q * Vector3::new(e[0], e[1], e[2]);
-                    Sample {
-                        estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
-                        truth,
-                        normal: [[0.0; 6]; 6],
-                        view_m: 0.3,
-                    }
+                    let e: Vec<f64> = sigma.iter().map(|s| s * gaussian(rng)).collect();
+                    with_error(truth, &e, 0.3)
                 })
                 .collect()
         };
@@ -325,22 +324,9 @@ mod tests {
                 .map(|_| {
                     let truth = random_pose(rng);
                     let d: f64 = rng.random_range(0.1..1.0);
-                    let g = |rng: &mut rand::rngs::StdRng| {
-                        let u: f64 = rng.random_range(1e-12..1.0);
-                        let v: f64 = rng.random_range(0.0..1.0);
-                        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-                    };
                     let grow = (d / REFERENCE_VIEW_DISTANCE_M).sqrt();
-                    let e: Vec<f64> = sigma.iter().map(|s| s * grow * g(rng)).collect();
-                    let r = rotation(&truth);
-                    let q = r * UnitQuaternion::from_scaled_axis(Vector3::new(e[3], e[4], e[5]));
-                    let p = Vector3::from(truth.position) + q * Vector3::new(e[0], e[1], e[2]);
-                    Sample {
-                        estimate: Pose::new([p.x, p.y, p.z], [q.w, q.i, q.j, q.k]).unwrap(),
-                        truth,
-                        normal: [[0.0; 6]; 6],
-                        view_m: d,
-                    }
+                    let e: Vec<f64> = sigma.iter().map(|s| s * grow * gaussian(rng)).collect();
+                    with_error(truth, &e, d)
                 })
                 .collect()
         };

@@ -7,7 +7,9 @@ wrong answers (worse than 10 cm / 5 deg) by quartile of it, its AUC, and a logis
 over the verdict's inputs with and without it, fitted on four blocks' validation answers and
 hard cases and thresholded where at most 2 % of those passing are wrong, applied to the fifth,
 each block in turn. Analysis only (numpy); not part of the product.
-  python analyse.py validation-cases.json
+  python analyse.py validation-cases.json [FEATURE]
+FEATURE: another per-case field in its place (default consistency_m), e.g. view_m, the
+answer's distance to the map's nearest view (covariance/verdict_view_distance.txt).
 """
 import json
 import math
@@ -16,6 +18,7 @@ import sys
 import numpy as np
 
 cases = json.load(open(sys.argv[1]))
+feature = sys.argv[2] if len(sys.argv) > 2 else "consistency_m"
 
 
 def wrong(c):
@@ -33,7 +36,7 @@ def inputs(c, with_consistency, fill):
         c["rms"],
     ]
     if with_consistency:
-        x.append(math.log(max(c.get("consistency_m", fill), 1e-3)))
+        x.append(math.log(max(c.get(feature, fill), 1e-3)))
     return x
 
 
@@ -56,18 +59,18 @@ def auc(score, y):
 
 
 val = [c for c in cases if c["kind"] == "validation"]
-known = [c for c in val if "consistency_m" in c]
-f = np.array([c["consistency_m"] for c in known])
+known = [c for c in val if feature in c]
+f = np.array([c[feature] for c in known])
 y = np.array([wrong(c) for c in known])
 print(f"{len(val)} validation answers, {sum(map(wrong, val))} wrong; "
-      f"{len(known)} with neighbours of other blocks")
+      f"{len(known)} with " + ("neighbours of other blocks" if feature == "consistency_m" else feature))
 q = np.quantile(f, [0.25, 0.5, 0.75])
-print("quartiles of consistency_m (cm):", " / ".join(f"{v * 100:.1f}" for v in q))
+print(f"quartiles of {feature} (cm):", " / ".join(f"{v * 100:.1f}" for v in q))
 bins = np.digitize(f, q)
 for b in range(4):
     sel = bins == b
     print(f"  quartile {b + 1}: {sel.sum()} answers, {100 * y[sel].mean():.1f} % wrong")
-print(f"AUC of consistency_m alone: {auc(f, y):.3f}")
+print(f"AUC of {feature} alone: {auc(f, y):.3f}")
 
 fill = float(np.median(f))
 for with_c in (False, True):
@@ -90,6 +93,6 @@ for with_c in (False, True):
         sel = s_held >= threshold
         passed += sel.sum()
         bad += sum(wrong(c) for c, s in zip(held, sel) if s)
-    name = "the verdict's inputs + consistency_m" if with_c else "the verdict's inputs"
+    name = f"the verdict's inputs + {feature}" if with_c else "the verdict's inputs"
     print(f"{name}: held out {100 * passed / len(val):.1f} % pass, "
           f"{100 * bad / max(passed, 1):.1f} % of them wrong")
