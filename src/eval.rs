@@ -625,6 +625,67 @@ pub fn covariance_report(answers: &[Answer], truth: &[Pose]) -> CovarianceReport
     }
 }
 
+/// One query's answer against its truth: a line of `posegnn-eval --per-query`, for finding
+/// the frames an aggregate hides.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct QueryRow {
+    /// The frame's id in the dataset (`seq-01/frame-000000`).
+    pub frame: String,
+    /// [`crate::map::Status::name`] of the answer.
+    pub status: &'static str,
+    /// The served pose's camera-centre distance to the truth, metres.
+    pub served_m: f64,
+    /// The served pose's rotation error, degrees.
+    pub served_deg: f64,
+    /// The coarse (GNN) pose's camera-centre distance, metres.
+    pub coarse_m: f64,
+    /// The coarse pose's rotation error, degrees.
+    pub coarse_deg: f64,
+    /// The geometric pose's camera-centre distance, where refinement found one (served or
+    /// not), metres.
+    pub geometric_m: Option<f64>,
+    /// The geometric pose's rotation error, degrees.
+    pub geometric_deg: Option<f64>,
+    /// Inliers of the final pass, where refinement ran.
+    pub inliers: Option<usize>,
+    /// Inliers of the first pass (against the retrieved images).
+    pub first_inliers: Option<usize>,
+    /// The geometric pose's distance to the map's nearest view (m + deg / 100).
+    pub view_distance_m: Option<f64>,
+    /// The served error's squared Mahalanobis distance under the served covariance (inside
+    /// the 95 % ellipsoid below 12.59); none where the covariance is not positive definite.
+    pub mahalanobis2: Option<f64>,
+}
+
+/// Every answer as a [`QueryRow`], in the order of `frames` (their ids).
+pub fn query_rows(frames: &[&str], answers: &[Answer], truth: &[Pose]) -> Vec<QueryRow> {
+    use crate::geometry::covariance::{mahalanobis2, pose_error};
+    frames
+        .iter()
+        .zip(answers)
+        .zip(truth)
+        .map(|((frame, a), t)| {
+            let m = nalgebra::Matrix6::from_fn(|i, j| a.covariance[i][j]);
+            let e = a.evidence.as_ref();
+            let geometric = e.and_then(|e| e.pose);
+            QueryRow {
+                frame: (*frame).to_string(),
+                status: a.status.name(),
+                served_m: a.pose.translation_error(t),
+                served_deg: a.pose.rotation_error_deg(t),
+                coarse_m: a.coarse.pose.translation_error(t),
+                coarse_deg: a.coarse.pose.rotation_error_deg(t),
+                geometric_m: geometric.map(|p| p.translation_error(t)),
+                geometric_deg: geometric.map(|p| p.rotation_error_deg(t)),
+                inliers: e.map(|e| e.inliers),
+                first_inliers: e.map(|e| e.first_inliers),
+                view_distance_m: e.map(|e| e.view_distance_m).filter(|d| d.is_finite()),
+                mahalanobis2: mahalanobis2(&pose_error(&a.pose, t), &m),
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -119,6 +119,24 @@ fn passes_raise_the_support_and_every_answer_has_a_covariance() {
         min_inliers: 0,
         ..settings
     });
+    // `posegnn-eval --per-query`: one row per answer, in order, with that answer's errors.
+    let ids: Vec<&str> = split.test.iter().map(|f| f.id.as_str()).collect();
+    let rows = posegnn::eval::query_rows(&ids, &many.answers, &truth);
+    assert_eq!(rows.len(), truth.len());
+    for ((row, a), t) in rows.iter().zip(&many.answers).zip(&truth) {
+        assert_eq!(row.status, a.status.name());
+        assert_eq!(row.served_m, a.pose.translation_error(t));
+        assert_eq!(row.coarse_deg, a.coarse.pose.rotation_error_deg(t));
+        let e = a.evidence.as_ref();
+        assert_eq!(row.inliers, e.map(|e| e.inliers));
+        assert_eq!(
+            row.geometric_m,
+            e.and_then(|e| e.pose).map(|p| p.translation_error(t))
+        );
+        // Every answer's covariance is positive definite (below), so each has a distance.
+        assert!(row.mahalanobis2.is_some_and(|d| d >= 0.0 && d.is_finite()));
+    }
+    assert_eq!(rows[0].frame, split.test[0].id);
     let coarse = map.coarse_covariance();
     let mut grew = 0;
     for (a, b) in one.answers.iter().zip(&many.answers) {

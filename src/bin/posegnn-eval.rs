@@ -8,7 +8,7 @@ use clap::Parser;
 use posegnn::backbone;
 use posegnn::dataset::features::{FeatureCache, extract, extract_cells, extract_local};
 use posegnn::dataset::seven_scenes::SplitFiles;
-use posegnn::eval::{EvalQueries, evaluate, plot_with_uncertainty, table};
+use posegnn::eval::{EvalQueries, evaluate, plot_with_uncertainty, query_rows, table};
 use posegnn::local::{DetectOptions, Extractor};
 use posegnn::map::Map;
 use posegnn::pose::Pose;
@@ -33,6 +33,10 @@ struct Args {
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write every query's answer and errors here, as a JSON array (frame, status, served,
+    /// coarse and geometric errors, inliers, view distance, Mahalanobis distance).
+    #[arg(long)]
+    per_query: Option<PathBuf>,
     /// Draw trajectories and error curves into this PNG.
     #[arg(long)]
     plot: Option<PathBuf>,
@@ -128,6 +132,13 @@ fn main() -> Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&ev.report)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("report: {}", path.display());
+    }
+    if let Some(path) = &a.per_query {
+        let frames: Vec<&str> = test.iter().map(|f| f.id.as_str()).collect();
+        let rows = query_rows(&frames, &ev.answers, &truth);
+        std::fs::write(path, serde_json::to_string_pretty(&rows)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("per query: {}", path.display());
     }
     if let Some(path) = &a.plot {
         let served: Vec<Pose> = ev.answers.iter().map(|x| x.pose).collect();
