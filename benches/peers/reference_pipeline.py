@@ -3,7 +3,7 @@ Python peers: what posegnn's own pipeline should reach, and how fast poselib is 
 
     python benches/peers/reference_pipeline.py [--shared ../shared] [--json out.json]
         [--cache /tmp/posegnn-reference-cache] [--depth registered calibrated]
-        [--kr 1 3 5] [--threshold 8] [--oracle]
+        [--kr 1 3 5] [--threshold 8] [--oracle] [--second-pass]
 
 Pipeline, for each of the 200 test frames (600-799) against the 600 training frames (0-599):
 
@@ -37,6 +37,10 @@ correspondences, median poselib time (ms, wall clock of the call), and the retri
 (top-1 candidate's pose as the answer). `--oracle` adds calibrated K_r=3 rows that take the
 candidates by ground-truth pose instead of retrieval (nearest camera centres; and nearest by
 centre distance [m] + rotation [deg] / 100), to show how much retrieval costs.
+
+`--second-pass` runs calibrated K_r=1 (8 px unless --threshold), then the issue's second
+pass: each query matched again, alone, against the training image nearest its first pass's
+estimated pose (camera-centre distance + rotation / 100 m per degree), and poselib again.
 
 The default run does: registered K_r=1; calibrated K_r=1, 3, 5 (8 px); calibrated K_r=3 at
 4 and 12 px. Any of --depth / --kr / --threshold runs their cross product instead.
@@ -374,11 +378,48 @@ def run_config(scene, feats, points, match, ranking, depth, kr, thr):
             if depth == "calibrated":
                 T = T @ scene.d2c          # colour camera -> depth camera
             row["error"] = pose_error(T, T_gt)
+            row["pose"] = T.tolist()
             row["inliers"] = int(info["num_inliers"])
             row["iterations"] = int(info["iterations"])
         else:
             row.update(error=(float("inf"), float("inf")), inliers=0, poselib_ms=0.0,
                        iterations=0)
+        rows.append(row)
+    return rows
+
+
+def nearest_by_pose(scene, T):
+    """Training indices by camera-centre distance (m) + rotation angle (deg) / 100 to T, the
+    depth camera's camera-to-world pose."""
+    Tt = np.stack([scene.pose(s) for s in scene.train])
+    dt = np.linalg.norm(Tt[:, :3, 3] - T[:3, 3], axis=1)
+    c = (np.einsum("nij,ij->n", Tt[:, :3, :3], T[:3, :3]) - 1.0) / 2.0
+    return np.argsort(dt + np.degrees(np.arccos(np.clip(c, -1.0, 1.0))) / 100.0, kind="stable")
+
+
+def second_pass(scene, feats, points, match, first, thr):
+    """The issue's second pass: each query matched again, alone, against the training image
+    nearest its first pass's estimated pose (a query whose first pass found no pose keeps it)."""
+    k = scene.color_k
+    camera = {"model": "PINHOLE", "width": W, "height": H,
+              "params": [k["fx"], k["fy"], k["cx"], k["cy"]]}
+    rows = []
+    for q, r in zip(scene.test, first):
+        if "pose" not in r:
+            rows.append(dict(r, second=None))
+            continue
+        t = scene.train[nearest_by_pose(scene, np.array(r["pose"]))[0]]
+        i0, i1 = match(q, t)
+        X = points["calibrated"][t][i1]
+        ok = np.all(np.isfinite(X), axis=1)
+        p2, p3 = feats[q][0][i0[ok]].astype(np.float64), X[ok]
+        row = dict(r, second=t, correspondences=len(p2))
+        if len(p2) >= 4:
+            pose, info = poselib.estimate_absolute_pose(p2, p3, camera, {"max_reproj_error": thr},
+                                                        {})
+            T = cam_to_world(pose) @ scene.d2c
+            row.update(error=pose_error(T, scene.pose(q)), inliers=int(info["num_inliers"]),
+                       iterations=int(info["iterations"]), pose=T.tolist())
         rows.append(row)
     return rows
 
@@ -412,12 +453,17 @@ def main():
     ap.add_argument("--threshold", nargs="+", type=float, help="RANSAC reprojection px")
     ap.add_argument("--oracle", action="store_true",
                     help="also calibrated K_r=3 with candidates by ground-truth pose")
+    ap.add_argument("--second-pass", action="store_true",
+                    help="after calibrated K_r=1, match each query again against the training "
+                         "image nearest its estimated pose (the issue's second pass)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     os.makedirs(args.cache, exist_ok=True)
 
-    if args.depth or args.kr or args.threshold:
+    if args.second_pass:
+        configs = [("calibrated", 1, (args.threshold or [8.0])[0], "retrieval")]
+    elif args.depth or args.kr or args.threshold:
         configs = [(d, kr, thr, "retrieval") for d in (args.depth or ["registered", "calibrated"])
                    for kr in (args.kr or [1]) for thr in (args.threshold or [8.0])]
     else:
@@ -461,6 +507,16 @@ def main():
               f"{s['median_inliers']:.0f} inliers, {s['median_poselib_ms']:.1f} ms "
               f"({s['wall_s']:.0f} s)", flush=True)
         results.append({"summary": s, "frames": rows})
+        if args.second_pass:
+            t0 = time.perf_counter()
+            rows = second_pass(scene, feats, points, match, rows, thr)
+            s = summarise(rows)
+            s.update(depth=depth, kr=1, threshold=thr, candidates="second pass",
+                     wall_s=time.perf_counter() - t0)
+            print(f"second pass: {s['median_t_cm']:.1f} cm {s['median_r_deg']:.2f} deg, "
+                  f"{s['pct_5cm_5deg']:.1f}% 5cm/5deg, {s['pct_10cm_10deg']:.1f}% 10cm/10deg, "
+                  f"{s['median_inliers']:.0f} inliers ({s['wall_s']:.0f} s)", flush=True)
+            results.append({"summary": s, "frames": rows})
     timings["match_ms_median"] = statistics.median(match.ms) if match.ms else None
 
     print()
@@ -484,7 +540,11 @@ def main():
     if args.json:
         info = {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
                 "torch": torch.__version__, "poselib": poselib.__version__,
-                "timings": timings, "results": results}
+                "timings": timings,
+                # The estimated poses stay out: they are the scene's trajectory, near enough.
+                "results": [{"summary": r["summary"],
+                             "frames": [{k: v for k, v in f.items() if k != "pose"}
+                                        for f in r["frames"]]} for r in results]}
         with open(args.json, "w") as f:
             json.dump(info, f, indent=1)
 
