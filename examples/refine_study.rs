@@ -294,7 +294,8 @@ struct Case {
 const CONSISTENCY_RADIUS_M: f64 = 0.5;
 
 /// The REFINED covariance model must cover at least this share of every validation block's
-/// held-out answers (the band is 90-98 %).
+/// held-out answers, and of each third of them by distance to the map's nearest view (the
+/// issue's band is 90-98 %).
 const MIN_BLOCK_COVERAGE: f64 = 0.90;
 
 /// The optical axis of a camera-to-world pose, in the world.
@@ -1993,8 +1994,9 @@ fn main() -> Result<()> {
             // blocks but one and checked on that one, for each (the blocks lie on different
             // stretches of the trajectory, as the test frames do, so this measures how the
             // model carries to a new stretch); kept: the narrowest (least pooled held-out
-            // coverage) of those that cover at least 90 % of every held-out block, or, if none
-            // does, the one whose worst block is covered most. A model nearest 95 % pooled
+            // coverage) of those that cover at least 90 % of every held-out block and of each
+            // third of the answers by distance to the map's nearest view, or, if none does,
+            // the one whose worst block or third is covered most. A model nearest 95 % pooled
             // (the rule before 2026-12-24's last section) covered one block's answers 81 %
             // and the test frames' 81 %: each stretch has its own correlated error, and a
             // robot's estimator needs the ellipsoid to hold on whichever it is on. Then
@@ -2023,6 +2025,25 @@ fn main() -> Result<()> {
                     (second.to_vec(), first.to_vec()),
                 ]
             };
+            // The thirds of the answers' distance to the map's nearest view: the errors grow
+            // with it (the section "the error grows with the distance" of
+            // docs/refine-study.md), so a model must also hold on the far third, not only on
+            // each block on average.
+            let mut distances: Vec<f64> = samples
+                .iter()
+                .map(|s| s.view_m)
+                .filter(|d| d.is_finite())
+                .collect();
+            distances.sort_by(f64::total_cmp);
+            let edges = match distances.len() {
+                0 => [f64::INFINITY; 2],
+                n => [distances[n / 3], distances[2 * n / 3]],
+            };
+            let third = |d: f64| usize::from(d >= edges[0]) + usize::from(d >= edges[1]);
+            println!(
+                "distance thirds split at {:.3} and {:.3} (m + deg / 100)",
+                edges[0], edges[1]
+            );
             // (miss, shape, scale of the normal equations, k, view power)
             type Candidate = ((bool, f64), Shape, f64, f64, f64);
             let mut best: Option<Candidate> = None;
@@ -2036,6 +2057,7 @@ fn main() -> Result<()> {
                             let mut cross = Vec::new();
                             let mut inside = 0.0;
                             let mut checked = 0usize;
+                            let mut by_third = [(0.0, 0usize); 3];
                             for (fit, check) in &splits {
                                 if fit.is_empty() || check.is_empty() {
                                     continue;
@@ -2049,10 +2071,28 @@ fn main() -> Result<()> {
                                 cross.push(c);
                                 inside += c * check.len() as f64;
                                 checked += check.len();
+                                for (t, (held, n)) in by_third.iter_mut().enumerate() {
+                                    let part: Vec<_> = check
+                                        .iter()
+                                        .filter(|s| s.view_m.is_finite() && third(s.view_m) == t)
+                                        .copied()
+                                        .collect();
+                                    *held += coverage(&part, &m).0 * part.len() as f64;
+                                    *n += part.len();
+                                }
                             }
                             let pooled = inside / checked.max(1) as f64;
-                            // (fails the every-block bound, then what is minimised)
-                            let worst = cross.iter().copied().fold(f64::INFINITY, f64::min);
+                            let thirds: Vec<f64> = by_third
+                                .iter()
+                                .filter(|(_, n)| *n > 0)
+                                .map(|(held, n)| held / *n as f64)
+                                .collect();
+                            // (fails the every-block-and-third bound, then what is minimised)
+                            let worst = cross
+                                .iter()
+                                .chain(&thirds)
+                                .copied()
+                                .fold(f64::INFINITY, f64::min);
                             let miss = if args.folds > 1 {
                                 if worst >= MIN_BLOCK_COVERAGE {
                                     (false, pooled)
@@ -2065,12 +2105,13 @@ fn main() -> Result<()> {
                             covariance_rows.push(serde_json::json!({
                             "shape": format!("{shape:?}"), "scale": scale, "k": k, "view_power": view_power,
                             "held_out_coverage": cross, "pooled": pooled,
+                            "held_out_by_distance_third": thirds,
                         }));
                             // Ties (a scale whose normal equations add nothing) go to the larger
                             // scale: it keeps each answer's own evidence in its covariance.
                             if k == 1.0 || best.is_none_or(|b| miss <= b.0) {
                                 println!(
-                                    "covariance {shape:?} scale {scale} k {k} view power {view_power}: held-out coverage {cross:.3?}, pooled {pooled:.3}"
+                                    "covariance {shape:?} scale {scale} k {k} view power {view_power}: held-out coverage {cross:.3?}, by distance third {thirds:.3?}, pooled {pooled:.3}"
                                 );
                             }
                             if best.is_none_or(|b| miss <= b.0) {
