@@ -388,10 +388,9 @@ def run_config(scene, feats, points, match, ranking, depth, kr, thr):
     return rows
 
 
-def nearest_by_pose(scene, T):
-    """Training indices by camera-centre distance (m) + rotation angle (deg) / 100 to T, the
-    depth camera's camera-to-world pose."""
-    Tt = np.stack([scene.pose(s) for s in scene.train])
+def nearest_by_pose(Tt, T):
+    """Indices of the camera-to-world poses Tt (N,4,4) by camera-centre distance (m) +
+    rotation angle (deg) / 100 to T, the depth camera's camera-to-world pose."""
     dt = np.linalg.norm(Tt[:, :3, 3] - T[:3, 3], axis=1)
     c = (np.einsum("nij,ij->n", Tt[:, :3, :3], T[:3, :3]) - 1.0) / 2.0
     return np.argsort(dt + np.degrees(np.arccos(np.clip(c, -1.0, 1.0))) / 100.0, kind="stable")
@@ -403,12 +402,13 @@ def second_pass(scene, feats, points, match, first, thr):
     k = scene.color_k
     camera = {"model": "PINHOLE", "width": W, "height": H,
               "params": [k["fx"], k["fy"], k["cx"], k["cy"]]}
+    Tt = np.stack([scene.pose(s) for s in scene.train])   # read once, not once per query
     rows = []
     for q, r in zip(scene.test, first):
         if "pose" not in r:
             rows.append(dict(r, second=None))
             continue
-        t = scene.train[nearest_by_pose(scene, np.array(r["pose"]))[0]]
+        t = scene.train[nearest_by_pose(Tt, np.array(r["pose"]))[0]]
         i0, i1 = match(q, t)
         X = points["calibrated"][t][i1]
         ok = np.all(np.isfinite(X), axis=1)
