@@ -200,6 +200,25 @@ pub fn avx512_bf16() -> bool {
     })
 }
 
+/// One core's L2 cache in bytes, as CPUID leaf 0x80000006 reports it (AMD and Intel alike;
+/// Zen 3 512 KB, Zen 4 and 5 1 MB, Sapphire Rapids 2 MB), else 512 KB. Read once.
+pub fn l2_bytes() -> usize {
+    static BYTES: OnceLock<usize> = OnceLock::new();
+    *BYTES.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // ECX bits 31..16: the L2 size in KB (0 where the leaf is not implemented).
+            if std::arch::x86_64::__cpuid(0x8000_0000).eax >= 0x8000_0006 {
+                let kb = (std::arch::x86_64::__cpuid(0x8000_0006).ecx >> 16) as usize;
+                if kb > 0 {
+                    return kb << 10;
+                }
+            }
+        }
+        512 << 10
+    })
+}
+
 /// Which kernels the dense convolutions use, from `POSEGNN_KERNELS`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernels {

@@ -44,15 +44,17 @@ const GROUP_BYTES: usize = 640 << 10;
 /// Output pixels per tile: 4 x 6 accumulators plus 4 weight vectors fit AVX-512's 32
 /// registers (and AVX2's 16 hold 2 x 6 plus 2: one block of 16 channels).
 const PX: usize = 6;
-/// A group's weights up to this size are read whole by every tile (they stay in the 48 KB
-/// L1); deeper layers walk their input blocks in chunks of at most [`CHUNK_BYTES`] instead,
-/// each chunk over every tile of a band, the partial sums kept in the output. Otherwise
-/// every 6-pixel tile streams the group's weights (up to 512 KB) from L2 again: ResNet50's
-/// deep 1x1 layers at batch 8 were 10-30% behind onnxruntime's (which chunks by 128
-/// channels), and chunking alone took ~5% off them.
-const WHOLE_BYTES: usize = 40 << 10;
-/// One chunk of a group's weights (see [`WHOLE_BYTES`]): 128 channels of a 1x1 layer,
-/// two thirds of L1, the rest for the tiles' inputs and partial sums.
+/// A group's weights up to this share of the core's L2 ([`dispatch::l2_bytes`]) are read
+/// whole by every tile, its sums in registers throughout, streaming the weights from L2.
+/// Deeper groups walk their input blocks in chunks of [`CHUNK_BYTES`] instead, each chunk
+/// over every tile of a band, the partial sums kept in the output (the same sums in the same
+/// order, so both ways give the same bits): a group that L2 cannot hold would stream from
+/// L3 once per 6-pixel tile. Whole depth where it fits was 3.7-4.7 % faster for all of
+/// ResNet50 on Zen 5 (1 MB L2) than chunking every group above 40 KB, at batch 1 and 8, on
+/// AVX-512 and AVX2 (BENCHMARKS.md, 2026-12-24).
+const WHOLE_L2_SHARE: usize = 2;
+/// One chunk of a group's weights (see [`WHOLE_L2_SHARE`]): 128 channels of a 1x1 layer,
+/// two thirds of a 48 KB L1, the rest for the tiles' inputs and partial sums.
 const CHUNK_BYTES: usize = 32 << 10;
 /// Output pixels per band when the depth is chunked or the map is flat: each chunk, loaded
 /// into L1 once, serves this many pixels.
@@ -109,6 +111,9 @@ pub struct DirectConv {
     /// channel) in place of f32 values, one vector per pair of lanes, and the tiles run on
     /// AVX512-BF16 ([`bf16`]).
     pairs: bool,
+    /// A group's weights up to this many bytes run whole in every tile, deeper ones in
+    /// chunks ([`WHOLE_L2_SHARE`]).
+    whole_bytes: usize,
 }
 
 /// (N, blocks, Hp, Wp) of a batch (blocks are channels for a planar one).
@@ -166,6 +171,16 @@ fn build_vector() -> Option<Vector> {
         return Some(v);
     }
     dispatch::products()
+}
+
+/// The whole-depth limit a layer is built with ([`WHOLE_L2_SHARE`] of this core's L2), or
+/// under test the one [`tests::built_whole`] asks.
+fn build_whole_bytes() -> usize {
+    #[cfg(test)]
+    if let Some(b) = tests::WHOLE.get() {
+        return b;
+    }
+    dispatch::l2_bytes() / WHOLE_L2_SHARE
 }
 
 /// Why a convolution cannot run on the blocked kernel.
@@ -274,6 +289,7 @@ impl DirectConv {
             bias,
             vector,
             pairs,
+            whole_bytes: build_whole_bytes(),
         })
     }
 
@@ -525,7 +541,7 @@ impl DirectConv {
         };
         let groups = g.c_out / (self.group * LANES);
         let per_block = k * k * self.lane_steps() * self.group * LANES * std::mem::size_of::<f32>();
-        let chunk = if per_block * blocks <= WHOLE_BYTES {
+        let chunk = if per_block * blocks <= self.whole_bytes {
             blocks
         } else {
             (CHUNK_BYTES / per_block).clamp(1, blocks)
@@ -1608,6 +1624,21 @@ pub(crate) mod tests {
         made
     }
 
+    thread_local! {
+        /// The whole-depth limit layers built on this thread get (see [`built_whole`]).
+        pub(super) static WHOLE: std::cell::Cell<Option<usize>> =
+            const { std::cell::Cell::new(None) };
+    }
+
+    /// `build()` with every layer it makes on this thread running groups of up to `bytes`
+    /// of weights whole and deeper ones in chunks: the tests run both ways on any CPU.
+    pub(crate) fn built_whole<T>(bytes: usize, build: impl FnOnce() -> T) -> T {
+        WHOLE.set(Some(bytes));
+        let made = build();
+        WHOLE.set(None);
+        made
+    }
+
     /// The largest absolute difference, NaN counting as infinite.
     pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
@@ -1650,6 +1681,9 @@ pub(crate) mod tests {
         }
         for vector in vectors {
             every_geometry(vector, false);
+            // The deep cases below in chunks, and every case whole, whatever this CPU's L2.
+            built_whole(40 << 10, || every_geometry(vector, false));
+            built_whole(usize::MAX, || every_geometry(vector, false));
         }
     }
 
@@ -1662,6 +1696,7 @@ pub(crate) mod tests {
             return;
         }
         every_geometry(Vector::Avx512, true);
+        built_whole(40 << 10, || every_geometry(Vector::Avx512, true));
     }
 
     fn every_geometry(vector: Vector, bf16: bool) {
@@ -1690,8 +1725,9 @@ pub(crate) mod tests {
             // Weights packed in groups of 2 blocks, on a narrow and a wide map.
             (512, 64, 3, 1, 1, false, 1, 5, 6, true),
             (512, 128, 3, 2, 1, false, 0, 9, 20, false),
-            // Deep weights walked in chunks of blocks (ragged: 6 + 6 + 4), over a band of
-            // pixels crossing row ends with a border, and over bands of rows.
+            // Deep weights (walked in chunks of blocks when the limit is 40 KB, ragged:
+            // 6 + 6 + 4), over a band of pixels crossing row ends with a border, and over
+            // bands of rows.
             (256, 64, 1, 1, 0, false, 1, 7, 9, true),
             (320, 64, 1, 2, 0, false, 0, 9, 11, true),
             (64, 64, 1, 1, 0, false, 1, 20, 9, false),
@@ -1774,6 +1810,58 @@ pub(crate) mod tests {
                 (total - inner).abs() < 1e-3 * total.max(1.0),
                 "case {i}: border not zero"
             );
+        }
+    }
+
+    /// A deep layer walked in chunks of its depth, the partial sums through the output, adds
+    /// the same products in the same order as one whole-depth pass: the same bits, so
+    /// replicas whose CPUs have different L2 sizes answer alike.
+    #[test]
+    fn chunked_and_whole_depth_give_the_same_bits() {
+        let dev = Device::Cpu;
+        for vector in dispatch::supported_vectors() {
+            for (c_in, k, s, pad, ob) in [(256, 1, 1, 0, 1), (192, 3, 2, 1, 0)] {
+                let g = Geometry {
+                    c_in,
+                    c_out: 64,
+                    kernel: k,
+                    stride: s,
+                    pad,
+                    planar: false,
+                    out_border: ob,
+                };
+                let w: Vec<f32> = Tensor::randn(0f32, 0.2, (64, c_in, k, k), &dev)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                let bias: Vec<f32> = Tensor::randn(0f32, 0.5, 64, &dev)
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                let x = from_nchw(
+                    &Tensor::randn(0f32, 1., (1, c_in, 9, 11), &dev).unwrap(),
+                    pad,
+                )
+                .unwrap();
+                let run = |limit: usize| {
+                    let conv = built_whole(limit, || {
+                        built_for(vector, || DirectConv::new(g, &w, bias.clone()))
+                    })
+                    .unwrap();
+                    let y = conv.forward(&x, Act::Relu, None).unwrap();
+                    y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+                };
+                let (chunked, whole) = (run(16 << 10), run(usize::MAX));
+                assert!(
+                    chunked
+                        .iter()
+                        .zip(&whole)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{vector:?} {g:?}: chunked and whole differ"
+                );
+            }
         }
     }
 
