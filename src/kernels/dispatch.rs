@@ -337,6 +337,22 @@ pub fn log_choice() {
 mod tests {
     use super::*;
 
+    /// The L2 size the whole-depth rule reads is a cache's size on any CPU, from the 256 KB of
+    /// older cores to the 2 MB of Sapphire Rapids, with room either side.
+    #[test]
+    fn the_l2_size_is_a_plausible_cache() {
+        let bytes = l2_bytes();
+        assert!(
+            (64 << 10..=64 << 20).contains(&bytes) && bytes.is_multiple_of(1 << 10),
+            "L2 of {bytes} bytes"
+        );
+        // Linux's own reading of the same cache, where it has one, beside it in the log.
+        if let Ok(text) = std::fs::read_to_string("/sys/devices/system/cpu/cpu0/cache/index2/size")
+        {
+            eprintln!("L2: CPUID {} KB, sysfs {}", bytes >> 10, text.trim());
+        }
+    }
+
     #[test]
     fn posegnn_isa_lowers_the_level_and_refuses_what_the_cpu_lacks() {
         assert_eq!(choose(None, Isa::Avx2), Ok(Isa::Avx2));

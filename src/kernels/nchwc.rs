@@ -49,9 +49,9 @@ const PX: usize = 6;
 /// Deeper groups walk their input blocks in chunks of [`CHUNK_BYTES`] instead, each chunk
 /// over every tile of a band, the partial sums kept in the output (the same sums in the same
 /// order, so both ways give the same bits): a group that L2 cannot hold would stream from
-/// L3 once per 6-pixel tile. Whole depth where it fits was 3.7-4.7 % faster for all of
-/// ResNet50 on Zen 5 (1 MB L2) than chunking every group above 40 KB, at batch 1 and 8, on
-/// AVX-512 and AVX2 (BENCHMARKS.md, 2026-12-24).
+/// L3 once per 6-pixel tile. On Zen 5 (1 MB L2) this took 2.5-5 % off ResNet50 against
+/// chunking every group above 40 KB, at batch 1 and 8, on AVX-512 and AVX2, and 1-2.5 % off
+/// XFeat (BENCHMARKS.md, 2026-12-24).
 const WHOLE_L2_SHARE: usize = 2;
 /// One chunk of a group's weights (see [`WHOLE_L2_SHARE`]): 128 channels of a 1x1 layer,
 /// two thirds of a 48 KB L1, the rest for the tiles' inputs and partial sums.
@@ -1854,6 +1854,7 @@ pub(crate) mod tests {
                     y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
                 };
                 let (chunked, whole) = (run(16 << 10), run(usize::MAX));
+                assert_eq!(chunked.len(), whole.len());
                 assert!(
                     chunked
                         .iter()
