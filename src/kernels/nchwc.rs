@@ -1613,30 +1613,33 @@ pub(crate) mod tests {
         /// The backend layers built on this thread are packed for (see [`built_for`]).
         pub(super) static FORCED: std::cell::Cell<Option<Vector>> =
             const { std::cell::Cell::new(None) };
-    }
-
-    /// `build()` with every layer it makes on this thread packed for `vector` (which the CPU
-    /// must have): the tests run each backend's layout and tiles.
-    pub(crate) fn built_for<T>(vector: Vector, build: impl FnOnce() -> T) -> T {
-        FORCED.set(Some(vector));
-        let made = build();
-        FORCED.set(None);
-        made
-    }
-
-    thread_local! {
         /// The whole-depth limit layers built on this thread get (see [`built_whole`]).
         pub(super) static WHOLE: std::cell::Cell<Option<usize>> =
             const { std::cell::Cell::new(None) };
     }
 
+    /// `build()` with `key` set to `value` on this thread, as it was again after.
+    fn built_with<V: Copy + 'static, T>(
+        key: &'static std::thread::LocalKey<std::cell::Cell<Option<V>>>,
+        value: V,
+        build: impl FnOnce() -> T,
+    ) -> T {
+        let before = key.replace(Some(value));
+        let made = build();
+        key.set(before);
+        made
+    }
+
+    /// `build()` with every layer it makes on this thread packed for `vector` (which the CPU
+    /// must have): the tests run each backend's layout and tiles.
+    pub(crate) fn built_for<T>(vector: Vector, build: impl FnOnce() -> T) -> T {
+        built_with(&FORCED, vector, build)
+    }
+
     /// `build()` with every layer it makes on this thread running groups of up to `bytes`
     /// of weights whole and deeper ones in chunks: the tests run both ways on any CPU.
     pub(crate) fn built_whole<T>(bytes: usize, build: impl FnOnce() -> T) -> T {
-        WHOLE.set(Some(bytes));
-        let made = build();
-        WHOLE.set(None);
-        made
+        built_with(&WHOLE, bytes, build)
     }
 
     /// The largest absolute difference, NaN counting as infinite.
