@@ -23,7 +23,6 @@
 //! of 16) on AVX2, a group of 4 blocks then run as 4 tiles over the same input.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 use super::base::Act;
 use super::base::{OutPtr, unwritten};
@@ -1354,47 +1353,78 @@ impl MaxPool {
             candle_core::bail!("nchwc max pool: window {k} stride {st} on {dims:?}");
         }
         let (oh, ow) = self.out_size(hp, wp);
+        let len = n * blocks * oh * ow * LANES;
         out.clear();
-        out.resize(n * blocks * oh * ow * LANES, 0.0);
-        let plane = Plane { ow, wp, k, st };
-        units::for_chunks_mut(
-            &mut out,
-            oh * ow * LANES,
-            || (),
-            |_, i, dst| {
-                let src = &x[i * hp * wp * LANES..(i + 1) * hp * wp * LANES];
-                match dispatch::vector() {
-                    // SAFETY: the CPU has the backend `dispatch` reports.
-                    Some(v) => unsafe {
-                        simd::run(
-                            v,
-                            PoolPlane {
-                                g: &plane,
-                                src,
-                                dst,
-                            },
-                        )
-                    },
-                    None => max_pool_plane(&plane, src, dst),
-                }
-            },
-        );
+        if len == 0 {
+            return Ok((out, (n, blocks, oh, ow)));
+        }
+        // Not zeroed first: every element is written by exactly one unit (see `unwritten`).
+        let dst = OutPtr::over(unwritten(&mut out, len));
+        let bands = oh.div_ceil(POOL_BAND_ROWS);
+        let vector = dispatch::vector();
+        // Units in (image, band, block) order: each thread's contiguous share is the rows of
+        // every block that the stem before it wrote on the same thread (its units are rows of
+        // one group of all four blocks), not half the blocks over every row, half of which
+        // the other core wrote.
+        units::for_each(n * bands * blocks, |u| {
+            let (block, band, image) = (u % blocks, u / blocks % bands, u / (blocks * bands));
+            let i = image * blocks + block;
+            let src = &x[i * hp * wp * LANES..(i + 1) * hp * wp * LANES];
+            let (r0, r1) = (oh * band / bands, oh * (band + 1) / bands);
+            let plane = Plane {
+                ow,
+                wp,
+                k,
+                st,
+                row0: r0,
+            };
+            let plane_out = dst.image(i, oh * ow * LANES);
+            // SAFETY: rows r0..r1 <= oh of plane i, which `image` checked lies inside `dst`;
+            // no other unit writes them.
+            let d = unsafe {
+                std::slice::from_raw_parts_mut(
+                    plane_out.ptr.add(r0 * ow * LANES),
+                    (r1 - r0) * ow * LANES,
+                )
+            };
+            match vector {
+                // SAFETY: the CPU has the backend `dispatch` reports.
+                Some(v) => unsafe {
+                    simd::run(
+                        v,
+                        PoolPlane {
+                            g: &plane,
+                            src,
+                            dst: d,
+                        },
+                    )
+                },
+                None => max_pool_plane(&plane, src, d),
+            }
+        });
+        // SAFETY: the units cover every (image, block, band), each writing all of its rows.
+        unsafe { out.set_len(len) };
         Ok((out, (n, blocks, oh, ow)))
     }
 }
 
-/// One block's plane of a max pool: output width, padded input width, window, stride.
+/// Output rows per unit of the blocked max pool.
+const POOL_BAND_ROWS: usize = 4;
+
+/// Rows of one block's plane of a max pool from `row0` on: output width, padded input
+/// width, window, stride.
 struct Plane {
     ow: usize,
     wp: usize,
     k: usize,
     st: usize,
+    row0: usize,
 }
 
 /// Max of each window, 16 channels at a time.
 fn max_pool_plane(g: &Plane, src: &[f32], dst: &mut [f32]) {
     for (o, d) in dst.chunks_exact_mut(LANES).enumerate() {
-        let (oy, ox) = (o / g.ow, o % g.ow);
+        let (oy, ox) = (g.row0 + o / g.ow, o % g.ow);
         let mut m = [f32::NEG_INFINITY; LANES];
         for ky in 0..g.k {
             for kx in 0..g.k {
@@ -1422,20 +1452,23 @@ impl Body for PoolPlane<'_> {
     #[inline(always)]
     unsafe fn run<S: Simd>(self) {
         let PoolPlane { g, src, dst } = self;
-        let oh = dst.len() / LANES / g.ow;
+        let rows = dst.len() / LANES / g.ow;
+        let last = g.row0 + rows;
         // Every window read below lies inside the plane (the caller derived oh and ow from it).
         assert!(
-            oh == 0
-                || ((oh - 1) * g.st + g.k - 1) * g.wp * LANES + ((g.ow - 1) * g.st + g.k) * LANES
+            rows == 0
+                || ((last - 1) * g.st + g.k - 1) * g.wp * LANES + ((g.ow - 1) * g.st + g.k) * LANES
                     <= src.len(),
             "max pool window out of bounds"
         );
         let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
-        for oy in 0..oh {
+        for oy in g.row0..last {
+            let out_row = (oy - g.row0) * g.ow;
             for ox in 0..g.ow {
                 for v in (0..LANES).step_by(S::W) {
                     // SAFETY: inside `src` by the assertion above, inside `dst` as
-                    // oy * ow + ox < dst.len() / LANES; the CPU has `S` (`run`'s contract).
+                    // (oy - row0) * ow + ox < dst.len() / LANES; the CPU has `S` (`run`'s
+                    // contract).
                     unsafe {
                         let mut m = S::splat(f32::NEG_INFINITY);
                         for ky in 0..g.k {
@@ -1444,7 +1477,7 @@ impl Body for PoolPlane<'_> {
                                 m = S::max(m, S::load(s.add((row + kx) * LANES + v)));
                             }
                         }
-                        S::store(d.add((oy * g.ow + ox) * LANES + v), m);
+                        S::store(d.add((out_row + ox) * LANES + v), m);
                     }
                 }
             }
@@ -1560,20 +1593,37 @@ pub fn unblock(x: &[f32], (n, blocks, h, w): Dims) -> Result<(Tensor, Tensor)> {
     if plane == 0 || x.len() != n * blocks * plane {
         candle_core::bail!("nchwc: {} values for {:?}", x.len(), (n, blocks, h, w));
     }
-    let mut map = vec![0f32; x.len()];
-    let mut means = vec![0f32; n * blocks * LANES];
-    map.par_chunks_mut(plane)
-        .zip(means.par_chunks_mut(LANES))
-        .zip(x.par_chunks(plane))
-        .for_each(|((dst, mean), src)| {
-            for (p, px) in src.chunks_exact(LANES).enumerate() {
-                for (l, &v) in px.iter().enumerate() {
-                    dst[l * h * w + p] = v;
-                    mean[l] += v;
-                }
+    let (mut map, mut means) = (Vec::new(), Vec::new());
+    let (to_map, to_means) = (
+        OutPtr::over(unwritten(&mut map, x.len())),
+        OutPtr::over(unwritten(&mut means, n * blocks * LANES)),
+    );
+    // On the kernels' units rather than rayon's iterators: ResNet50's last map (400 KB) took
+    // 66-113 us on rayon's, 44-72 us on the units (timed in one process, a busy Zen 5).
+    units::for_each(n * blocks, |i| {
+        let (dst, mean) = (to_map.image(i, plane), to_means.image(i, LANES));
+        let mut sums = [0f32; LANES];
+        for (p, px) in x[i * plane..(i + 1) * plane]
+            .chunks_exact(LANES)
+            .enumerate()
+        {
+            for (l, &v) in px.iter().enumerate() {
+                // SAFETY: l * h * w + p < plane, the length of `dst` (`image` checked it lies
+                // inside the map); no other unit writes plane i.
+                unsafe { *dst.ptr.add(l * h * w + p) = v };
+                sums[l] += v;
             }
-            mean.iter_mut().for_each(|m| *m /= (h * w) as f32);
-        });
+        }
+        for (l, s) in sums.iter().enumerate() {
+            // SAFETY: l < LANES, the length of `mean`, written by this unit alone.
+            unsafe { *mean.ptr.add(l) = s / (h * w) as f32 };
+        }
+    });
+    // SAFETY: the units wrote every plane of the map whole and every image's means.
+    unsafe {
+        map.set_len(x.len());
+        means.set_len(n * blocks * LANES);
+    }
     let cpu = &candle_core::Device::Cpu;
     Ok((
         Tensor::from_vec(means, (n, blocks * LANES), cpu)?,
@@ -1916,14 +1966,17 @@ pub(crate) mod tests {
     #[test]
     fn blocked_max_pool_matches_the_planar_one_after_a_relu() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1., (2, 32, 11, 12), &dev)
-            .unwrap()
-            .relu()
-            .unwrap();
-        let want = super::super::conv::max_pool2d(&x, 3, 2, 1).unwrap();
-        let got = to_nchw(&max_pool(&from_nchw(&x, 1).unwrap(), 3, 2).unwrap()).unwrap();
-        assert_eq!(got.dims(), want.dims());
-        assert_eq!(max_abs_diff(&got, &want), 0.0);
+        // Output rows 6 (two bands of 3), 12 (three of 4) and 3 (one band).
+        for shape in [(2, 32, 11, 12), (1, 64, 23, 9), (3, 16, 5, 5)] {
+            let x = Tensor::randn(0f32, 1., shape, &dev)
+                .unwrap()
+                .relu()
+                .unwrap();
+            let want = super::super::conv::max_pool2d(&x, 3, 2, 1).unwrap();
+            let got = to_nchw(&max_pool(&from_nchw(&x, 1).unwrap(), 3, 2).unwrap()).unwrap();
+            assert_eq!(got.dims(), want.dims(), "{shape:?}");
+            assert_eq!(max_abs_diff(&got, &want), 0.0, "{shape:?}");
+        }
     }
 
     #[test]
