@@ -26,6 +26,8 @@ fn main() -> Result<()> {
     if reps == 0 || batch == 0 {
         bail!("BATCH and REPS must be positive");
     }
+    // As the binaries that serve and build maps run (`cli::check_kernels`).
+    posegnn::kernels::base::retain_freed_memory();
     let net = backbone::load(kind, weights.as_ref())?;
     let x = Tensor::randn(0f32, 1., (batch, 3, 224, 224), &Device::Cpu)?;
     for _ in 0..3 {

@@ -31,6 +31,8 @@ fn main() -> Result<()> {
     if reps == 0 {
         bail!("REPS must be positive");
     }
+    // As the binaries that serve and build maps run (`cli::check_kernels`).
+    posegnn::kernels::base::retain_freed_memory();
     let extractor = Extractor::load(weights.as_ref(), DetectOptions::default())?;
     let read = |p: &str| -> Result<image::RgbImage> {
         Ok(decode(

@@ -36,11 +36,15 @@ pub fn init_logging_filtered(format: LogFormat, default: &str) {
     }
 }
 
-/// Refuses a `POSEGNN_ISA` the CPU cannot honour and logs the kernels' backend: every binary
-/// that runs a network calls it once, after the logging is set up.
+/// Refuses a `POSEGNN_ISA` the CPU cannot honour, logs the kernels' backend and keeps the
+/// memory each pass frees for the next ([`crate::kernels::base::retain_freed_memory`]): every
+/// binary that runs a network calls it once, after the logging is set up.
 pub fn check_kernels() -> Result<(), crate::kernels::dispatch::IsaError> {
     crate::kernels::dispatch::check()?;
     crate::kernels::dispatch::log_choice();
+    if !crate::kernels::base::retain_freed_memory() {
+        tracing::debug!("the allocator keeps its own policy for freed memory");
+    }
     Ok(())
 }
 

@@ -1,6 +1,7 @@
 //! The types every kernel shares: the activation fused into a store, the padding rule, the
 //! pointer through which several threads write disjoint parts of one output, and the split of a
-//! padded row into the phases of a stride-2 layer. Nothing here
+//! padded row into the phases of a stride-2 layer, and the allocator setting that keeps large
+//! outputs' memory from one pass to the next. Nothing here
 //! depends on another kernel file; every kernel file may depend on this one.
 
 /// The activation applied to a convolution's output as it is stored.
@@ -145,9 +146,46 @@ pub fn bf16_bits(v: f32) -> u32 {
     (b + 0x7FFF + ((b >> 16) & 1)) >> 16
 }
 
+/// Allocations up to this size come from glibc's heaps rather than their own mapping.
+const MMAP_THRESHOLD_BYTES: i32 = 256 << 20;
+/// glibc gives free memory at a heap's top back to the kernel only beyond this much.
+const TRIM_THRESHOLD_BYTES: i32 = 1 << 30;
+
+/// Keeps the memory a pass frees for the next pass instead of handing it back to the kernel,
+/// where glibc is the allocator; true when it took the settings.
+///
+/// The layers that run on candle tensors (EfficientNet-Lite0, XFeat) allocate each output
+/// afresh. glibc maps every block above its threshold (at most 32 MB by its own adaptation)
+/// on its own and unmaps it when freed, and trims its heaps' tops, so every page of the next
+/// pass's outputs faults again: EfficientNet-Lite0 at batch 8 spent 17 % of its time in the
+/// kernel. With the blocks kept it took 7.3-8.5 ms per image against 9.2-10.9 on a 2-vCPU
+/// Zen 5, for 74 MB more peak memory (205 against 131 MB); batch 1 and XFeat were unchanged
+/// (BENCHMARKS.md). The process keeps its high-water mark of freed memory.
+pub fn retain_freed_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets glibc's allocator parameters (under its arena locks); it
+        // reads and writes no memory of ours.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn glibc_takes_the_settings_that_keep_freed_memory() {
+        assert!(retain_freed_memory());
+    }
 
     #[test]
     fn tf_same_padding_puts_the_odd_zero_last() {
