@@ -6,7 +6,8 @@
 # Arms alternate within each round. Needs built binaries (cargo build --release --bins); to
 # set two builds side by side, BIN_A and BIN_B name each arm's binaries' directory (default
 # target/release: the same build, two sets of flags); LOAD_FLAGS go to every posegnn-load run
-# (e.g. --skip-refinement, to time the coarse path).
+# (e.g. --skip-refinement, to time the coarse path); CONCURRENCY lists the concurrencies (default
+# "1 4"; every one but 1 runs C4_REQUESTS requests).
 #   bash benches/serve_ab.sh MAP_DIR OUT_DIR "A flags" "B flags" [rounds]
 #   e.g. bash benches/serve_ab.sh /tmp/maps target/ab "--max-wait-us 1000" "--max-wait-us 0" 2
 #   BIN_A=/tmp/before bash benches/serve_ab.sh /tmp/maps target/ab "" "" 2
@@ -54,9 +55,9 @@ for r in $(seq "$rounds"); do
         # shellcheck disable=SC2086
         start_server --maps "$maps" --weights "$weights" --weights-dir "$shared/weights" ${arms[$a]}
         load "$name-warmup-r$r" --requests 20 >/dev/null
-        for c in 1 4; do
-            n=$c1
-            [[ $c == 4 ]] && n=$c4
+        for c in ${CONCURRENCY:-1 4}; do
+            n=$c4
+            [[ $c == 1 ]] && n=$c1
             stages >"$out/before"
             line="$(load "$name-c$c-r$r" --concurrency "$c" --requests "$n" | grep -A1 "requests in" | tr "\n" " ")"
             stages >"$out/after"
