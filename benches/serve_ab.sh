@@ -55,6 +55,7 @@ for r in $(seq "$rounds"); do
         # shellcheck disable=SC2086
         start_server --maps "$maps" --weights "$weights" --weights-dir "$shared/weights" ${arms[$a]}
         load "$name-warmup-r$r" --requests 20 >/dev/null
+        # shellcheck disable=SC2086 # the list splits into its words on purpose
         for c in ${CONCURRENCY:-1 4}; do
             n=$c4
             [[ $c == 1 ]] && n=$c1
