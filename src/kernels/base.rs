@@ -160,8 +160,8 @@ const TRIM_THRESHOLD_BYTES: i32 = 1 << 30;
 /// pass's outputs faults again: EfficientNet-Lite0 at batch 8 spent 17 % of its time in the
 /// kernel. With the blocks kept it took 7.1-8.4 ms per image against 9.3-11.2 on a 2-vCPU
 /// Zen 5, its peak memory 146 against 131 MB (batch 1: 65 against 46); batch 1 and 4 and
-/// XFeat ran as fast as before
-/// (BENCHMARKS.md). The process keeps its high-water mark of freed memory.
+/// XFeat ran as fast as before (BENCHMARKS.md). The process keeps its high-water mark of
+/// freed memory.
 pub fn retain_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
