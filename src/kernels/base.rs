@@ -1,8 +1,8 @@
 //! The types every kernel shares: the activation fused into a store, the padding rule, the
-//! pointer through which several threads write disjoint parts of one output, and the split of a
+//! pointer through which several threads write disjoint parts of one output, the split of a
 //! padded row into the phases of a stride-2 layer, and the allocator setting that keeps large
-//! outputs' memory from one pass to the next. Nothing here
-//! depends on another kernel file; every kernel file may depend on this one.
+//! outputs' memory from one pass to the next. Nothing here depends on another kernel file;
+//! every kernel file may depend on this one.
 
 /// The activation applied to a convolution's output as it is stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
