@@ -613,19 +613,21 @@ impl DirectConv {
     }
 
     /// The 1x1 products of every weight set for the output blocks of `groups` (groups of 4), on
-    /// one thread: `x` holds sets x input blocks x `px` pixels (16 lanes each), `out` receives
-    /// sets x those output blocks x `px` pixels, without bias or activation. [`Winograd`]'s
+    /// one thread: `x` holds each set's input blocks of `px` pixels (16 lanes each), sets
+    /// `x_set` floats apart, `out` receives each set's products for those output blocks, sets
+    /// `out_set` apart, without bias or activation. [`Winograd`]'s
     /// middle step, on a chunk of tiles that stays in this core's L2; while one group of
     /// weights runs, the next (of this set or the next) is prefetched, since at batch 1 each
     /// group serves only a few tiles.
     ///
     /// # Safety
-    /// `x` is readable and `out` writable for those values; no other thread writes `out`.
+    /// `x` is readable and `out` writable for those values (not necessarily between the
+    /// sets); no other thread writes `out`.
     pub(super) unsafe fn products(
         &self,
-        x: *const f32,
+        (x, x_set): (*const f32, usize),
         px: usize,
-        out: *mut f32,
+        (out, out_set): (*mut f32, usize),
         part: std::ops::Range<usize>,
     ) {
         let g = &self.g;
@@ -635,7 +637,6 @@ impl DirectConv {
             g.kernel == 1 && !g.planar && gb == GROUP && px > 0 && part.end <= groups,
             "nchwc: products of {g:?}, groups {part:?} of {gb}"
         );
-        let ob = part.len() * gb;
         // Vectors of one group's weights (1x1, 16 lanes, or 8 pairs of them): 64-byte lines.
         let per_group = ib * self.lane_steps() * gb;
         assert!(self.weights.len() == self.sets * groups * per_group);
@@ -667,9 +668,16 @@ impl DirectConv {
         // bf16 products read the chunk's transformed tiles in bf16, converted here on this
         // thread (they are in its L2).
         let pairs = if self.pairs {
-            // SAFETY: the caller's contract: `x` holds sets x input blocks x px pixels.
-            let src = unsafe { std::slice::from_raw_parts(x, self.sets * ib * px * LANES) };
-            bf16_copy(src, false)
+            let per_set = ib * px * LANES;
+            let mut pairs = PAIRS.take();
+            pairs.resize(pairs.len().max((self.sets - 1) * x_set + per_set), 0);
+            for set in 0..self.sets {
+                // SAFETY: the caller's contract: each set's input blocks at `x_set` apart (the
+                // gaps between them are not the caller's values and are not read).
+                let src = unsafe { std::slice::from_raw_parts(x.add(set * x_set), per_set) };
+                bf16::to_bf16(src, &mut pairs[set * x_set..][..per_set]);
+            }
+            pairs
         } else {
             Vec::new()
         };
@@ -679,9 +687,9 @@ impl DirectConv {
             // SAFETY (offsets): inside the weights (asserted), `x` and `out` (the caller's).
             let w = unsafe { weights.add(at(step) * per_group * LANES) };
             let next = weights.wrapping_add(at((step + 1) % steps) * per_group * LANES);
-            let x = unsafe { x.add(set * ib * px * LANES) };
-            let x16 = x16.wrapping_add(set * ib * px * LANES);
-            let o = unsafe { out.add((set * ob + group * gb) * px * LANES) };
+            let x = unsafe { x.add(set * x_set) };
+            let x16 = x16.wrapping_add(set * x_set);
+            let o = unsafe { out.add(set * out_set + group * gb * px * LANES) };
             let bias = bias.wrapping_add((part.start + group) * gb * LANES);
             let mut p0 = 0;
             for t in 0..tiles {

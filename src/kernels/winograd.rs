@@ -275,10 +275,11 @@ impl Winograd {
             chunks += 1;
         }
         let tc = t.div_ceil(chunks);
-        let (v_unit, m_unit) = (
-            points * blocks * tc * LANES,
-            points * part_blocks * tc * LANES,
+        let (v_point, m_point) = (
+            point_stride(blocks * tc * LANES),
+            point_stride(part_blocks * tc * LANES),
         );
+        let (v_unit, m_unit) = (points * v_point, points * m_point);
         let units = n * chunks * parts;
         // Scratch per share of the units (one per thread), not per unit: a share's units run
         // in turn on one thread, so its scratch stays in that thread's L2 (per unit, batch 8's
@@ -380,6 +381,21 @@ impl Winograd {
     }
 }
 
+/// Floats from one transform point's values to the next in a chunk's scratch, for `len`
+/// (a multiple of 16) per point: an odd number of 64-byte lines, one more than `len` when
+/// that is even. A tile's 16 or 36 points are written (input transform) and read (output
+/// transform) together, and at a multiple of 4 KB apart they all fall into one set of L1
+/// (64 sets on the CPUs here, 8 or 12 ways), evicting each other: ResNet50's 7x7 layers
+/// (32 KB per point) and its 28x28 ones' 24-tile chunks (12 KB) took 5-13 % longer alone
+/// (BENCHMARKS.md, 2026-12-24). An odd stride spreads any 64 points over the 64 sets.
+fn point_stride(len: usize) -> usize {
+    if (len / LANES).is_multiple_of(2) {
+        len + LANES
+    } else {
+        len
+    }
+}
+
 /// U = G g Gt for one 3x3 filter (row-major), in f64 before rounding: point (i, j) at 4 i + j.
 fn transform_filter(g: &[f32]) -> [f32; 16] {
     // G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]].
@@ -464,8 +480,9 @@ impl Job<'_> {
     /// `v`, products into `m`, output transform into `out`.
     ///
     /// # Safety
-    /// `v` and `m` hold this chunk's 16 x blocks x tiles x 16 values each (input and output
-    /// blocks), `out` the whole output; no other thread touches them there.
+    /// `v` and `m` hold this chunk's points ([`point_stride`] apart) of blocks x tiles x 16
+    /// values each (input and output blocks), `out` the whole output; no other thread touches
+    /// them there.
     unsafe fn chunk(
         &self,
         image: usize,
@@ -482,11 +499,15 @@ impl Job<'_> {
         let (owp, ohp) = (self.w + 2 * self.ob, self.h + 2 * self.ob);
         let plane_out = ohp * owp * LANES;
         let x = &self.x[image * self.blocks * plane_in..][..self.blocks * plane_in];
+        let (v_point, m_point) = (
+            point_stride(self.blocks * tc * LANES),
+            point_stride(part_blocks * tc * LANES),
+        );
         assert!(
             t1 <= self.th * self.tw
                 && blocks_out.end <= self.out_blocks
-                && self.conv.form.points() * self.blocks * tc * LANES <= v.len
-                && self.conv.form.points() * part_blocks * tc * LANES <= m.len
+                && self.conv.form.points() * v_point <= v.len
+                && self.conv.form.points() * m_point <= m.len
                 && (image + 1) * self.out_blocks * plane_out <= out.len,
             "winograd: chunk out of bounds"
         );
@@ -504,18 +525,19 @@ impl Job<'_> {
         // writes inside the regions asserted above (the transforms skip rows and columns past
         // the maps).
         unsafe {
-            let point_stride = self.blocks * tc * LANES;
             for b in 0..self.blocks {
                 let body = InputTiles {
                     form: self.conv.form,
                     g: &tiles,
                     src: x.as_ptr().add(b * plane_in),
                     out: v.ptr.add(b * tc * LANES),
-                    point_stride,
+                    point_stride: v_point,
                 };
                 simd::run(vector, body);
             }
-            self.conv.products.products(v.ptr, tc, m.ptr, groups);
+            self.conv
+                .products
+                .products((v.ptr, v_point), tc, (m.ptr, m_point), groups);
             let base = image * self.out_blocks * plane_out + (self.ob * owp + self.ob) * LANES;
             for (local, b) in blocks_out.clone().enumerate() {
                 let at = base + b * plane_out;
@@ -523,7 +545,7 @@ impl Job<'_> {
                     form: self.conv.form,
                     g: &tiles,
                     m: m.ptr.add(local * tc * LANES),
-                    point_stride: part_blocks * tc * LANES,
+                    point_stride: m_point,
                     bias: self.conv.bias.as_ptr().add(b * LANES),
                     res: self
                         .residual
@@ -1114,6 +1136,23 @@ mod tests {
                 direct_err < tol,
                 "case {i}: {direct_err} from the direct kernel"
             );
+        }
+    }
+
+    #[test]
+    fn points_lie_an_odd_number_of_lines_apart() {
+        for lines in 1..600 {
+            let len = lines * LANES;
+            let stride = point_stride(len);
+            assert!(stride >= len && stride <= len + LANES, "{len}");
+            assert!(
+                stride.is_multiple_of(LANES) && (stride / LANES) % 2 == 1,
+                "{len}"
+            );
+            // So the 36 points of an F(4x4) tile fall into 36 different sets of a 64-set L1.
+            let sets: std::collections::HashSet<usize> =
+                (0..36).map(|p| p * stride / LANES % 64).collect();
+            assert_eq!(sets.len(), 36, "{len}");
         }
     }
 
