@@ -385,9 +385,10 @@ impl Winograd {
 /// (a multiple of 16) per point: an odd number of 64-byte lines, one more than `len` when
 /// that is even. A tile's 16 or 36 points are written (input transform) and read (output
 /// transform) together, and at a multiple of 4 KB apart they all fall into one set of L1
-/// (64 sets on the CPUs here, 8 or 12 ways), evicting each other: ResNet50's 7x7 layers
-/// (32 KB per point) and its 28x28 ones' 24-tile chunks (12 KB) took 5-13 % longer alone
-/// (BENCHMARKS.md, 2026-12-24). An odd stride spreads any 64 points over the 64 sets.
+/// (64 sets on the CPUs here, 8 or 12 ways), evicting each other: alone, ResNet50's 7x7
+/// layers (32 KB per point) took 9 % longer, its 28x28 ones' 24-tile chunks (12 KB) 15 %
+/// (26 % on AVX2; BENCHMARKS.md, 2026-12-24). An odd stride spreads any 64 points over the
+/// 64 sets.
 fn point_stride(len: usize) -> usize {
     if (len / LANES).is_multiple_of(2) {
         len + LANES
