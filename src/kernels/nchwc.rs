@@ -669,8 +669,7 @@ impl DirectConv {
         // thread (they are in its L2).
         let pairs = if self.pairs {
             let per_set = ib * px * LANES;
-            let mut pairs = PAIRS.take();
-            pairs.resize(pairs.len().max((self.sets - 1) * x_set + per_set), 0);
+            let mut pairs = kept_pairs((self.sets - 1) * x_set + per_set);
             for set in 0..self.sets {
                 // SAFETY: the caller's contract: each set's input blocks at `x_set` apart (the
                 // gaps between them are not the caller's values and are not read).
@@ -772,10 +771,7 @@ thread_local! {
 /// `PAIRS.set` when done), converted on the pool (`on_pool`) or on this thread. The buffer
 /// only grows and is never cleared: the conversion overwrites every value the tiles read.
 fn bf16_copy(x: &[f32], on_pool: bool) -> Vec<u16> {
-    let mut pairs = PAIRS.take();
-    if pairs.len() < x.len() {
-        pairs.resize(x.len(), 0);
-    }
+    let mut pairs = kept_pairs(x.len());
     let dst = &mut pairs[..x.len()];
     if on_pool {
         units::for_chunks_mut(
@@ -789,6 +785,16 @@ fn bf16_copy(x: &[f32], on_pool: bool) -> Vec<u16> {
         );
     } else {
         bf16::to_bf16(x, dst);
+    }
+    pairs
+}
+
+/// This thread's kept bf16 buffer ([`PAIRS`]), at least `len` values long; give it back with
+/// `PAIRS.set` once done.
+fn kept_pairs(len: usize) -> Vec<u16> {
+    let mut pairs = PAIRS.take();
+    if pairs.len() < len {
+        pairs.resize(len, 0);
     }
     pairs
 }
