@@ -47,15 +47,7 @@ const BEHIND_PX: f64 = 1e4;
 /// The pixel residual of one correspondence under `pose`, and its camera point.
 #[inline]
 pub fn residual(pose: &Rigid, c: &Correspondence, focal: [f64; 2]) -> ([f64; 2], Vector3<f64>) {
-    let xc = pose.apply(&c.point);
-    if xc.z <= 1e-9 || c.bearing.z <= 1e-12 {
-        return ([BEHIND_PX, BEHIND_PX], xc);
-    }
-    let r = [
-        focal[0] * (xc.x / xc.z - c.bearing.x / c.bearing.z),
-        focal[1] * (xc.y / xc.z - c.bearing.y / c.bearing.z),
-    ];
-    (r, xc)
+    Target::new(c).residual(pose, focal)
 }
 
 /// The squared pixel error of one correspondence (BEHIND_PX^2 x 2 behind the camera).
@@ -73,8 +65,7 @@ pub fn cost(pose: &Rigid, corr: &[Correspondence], focal: [f64; 2], scale_px: f6
 }
 
 /// A correspondence as the refinement's loop reads it: the bearing's image-plane point divided
-/// out once rather than at every evaluation (two of a residual's four divisions; the same
-/// quotients, so the same bits as [`residual`]).
+/// out once rather than at every evaluation (two of a residual's four divisions).
 #[derive(Clone, Copy)]
 struct Target {
     point: Vector3<f64>,
@@ -93,7 +84,7 @@ impl Target {
         }
     }
 
-    /// [`residual`], the same operations in the same order.
+    /// The pixel residual under `pose` and the camera point ([`residual`]).
     #[inline]
     fn residual(&self, pose: &Rigid, focal: [f64; 2]) -> ([f64; 2], Vector3<f64>) {
         let xc = pose.apply(&self.point);

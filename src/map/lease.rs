@@ -334,9 +334,11 @@ mod tests {
     #[test]
     fn renewal_keeps_a_lease_past_its_first_length() {
         let d = dir("renew");
-        let mut l = WriterLease::acquire(&d, "pod-a", Duration::from_millis(200)).unwrap();
+        // Renewed four times, 1.2 s past a 1 s lease; each renewal has 0.7 s to spare, since a
+        // loaded 2-vCPU CI host stalled a 100 ms sleep past a 200 ms lease (2026-12-25).
+        let mut l = WriterLease::acquire(&d, "pod-a", Duration::from_millis(1000)).unwrap();
         for _ in 0..4 {
-            std::thread::sleep(Duration::from_millis(100));
+            std::thread::sleep(Duration::from_millis(300));
             l.renew().unwrap();
         }
         assert!(matches!(
@@ -352,9 +354,11 @@ mod tests {
         with_lease::<_, _, LeaseError>(
             &d,
             "pod-a",
-            Duration::from_millis(150),
+            // Work of more than twice the lease; the renewals (every 300 ms) have 600 ms to
+            // spare on a loaded host.
+            Duration::from_millis(900),
             || {
-                std::thread::sleep(Duration::from_millis(400));
+                std::thread::sleep(Duration::from_millis(2000));
                 Ok(7)
             },
             |v| {
