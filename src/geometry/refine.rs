@@ -84,18 +84,26 @@ impl Target {
         }
     }
 
-    /// The pixel residual under `pose` and the camera point ([`residual`]).
+    /// The camera point under `pose`, and the pixel residual where the point and the bearing
+    /// are both in front of the camera (None otherwise).
     #[inline]
-    fn residual(&self, pose: &Rigid, focal: [f64; 2]) -> ([f64; 2], Vector3<f64>) {
+    fn in_front(&self, pose: &Rigid, focal: [f64; 2]) -> (Vector3<f64>, Option<[f64; 2]>) {
         let xc = pose.apply(&self.point);
         if xc.z <= 1e-9 || self.backward {
-            return ([BEHIND_PX, BEHIND_PX], xc);
+            return (xc, None);
         }
         let r = [
             focal[0] * (xc.x / xc.z - self.plane[0]),
             focal[1] * (xc.y / xc.z - self.plane[1]),
         ];
-        (r, xc)
+        (xc, Some(r))
+    }
+
+    /// The pixel residual under `pose` and the camera point ([`residual`]).
+    #[inline]
+    fn residual(&self, pose: &Rigid, focal: [f64; 2]) -> ([f64; 2], Vector3<f64>) {
+        let (xc, r) = self.in_front(pose, focal);
+        (r.unwrap_or([BEHIND_PX, BEHIND_PX]), xc)
     }
 }
 
@@ -151,10 +159,9 @@ fn normal_equations(
     let mut h = [[0f64; 6]; 6];
     let mut g = [0f64; 6];
     for t in targets {
-        let (r, xc) = t.residual(pose, focal);
-        if xc.z <= 1e-9 || t.backward {
+        let (xc, Some(r)) = t.in_front(pose, focal) else {
             continue;
-        }
+        };
         let [ju, jv] = jacobian_rows(xc, focal);
         let w = 1.0 / (1.0 + (r[0] * r[0] + r[1] * r[1]) / c2);
         for i in 0..6 {
@@ -176,10 +183,8 @@ pub fn jacobian(
     c: &Correspondence,
     focal: [f64; 2],
 ) -> Option<([f64; 2], [Vector6<f64>; 2])> {
-    let (r, xc) = residual(pose, c, focal);
-    if xc.z <= 1e-9 || c.bearing.z <= 1e-12 {
-        return None;
-    }
+    let (xc, r) = Target::new(c).in_front(pose, focal);
+    let r = r?;
     let [ju, jv] = jacobian_rows(xc, focal);
     Some((r, [Vector6::from(ju), Vector6::from(jv)]))
 }
