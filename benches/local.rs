@@ -58,9 +58,15 @@ fn local(c: &mut Criterion) {
         bench.iter(|| mutual_nearest(&fa.descriptors, &fb.descriptors, 64, None).expect("match"))
     });
     // The service's path: the query quantized once, a map image's stored int8 rows (1536 of
-    // them, as a default map keeps per image), on every backend this CPU runs.
+    // them, as a default map keeps per image; round(127 x), as an int8 map writes them), on
+    // every backend this CPU runs.
     let qa = Int8Rows::quantize(&fa.descriptors);
-    let qb = Int8Rows::quantize(&fb.descriptors[..1536 * 64]);
+    let qb = Int8Rows::from_i8(
+        fb.descriptors[..1536 * 64]
+            .iter()
+            .map(|&x| int8::quantize(x))
+            .collect(),
+    );
     group.bench_function("f32 4096x1536", |bench| {
         bench.iter(|| {
             mutual_nearest(&fa.descriptors, &fb.descriptors[..1536 * 64], 64, None).expect("match")

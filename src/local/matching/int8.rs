@@ -93,14 +93,24 @@ impl Int8Rows {
 }
 
 /// B in the kernels' layout: per group of `LANES` rows, per 4-byte run, the `LANES` rows' bytes
-/// of that run side by side, with each row's 1/|b| and (for VNNI) 128 x its byte sum. Padding
-/// rows have a NaN reciprocal: their similarities are NaN and never win a comparison.
+/// of that run side by side, with each row's 1/|b| and 128 x its byte sum (for the kernels that
+/// offset A's bytes to unsigned). Padding rows have a NaN reciprocal: their similarities are
+/// NaN and never win a comparison.
 struct Packed {
     groups: usize,
     bytes: Vec<i8>,
     inv_norm: Vec<f32>,
     offset: Vec<i32>,
+    /// Per group: every adjacent pair of bytes (2p, 2p + 1) of its rows has |b0| + |b1| <=
+    /// [`PAIR_LIMIT`], so AVX2's `vpmaddubsw` of A's bytes offset to unsigned cannot saturate.
+    small: Vec<bool>,
 }
+
+/// The largest |b0| + |b1| of a pair for which `vpmaddubsw` of unsigned bytes (at most 255)
+/// by B's signed pair stays within an i16: 255 x 128 = 32640. A map stores `round(127 x)` of
+/// unit descriptors, whose values rarely pass 64, so nearly all its groups qualify; rows scaled
+/// to a largest value of 127 (a query's) mostly do not.
+const PAIR_LIMIT: i32 = 128;
 
 fn pack(b: &Int8Rows) -> Packed {
     let m = b.len();
@@ -108,6 +118,7 @@ fn pack(b: &Int8Rows) -> Packed {
     let mut bytes = vec![0i8; groups * RUNS * LANES * 4];
     let mut inv_norm = vec![f32::NAN; groups * LANES];
     let mut offset = vec![0i32; groups * LANES];
+    let mut small = vec![true; groups];
     for j in 0..m {
         let (g, r) = (j / LANES, j % LANES);
         let row = &b.values[j * DIM..(j + 1) * DIM];
@@ -117,12 +128,16 @@ fn pack(b: &Int8Rows) -> Packed {
         }
         inv_norm[j] = b.inv_norm[j];
         offset[j] = 128 * row.iter().map(|&x| x as i32).sum::<i32>();
+        small[g] &= row
+            .chunks_exact(2)
+            .all(|p| (p[0] as i32).abs() + (p[1] as i32).abs() <= PAIR_LIMIT);
     }
     Packed {
         groups,
         bytes,
         inv_norm,
         offset,
+        small,
     }
 }
 
@@ -131,7 +146,8 @@ fn pack(b: &Int8Rows) -> Packed {
 pub enum Backend {
     /// Plain Rust.
     Scalar,
-    /// AVX2: `vpsignb` + `vpmaddubsw` + `vpmaddwd`.
+    /// AVX2: `vpmaddubsw` + `vpmaddwd`, on the query's bytes offset to unsigned where B's
+    /// group allows it, else with `vpsignb` first.
     Avx2,
     /// AVX-512 VNNI: `vpdpbusd` on the query's bytes offset to unsigned.
     Avx512Vnni,
@@ -367,9 +383,13 @@ mod x86 {
         ])
     }
 
-    /// AVX2 has no signed x signed byte product: |a| (unsigned) times b with a's sign
-    /// (`vpsignb`) is the same product, and two of them (at most 2 x 127^2) fit an i16.
-    /// Each group is two registers of 8 lanes; the updates are compare-and-blend.
+    /// AVX2 has no signed x signed byte product. Where B's group has only small pairs
+    /// (`Packed::small`), A's bytes offset by 128 to unsigned times B's, less each B row's
+    /// 128 x (sum of its bytes), as on VNNI; elsewhere |a| (unsigned) times b with a's sign
+    /// (`vpsignb`), two of which (at most 2 x 127^2) fit an i16. Both give the exact dot
+    /// product; the offset saves the `vpsignb` of every product (the criterion bench 4096 x
+    /// 1536 on Zen 3: 3.97 -> 3.27 ms with it dropped). Each group is two registers of 8
+    /// lanes; the updates are compare-and-blend.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn sweep_avx2(
         quad: &Quad,
@@ -380,19 +400,23 @@ mod x86 {
     ) {
         assert!(col_v.len() >= b.groups * LANES && col_i.len() >= b.groups * LANES);
         let ones = _mm256_set1_epi16(1);
+        let flip = _mm256_set1_epi8(-128);
         let mut qa = [[_mm256_setzero_si256(); RUNS]; 4];
         let mut qabs = [[_mm256_setzero_si256(); RUNS]; 4];
+        let mut qu = [[_mm256_setzero_si256(); RUNS]; 4];
         for t in 0..4 {
             for k in 0..RUNS {
                 qa[t][k] = _mm256_set1_epi32(run(&quad.rows[t], k));
                 qabs[t][k] = _mm256_abs_epi8(qa[t][k]);
+                qu[t][k] = _mm256_xor_si256(qa[t][k], flip);
             }
         }
         let inv_a: [__m256; 4] = std::array::from_fn(|t| _mm256_set1_ps(quad.inv_norm[t]));
         let row: [__m256i; 4] =
             std::array::from_fn(|t| _mm256_set1_epi32((quad.first + t as u32) as i32));
         // SAFETY (of every pointer access): the lane arrays hold 4 x 16 values; group g's bytes
-        // are 2 x RUNS registers; columns g * 16..g * 16 + 16 exist (asserted above).
+        // are 2 x RUNS registers; its offsets and columns g * 16..g * 16 + 16 exist (`pack`
+        // gives every group 16 of each; the columns asserted above).
         unsafe {
             let mut best_v: [[__m256; 2]; 4] = std::array::from_fn(|t| {
                 [0, 1].map(|h| _mm256_loadu_ps(lanes.value[t].as_ptr().add(8 * h)))
@@ -405,14 +429,37 @@ mod x86 {
             for g in 0..b.groups {
                 let p = group(b, g).as_ptr() as *const __m256i;
                 let mut acc = [[_mm256_setzero_si256(); 2]; 4];
-                for k in 0..RUNS {
-                    let b0 = _mm256_loadu_si256(p.add(2 * k));
-                    let b1 = _mm256_loadu_si256(p.add(2 * k + 1));
-                    for t in 0..4 {
-                        let s0 = _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(b0, qa[t][k]));
-                        let s1 = _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(b1, qa[t][k]));
-                        acc[t][0] = _mm256_add_epi32(acc[t][0], _mm256_madd_epi16(s0, ones));
-                        acc[t][1] = _mm256_add_epi32(acc[t][1], _mm256_madd_epi16(s1, ones));
+                if b.small[g] {
+                    let start = [0, 1].map(|h| {
+                        let at = b.offset.as_ptr().add(g * LANES + 8 * h);
+                        _mm256_sub_epi32(
+                            _mm256_setzero_si256(),
+                            _mm256_loadu_si256(at as *const __m256i),
+                        )
+                    });
+                    acc = [start; 4];
+                    for k in 0..RUNS {
+                        let b0 = _mm256_loadu_si256(p.add(2 * k));
+                        let b1 = _mm256_loadu_si256(p.add(2 * k + 1));
+                        for t in 0..4 {
+                            let s0 = _mm256_maddubs_epi16(qu[t][k], b0);
+                            let s1 = _mm256_maddubs_epi16(qu[t][k], b1);
+                            acc[t][0] = _mm256_add_epi32(acc[t][0], _mm256_madd_epi16(s0, ones));
+                            acc[t][1] = _mm256_add_epi32(acc[t][1], _mm256_madd_epi16(s1, ones));
+                        }
+                    }
+                } else {
+                    for k in 0..RUNS {
+                        let b0 = _mm256_loadu_si256(p.add(2 * k));
+                        let b1 = _mm256_loadu_si256(p.add(2 * k + 1));
+                        for t in 0..4 {
+                            let s0 =
+                                _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(b0, qa[t][k]));
+                            let s1 =
+                                _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(b1, qa[t][k]));
+                            acc[t][0] = _mm256_add_epi32(acc[t][0], _mm256_madd_epi16(s0, ones));
+                            acc[t][1] = _mm256_add_epi32(acc[t][1], _mm256_madd_epi16(s1, ones));
+                        }
                     }
                 }
                 for h in 0..2 {
@@ -573,6 +620,48 @@ mod tests {
             let b = Int8Rows::quantize(&random_rows(m, seed + 100));
             let want = brute(&a, &b);
             assert!(!want.is_empty());
+            for backend in Backend::supported() {
+                let got: Vec<(u32, u32, f32)> = mutual_nearest_with(backend, &a, &b, None)
+                    .iter()
+                    .map(|m| (m.a, m.b, m.similarity))
+                    .collect();
+                assert_eq!(got, want, "{} at {n} x {m}", backend.name());
+            }
+        }
+    }
+
+    #[test]
+    fn map_rows_take_the_offset_path_and_give_the_definition_exactly() {
+        // B as a map stores it, round(127 x) of unit rows: small pairs, the AVX2 offset path.
+        // Rows 32..48 (group 2) get a pair of +-127, a group that must take the vpsignb path;
+        // rows 80.. a pair summing to exactly the limit (64 + 64), still the offset path.
+        let map_rows = |n: usize, seed: u64| -> Int8Rows {
+            let mut v: Vec<i8> = random_rows(n, seed).iter().map(|&x| quantize(x)).collect();
+            for j in 32..48 {
+                v[j * DIM + 6] = 127;
+                v[j * DIM + 7] = if j % 2 == 0 { -127 } else { 127 };
+            }
+            for j in 80..n {
+                v[j * DIM + 2] = -64;
+                v[j * DIM + 3] = 64;
+            }
+            Int8Rows::from_i8(v)
+        };
+        for (n, m, seed) in [(131, 97, 5), (300, 517, 6)] {
+            // The query side as the service quantizes it (largest value 127 per row), with
+            // copies of some of B's rows so that the extremes of both sides meet.
+            let mut a = Int8Rows::quantize(&random_rows(n, seed));
+            let b = map_rows(m, seed + 100);
+            for i in 0..30 {
+                let j = (7 * i + 40) % m;
+                a.values[i * DIM..(i + 1) * DIM].copy_from_slice(&b.values[j * DIM..(j + 1) * DIM]);
+            }
+            let a = Int8Rows::from_i8(a.values);
+            let packed = pack(&b);
+            assert!(!packed.small[2], "the group with a 127 + 127 pair");
+            assert!(packed.small.iter().filter(|&&s| s).count() >= packed.groups - 1);
+            let want = brute(&a, &b);
+            assert!(want.len() >= 30);
             for backend in Backend::supported() {
                 let got: Vec<(u32, u32, f32)> = mutual_nearest_with(backend, &a, &b, None)
                     .iter()
