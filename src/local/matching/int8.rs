@@ -388,8 +388,8 @@ mod x86 {
     /// 128 x (sum of its bytes), as on VNNI; elsewhere |a| (unsigned) times b with a's sign
     /// (`vpsignb`), two of which (at most 2 x 127^2) fit an i16. Both give the exact dot
     /// product; the offset saves the `vpsignb` of every product (the criterion bench 4096 x
-    /// 1536 on Zen 3: 3.97 -> 3.27 ms with it dropped). Each group is two registers of 8
-    /// lanes; the updates are compare-and-blend.
+    /// 1536 on a map's rows, Zen 3: 4.40-4.47 -> 3.21-3.70 ms). Each group is two registers
+    /// of 8 lanes; the updates are compare-and-blend.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn sweep_avx2(
         quad: &Quad,
