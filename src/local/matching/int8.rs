@@ -399,7 +399,6 @@ mod x86 {
         col_i: &mut [u32],
     ) {
         assert!(col_v.len() >= b.groups * LANES && col_i.len() >= b.groups * LANES);
-        let ones = _mm256_set1_epi16(1);
         let flip = _mm256_set1_epi8(-128);
         let mut qa = [[_mm256_setzero_si256(); RUNS]; 4];
         let mut qabs = [[_mm256_setzero_si256(); RUNS]; 4];
@@ -428,8 +427,7 @@ mod x86 {
             });
             for g in 0..b.groups {
                 let p = group(b, g).as_ptr() as *const __m256i;
-                let mut acc = [[_mm256_setzero_si256(); 2]; 4];
-                if b.small[g] {
+                let acc = if b.small[g] {
                     let start = [0, 1].map(|h| {
                         let at = b.offset.as_ptr().add(g * LANES + 8 * h);
                         _mm256_sub_epi32(
@@ -437,31 +435,12 @@ mod x86 {
                             _mm256_loadu_si256(at as *const __m256i),
                         )
                     });
-                    acc = [start; 4];
-                    for k in 0..RUNS {
-                        let b0 = _mm256_loadu_si256(p.add(2 * k));
-                        let b1 = _mm256_loadu_si256(p.add(2 * k + 1));
-                        for t in 0..4 {
-                            let s0 = _mm256_maddubs_epi16(qu[t][k], b0);
-                            let s1 = _mm256_maddubs_epi16(qu[t][k], b1);
-                            acc[t][0] = _mm256_add_epi32(acc[t][0], _mm256_madd_epi16(s0, ones));
-                            acc[t][1] = _mm256_add_epi32(acc[t][1], _mm256_madd_epi16(s1, ones));
-                        }
-                    }
+                    dots_avx2(p, [start; 4], |t, k, bk| _mm256_maddubs_epi16(qu[t][k], bk))
                 } else {
-                    for k in 0..RUNS {
-                        let b0 = _mm256_loadu_si256(p.add(2 * k));
-                        let b1 = _mm256_loadu_si256(p.add(2 * k + 1));
-                        for t in 0..4 {
-                            let s0 =
-                                _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(b0, qa[t][k]));
-                            let s1 =
-                                _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(b1, qa[t][k]));
-                            acc[t][0] = _mm256_add_epi32(acc[t][0], _mm256_madd_epi16(s0, ones));
-                            acc[t][1] = _mm256_add_epi32(acc[t][1], _mm256_madd_epi16(s1, ones));
-                        }
-                    }
-                }
+                    dots_avx2(p, [[_mm256_setzero_si256(); 2]; 4], |t, k, bk| {
+                        _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(bk, qa[t][k]))
+                    })
+                };
                 for h in 0..2 {
                     let j0 = g * LANES + 8 * h;
                     let inv_b = _mm256_loadu_ps(b.inv_norm.as_ptr().add(j0));
@@ -497,6 +476,33 @@ mod x86 {
                 }
             }
         }
+    }
+
+    /// One group's dot products with a quad of A's rows, added to `acc` (per row, the group's
+    /// lanes 0..8 and 8..16): `pairs(t, k, b)` is the i16 sums of byte pairs of row t's run k
+    /// with B's register `b` of that run, widened here to i32.
+    ///
+    /// # Safety
+    /// The CPU has AVX2; `p` points at a group's 2 x RUNS registers.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn dots_avx2(
+        p: *const __m256i,
+        mut acc: [[__m256i; 2]; 4],
+        pairs: impl Fn(usize, usize, __m256i) -> __m256i,
+    ) -> [[__m256i; 2]; 4] {
+        let ones = _mm256_set1_epi16(1);
+        for k in 0..RUNS {
+            // SAFETY: registers 2k and 2k + 1 are inside the group (the caller's).
+            let bk = unsafe { [0, 1].map(|h| _mm256_loadu_si256(p.add(2 * k + h))) };
+            for t in 0..4 {
+                for h in 0..2 {
+                    acc[t][h] =
+                        _mm256_add_epi32(acc[t][h], _mm256_madd_epi16(pairs(t, k, bk[h]), ones));
+                }
+            }
+        }
+        acc
     }
 
     /// VNNI multiplies unsigned by signed bytes into i32 directly: A's bytes are offset by 128
