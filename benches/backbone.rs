@@ -1,4 +1,5 @@
-//! `cargo bench --bench backbone`: backbone forward passes and JPEG preprocessing.
+//! `cargo bench --bench backbone`: backbone forward passes, EfficientNet-Lite0's depthwise
+//! layers alone and JPEG preprocessing.
 //!
 //! Needs the shared folder (`POSEGNN_SHARED_DIR`, default `../shared`): ResNet50 runs on the
 //! golden seeded weights (same arithmetic as ImageNet weights), EfficientNet-Lite0 and
@@ -11,6 +12,8 @@ use candle_core::{Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
 use posegnn::backbone::{self, BackboneKind};
 use posegnn::image::{self as pre, DecodeLimits};
+use posegnn::kernels::base::{Act, Padding};
+use posegnn::kernels::depthwise::DepthwiseConv2d;
 
 fn shared(relative: &str) -> Option<PathBuf> {
     let dir = std::env::var_os("POSEGNN_SHARED_DIR")
@@ -61,6 +64,39 @@ fn backbones(c: &mut Criterion) {
     }
 }
 
+/// EfficientNet-Lite0's depthwise layers of each shape at batch 1 (channels, input side,
+/// kernel, stride), with its bias and ReLU6, on random inputs.
+fn depthwise(c: &mut Criterion) {
+    // As the binaries run (`cli::check_kernels`): freed blocks kept, no page faults per pass.
+    posegnn::kernels::base::retain_freed_memory();
+    let mut group = c.benchmark_group("depthwise");
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(2));
+    for (ch, side, k, stride) in [
+        (32, 112, 3, 1),
+        (96, 112, 3, 2),
+        (144, 56, 5, 2),
+        (240, 28, 3, 2),
+        (480, 14, 3, 1),
+        (672, 14, 5, 1),
+        (1152, 7, 5, 1),
+    ] {
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0f32, 1., (1, ch, side, side), &dev).unwrap();
+        let w = Tensor::rand(-1f32, 1., (ch, 1, k, k), &dev).unwrap();
+        let bias = Tensor::rand(-1f32, 1., ch, &dev).unwrap();
+        let op = DepthwiseConv2d {
+            stride,
+            padding: Padding::TfSame,
+            act: Act::Relu6,
+        };
+        group.bench_function(format!("c{ch} {side}x{side} k{k} s{stride}"), |b| {
+            b.iter(|| x.apply_op3_no_bwd(&w, &bias, &op).expect("depthwise"))
+        });
+    }
+    group.finish();
+}
+
 fn preprocess(c: &mut Criterion) {
     let Some(path) = shared("data/fixtures/redkitchen-40/seq-01/frame-000000.color.jpg") else {
         return;
@@ -77,5 +113,5 @@ fn preprocess(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, backbones, preprocess);
+criterion_group!(benches, backbones, depthwise, preprocess);
 criterion_main!(benches);

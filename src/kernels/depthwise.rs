@@ -7,9 +7,11 @@
 //! compiler vectorises; on CPUs with a vector backend ([`dispatch::vector`]) the same loop
 //! written over [`simd`] keeps 16 outputs in one register (AVX-512) or two (AVX2).
 
+use std::mem::MaybeUninit;
+
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape};
 
-use super::base::{Act, Padding, split_phases};
+use super::base::{self, Act, Padding, split_phases};
 use super::dispatch;
 use super::simd::{self, Body, Simd};
 use super::units;
@@ -109,21 +111,34 @@ impl DepthwiseConv2d {
             oh,
             ow,
         };
-        let mut out = vec![0f32; n * c * oh * ow];
+        let offsets = tap_offsets(&g);
+        let plane = oh * ow;
+        // Several small planes to a unit of work: a 7x7 plane is ~60 FMAs, too few to pay for
+        // taking a unit.
+        let planes_per_unit = (UNIT_OUTPUTS / plane).max(1);
+        let len = n * c * plane;
+        let mut out = Vec::new();
         units::for_chunks_mut(
-            &mut out,
-            oh * ow,
+            base::unwritten(&mut out, len),
+            planes_per_unit * plane,
             DwScratch::default,
-            |scratch, plane, dst| {
-                let src = &x[plane * h * w..(plane + 1) * h * w];
-                let filt = &k[(plane % c) * kh * kw..(plane % c + 1) * kh * kw];
-                let epi = DwEpilogue {
-                    bias: bias.map_or(0.0, |b| b[plane % c]),
-                    act: self.act,
-                };
-                plane_on_isa(&g, src, filt, epi, dst, scratch);
+            |scratch, unit, dst| {
+                for (i, dst) in dst.chunks_exact_mut(plane).enumerate() {
+                    let p = unit * planes_per_unit + i;
+                    let src = &x[p * h * w..(p + 1) * h * w];
+                    let filt = &k[(p % c) * kh * kw..(p % c + 1) * kh * kw];
+                    let epi = DwEpilogue {
+                        bias: bias.map_or(0.0, |b| b[p % c]),
+                        act: self.act,
+                    };
+                    plane_on_isa(&g, &offsets, src, filt, epi, dst, scratch);
+                }
             },
         );
+        // SAFETY: every element is written by now: the units' chunks cover `len` in whole
+        // planes, and both plane kernels store each of a plane's oh x ow outputs once (every
+        // row, in groups of W or DW_LANES columns that cover it). A panic never gets here.
+        unsafe { out.set_len(len) };
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
     }
 }
@@ -164,23 +179,27 @@ pub struct DwScratch {
     data: Vec<f32>,
 }
 
+/// The length of one phase of a padded row and of the row (its `s` phases).
+fn padded_lengths(g: &DwGeometry) -> (usize, usize) {
+    // Phase r of a padded row holds padded columns r, r + s, ...; output ox reads phase kx % s
+    // at ox + kx / s. Whole groups of DW_LANES outputs are read, so phases are padded to them.
+    let phase_len = g.ow.div_ceil(DW_LANES) * DW_LANES + (g.kw - 1) / g.s + 1;
+    (phase_len, g.s * phase_len)
+}
+
 /// Copies one plane into `scratch` (see [`depthwise_plane`]); returns (phase length, row length).
 fn pad_plane(g: &DwGeometry, src: &[f32], scratch: &mut DwScratch) -> (usize, usize) {
     let DwGeometry {
         h,
         w,
         kh,
-        kw,
         s,
         pt,
         pl,
         oh,
-        ow,
+        ..
     } = *g;
-    // Phase r of a padded row holds padded columns r, r + s, ...; output ox reads phase kx % s
-    // at ox + kx / s. Whole groups of DW_LANES outputs are read, so phases are padded to them.
-    let phase_len = ow.div_ceil(DW_LANES) * DW_LANES + (kw - 1) / s + 1;
-    let row_len = s * phase_len;
+    let (phase_len, row_len) = padded_lengths(g);
     let rows = (oh - 1) * s + kh;
     if scratch.geometry != Some(*g) {
         scratch.data.clear();
@@ -231,7 +250,7 @@ fn depthwise_plane(
     src: &[f32],
     filt: &[f32],
     epi: DwEpilogue,
-    dst: &mut [f32],
+    dst: &mut [MaybeUninit<f32>],
     scratch: &mut DwScratch,
 ) {
     let DwGeometry {
@@ -259,7 +278,7 @@ fn depthwise_plane(
             }
             let n = DW_LANES.min(ow - ox0);
             for (d, &a) in dst_row[ox0..ox0 + n].iter_mut().zip(&acc) {
-                *d = epi.apply(a);
+                d.write(epi.apply(a));
             }
         }
     }
@@ -268,10 +287,11 @@ fn depthwise_plane(
 /// One plane on the backend [`dispatch::vector`] reports.
 fn plane_on_isa(
     g: &DwGeometry,
+    offsets: &[usize; MAX_TAPS],
     src: &[f32],
     filt: &[f32],
     epi: DwEpilogue,
-    dst: &mut [f32],
+    dst: &mut [MaybeUninit<f32>],
     scratch: &mut DwScratch,
 ) {
     if let Some(vector) = dispatch::vector()
@@ -279,6 +299,7 @@ fn plane_on_isa(
     {
         let body = Plane {
             g,
+            offsets,
             src,
             filt,
             epi,
@@ -297,10 +318,12 @@ const MAX_TAPS: usize = 49;
 /// [`depthwise_plane`] with each group of 16 outputs in registers.
 struct Plane<'a> {
     g: &'a DwGeometry,
+    /// [`tap_offsets`] of `g`.
+    offsets: &'a [usize; MAX_TAPS],
     src: &'a [f32],
     filt: &'a [f32],
     epi: DwEpilogue,
-    dst: &'a mut [f32],
+    dst: &'a mut [MaybeUninit<f32>],
     scratch: &'a mut DwScratch,
 }
 
@@ -311,6 +334,7 @@ impl Body for Plane<'_> {
     unsafe fn run<S: Simd>(self) {
         let Plane {
             g,
+            offsets,
             src,
             filt,
             epi,
@@ -320,43 +344,116 @@ impl Body for Plane<'_> {
         let DwGeometry {
             kh, kw, s, oh, ow, ..
         } = *g;
-        let (phase_len, row_len) = pad_plane(g, src, scratch);
-        let padded = &scratch.data;
-        // Where each tap's inputs start relative to its output row's first padded row: no
-        // division in the loop (the stride is only known at run time).
-        let mut taps = [(0usize, 0f32); MAX_TAPS];
+        let (_, row_len) = pad_plane(g, src, scratch);
         let n_taps = kh * kw;
-        for (t, slot) in taps.iter_mut().enumerate().take(n_taps) {
-            let (ky, kx) = (t / kw, t % kw);
-            *slot = (ky * row_len + (kx % s) * phase_len + kx / s, filt[t]);
+        let mut taps = [(0usize, 0f32); MAX_TAPS];
+        for ((slot, &off), &wgt) in taps.iter_mut().zip(offsets).zip(&filt[..n_taps]) {
+            *slot = (off, wgt);
         }
-        // SAFETY (all `S` calls): the CPU has `S` (`run`'s contract).
+        let rows = Rows {
+            padded: &scratch.data,
+            taps: &taps[..n_taps],
+            max_off: offsets[..n_taps].iter().copied().max().unwrap_or(0),
+            row_len,
+            s,
+            ow,
+            epi,
+        };
+        // ROWS output rows at a time: each output's taps are one chain of dependent FMAs
+        // (the same order as the plain loop, so the same bits), and a chain alone waits the
+        // FMA's latency at every tap; ROWS independent chains share each tap's broadcast.
+        let mut oy = 0;
+        while oy + ROWS <= oh {
+            // SAFETY: the CPU has `S` (`run`'s contract).
+            unsafe { rows.run::<S, ROWS>(oy, &mut dst[oy * ow..(oy + ROWS) * ow]) };
+            oy += ROWS;
+        }
+        while oy < oh {
+            // SAFETY: as above.
+            unsafe { rows.run::<S, 1>(oy, &mut dst[oy * ow..(oy + 1) * ow]) };
+            oy += 1;
+        }
+    }
+}
+
+/// Outputs a unit of work of [`DepthwiseConv2d`] covers at least (whole planes).
+const UNIT_OUTPUTS: usize = 4096;
+
+/// Where each tap's inputs start relative to its output row's first padded value in
+/// [`pad_plane`]'s layout: computed once per layer, not per plane (four divisions a tap).
+fn tap_offsets(g: &DwGeometry) -> [usize; MAX_TAPS] {
+    let (phase_len, row_len) = padded_lengths(g);
+    let mut offsets = [0; MAX_TAPS];
+    for (t, slot) in offsets.iter_mut().enumerate().take(g.kh * g.kw) {
+        let (ky, kx) = (t / g.kw, t % g.kw);
+        *slot = ky * row_len + (kx % g.s) * phase_len + kx / g.s;
+    }
+    offsets
+}
+
+/// Output rows of one plane computed together in [`Plane`].
+const ROWS: usize = 4;
+
+/// What every group of output rows of one padded plane reads.
+struct Rows<'a> {
+    padded: &'a [f32],
+    /// Each tap's offset from its output row's first padded value, and its weight.
+    taps: &'a [(usize, f32)],
+    /// The largest of the taps' offsets.
+    max_off: usize,
+    row_len: usize,
+    s: usize,
+    ow: usize,
+    epi: DwEpilogue,
+}
+
+impl Rows<'_> {
+    /// Output rows `oy..oy + R` into `dst` (R rows of `ow`), W outputs of each row at a time.
+    ///
+    /// # Safety
+    /// The CPU has `S`.
+    #[inline(always)]
+    unsafe fn run<S: Simd, const R: usize>(&self, oy: usize, dst: &mut [MaybeUninit<f32>]) {
+        let Rows {
+            padded,
+            taps,
+            max_off,
+            row_len,
+            s,
+            ow,
+            epi,
+        } = *self;
+        // SAFETY (all `S` calls): the CPU has `S` (the caller's contract).
         let bias = unsafe { S::splat(epi.bias) };
-        for oy in 0..oh {
-            let dst_row = &mut dst[oy * ow..(oy + 1) * ow];
-            let base = oy * s * row_len;
-            for ox0 in (0..ow).step_by(DW_LANES) {
-                // `pad_plane` pads each phase to whole groups of DW_LANES outputs.
-                for lane in (0..DW_LANES).step_by(S::W) {
-                    let ox = ox0 + lane;
-                    if ox >= ow {
-                        break;
-                    }
-                    let mut acc = unsafe { S::zero() };
-                    for &(off, wgt) in &taps[..n_taps] {
-                        let x = &padded[base + off + ox..base + off + ox + S::W];
-                        // SAFETY: `x` is a slice of exactly W values.
-                        acc = unsafe { S::fma(S::splat(wgt), S::load(x.as_ptr()), acc) };
-                    }
-                    let acc = unsafe { simd::act::<S>(S::add(acc, bias), epi.act) };
-                    let out = &mut dst_row[ox..(ox + S::W).min(ow)];
-                    // SAFETY: the store covers exactly `out.len()` lanes of `out`.
-                    unsafe {
-                        if out.len() == S::W {
-                            S::store(out.as_mut_ptr(), acc)
-                        } else {
-                            S::store_first(out.as_mut_ptr(), acc, out.len())
-                        }
+        let bases: [usize; R] = std::array::from_fn(|r| (oy + r) * s * row_len);
+        // The furthest read below: the last row's furthest tap at the last group of W outputs.
+        // `pad_plane` pads each phase to whole groups of DW_LANES outputs (a multiple of W), so
+        // it lies inside the padded plane; checked once here rather than at every tap, where
+        // the checks took more instructions than the products.
+        let last_ox = (ow - 1) / S::W * S::W;
+        assert!(bases[R - 1] + max_off + last_ox + S::W <= padded.len());
+        for ox in (0..ow).step_by(S::W) {
+            // SAFETY: base + off + ox + W <= the bound asserted above for every row and tap.
+            let rows: [*const f32; R] =
+                std::array::from_fn(|r| unsafe { padded.as_ptr().add(bases[r] + ox) });
+            let mut acc = [unsafe { S::zero() }; R];
+            for &(off, wgt) in taps {
+                let wv = unsafe { S::splat(wgt) };
+                for r in 0..R {
+                    // SAFETY: W values from `rows[r] + off`, inside `padded` (asserted above).
+                    acc[r] = unsafe { S::fma(wv, S::load(rows[r].add(off)), acc[r]) };
+                }
+            }
+            let n = S::W.min(ow - ox);
+            for (r, &a) in acc.iter().enumerate() {
+                let a = unsafe { simd::act::<S>(S::add(a, bias), epi.act) };
+                let out = &mut dst[r * ow + ox..r * ow + ox + n];
+                // SAFETY: the store covers exactly `out.len()` lanes of `out`.
+                unsafe {
+                    if n == S::W {
+                        S::store(out.as_mut_ptr().cast(), a)
+                    } else {
+                        S::store_first(out.as_mut_ptr().cast(), a, n)
                     }
                 }
             }
