@@ -79,8 +79,11 @@ impl MbConv {
             None => x.clone(),
         };
         let y = self.depthwise_conv.forward_act(&y, Act::Relu6)?;
-        let y = self.project_conv.forward(&y)?;
-        if self.residual { y + x } else { Ok(y) }
+        if self.residual {
+            self.project_conv.forward_add(&y, x)
+        } else {
+            self.project_conv.forward(&y)
+        }
     }
 }
 

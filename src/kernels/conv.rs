@@ -418,6 +418,21 @@ impl ConvBn {
         }
     }
 
+    /// conv(x) + shortcut, the add applied as the product is stored (a mobile block's
+    /// projection and its skip connection: one pass over the output instead of two).
+    pub fn forward_add(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {
+        match &self.weight {
+            Weight::Packed(packed) => {
+                return self.packed_forward(packed, x, Act::Identity, Some(shortcut));
+            }
+            Weight::Blocked(blocked) => {
+                return blocked.forward(x, Act::Identity, Some(shortcut));
+            }
+            Weight::Tensor(_) | Weight::Planar(..) => {}
+        }
+        self.forward(x)? + shortcut
+    }
+
     /// relu(conv(x) + shortcut): the last convolution of a residual block with its add and
     /// ReLU applied as the product is stored.
     pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {

@@ -359,19 +359,28 @@ impl Body for Plane<'_> {
             ow,
             epi,
         };
-        // ROWS output rows at a time: each output's taps are one chain of dependent FMAs
+        // Up to ROWS output rows at a time: each output's taps are one chain of dependent FMAs
         // (the same order as the plain loop, so the same bits), and a chain alone waits the
-        // FMA's latency at every tap; ROWS independent chains share each tap's broadcast.
+        // FMA's latency at every tap; the rows' independent chains share each tap's broadcast.
+        // A plane of 7 rows is one group of 7, not 4 + 2 + 1 (three latency-bound passes).
         let mut oy = 0;
-        while oy + ROWS <= oh {
-            // SAFETY: the CPU has `S` (`run`'s contract).
-            unsafe { rows.run::<S, ROWS>(oy, &mut dst[oy * ow..(oy + ROWS) * ow]) };
-            oy += ROWS;
-        }
         while oy < oh {
-            // SAFETY: as above.
-            unsafe { rows.run::<S, 1>(oy, &mut dst[oy * ow..(oy + 1) * ow]) };
-            oy += 1;
+            let n = (oh - oy).min(ROWS);
+            let dst = &mut dst[oy * ow..(oy + n) * ow];
+            // SAFETY: the CPU has `S` (`run`'s contract).
+            unsafe {
+                match n {
+                    8 => rows.run::<S, 8>(oy, dst),
+                    7 => rows.run::<S, 7>(oy, dst),
+                    6 => rows.run::<S, 6>(oy, dst),
+                    5 => rows.run::<S, 5>(oy, dst),
+                    4 => rows.run::<S, 4>(oy, dst),
+                    3 => rows.run::<S, 3>(oy, dst),
+                    2 => rows.run::<S, 2>(oy, dst),
+                    _ => rows.run::<S, 1>(oy, dst),
+                }
+            }
+            oy += n;
         }
     }
 }
@@ -391,8 +400,9 @@ fn tap_offsets(g: &DwGeometry) -> [usize; MAX_TAPS] {
     offsets
 }
 
-/// Output rows of one plane computed together in [`Plane`].
-const ROWS: usize = 4;
+/// Output rows of one plane computed together in [`Plane`], at most: 8 accumulators (of
+/// AVX2's 16 registers) keep both FMA units busy through their latency.
+const ROWS: usize = 8;
 
 /// What every group of output rows of one padded plane reads.
 struct Rows<'a> {
