@@ -1,12 +1,16 @@
-//! `cargo bench --bench local`: XFeat detect-and-compute on a real 640x480 frame (NMS, scores,
+//! `cargo bench --bench local`: XFeat's planar layers alone (block1 and block2's shapes), XFeat
+//! detect-and-compute on a real 640x480 frame (NMS, scores,
 //! top-k and descriptor sampling included), and the mutual match of two frames' 4096
 //! descriptors (f32, and int8 against a map image's 1536 stored rows on each backend). Needs the shared folder (`POSEGNN_SHARED_DIR`, default `../shared`).
 
 use std::path::PathBuf;
 use std::time::Duration;
 
+use candle_core::{Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
 use posegnn::image::{DecodeLimits, decode};
+use posegnn::kernels::base::Act;
+use posegnn::kernels::planar::{Geometry, PlanarConv};
 use posegnn::local::matching::int8::{self, Backend, Int8Rows};
 use posegnn::local::{DetectOptions, Extractor, mutual_nearest};
 
@@ -28,6 +32,40 @@ fn frame(i: usize) -> Option<image::RgbImage> {
         "data/7scenes/redkitchen/seq-01/frame-{i:06}.color.jpg"
     ))?;
     Some(decode(&std::fs::read(path).ok()?, DecodeLimits::default()).expect("a JPEG"))
+}
+
+/// XFeat's layers that run on `kernels::planar` on AVX2 (block1 and block2 at 640x480), each
+/// alone on random weights and input, with ReLU.
+fn planar(c: &mut Criterion) {
+    // As the binaries run (`cli::check_kernels`): freed blocks kept, no page faults per pass.
+    posegnn::kernels::base::retain_freed_memory();
+    let mut group = c.benchmark_group("planar");
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(2));
+    for (c_in, c_out, stride, h, w) in [
+        (1, 4, 1, 480, 640),
+        (4, 8, 2, 480, 640),
+        (8, 8, 1, 240, 320),
+        (8, 24, 2, 240, 320),
+        (24, 24, 1, 120, 160),
+    ] {
+        let g = Geometry {
+            c_in,
+            c_out,
+            kernel: 3,
+            stride,
+            pad: 1,
+        };
+        let dev = Device::Cpu;
+        let weight = Tensor::rand(-1f32, 1., c_out * c_in * 9, &dev).unwrap();
+        let conv = PlanarConv::new(g, &weight.to_vec1::<f32>().unwrap(), vec![0.1; c_out])
+            .expect("a planar layer");
+        let x = Tensor::rand(0f32, 1., (1, c_in, h, w), &dev).unwrap();
+        group.bench_function(format!("{c_in}->{c_out} s{stride} {w}x{h}"), |b| {
+            b.iter(|| conv.forward(&x, Act::Relu).expect("planar"))
+        });
+    }
+    group.finish();
 }
 
 fn local(c: &mut Criterion) {
@@ -83,5 +121,5 @@ fn local(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, local);
+criterion_group!(benches, planar, local);
 criterion_main!(benches);
