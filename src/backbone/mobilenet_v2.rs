@@ -72,8 +72,11 @@ impl InvertedResidual {
             None => x.clone(),
         };
         let y = self.depthwise.forward_act(&y, Act::Relu6)?;
-        let y = self.project.forward(&y)?;
-        if self.residual { y + x } else { Ok(y) }
+        if self.residual {
+            self.project.forward_add(&y, x)
+        } else {
+            self.project.forward(&y)
+        }
     }
 }
 
