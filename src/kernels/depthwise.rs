@@ -4,8 +4,9 @@
 //!
 //! One plane at a time: the plane is padded once into a per-thread scratch, then every group of
 //! outputs sums all taps in registers and is stored once. The plane loop is plain Rust that the
-//! compiler vectorises; on CPUs with a vector backend ([`dispatch::vector`]) the same loop
-//! written over [`simd`] keeps 16 outputs in one register (AVX-512) or two (AVX2).
+//! compiler vectorises; on CPUs with a vector backend ([`dispatch::vector`]) the loop written
+//! over [`simd`] keeps W outputs of up to 8 rows in registers, one chain of FMAs per row, so
+//! the rows hide each other's FMA latency. Small planes are grouped into one unit of work.
 
 use std::mem::MaybeUninit;
 
@@ -315,7 +316,7 @@ fn plane_on_isa(
 /// Taps the register version handles (7x7 at most); larger kernels take the plain loop.
 const MAX_TAPS: usize = 49;
 
-/// [`depthwise_plane`] with each group of 16 outputs in registers.
+/// [`depthwise_plane`] with W outputs of up to [`ROWS`] rows at a time in registers.
 struct Plane<'a> {
     g: &'a DwGeometry,
     /// [`tap_offsets`] of `g`.
@@ -444,14 +445,14 @@ impl Rows<'_> {
         assert!(bases[R - 1] + max_off + last_ox + S::W <= padded.len());
         for ox in (0..ow).step_by(S::W) {
             // SAFETY: base + off + ox + W <= the bound asserted above for every row and tap.
-            let rows: [*const f32; R] =
+            let starts: [*const f32; R] =
                 std::array::from_fn(|r| unsafe { padded.as_ptr().add(bases[r] + ox) });
             let mut acc = [unsafe { S::zero() }; R];
             for &(off, wgt) in taps {
                 let wv = unsafe { S::splat(wgt) };
                 for r in 0..R {
-                    // SAFETY: W values from `rows[r] + off`, inside `padded` (asserted above).
-                    acc[r] = unsafe { S::fma(wv, S::load(rows[r].add(off)), acc[r]) };
+                    // SAFETY: W values from `starts[r] + off`, inside `padded` (asserted above).
+                    acc[r] = unsafe { S::fma(wv, S::load(starts[r].add(off)), acc[r]) };
                 }
             }
             let n = S::W.min(ow - ox);
@@ -504,7 +505,15 @@ pub(crate) mod tests {
     #[test]
     fn depthwise_kernel_matches_candle_grouped_conv() {
         let dev = Device::Cpu;
-        for (n, c, h, w) in [(2, 8, 17, 12), (1, 3, 7, 7), (3, 5, 224 / 16, 224 / 16)] {
+        // The last two: more planes than one unit of work holds (several units of several
+        // planes, filters taken across images), and planes of more than ROWS rows.
+        for (n, c, h, w) in [
+            (2, 8, 17, 12),
+            (1, 3, 7, 7),
+            (3, 5, 224 / 16, 224 / 16),
+            (2, 101, 7, 7),
+            (1, 4, 37, 21),
+        ] {
             for kernel in [3, 5] {
                 for stride in [1, 2] {
                     for padding in [
