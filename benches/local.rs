@@ -1,7 +1,8 @@
 //! `cargo bench --bench local`: XFeat's planar layers alone (block1 and block2's shapes), XFeat
-//! detect-and-compute on a real 640x480 frame (NMS, scores,
-//! top-k and descriptor sampling included), and the mutual match of two frames' 4096
-//! descriptors (f32, and int8 against a map image's 1536 stored rows on each backend). Needs the shared folder (`POSEGNN_SHARED_DIR`, default `../shared`).
+//! detect-and-compute on a real 640x480 frame (NMS, scores, top-k and descriptor sampling
+//! included), and the mutual match of two frames' 4096 descriptors (f32, and int8 against a
+//! map image's 1536 stored rows on each backend). Needs the shared folder
+//! (`POSEGNN_SHARED_DIR`, default `../shared`).
 
 use std::path::PathBuf;
 use std::time::Duration;

@@ -421,29 +421,29 @@ impl ConvBn {
     /// conv(x) + shortcut, the add applied as the product is stored (a mobile block's
     /// projection and its skip connection: one pass over the output instead of two).
     pub fn forward_add(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {
-        match &self.weight {
-            Weight::Packed(packed) => {
-                return self.packed_forward(packed, x, Act::Identity, Some(shortcut));
-            }
-            Weight::Blocked(blocked) => {
-                return blocked.forward(x, Act::Identity, Some(shortcut));
-            }
-            Weight::Tensor(_) | Weight::Planar(..) => {}
+        match self.fused_add(x, shortcut, Act::Identity) {
+            Some(y) => y,
+            None => self.forward(x)? + shortcut,
         }
-        self.forward(x)? + shortcut
     }
 
     /// relu(conv(x) + shortcut): the last convolution of a residual block with its add and
     /// ReLU applied as the product is stored.
     pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor) -> Result<Tensor> {
-        match &self.weight {
-            Weight::Packed(packed) => {
-                return self.packed_forward(packed, x, Act::Relu, Some(shortcut));
-            }
-            Weight::Blocked(blocked) => return blocked.forward(x, Act::Relu, Some(shortcut)),
-            Weight::Tensor(_) | Weight::Planar(..) => {}
+        match self.fused_add(x, shortcut, Act::Relu) {
+            Some(y) => y,
+            None => add_relu(self.forward(x)?, shortcut),
         }
-        add_relu(self.forward(x)?, shortcut)
+    }
+
+    /// act(conv(x) + shortcut) on the kernels that apply a residual as they store; `None` for
+    /// the others, which add it after the product.
+    fn fused_add(&self, x: &Tensor, shortcut: &Tensor, act: Act) -> Option<Result<Tensor>> {
+        match &self.weight {
+            Weight::Packed(packed) => Some(self.packed_forward(packed, x, act, Some(shortcut))),
+            Weight::Blocked(blocked) => Some(blocked.forward(x, act, Some(shortcut))),
+            Weight::Tensor(_) | Weight::Planar(..) => None,
+        }
     }
 
     /// The [`sgemm`] path: the input as columns (itself for a 1x1 stride-1 convolution), one
