@@ -8,8 +8,9 @@
 //! band reads, of every input channel, into a per-thread scratch with their zero padding, each
 //! row split into its `stride` phases (input columns of one residue), so that for every tap
 //! the inputs of [`STRIP`] neighbouring outputs are [`STRIP`] contiguous values. Then, for each
-//! block of [`CO`] output channels and each strip, the accumulators stay in registers over all
-//! input channels and taps, and are stored once with bias and activation.
+//! block of [`CO`] output channels ([`CO_WIDE`] where the layer's channels are a multiple of
+//! it) and each strip, the accumulators stay in registers over all input channels and taps,
+//! and are stored once with bias and activation.
 //!
 //! The loops are plain Rust that the compiler vectorises; [`dispatch`] picks the instance
 //! compiled for the CPU (AVX-512 or AVX2 with fused multiply-adds, else baseline SSE2).
@@ -26,6 +27,11 @@ use super::units;
 pub const STRIP: usize = 16;
 /// Output channels per block: 4 x 16 accumulators, 8 of AVX2's 16 registers.
 pub const CO: usize = 4;
+/// Output channels per block where the layer's are a multiple of it (XFeat's 24): 12 of
+/// AVX2's registers, half again the multiply-adds per tap's loads and loop (Zen 3, the two
+/// packings alternated in one process, best of 200 passes, the same bits: 24 -> 24 at 160x120
+/// 0.84-0.92x the time, 8 -> 24 of stride 2 0.80-0.91x; blocks of 8 spill, 1.30-1.46x).
+pub const CO_WIDE: usize = 6;
 /// Output rows per unit of work.
 const BAND: usize = 8;
 
@@ -52,13 +58,33 @@ impl Geometry {
     }
 }
 
-/// A convolution whose folded weights are packed for the kernel: per block of [`CO`] output
-/// channels, per input channel, per tap, the block's [`CO`] weights (zero past `c_out`).
+/// A convolution whose folded weights are packed for the kernel: per block of [`CO`] (or
+/// [`CO_WIDE`]) output channels, per input channel, per tap, the block's weights (zero past
+/// `c_out`).
 #[derive(Debug, Clone)]
 pub struct PlanarConv {
     g: Geometry,
-    weights: Vec<[f32; CO]>,
+    weights: Packed,
     bias: Vec<f32>,
+}
+
+/// The weights in blocks of one width or the other.
+#[derive(Debug, Clone)]
+enum Packed {
+    Narrow(Vec<[f32; CO]>),
+    Wide(Vec<[f32; CO_WIDE]>),
+}
+
+/// Per block of `B` output channels, per tap, the block's weights (zero past `c_out`).
+fn pack<const B: usize>(weight: &[f32], c_out: usize, taps: usize) -> Vec<[f32; B]> {
+    let mut weights = vec![[0f32; B]; c_out.div_ceil(B) * taps];
+    for co in 0..c_out {
+        let (b, lane) = (co / B, co % B);
+        for t in 0..taps {
+            weights[b * taps + t][lane] = weight[co * taps + t];
+        }
+    }
+    weights
 }
 
 /// Why a layer cannot run on this kernel.
@@ -98,16 +124,24 @@ impl PlanarConv {
                 bias.len()
             )));
         }
-        let blocks = c_out.div_ceil(CO);
         let taps = c_in * k * k;
-        let mut weights = vec![[0f32; CO]; blocks * taps];
-        for co in 0..c_out {
-            let (b, lane) = (co / CO, co % CO);
-            for t in 0..taps {
-                weights[b * taps + t][lane] = weight[co * taps + t];
-            }
-        }
+        let weights = if c_out.is_multiple_of(CO_WIDE) {
+            Packed::Wide(pack(weight, c_out, taps))
+        } else {
+            Packed::Narrow(pack(weight, c_out, taps))
+        };
         Ok(Self { g, weights, bias })
+    }
+
+    /// The same layer in blocks of [`CO`] whatever its channels (the tests compare the two).
+    #[cfg(test)]
+    fn narrow(&self, weight: &[f32]) -> Self {
+        let g = self.g;
+        let taps = g.c_in * g.kernel * g.kernel;
+        Self {
+            weights: Packed::Narrow(pack(weight, g.c_out, taps)),
+            ..self.clone()
+        }
     }
 
     /// The layer's shape.
@@ -164,19 +198,14 @@ impl PlanarConv {
                 oy1: (oy0 + BAND).min(oh),
             };
             let layout = band.pad(input, scratch);
-            run_band(
-                isa,
-                &band,
-                layout,
-                &scratch.data,
-                &self.weights,
-                &self.bias,
-                act,
-                &mut unit[0],
-            );
+            let (padded, out) = (&scratch.data, &mut unit[0]);
+            match &self.weights {
+                Packed::Narrow(w) => run_band(isa, &band, layout, padded, w, &self.bias, act, out),
+                Packed::Wide(w) => run_band(isa, &band, layout, padded, w, &self.bias, act, out),
+            }
         });
         // SAFETY: the units cover every (image, band), and `band` stores every element of its
-        // rows: each block of `CO` channels below `c_out`, each row `oy0..oy1`, each strip of
+        // rows: each block of channels below `c_out`, each row `oy0..oy1`, each strip of
         // `0..ow` (the last one cut to the row's end).
         unsafe { out.set_len(len) };
         Ok((out, (oh, ow)))
@@ -256,12 +285,12 @@ impl Band {
 
 /// [`band`] on the best backend [`dispatch::isa`] allows.
 #[allow(clippy::too_many_arguments)]
-fn run_band(
+fn run_band<const B: usize>(
     isa: Isa,
     b: &Band,
     layout: (usize, usize, usize),
     padded: &[f32],
-    weights: &[[f32; CO]],
+    weights: &[[f32; B]],
     bias: &[f32],
     act: Act,
     out: &mut [&mut [MaybeUninit<f32>]],
@@ -278,7 +307,7 @@ fn run_band(
         }
     }
     let _ = isa;
-    band::<Separate>(b, layout, padded, weights, bias, act, out)
+    band::<Separate, B>(b, layout, padded, weights, bias, act, out)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -286,29 +315,29 @@ mod wide {
     use super::*;
 
     #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-    pub(super) fn avx512(
+    pub(super) fn avx512<const B: usize>(
         b: &Band,
         layout: (usize, usize, usize),
         padded: &[f32],
-        weights: &[[f32; CO]],
+        weights: &[[f32; B]],
         bias: &[f32],
         act: Act,
         out: &mut [&mut [MaybeUninit<f32>]],
     ) {
-        band::<Fused>(b, layout, padded, weights, bias, act, out)
+        band::<Fused, B>(b, layout, padded, weights, bias, act, out)
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn avx2(
+    pub(super) fn avx2<const B: usize>(
         b: &Band,
         layout: (usize, usize, usize),
         padded: &[f32],
-        weights: &[[f32; CO]],
+        weights: &[[f32; B]],
         bias: &[f32],
         act: Act,
         out: &mut [&mut [MaybeUninit<f32>]],
     ) {
-        band::<Fused>(b, layout, padded, weights, bias, act, out)
+        band::<Fused, B>(b, layout, padded, weights, bias, act, out)
     }
 }
 
@@ -334,14 +363,14 @@ impl MulAdd for Separate {
     }
 }
 
-/// The band's outputs: for each block of [`CO`] channels, each row, each strip, every input
+/// The band's outputs: for each block of `B` channels, each row, each strip, every input
 /// channel and tap summed in registers, then bias and activation on store.
 #[inline(always)]
-fn band<M: MulAdd>(
+fn band<M: MulAdd, const B: usize>(
     b: &Band,
     (phase_len, row_len, rows): (usize, usize, usize),
     padded: &[f32],
-    weights: &[[f32; CO]],
+    weights: &[[f32; B]],
     bias: &[f32],
     act: Act,
     out: &mut [&mut [MaybeUninit<f32>]],
@@ -362,16 +391,16 @@ fn band<M: MulAdd>(
             c * rows * row_len + ky * row_len + (kx % s) * phase_len + kx / s
         })
         .collect();
-    for block in 0..c_out.div_ceil(CO) {
+    for block in 0..c_out.div_ceil(B) {
         let wb = &weights[block * taps..(block + 1) * taps];
         for oy in b.oy0..b.oy1 {
             let r0 = (oy - b.oy0) * s;
             for x0 in (0..ow).step_by(STRIP) {
-                let acc = strip::<M>(&padded[r0 * row_len + x0..], &offsets, wb);
+                let acc = strip::<M, B>(&padded[r0 * row_len + x0..], &offsets, wb);
                 let n = STRIP.min(ow - x0);
                 let local = (oy - b.oy0) * ow + x0;
                 for (lane, a) in acc.iter().enumerate() {
-                    let co = block * CO + lane;
+                    let co = block * B + lane;
                     if co >= c_out {
                         break;
                     }
@@ -385,17 +414,17 @@ fn band<M: MulAdd>(
     }
 }
 
-/// One strip's [`CO`] x [`STRIP`] sums over every tap. Returned by value and free of panics
+/// One strip's `B` x [`STRIP`] sums over every tap. Returned by value and free of panics
 /// (a tap outside `window` is skipped; `pad` sized the scratch so none is), so the
 /// accumulators stay in registers for the whole loop: indexing that could panic kept them in
 /// memory, one store per multiply-add.
 #[inline(always)]
-fn strip<M: MulAdd>(
+fn strip<M: MulAdd, const B: usize>(
     window: &[f32],
     offsets: &[usize],
-    weights: &[[f32; CO]],
-) -> [[f32; STRIP]; CO] {
-    let mut acc = [[0f32; STRIP]; CO];
+    weights: &[[f32; B]],
+) -> [[f32; STRIP]; B] {
+    let mut acc = [[0f32; STRIP]; B];
     for (&off, w) in offsets.iter().zip(weights) {
         let Some(x) = window.get(off..off + STRIP) else {
             continue;
@@ -500,6 +529,34 @@ mod tests {
                     .unwrap();
                 assert!(err < 1e-4, "case {i} ({g:?}), {threads} threads: {err}");
             }
+        }
+    }
+
+    /// Blocks of six channels sum each output's taps in the same order as blocks of four:
+    /// the same bits, ragged strips and bands included.
+    #[test]
+    fn wide_blocks_give_the_bits_of_narrow_ones() {
+        let dev = Device::Cpu;
+        for (c_in, c_out, h, w, s) in [(24, 24, 11, 37, 1), (8, 24, 17, 23, 2), (3, 6, 9, 20, 1)] {
+            let g = Geometry {
+                c_in,
+                c_out,
+                kernel: 3,
+                stride: s,
+                pad: 1,
+            };
+            let wt = Tensor::randn(0f32, 0.3, (c_out, c_in, 3, 3), &dev).unwrap();
+            let wt: Vec<f32> = wt.flatten_all().unwrap().to_vec1().unwrap();
+            let bias: Vec<f32> = (0..c_out).map(|i| 0.1 * i as f32 - 0.5).collect();
+            let wide = PlanarConv::new(g, &wt, bias).unwrap();
+            assert!(matches!(wide.weights, Packed::Wide(_)), "{g:?}");
+            let narrow = wide.narrow(&wt);
+            let x = Tensor::randn(0f32, 1., (2, c_in, h, w), &dev).unwrap();
+            let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+            let (a, _) = wide.run(&x, (2, h, w), Act::Relu).unwrap();
+            let (b, _) = narrow.run(&x, (2, h, w), Act::Relu).unwrap();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b), "{g:?}");
         }
     }
 
