@@ -104,6 +104,10 @@ struct Packed {
     /// Per group: every adjacent pair of bytes (2p, 2p + 1) of its rows has |b0| + |b1| <=
     /// [`PAIR_LIMIT`], so AVX2's `vpmaddubsw` of A's bytes offset to unsigned cannot saturate.
     small: Vec<bool>,
+    /// Per group: also the pair's bytes and those of the same pair in the next run (runs 2r
+    /// and 2r + 1) together stay within [`PAIR_LIMIT`], so two runs' `vpmaddubsw` sums add in
+    /// i16 without overflow before one `vpmaddwd` widens them (implies `small`).
+    tiny: Vec<bool>,
 }
 
 /// The largest |b0| + |b1| of a pair for which `vpmaddubsw` of unsigned bytes (at most 255)
@@ -119,6 +123,7 @@ fn pack(b: &Int8Rows) -> Packed {
     let mut inv_norm = vec![f32::NAN; groups * LANES];
     let mut offset = vec![0i32; groups * LANES];
     let mut small = vec![true; groups];
+    let mut tiny = vec![true; groups];
     for j in 0..m {
         let (g, r) = (j / LANES, j % LANES);
         let row = &b.values[j * DIM..(j + 1) * DIM];
@@ -128,9 +133,15 @@ fn pack(b: &Int8Rows) -> Packed {
         }
         inv_norm[j] = b.inv_norm[j];
         offset[j] = 128 * row.iter().map(|&x| x as i32).sum::<i32>();
-        small[g] &= row
-            .chunks_exact(2)
-            .all(|p| (p[0] as i32).abs() + (p[1] as i32).abs() <= PAIR_LIMIT);
+        let abs = |k: usize| (row[k] as i32).abs();
+        small[g] &= (0..DIM / 2).all(|p| abs(2 * p) + abs(2 * p + 1) <= PAIR_LIMIT);
+        // Byte 2p + q of run 2r is byte 8r + 2p + q of the row; the next run's is 4 further.
+        tiny[g] &= (0..RUNS / 2).all(|r| {
+            (0..2).all(|p| {
+                let at = 8 * r + 2 * p;
+                abs(at) + abs(at + 1) + abs(at + 4) + abs(at + 5) <= PAIR_LIMIT
+            })
+        });
     }
     Packed {
         groups,
@@ -138,6 +149,7 @@ fn pack(b: &Int8Rows) -> Packed {
         inv_norm,
         offset,
         small,
+        tiny,
     }
 }
 
@@ -427,15 +439,23 @@ mod x86 {
             });
             for g in 0..b.groups {
                 let p = group(b, g).as_ptr() as *const __m256i;
-                let acc = if b.small[g] {
-                    let start = [0, 1].map(|h| {
+                let start = || {
+                    [0, 1].map(|h| {
                         let at = b.offset.as_ptr().add(g * LANES + 8 * h);
                         _mm256_sub_epi32(
                             _mm256_setzero_si256(),
                             _mm256_loadu_si256(at as *const __m256i),
                         )
-                    });
-                    dots_avx2(p, [start; 4], |t, k, bk| _mm256_maddubs_epi16(qu[t][k], bk))
+                    })
+                };
+                let acc = if b.tiny[g] {
+                    dots_avx2_paired(p, [start(); 4], |t, k, bk| {
+                        _mm256_maddubs_epi16(qu[t][k], bk)
+                    })
+                } else if b.small[g] {
+                    dots_avx2(p, [start(); 4], |t, k, bk| {
+                        _mm256_maddubs_epi16(qu[t][k], bk)
+                    })
                 } else {
                     dots_avx2(p, [[_mm256_setzero_si256(); 2]; 4], |t, k, bk| {
                         _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(bk, qa[t][k]))
@@ -499,6 +519,35 @@ mod x86 {
                 for h in 0..2 {
                     acc[t][h] =
                         _mm256_add_epi32(acc[t][h], _mm256_madd_epi16(pairs(t, k, bk[h]), ones));
+                }
+            }
+        }
+        acc
+    }
+
+    /// [`dots_avx2`] for a group whose runs' pair sums add in i16 two runs at a time
+    /// (`Packed::tiny`): one widening `vpmaddwd` per two runs instead of one per run (that
+    /// widening took a quarter of the sweep's time on Zen 3). 93.8 % of the redkitchen map's
+    /// groups qualify; 2048 x 1536 on one Zen 3 thread, best of 300 passes, six alternated
+    /// runs: 3.12-4.87 -> 2.73-2.89 ms.
+    ///
+    /// # Safety
+    /// As for [`dots_avx2`]; `pairs` must not overflow an i16 when two of its runs are added.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn dots_avx2_paired(
+        p: *const __m256i,
+        mut acc: [[__m256i; 2]; 4],
+        pairs: impl Fn(usize, usize, __m256i) -> __m256i,
+    ) -> [[__m256i; 2]; 4] {
+        let ones = _mm256_set1_epi16(1);
+        for k in (0..RUNS).step_by(2) {
+            // SAFETY: registers 2k..2k + 4 are inside the group (RUNS is even).
+            let bk = unsafe { [0, 1, 2, 3].map(|r| _mm256_loadu_si256(p.add(2 * k + r))) };
+            for t in 0..4 {
+                for h in 0..2 {
+                    let sum = _mm256_add_epi16(pairs(t, k, bk[h]), pairs(t, k + 1, bk[2 + h]));
+                    acc[t][h] = _mm256_add_epi32(acc[t][h], _mm256_madd_epi16(sum, ones));
                 }
             }
         }
@@ -638,9 +687,10 @@ mod tests {
 
     #[test]
     fn map_rows_take_the_offset_path_and_give_the_definition_exactly() {
-        // B as a map stores it, round(127 x) of unit rows: small pairs, the AVX2 offset path.
-        // Rows 32..48 (group 2) get a pair of +-127, a group that must take the vpsignb path;
-        // rows 80.. a pair summing to exactly the limit (64 + 64), still the offset path.
+        // B as a map stores it, round(127 x) of unit rows: small pairs, the AVX2 offset path
+        // with two runs summed in i16. Rows 32..48 (group 2) get a pair of +-127, a group that
+        // must take the vpsignb path; rows 80.. a pair summing to exactly the limit (64 + 64),
+        // still the offset path, one run at a time.
         let map_rows = |n: usize, seed: u64| -> Int8Rows {
             let mut v: Vec<i8> = random_rows(n, seed).iter().map(|&x| quantize(x)).collect();
             for j in 32..48 {
@@ -666,6 +716,17 @@ mod tests {
             let packed = pack(&b);
             assert!(!packed.small[2], "the group with a 127 + 127 pair");
             assert!(packed.small.iter().filter(|&&s| s).count() >= packed.groups - 1);
+            // Groups of every path: two runs summed in i16 (most), one run at a time (rows
+            // 80.., whose pair at the limit leaves no room for the next run's), vpsignb.
+            assert!(packed.small[5] && !packed.tiny[5], "a pair at the limit");
+            assert!(packed.tiny.iter().filter(|&&t| t).count() >= 2);
+            assert!(
+                packed
+                    .tiny
+                    .iter()
+                    .zip(&packed.small)
+                    .all(|(&t, &s)| s || !t)
+            );
             let want = brute(&a, &b);
             assert!(want.len() >= 30);
             for backend in Backend::supported() {
