@@ -449,15 +449,15 @@ mod x86 {
                     })
                 };
                 let acc = if b.tiny[g] {
-                    dots_avx2_paired(p, [start(); 4], |t, k, bk| {
+                    dots_avx2::<2>(p, [start(); 4], |t, k, bk| {
                         _mm256_maddubs_epi16(qu[t][k], bk)
                     })
                 } else if b.small[g] {
-                    dots_avx2(p, [start(); 4], |t, k, bk| {
+                    dots_avx2::<1>(p, [start(); 4], |t, k, bk| {
                         _mm256_maddubs_epi16(qu[t][k], bk)
                     })
                 } else {
-                    dots_avx2(p, [[_mm256_setzero_si256(); 2]; 4], |t, k, bk| {
+                    dots_avx2::<1>(p, [[_mm256_setzero_si256(); 2]; 4], |t, k, bk| {
                         _mm256_maddubs_epi16(qabs[t][k], _mm256_sign_epi8(bk, qa[t][k]))
                     })
                 };
@@ -500,53 +500,34 @@ mod x86 {
 
     /// One group's dot products with a quad of A's rows, added to `acc` (per row, the group's
     /// lanes 0..8 and 8..16): `pairs(t, k, b)` is the i16 sums of byte pairs of row t's run k
-    /// with B's register `b` of that run, widened here to i32.
+    /// with B's register `b` of that run, `R` runs of them added in i16 before one
+    /// `vpmaddwd` widens them to i32. `R = 2` where the group allows it (`Packed::tiny`): one
+    /// widening per two runs, which took a quarter of the sweep's time on Zen 3; 93.8 % of the
+    /// redkitchen map's groups qualify; 2048 x 1536 on one Zen 3 thread, best of 300 passes,
+    /// six alternated runs: 3.12-4.87 -> 2.73-2.89 ms.
     ///
     /// # Safety
-    /// The CPU has AVX2; `p` points at a group's 2 x RUNS registers.
+    /// The CPU has AVX2; `p` points at a group's 2 x RUNS registers; `R` divides RUNS; the sum
+    /// of `R` of `pairs`' values does not overflow an i16.
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn dots_avx2(
+    unsafe fn dots_avx2<const R: usize>(
         p: *const __m256i,
         mut acc: [[__m256i; 2]; 4],
         pairs: impl Fn(usize, usize, __m256i) -> __m256i,
     ) -> [[__m256i; 2]; 4] {
         let ones = _mm256_set1_epi16(1);
-        for k in 0..RUNS {
-            // SAFETY: registers 2k and 2k + 1 are inside the group (the caller's).
-            let bk = unsafe { [0, 1].map(|h| _mm256_loadu_si256(p.add(2 * k + h))) };
+        for k in (0..RUNS).step_by(R) {
+            // SAFETY: registers 2k..2(k + R) are inside the group (R divides RUNS).
+            let bk: [[__m256i; 2]; R] = std::array::from_fn(|r| {
+                [0, 1].map(|h| unsafe { _mm256_loadu_si256(p.add(2 * (k + r) + h)) })
+            });
             for t in 0..4 {
                 for h in 0..2 {
-                    acc[t][h] =
-                        _mm256_add_epi32(acc[t][h], _mm256_madd_epi16(pairs(t, k, bk[h]), ones));
-                }
-            }
-        }
-        acc
-    }
-
-    /// [`dots_avx2`] for a group whose runs' pair sums add in i16 two runs at a time
-    /// (`Packed::tiny`): one widening `vpmaddwd` per two runs instead of one per run (that
-    /// widening took a quarter of the sweep's time on Zen 3). 93.8 % of the redkitchen map's
-    /// groups qualify; 2048 x 1536 on one Zen 3 thread, best of 300 passes, six alternated
-    /// runs: 3.12-4.87 -> 2.73-2.89 ms.
-    ///
-    /// # Safety
-    /// As for [`dots_avx2`]; `pairs` must not overflow an i16 when two of its runs are added.
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    unsafe fn dots_avx2_paired(
-        p: *const __m256i,
-        mut acc: [[__m256i; 2]; 4],
-        pairs: impl Fn(usize, usize, __m256i) -> __m256i,
-    ) -> [[__m256i; 2]; 4] {
-        let ones = _mm256_set1_epi16(1);
-        for k in (0..RUNS).step_by(2) {
-            // SAFETY: registers 2k..2k + 4 are inside the group (RUNS is even).
-            let bk = unsafe { [0, 1, 2, 3].map(|r| _mm256_loadu_si256(p.add(2 * k + r))) };
-            for t in 0..4 {
-                for h in 0..2 {
-                    let sum = _mm256_add_epi16(pairs(t, k, bk[h]), pairs(t, k + 1, bk[2 + h]));
+                    let mut sum = pairs(t, k, bk[0][h]);
+                    for (r, b) in bk.iter().enumerate().skip(1) {
+                        sum = _mm256_add_epi16(sum, pairs(t, k + r, b[h]));
+                    }
                     acc[t][h] = _mm256_add_epi32(acc[t][h], _mm256_madd_epi16(sum, ones));
                 }
             }
