@@ -150,6 +150,13 @@ pub const PLANAR_MAX_DEPTH: usize = 576;
 /// 640x480): planar 254-392 us against the product's 443-842 on the four layers of depth 9 to
 /// 72, the product 763 against 808 us at depth 216 and ahead by 1.1-2x from there.
 pub const PLANAR_MAX_DEPTH_AVX512: usize = 128;
+/// The same for layers whose output channels are a multiple of [`planar::CO_WIDE`], which take
+/// its wider blocks: XFeat's two 24 -> 24 layers of block2 (depth 216). Those blocks made the
+/// planar kernel 0.77-0.81x its time on that layer on 2 Zen 5 cores (blocks of 4 against 6
+/// alternated in one process, best of 200), ahead of the product; with the layers moved, XFeat's
+/// network took 0.89-0.98x its time and detect-and-compute 0.90-0.98x (in-process alternation,
+/// 20 rounds of 30 passes each, medians; the same keypoints).
+pub const PLANAR_MAX_DEPTH_AVX512_WIDE: usize = 216;
 
 /// The weight and bias of a batch norm without affine parameters (running statistics only)
 /// folded in: w' = w / sqrt(var + eps), b' = -mean / sqrt(var + eps).
@@ -302,7 +309,8 @@ impl ConvBn {
     /// kernels run and the layer is shallow enough: on AVX2 up to [`PLANAR_MAX_DEPTH`] (it
     /// beats `sgemm` with the image unfolded while packing: XFeat detect-and-compute 57-60
     /// against 65-72 ms on Zen 3), on AVX-512 up to [`PLANAR_MAX_DEPTH_AVX512`] (XFeat's
-    /// block1); without AVX2, candle's product was faster on deep layers.
+    /// block1), or [`PLANAR_MAX_DEPTH_AVX512_WIDE`] for layers in wide blocks (block2); without
+    /// AVX2, candle's product was faster on deep layers.
     fn planar(
         spec: ConvSpec,
         weight: &Tensor,
@@ -319,6 +327,9 @@ impl ConvBn {
             || depth
                 > match dispatch::isa() {
                     Isa::Avx2 => PLANAR_MAX_DEPTH,
+                    Isa::Avx512 if spec.c_out.is_multiple_of(planar::CO_WIDE) => {
+                        PLANAR_MAX_DEPTH_AVX512_WIDE
+                    }
                     Isa::Avx512 => PLANAR_MAX_DEPTH_AVX512,
                     Isa::Scalar => 0,
                 }
