@@ -158,6 +158,17 @@ pub const PLANAR_MAX_DEPTH_AVX512: usize = 128;
 /// 20 rounds of 30 passes each, medians; the same keypoints).
 pub const PLANAR_MAX_DEPTH_AVX512_WIDE: usize = 216;
 
+/// The deepest layer (input channels x taps) that runs on [`planar`] on `isa`, for a layer of
+/// `c_out` output channels.
+fn planar_max_depth(isa: Isa, c_out: usize) -> usize {
+    match isa {
+        Isa::Avx2 => PLANAR_MAX_DEPTH,
+        Isa::Avx512 if c_out.is_multiple_of(planar::CO_WIDE) => PLANAR_MAX_DEPTH_AVX512_WIDE,
+        Isa::Avx512 => PLANAR_MAX_DEPTH_AVX512,
+        Isa::Scalar => 0,
+    }
+}
+
 /// The weight and bias of a batch norm without affine parameters (running statistics only)
 /// folded in: w' = w / sqrt(var + eps), b' = -mean / sqrt(var + eps).
 fn fold_stats(
@@ -324,15 +335,7 @@ impl ConvBn {
             || spec.kernel < 2
             || pad >= spec.kernel
             || !matches!(kernels(), Kernels::Fast | Kernels::Direct | Kernels::Bf16)
-            || depth
-                > match dispatch::isa() {
-                    Isa::Avx2 => PLANAR_MAX_DEPTH,
-                    Isa::Avx512 if spec.c_out.is_multiple_of(planar::CO_WIDE) => {
-                        PLANAR_MAX_DEPTH_AVX512_WIDE
-                    }
-                    Isa::Avx512 => PLANAR_MAX_DEPTH_AVX512,
-                    Isa::Scalar => 0,
-                }
+            || depth > planar_max_depth(dispatch::isa(), spec.c_out)
             || weight.device().is_cuda()
         {
             return Ok(None);
@@ -917,6 +920,24 @@ mod tests {
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a - b).unwrap().abs().unwrap();
         d.max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// Which of XFeat's NCHW layers run on `planar` (input channels, output channels): on AVX2
+    /// all, on AVX-512 block1 and block2's 24-channel layers (planar's blocks of 6 beat `sgemm`
+    /// there) but not block3's first, 24 -> 64 (its depth 216 is `sgemm`'s on AVX-512).
+    #[test]
+    fn planar_takes_xfeat_block1_and_block2_on_avx512_and_every_shallow_layer_on_avx2() {
+        let depth = |c_in: usize| c_in * 9;
+        let on = |isa: Isa, c_in: usize, c_out: usize| depth(c_in) <= planar_max_depth(isa, c_out);
+        let block1_2 = [(1, 4), (4, 8), (8, 8), (8, 24), (24, 24)];
+        for (c_in, c_out) in block1_2 {
+            assert!(on(Isa::Avx512, c_in, c_out), "{c_in} -> {c_out} on AVX-512");
+            assert!(on(Isa::Avx2, c_in, c_out), "{c_in} -> {c_out} on AVX2");
+            assert!(!on(Isa::Scalar, c_in, c_out));
+        }
+        assert!(!on(Isa::Avx512, 24, 64));
+        assert!(on(Isa::Avx2, 24, 64));
+        assert!(on(Isa::Avx2, 64, 64) && !on(Isa::Avx2, 128, 128));
     }
 
     /// The chain of 1x1 layers in one pass against the same layers one by one: the same bits,
