@@ -148,12 +148,13 @@ pub const PLANAR_MAX_DEPTH: usize = 576;
 /// The same on AVX-512, where the packed product's 8 x 32 tile is twice as wide and wins from
 /// 24 input channels on. Measured on 2 Zen 5 cores (`planar_against_im2col`, XFeat's layers at
 /// 640x480): planar 254-392 us against the product's 443-842 on the four layers of depth 9 to
-/// 72, the product 763 against 808 us at depth 216 and ahead by 1.1-2x from there.
+/// 72, the product 763 against 808 us at depth 216 and ahead by 1.1-2x from there (planar then in
+/// blocks of 4 channels).
 pub const PLANAR_MAX_DEPTH_AVX512: usize = 128;
 /// The same for layers whose output channels are a multiple of [`planar::CO_WIDE`], which take
 /// its wider blocks: XFeat's two 24 -> 24 layers of block2 (depth 216). Those blocks made the
-/// planar kernel 0.77-0.81x its time on that layer on 2 Zen 5 cores (blocks of 4 against 6
-/// alternated in one process, best of 200), ahead of the product; with the layers moved, XFeat's
+/// planar kernel 0.77-0.81x its time on that layer on one and two Zen 5 cores (blocks of 4
+/// against 6 alternated in one process, best of 200), ahead of the product; with the layers moved, XFeat's
 /// network took 0.89-0.98x its time and detect-and-compute 0.90-0.98x (in-process alternation,
 /// 20 rounds of 30 passes each, medians; the same keypoints).
 pub const PLANAR_MAX_DEPTH_AVX512_WIDE: usize = 216;
