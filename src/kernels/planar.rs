@@ -56,6 +56,18 @@ impl Geometry {
         let o = |n: usize| (n + 2 * self.pad).saturating_sub(self.kernel) / self.stride + 1;
         (o(h), o(w))
     }
+
+    /// A 3x3 layer padded by one, the shape of every XFeat layer this kernel takes.
+    #[cfg(test)]
+    fn padded_3x3(c_in: usize, c_out: usize, stride: usize) -> Self {
+        Self {
+            c_in,
+            c_out,
+            kernel: 3,
+            stride,
+            pad: 1,
+        }
+    }
 }
 
 /// A convolution whose folded weights are packed for the kernel: per block of [`CO`] (or
@@ -538,13 +550,7 @@ mod tests {
     fn wide_blocks_give_the_bits_of_narrow_ones() {
         let dev = Device::Cpu;
         for (c_in, c_out, h, w, s) in [(24, 24, 11, 37, 1), (8, 24, 17, 23, 2), (3, 6, 9, 20, 1)] {
-            let g = Geometry {
-                c_in,
-                c_out,
-                kernel: 3,
-                stride: s,
-                pad: 1,
-            };
+            let g = Geometry::padded_3x3(c_in, c_out, s);
             let wt = Tensor::randn(0f32, 0.3, (c_out, c_in, 3, 3), &dev).unwrap();
             let wt: Vec<f32> = wt.flatten_all().unwrap().to_vec1().unwrap();
             let bias: Vec<f32> = (0..c_out).map(|i| 0.1 * i as f32 - 0.5).collect();
@@ -562,13 +568,7 @@ mod tests {
 
     #[test]
     fn bad_shapes_are_refused() {
-        let g = Geometry {
-            c_in: 2,
-            c_out: 4,
-            kernel: 3,
-            stride: 1,
-            pad: 1,
-        };
+        let g = Geometry::padded_3x3(2, 4, 1);
         assert!(PlanarConv::new(g, &[0.0; 10], vec![0.0; 4]).is_err());
         let conv = PlanarConv::new(g, &[0.0; 72], vec![0.0; 4]).unwrap();
         let x = Tensor::zeros((1, 3, 8, 8), candle_core::DType::F32, &Device::Cpu).unwrap();
@@ -609,13 +609,7 @@ mod speed {
                 (64, 128, 2, 30, 40),
                 (128, 128, 1, 15, 20),
             ] {
-                let g = Geometry {
-                    c_in,
-                    c_out,
-                    kernel: 3,
-                    stride: s,
-                    pad: 1,
-                };
+                let g = Geometry::padded_3x3(c_in, c_out, s);
                 let wt = Tensor::randn(0f32, 0.1, (c_out, c_in, 3, 3), &dev).unwrap();
                 let planar = PlanarConv::new(
                     g,
