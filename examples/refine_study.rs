@@ -294,8 +294,8 @@ struct Case {
 const CONSISTENCY_RADIUS_M: f64 = 0.5;
 
 /// The REFINED covariance model must cover at least this share of every validation block's
-/// held-out answers, and of each third of them by distance to the map's nearest view (the
-/// issue's band is 90-98 %).
+/// held-out answers, of each third of them by distance to the map's nearest view, and of the
+/// far third when fitted on the nearer two (the band is 90-98 %).
 const MIN_BLOCK_COVERAGE: f64 = 0.90;
 
 /// The optical axis of a camera-to-world pose, in the world.
@@ -1994,8 +1994,9 @@ fn main() -> Result<()> {
             // blocks but one and checked on that one, for each (the blocks lie on different
             // stretches of the trajectory, as the test frames do, so this measures how the
             // model carries to a new stretch); kept: the narrowest (least pooled held-out
-            // coverage) of those that cover at least 90 % of every held-out block and of each
-            // third of the answers by distance to the map's nearest view, or, if none does,
+            // coverage) of those that cover at least 90 % of every held-out block, of each
+            // third of the answers by distance to the map's nearest view, and of the far third
+            // when fitted on the nearer two thirds of the other blocks, or, if none does,
             // the one whose worst block or third is covered most. A model nearest 95 % pooled
             // (the rule before 2026-12-24's last section) covered one block's answers 81 %
             // and the test frames' 81 %: each stretch has its own correlated error, and a
@@ -2081,6 +2082,37 @@ fn main() -> Result<()> {
                                     *n += part.len();
                                 }
                             }
+                            // Beyond what it was fitted on: fitted on the nearer two thirds
+                            // of the fitting blocks, checked on the far third of the held-out
+                            // one. The test's last frames lie farther from the map's views than
+                            // any validation third (docs/refine-study.md), so a model must carry
+                            // outwards, not only hold where its samples were.
+                            let (mut far_inside, mut far_n) = (0.0, 0usize);
+                            for (fit, check) in &splits {
+                                let by = |s: &[posegnn::map::calibrate::Sample], far: bool| {
+                                    s.iter()
+                                        .filter(|s| {
+                                            s.view_m.is_finite() && (third(s.view_m) == 2) == far
+                                        })
+                                        .copied()
+                                        .collect::<Vec<_>>()
+                                };
+                                let (near, beyond) = (by(fit, false), by(check, true));
+                                if near.is_empty() || beyond.is_empty() {
+                                    continue;
+                                }
+                                let m = CovarianceModel {
+                                    scale,
+                                    floor: second_moment(&near, shape, k, view_power),
+                                    view_power,
+                                };
+                                far_inside += coverage(&beyond, &m).0 * beyond.len() as f64;
+                                far_n += beyond.len();
+                            }
+                            let extrapolated: Vec<f64> = (far_n > 0)
+                                .then(|| far_inside / far_n as f64)
+                                .into_iter()
+                                .collect();
                             let pooled = inside / checked.max(1) as f64;
                             let thirds: Vec<f64> = by_third
                                 .iter()
@@ -2091,6 +2123,7 @@ fn main() -> Result<()> {
                             let worst = cross
                                 .iter()
                                 .chain(&thirds)
+                                .chain(&extrapolated)
                                 .copied()
                                 .fold(f64::INFINITY, f64::min);
                             let miss = if args.folds > 1 {
@@ -2106,12 +2139,13 @@ fn main() -> Result<()> {
                             "shape": format!("{shape:?}"), "scale": scale, "k": k, "view_power": view_power,
                             "held_out_coverage": cross, "pooled": pooled,
                             "held_out_by_distance_third": thirds,
+                            "far_third_fitted_near": extrapolated,
                         }));
                             // Ties (a scale whose normal equations add nothing) go to the larger
                             // scale: it keeps each answer's own evidence in its covariance.
                             if k == 1.0 || best.is_none_or(|b| miss <= b.0) {
                                 println!(
-                                    "covariance {shape:?} scale {scale} k {k} view power {view_power}: held-out coverage {cross:.3?}, by distance third {thirds:.3?}, pooled {pooled:.3}"
+                                    "covariance {shape:?} scale {scale} k {k} view power {view_power}: held-out coverage {cross:.3?}, by distance third {thirds:.3?}, far third fitted on the near {extrapolated:.3?}, pooled {pooled:.3}"
                                 );
                             }
                             if best.is_none_or(|b| miss <= b.0) {
