@@ -2041,6 +2041,14 @@ fn main() -> Result<()> {
                 n => [distances[n / 3], distances[2 * n / 3]],
             };
             let third = |d: f64| usize::from(d >= edges[0]) + usize::from(d >= edges[1]);
+            // The samples with a known distance whose third passes `keep`.
+            let in_thirds = |s: &[posegnn::map::calibrate::Sample],
+                             keep: &dyn Fn(usize) -> bool| {
+                s.iter()
+                    .filter(|s| s.view_m.is_finite() && keep(third(s.view_m)))
+                    .copied()
+                    .collect::<Vec<_>>()
+            };
             println!(
                 "distance thirds split at {:.3} and {:.3} (m + deg / 100)",
                 edges[0], edges[1]
@@ -2059,6 +2067,12 @@ fn main() -> Result<()> {
                             let mut inside = 0.0;
                             let mut checked = 0usize;
                             let mut by_third = [(0.0, 0usize); 3];
+                            // Beyond what it was fitted on: fitted on the nearer two thirds
+                            // of the fitting blocks, checked on the far third of the held-out
+                            // one. The test's last frames lie farther from the map's views than
+                            // any validation third (docs/refine-study.md), so a model must carry
+                            // outwards, not only hold where its samples were.
+                            let (mut far_inside, mut far_n) = (0.0, 0usize);
                             for (fit, check) in &splits {
                                 if fit.is_empty() || check.is_empty() {
                                     continue;
@@ -2073,41 +2087,20 @@ fn main() -> Result<()> {
                                 inside += c * check.len() as f64;
                                 checked += check.len();
                                 for (t, (held, n)) in by_third.iter_mut().enumerate() {
-                                    let part: Vec<_> = check
-                                        .iter()
-                                        .filter(|s| s.view_m.is_finite() && third(s.view_m) == t)
-                                        .copied()
-                                        .collect();
+                                    let part = in_thirds(check, &|u| u == t);
                                     *held += coverage(&part, &m).0 * part.len() as f64;
                                     *n += part.len();
                                 }
-                            }
-                            // Beyond what it was fitted on: fitted on the nearer two thirds
-                            // of the fitting blocks, checked on the far third of the held-out
-                            // one. The test's last frames lie farther from the map's views than
-                            // any validation third (docs/refine-study.md), so a model must carry
-                            // outwards, not only hold where its samples were.
-                            let (mut far_inside, mut far_n) = (0.0, 0usize);
-                            for (fit, check) in &splits {
-                                let by = |s: &[posegnn::map::calibrate::Sample], far: bool| {
-                                    s.iter()
-                                        .filter(|s| {
-                                            s.view_m.is_finite() && (third(s.view_m) == 2) == far
-                                        })
-                                        .copied()
-                                        .collect::<Vec<_>>()
-                                };
-                                let (near, beyond) = (by(fit, false), by(check, true));
-                                if near.is_empty() || beyond.is_empty() {
-                                    continue;
+                                let (near, beyond) =
+                                    (in_thirds(fit, &|u| u < 2), in_thirds(check, &|u| u == 2));
+                                if !near.is_empty() && !beyond.is_empty() {
+                                    let m = CovarianceModel {
+                                        floor: second_moment(&near, shape, k, view_power),
+                                        ..m
+                                    };
+                                    far_inside += coverage(&beyond, &m).0 * beyond.len() as f64;
+                                    far_n += beyond.len();
                                 }
-                                let m = CovarianceModel {
-                                    scale,
-                                    floor: second_moment(&near, shape, k, view_power),
-                                    view_power,
-                                };
-                                far_inside += coverage(&beyond, &m).0 * beyond.len() as f64;
-                                far_n += beyond.len();
                             }
                             let extrapolated: Vec<f64> = (far_n > 0)
                                 .then(|| far_inside / far_n as f64)

@@ -507,7 +507,7 @@ mod x86 {
     /// six alternated runs: 3.12-4.87 -> 2.73-2.89 ms.
     ///
     /// # Safety
-    /// The CPU has AVX2; `p` points at a group's 2 x RUNS registers; `R` divides RUNS; the sum
+    /// The CPU has AVX2; `p` points at a group's 2 x RUNS registers; the sum
     /// of `R` of `pairs`' values does not overflow an i16.
     #[target_feature(enable = "avx2")]
     #[inline]
@@ -516,6 +516,8 @@ mod x86 {
         mut acc: [[__m256i; 2]; 4],
         pairs: impl Fn(usize, usize, __m256i) -> __m256i,
     ) -> [[__m256i; 2]; 4] {
+        // The safety comment below leans on it; checked where the function is instantiated.
+        const { assert!(R > 0 && RUNS.is_multiple_of(R)) };
         let ones = _mm256_set1_epi16(1);
         for k in (0..RUNS).step_by(R) {
             // SAFETY: registers 2k..2(k + R) are inside the group (R divides RUNS).
